@@ -1,0 +1,149 @@
+"""The ``homog`` command line: parse options, call one library function, write the output.
+
+No maths here. Results go to stdout (or ``-o FILE``), logs and progress to stderr. Exit codes:
+0 success, 1 an estimate could not be made (``HomogError``), 2 bad usage or unreadable input
+(``InvalidInputError`` and click's usage errors). No traceback reaches the user unless ``--debug``.
+Heavy modules (numpy, OpenCV) are imported inside the commands so that ``homog --help`` is fast.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import sys
+
+import click
+
+from . import __version__
+
+log = logging.getLogger("homog")
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+
+class _Ctx:
+    debug = False
+
+
+def _setup_logging(verbose: int, quiet: int) -> None:
+    level = logging.WARNING - 10 * verbose + 10 * quiet
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("homog: %(message)s"))
+    root = logging.getLogger("homog")
+    root.handlers[:] = [handler]
+    root.setLevel(max(logging.DEBUG, min(level, logging.CRITICAL)))
+    root.propagate = False
+
+
+def _fail(message: str, code: int) -> None:
+    click.echo(f"homog: error: {message}", err=True)
+    sys.exit(code)
+
+
+def handle_errors(func):
+    """Turn library errors into one line on stderr and the documented exit code."""
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        from .errors import HomogError, InvalidInputError
+
+        try:
+            return func(*args, **kwargs)
+        except (click.exceptions.Exit, click.ClickException, click.Abort):
+            raise
+        except InvalidInputError as exc:
+            if _Ctx.debug:
+                raise
+            _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__, EXIT_USAGE)
+        except HomogError as exc:
+            if _Ctx.debug:
+                raise
+            _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__, EXIT_FAILED)
+        except KeyboardInterrupt:
+            click.echo("homog: interrupted", err=True)
+            sys.exit(130)
+        except Exception as exc:  # an internal error: still one line unless --debug
+            if _Ctx.debug:
+                raise
+            _fail(f"internal error: {type(exc).__name__}: {exc} (run with --debug for the traceback)", EXIT_FAILED)
+
+    return wrapper
+
+
+class HomogGroup(click.Group):
+    """A click group whose usage errors are one line on stderr (exit 2), like every other error."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        try:
+            super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.ClickException as exc:
+            hint = ""
+            ctx = getattr(exc, "ctx", None)
+            if isinstance(exc, click.UsageError) and ctx is not None:
+                hint = f" (see '{ctx.command_path} --help')"
+            click.echo(f"homog: error: {exc.format_message()}{hint}", err=True)
+            sys.exit(exc.exit_code)
+        except click.exceptions.Exit as exc:
+            sys.exit(exc.exit_code)
+        except click.Abort:
+            click.echo("homog: aborted", err=True)
+            sys.exit(130)
+        sys.exit(0)
+
+
+@click.group(cls=HomogGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="homog")
+@click.option("-v", "--verbose", count=True, help="More log output on stderr (repeatable).")
+@click.option("-q", "--quiet", count=True, help="Less log output on stderr (repeatable).")
+@click.option("--debug", is_flag=True, help="Show tracebacks instead of one-line errors.")
+def main(verbose: int, quiet: int, debug: bool) -> None:
+    """Robust plane-homography estimation: align, warp and stitch images of a plane.
+
+    H always maps the first image (a, source) to the second (b, destination):
+    x_b ~ H @ [x_a, y_a, 1], pixel centres at integer coordinates, origin top-left.
+    Exit codes: 0 success, 1 estimation failed, 2 bad usage or unreadable input.
+    """
+    _Ctx.debug = debug
+    _setup_logging(verbose, quiet)
+
+
+@main.command()
+@click.option("-o", "--output", "out_dir", required=True, type=click.Path(),
+              help="Folder to write the pairs and manifest.csv into.")
+@click.option("--count", default=1, show_default=True, type=int, help="Number of pairs.")
+@click.option("--preset", default="easy", show_default=True,
+              help="easy, medium, hard, extreme, a comma-separated list (cycled), or 'all'.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Seed: same seed, same pixels.")
+@click.option("--width", default=640, show_default=True, type=int)
+@click.option("--height", default=480, show_default=True, type=int)
+@click.option("--grey", is_flag=True, help="Single-channel images (smaller files).")
+@handle_errors
+def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: int, grey: bool) -> None:
+    """Render synthetic pairs of a textured plane with their ground-truth H.
+
+    Writes OUT/ID/a.png, OUT/ID/b.png, OUT/ID/truth.json per pair and OUT/manifest.csv
+    (columns id,a,b,truth; paths relative to OUT).
+    """
+    from .errors import InvalidInputError
+    from .io import check_output_dir, write_manifest, write_synthetic_pair
+    from .synthetic import iter_suite, parse_presets
+
+    if count < 1:
+        raise InvalidInputError(f"--count: expected a positive integer, got {count}")
+    presets = parse_presets(preset)
+    out = check_output_dir(out_dir)
+    rows = []
+    with click.progressbar(length=count, label="rendering", file=sys.stderr,
+                           hidden=not sys.stderr.isatty()) as bar:
+        for pair_id, scene in iter_suite(count, presets, seed, width=width, height=height, grey=grey):
+            rows.append(write_synthetic_pair(out, pair_id, scene))
+            bar.update(1)
+    write_manifest(out / "manifest.csv", rows)
+    log.info("wrote %d pair(s) and %s", len(rows), out / "manifest.csv")
+    click.echo(f"wrote {len(rows)} pair(s) to {out} (manifest {out / 'manifest.csv'})")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,42 @@
+"""Exception hierarchy of homog.
+
+No module here imports click: library callers catch these as ordinary Python exceptions
+(``InvalidInputError`` is also a ``ValueError``), and the CLI maps them to exit codes
+(``InvalidInputError`` -> 2, any other ``HomogError`` -> 1).
+"""
+
+from __future__ import annotations
+
+__all__ = ["HomogError", "InvalidInputError", "EstimationError", "CanvasError"]
+
+
+class HomogError(Exception):
+    """Base class of every error homog raises on purpose."""
+
+
+class InvalidInputError(HomogError, ValueError):
+    """Input that does not meet the documented contract (shape, dtype, range, file content)."""
+
+
+class EstimationError(HomogError, RuntimeError):
+    """An estimate could not be made from valid input.
+
+    Parameters
+    ----------
+    message : str
+        What failed, in one line.
+    **counts : int or float
+        The numbers behind the failure (for example ``n_points``, ``n_distinct``,
+        ``best_support``); they are kept in ``self.counts`` and appended to the message.
+    """
+
+    def __init__(self, message: str, **counts):
+        self.counts = dict(counts)
+        if counts:
+            detail = ", ".join(f"{k}={v}" for k, v in counts.items())
+            message = f"{message} ({detail})"
+        super().__init__(message)
+
+
+class CanvasError(HomogError):
+    """A warp or mosaic that would be invalid (horizon inside an image) or too large to allocate."""

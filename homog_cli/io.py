@@ -1,0 +1,274 @@
+"""Everything that touches files: images, homographies, JSON, manifests, atomic writes.
+
+No other module of homog opens a file. Every output is written to a temporary name in the
+destination folder and renamed into place (``os.replace``), so a failure never leaves a partial
+file behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InvalidInputError
+
+__all__ = [
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "check_output_dir",
+    "check_output_file",
+    "write_image",
+    "write_json",
+    "read_json",
+    "read_homography",
+    "write_manifest",
+    "read_manifest",
+    "write_synthetic_pair",
+]
+
+
+# ----------------------------------------------------------------------------- atomic writes
+def atomic_write_bytes(path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename.
+
+    Raises
+    ------
+    InvalidInputError
+        If the folder does not exist or cannot be written (nothing is left behind).
+    """
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise InvalidInputError(f"{path}: the folder {folder} does not exist")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    except OSError as exc:
+        raise InvalidInputError(f"{path}: cannot write in {folder} ({exc.strerror or exc})") from exc
+    try:
+        # mkstemp creates 0600; give the file the mode a plain open() would (umask applies).
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise InvalidInputError(f"{path}: cannot write ({exc.strerror or exc})") from exc
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def atomic_write_text(path, text: str) -> Path:
+    """:func:`atomic_write_bytes` for UTF-8 text."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def check_output_dir(path, *, create: bool = True) -> Path:
+    """Make sure ``path`` is (or can be made) a writable folder.
+
+    Raises
+    ------
+    InvalidInputError
+        If it is a file, cannot be created, or is not writable.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InvalidInputError(f"{path}: exists and is not a folder")
+    if not path.exists():
+        if not create:
+            raise InvalidInputError(f"{path}: no such folder")
+        try:
+            path.mkdir(parents=True)
+        except OSError as exc:
+            raise InvalidInputError(f"{path}: cannot create the folder ({exc.strerror or exc})") from exc
+    try:  # os.access is not enough for root or for read-only mounts: try it
+        fd, tmp = tempfile.mkstemp(prefix=".homog-write-test.", dir=path)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as exc:
+        raise InvalidInputError(f"{path}: the folder is not writable ({exc.strerror or exc})") from exc
+    return path
+
+
+def check_output_file(path) -> Path:
+    """Check before any work that ``path`` can be written: its folder exists and is writable."""
+    path = Path(path)
+    if path.is_dir():
+        raise InvalidInputError(f"{path}: is a folder, expected a file name")
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise InvalidInputError(f"{path}: the folder {folder} does not exist")
+    check_output_dir(folder, create=False)
+    return path
+
+
+# ----------------------------------------------------------------------------- images
+def encode_image(path, image: np.ndarray) -> bytes:
+    """Encode ``image`` (uint8 or uint16, grey, BGR or BGRA) by the extension of ``path``."""
+    import cv2
+
+    ext = Path(path).suffix.lower() or ".png"
+    # Maximum PNG compression: lossless either way, and committed suites stay small.
+    params = [cv2.IMWRITE_PNG_COMPRESSION, 9] if ext == ".png" else []
+    try:
+        ok, buf = cv2.imencode(ext, np.ascontiguousarray(image), params)
+    except cv2.error as exc:
+        raise InvalidInputError(f"{path}: cannot encode an image as {ext!r}") from exc
+    if not ok:
+        raise InvalidInputError(f"{path}: cannot encode an image as {ext!r}")
+    return buf.tobytes()
+
+
+def write_image(path, image: np.ndarray) -> Path:
+    """Write an image atomically; the format follows the extension (``.png``, ``.jpg``, ``.tif`` ...)."""
+    return atomic_write_bytes(path, encode_image(path, image))
+
+
+# ----------------------------------------------------------------------------- JSON and homographies
+def to_json_text(obj) -> str:
+    """Stable, pretty JSON with a final newline (sorted keys: byte-identical reruns)."""
+    return json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n"
+
+
+def write_json(path, obj) -> Path:
+    """Write ``obj`` as JSON, atomically."""
+    return atomic_write_text(path, to_json_text(obj))
+
+
+def read_json(path):
+    """Read a JSON file.
+
+    Raises
+    ------
+    InvalidInputError
+        If the file is missing, unreadable or not JSON.
+    """
+    path = Path(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise InvalidInputError(f"{path}: no such file") from exc
+    except IsADirectoryError as exc:
+        raise InvalidInputError(f"{path}: is a folder, expected a JSON file") from exc
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InvalidInputError(f"{path}: not a readable JSON file ({exc})") from exc
+
+
+def read_homography(path) -> np.ndarray:
+    """Read a homography: JSON with an ``"H"`` key (as homog writes) or a plain 3x3 text file.
+
+    Raises
+    ------
+    InvalidInputError
+        If the file is missing or does not hold a finite, invertible 3x3 matrix.
+    """
+    from .geometry import check_homography
+
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError as exc:
+        raise InvalidInputError(f"{path}: no such file") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InvalidInputError(f"{path}: cannot read a homography ({exc})") from exc
+    stripped = text.lstrip()
+    if stripped.startswith("{"):
+        try:
+            obj = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise InvalidInputError(f"{path}: not valid JSON ({exc})") from exc
+        if "H" not in obj:
+            raise InvalidInputError(f"{path}: JSON without an 'H' key")
+        H = obj["H"]
+    else:
+        try:
+            H = np.loadtxt(io.StringIO(text), dtype=np.float64, ndmin=2)
+        except ValueError as exc:
+            raise InvalidInputError(f"{path}: expected 3 rows of 3 numbers") from exc
+    try:
+        return check_homography(H, str(path))
+    except InvalidInputError:
+        raise
+    except Exception as exc:  # ragged lists inside JSON
+        raise InvalidInputError(f"{path}: expected a 3x3 matrix") from exc
+
+
+# ----------------------------------------------------------------------------- manifests
+MANIFEST_COLUMNS = ("id", "a", "b", "truth")
+
+
+def write_manifest(path, rows: list[dict]) -> Path:
+    """Write a manifest CSV (``id,a,b,truth``; paths relative to the manifest's folder), atomically."""
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=MANIFEST_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: row.get(k, "") for k in MANIFEST_COLUMNS})
+    return atomic_write_text(path, buf.getvalue())
+
+
+def read_manifest(path) -> list[dict]:
+    """Read a manifest CSV into dicts whose ``a``, ``b`` (and ``truth``) are resolved paths.
+
+    Raises
+    ------
+    InvalidInputError
+        If the file is missing, lacks the ``id,a,b`` columns, or repeats an id.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError as exc:
+        raise InvalidInputError(f"{path}: no such file") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InvalidInputError(f"{path}: cannot read the manifest ({exc})") from exc
+    reader = csv.DictReader(io.StringIO(text))
+    missing = [c for c in ("id", "a", "b") if c not in (reader.fieldnames or [])]
+    if missing:
+        raise InvalidInputError(f"{path}: the manifest lacks the column(s) {', '.join(missing)} (header id,a,b[,truth])")
+    base = path.parent
+    rows, seen = [], set()
+    for lineno, row in enumerate(reader, start=2):
+        pid = (row.get("id") or "").strip()
+        if not pid:
+            raise InvalidInputError(f"{path}:{lineno}: empty id")
+        if pid in seen:
+            raise InvalidInputError(f"{path}:{lineno}: id {pid!r} appears twice")
+        seen.add(pid)
+        out = dict(row)
+        out["id"] = pid
+        for key in ("a", "b", "truth"):
+            val = (row.get(key) or "").strip()
+            out[key] = (base / val) if val else None
+        rows.append(out)
+    return rows
+
+
+def write_synthetic_pair(out_dir, pair_id: str, scene) -> dict:
+    """Write one synthetic pair as ``out_dir/pair_id/{a.png, b.png, truth.json}``.
+
+    Returns the manifest row (paths relative to ``out_dir``).
+    """
+    folder = Path(out_dir) / pair_id
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InvalidInputError(f"{folder}: cannot create the folder ({exc.strerror or exc})") from exc
+    write_image(folder / "a.png", scene.image_a)
+    write_image(folder / "b.png", scene.image_b)
+    write_json(folder / "truth.json", scene.to_dict())
+    return {"id": pair_id, "a": f"{pair_id}/a.png", "b": f"{pair_id}/b.png", "truth": f"{pair_id}/truth.json"}
