@@ -1,0 +1,130 @@
+"""Every default of homog, declared once, in frozen dataclasses; TOML presets load over them.
+
+A preset file (``configs/*.toml``) has one table per section (``[robust]``, ...); a flag given on
+the command line wins over the file, which wins over these defaults. Unknown sections or keys are
+an error naming the valid ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field, fields
+
+from .errors import InvalidInputError
+
+__all__ = ["RobustConfig", "Config", "load_config", "config_from_dict", "METHODS", "SCORES"]
+
+#: Estimators behind ``find_homography(method=...)``: ours and OpenCV's, like for like.
+METHODS = ("homog", "opencv-ransac", "opencv-lmeds", "opencv-rho", "opencv-magsac", "opencv-accurate",
+           "opencv-prosac", "opencv-default", "opencv-fast")
+SCORES = ("magsac", "msac")
+
+
+@dataclass(frozen=True)
+class RobustConfig:
+    """Options of the robust estimator (see :func:`homog_cli.robust.find_homography`).
+
+    Attributes
+    ----------
+    threshold : float
+        Inlier threshold, px of image b (one-way transfer error).
+    confidence : float
+        Probability, in (0, 1), that the adaptive stopping rule has drawn one all-inlier sample.
+    max_iters : int
+        Upper bound on the number of minimal samples.
+    min_iters : int
+        Lower bound (guards against a lucky early sample with an optimistic inlier ratio).
+    score : {"magsac", "msac"}
+        Hypothesis score: MAGSAC++'s marginalised loss or the truncated quadratic.
+    local_optimisation : int
+        Rounds of iterated reweighted least squares on each new best model (0 = off).
+    sprt : bool
+        Wald's sequential test to stop scoring hopeless hypotheses early.
+    refine : bool
+        Final Levenberg-Marquardt refinement on the inliers.
+    method : str
+        ``"homog"`` or one of OpenCV's estimators (:data:`METHODS`).
+    """
+
+    threshold: float = 3.0
+    confidence: float = 0.999
+    max_iters: int = 10000
+    min_iters: int = 20
+    score: str = "magsac"
+    local_optimisation: int = 5
+    sprt: bool = True
+    refine: bool = True
+    method: str = "homog"
+
+    def __post_init__(self):
+        check_robust(self)
+
+
+def check_robust(c: RobustConfig) -> None:
+    """Validate a :class:`RobustConfig`; raises InvalidInputError naming the value."""
+    if not isinstance(c.threshold, (int, float)) or not (c.threshold > 0) or c.threshold != c.threshold \
+            or c.threshold == float("inf"):
+        raise InvalidInputError(f"threshold: expected a finite number > 0 (px), got {c.threshold!r}")
+    if not isinstance(c.confidence, (int, float)) or not (0 < c.confidence < 1):
+        raise InvalidInputError(f"confidence: expected a number in (0, 1), got {c.confidence!r}")
+    for name in ("max_iters", "min_iters", "local_optimisation"):
+        v = getattr(c, name)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise InvalidInputError(f"{name}: expected an integer, got {v!r}")
+    if c.max_iters < 1:
+        raise InvalidInputError(f"max_iters: expected >= 1, got {c.max_iters}")
+    if c.min_iters < 0 or c.local_optimisation < 0:
+        raise InvalidInputError("min_iters and local_optimisation: expected >= 0")
+    if c.score not in SCORES:
+        raise InvalidInputError(f"score: expected one of {', '.join(SCORES)}, got {c.score!r}")
+    if c.method not in METHODS:
+        raise InvalidInputError(f"method: expected one of {', '.join(METHODS)}, got {c.method!r}")
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole resolved configuration; one attribute per section of a TOML preset."""
+
+    robust: RobustConfig = field(default_factory=RobustConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _section_from_dict(cls, values: dict, where: str):
+    valid = {f.name for f in fields(cls)}
+    unknown = sorted(set(values) - valid)
+    if unknown:
+        raise InvalidInputError(f"{where}: unknown key {unknown[0]!r}; valid keys: {', '.join(sorted(valid))}")
+    try:
+        return cls(**values)
+    except TypeError as exc:
+        raise InvalidInputError(f"{where}: {exc}") from exc
+
+
+def config_from_dict(data: dict, base: Config | None = None, where: str = "config") -> Config:
+    """Merge a nested dict (as parsed from TOML) over ``base`` (default: the built-in defaults)."""
+    base = base or Config()
+    sections = {f.name: f for f in fields(Config)}
+    unknown = sorted(set(data) - set(sections))
+    if unknown:
+        raise InvalidInputError(f"{where}: unknown section {unknown[0]!r}; valid sections: {', '.join(sections)}")
+    updates = {}
+    for name, value in data.items():
+        if not isinstance(value, dict):
+            raise InvalidInputError(f"{where}: [{name}] must be a table of keys")
+        current = dataclasses.asdict(getattr(base, name))
+        current.update(value)
+        updates[name] = _section_from_dict(type(getattr(base, name)), current, f"{where} [{name}]")
+    return dataclasses.replace(base, **updates)
+
+
+def load_config(text: str, where: str = "config") -> Config:
+    """Parse TOML text (with :mod:`tomllib`) into a :class:`Config` over the defaults."""
+    import tomllib
+
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InvalidInputError(f"{where}: not valid TOML ({exc})") from exc
+    return config_from_dict(data, where=where)

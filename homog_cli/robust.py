@@ -1,0 +1,359 @@
+"""Robust estimation: our RANSAC around the 4-point solver, and OpenCV's estimators behind the same API.
+
+:func:`find_homography` validates and normalises the correspondences (Hartley), runs the compiled
+loop of :mod:`homog_cli._kernels` once (PROSAC or uniform sampling, sample screening, the 8x8
+minimal solver, MAGSAC++ or MSAC scoring with SPRT early exit, LO+ local optimisation on each new
+best model, the adaptive stopping rule of Hartley & Zisserman), then refines the best model on its
+inliers (Levenberg-Marquardt on the transfer error) and recomputes the inlier mask from the
+returned ``H``: a point is an inlier exactly when its one-way transfer error under ``H`` is at
+most ``threshold``. Conventions are those of :mod:`homog_cli.geometry`.
+
+References
+----------
+R. Hartley and A. Zisserman, *Multiple View Geometry*, 2nd ed., Sec. 4.7 (RANSAC, adaptive
+number of samples, Table 4.3). See :mod:`homog_cli._kernels` for the papers behind each part.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import __version__
+from .config import METHODS, RobustConfig
+from .errors import EstimationError, InvalidInputError
+from .geometry import check_point_pairs, hartley_normalization, normalize_homography, transfer_error
+
+__all__ = ["RobustResult", "find_homography", "find_affine", "adaptive_iterations"]
+
+
+@dataclass(frozen=True)
+class RobustResult:
+    """The outcome of a robust fit.
+
+    Attributes
+    ----------
+    H : (3, 3) float64 array
+        Maps src to dst (:mod:`homog_cli.geometry` conventions).
+    inliers : (N,) bool array
+        ``residuals <= threshold``.
+    residuals : (N,) float64 array
+        One-way transfer error of every correspondence under ``H``, px of image b.
+    iterations, local_optimisations, degenerate_samples, rejected_models : int
+        Loop statistics (samples drawn, LO runs, samples screened out or singular, hypotheses
+        stopped early by SPRT or the score bound).
+    score : float
+        Score of the best hypothesis inside the loop (MAGSAC++ or MSAC units).
+    corner_uncertainty : float or None
+        Largest 1-sigma semi-axis (px) of the corners of ``region`` mapped by ``H``, from the
+        covariance on the inliers; None with fewer than 5 inliers.
+    region : tuple
+        ``(width, height)`` whose corners the uncertainty refers to: the image size when given,
+        else the bounding box of the inlier src points (from the origin).
+    timings : dict
+        Milliseconds: ``loop``, ``refine``, ``total``.
+    config : RobustConfig
+    seed : int or None
+    """
+
+    H: np.ndarray
+    inliers: np.ndarray
+    residuals: np.ndarray
+    iterations: int
+    local_optimisations: int
+    degenerate_samples: int
+    rejected_models: int
+    score: float
+    corner_uncertainty: float | None
+    region: tuple
+    timings: dict
+    config: RobustConfig
+    seed: int | None = None
+    method_detail: dict = field(default_factory=dict)
+
+    @property
+    def n_inliers(self) -> int:
+        return int(self.inliers.sum())
+
+    @property
+    def inlier_ratio(self) -> float:
+        return float(self.inliers.mean()) if self.inliers.size else 0.0
+
+    def to_dict(self, *, include_inliers: bool = True) -> dict:
+        """JSON-ready dict: H, counts, statistics, timings, the resolved config, seed and version."""
+        d = {
+            "H": self.H.tolist(),
+            "n_points": int(self.inliers.size),
+            "n_inliers": self.n_inliers,
+            "inlier_ratio": self.inlier_ratio,
+            "rmse": float(np.sqrt(np.mean(self.residuals[self.inliers] ** 2))) if self.n_inliers else None,
+            "iterations": int(self.iterations),
+            "local_optimisations": int(self.local_optimisations),
+            "degenerate_samples": int(self.degenerate_samples),
+            "rejected_models": int(self.rejected_models),
+            "score": float(self.score),
+            "corner_uncertainty": self.corner_uncertainty,
+            "uncertainty_region": list(self.region),
+            "timings": {k: round(float(v), 3) for k, v in self.timings.items()},
+            "config": dataclasses.asdict(self.config),
+            "seed": self.seed,
+            "version": __version__,
+        }
+        if self.method_detail:
+            d["method_detail"] = self.method_detail
+        if include_inliers:
+            d["inliers"] = self.inliers.astype(bool).tolist()
+        return d
+
+
+def adaptive_iterations(inlier_ratio: float, confidence: float = 0.99, sample_size: int = 4,
+                        max_iters: int = 10**9) -> int:
+    """Samples needed so that, with probability ``confidence``, one is free of outliers.
+
+    ``N = log(1 - p) / log(1 - w^s)`` (Hartley & Zisserman, eq. 4.18 and Table 4.3), rounded up.
+    """
+    from ._kernels import adaptive_iterations as _adaptive
+
+    if not 0 <= inlier_ratio <= 1:
+        raise InvalidInputError(f"inlier_ratio: expected a value in [0, 1], got {inlier_ratio}")
+    if not 0 < confidence < 1:
+        raise InvalidInputError(f"confidence: expected a value in (0, 1), got {confidence}")
+    return int(_adaptive(float(inlier_ratio), int(sample_size), float(confidence), 0.0, int(max_iters)))
+
+
+def _seed_from(rng) -> tuple[int, int | None]:
+    """A 31-bit seed for the compiled loop from ``rng`` (int, Generator or None)."""
+    if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool):
+        if rng < 0:
+            raise InvalidInputError(f"rng: expected a non-negative seed, got {rng}")
+        return int(np.random.SeedSequence(int(rng)).generate_state(1)[0] & 0x7FFFFFFF), int(rng)
+    if rng is None or isinstance(rng, np.random.Generator):
+        gen = np.random.default_rng(rng)
+        return int(gen.integers(0, 2**31 - 1)), None
+    raise InvalidInputError(f"rng: expected an int, a numpy Generator or None, got {type(rng).__name__}")
+
+
+def _check_degenerate(src: np.ndarray, dst: np.ndarray, sample_size: int) -> None:
+    """Raise EstimationError for data no model can be fitted to (too few distinct or collinear points)."""
+    n = src.shape[0]
+    n_distinct = min(np.unique(src, axis=0).shape[0], np.unique(dst, axis=0).shape[0])
+    if n_distinct < sample_size:
+        raise EstimationError(f"fewer than {sample_size} distinct points", n_points=n, n_distinct=n_distinct)
+    for name, p in (("src", src), ("dst", dst)):
+        c = p - p.mean(axis=0)
+        s = np.linalg.svd(c, compute_uv=False)
+        if s[1] <= 1e-9 * max(s[0], 1e-300):
+            raise EstimationError(f"all {name} points are collinear", n_points=n, n_distinct=n_distinct)
+
+
+def _config_from(config: RobustConfig | None, **overrides) -> RobustConfig:
+    base = config or RobustConfig()
+    given = {k: v for k, v in overrides.items() if v is not None}
+    try:
+        return dataclasses.replace(base, **given)
+    except TypeError as exc:
+        raise InvalidInputError(str(exc)) from exc
+
+
+def find_homography(src, dst, *, threshold: float | None = None, confidence: float | None = None,
+                    max_iters: int | None = None, scores=None, rng=0, method: str | None = None,
+                    image_size: tuple | None = None, config: RobustConfig | None = None) -> RobustResult:
+    """Robustly estimate the homography mapping ``src`` to ``dst``.
+
+    Parameters
+    ----------
+    src, dst : (N, 2) array, N >= 4
+        Corresponding points of image a and image b, px (:mod:`homog_cli.geometry` conventions).
+    threshold : float, default 3.0
+        Inlier threshold, px of image b (one-way transfer error).
+    confidence : float, default 0.999
+        In (0, 1): probability that the stopping rule has drawn an all-inlier sample.
+    max_iters : int, default 10000
+        At most this many minimal samples.
+    scores : (N,) array, optional
+        Match quality, higher is better (e.g. negative descriptor distance ratio). When given,
+        sampling is PROSAC-ordered: the best matches are tried first.
+    rng : int, numpy Generator or None, default 0
+        Seed of the sampler. The same inputs and ``rng`` give bit-identical results.
+    method : str, default "homog"
+        ``"homog"`` (ours) or an OpenCV estimator: ``"opencv-ransac"``, ``"opencv-lmeds"``,
+        ``"opencv-rho"``, ``"opencv-magsac"`` (USAC_MAGSAC), ``"opencv-accurate"``
+        (USAC_ACCURATE), ``"opencv-prosac"``, ``"opencv-default"``, ``"opencv-fast"``. All return
+        the same result type; the inlier mask is always recomputed from the returned ``H``.
+    image_size : (width, height), optional
+        Size of image a, for the corner uncertainty.
+    config : RobustConfig, optional
+        All options at once; the keyword arguments above override it.
+
+    Returns
+    -------
+    RobustResult
+
+    Raises
+    ------
+    InvalidInputError
+        Fewer than 4 points, mismatched shapes, a width other than 2, NaN or inf (rows named),
+        ``threshold <= 0``, ``confidence`` outside (0, 1), ``max_iters < 1``, an unknown method,
+        or ``scores`` of the wrong shape.
+    EstimationError
+        All points identical, collinear or fewer than 4 distinct; no model supported by more
+        than its own minimal sample. The message carries the counts.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from homog_cli import find_homography
+    >>> src = np.random.default_rng(0).uniform(0, 500, (100, 2))
+    >>> dst = src * 1.5 + [10, 20]
+    >>> r = find_homography(src, dst)
+    >>> bool(np.allclose(r.H, [[1.5, 0, 10], [0, 1.5, 20], [0, 0, 1]]))
+    True
+    """
+    cfg = _config_from(config, threshold=threshold, confidence=confidence, max_iters=max_iters, method=method)
+    return _estimate(src, dst, cfg, scores=scores, rng=rng, image_size=image_size, kind="homography")
+
+
+def find_affine(src, dst, *, threshold: float | None = None, confidence: float | None = None,
+                max_iters: int | None = None, scores=None, rng=0, config: RobustConfig | None = None) -> RobustResult:
+    """Robust 2-D affine map by the same loop (3-point samples); ``H`` has last row ``[0, 0, 1]``.
+
+    Same parameters, result and errors as :func:`find_homography` (OpenCV methods excluded).
+    """
+    cfg = _config_from(config, threshold=threshold, confidence=confidence, max_iters=max_iters)
+    if cfg.method != "homog":
+        raise InvalidInputError("find_affine: only method='homog' is available")
+    return _estimate(src, dst, cfg, scores=scores, rng=rng, image_size=None, kind="affine")
+
+
+def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str) -> RobustResult:
+    t0 = time.perf_counter()
+    src, dst = check_point_pairs(src, dst)
+    m = 4 if kind == "homography" else 3
+    if src.shape[0] < m:
+        raise InvalidInputError(f"expected at least {m} correspondences, got {src.shape[0]}")
+    n = src.shape[0]
+    if scores is not None:
+        scores = np.asarray(scores, dtype=np.float64)
+        if scores.shape != (n,):
+            raise InvalidInputError(f"scores: expected shape ({n},), got {scores.shape}")
+        if not np.isfinite(scores).all():
+            raise InvalidInputError("scores: hold NaN or inf")
+    if image_size is not None:
+        if len(image_size) != 2 or not all(float(v) > 0 for v in image_size):
+            raise InvalidInputError(f"image_size: expected (width, height) > 0, got {image_size!r}")
+    seed32, seed_int = _seed_from(rng)
+    _check_degenerate(src, dst, m)
+
+    if cfg.method != "homog":
+        H, detail, stats = _opencv(src, dst, cfg, seed32)
+        t_loop = time.perf_counter()
+        t_refine = t_loop
+    else:
+        from . import _kernels as K
+
+        Ta, xs = hartley_normalization(src)
+        Tb, xd = hartley_normalization(dst)
+        order = np.arange(n)
+        if scores is not None:
+            order = np.argsort(-scores, kind="stable")
+            xs, xd = xs[order], xd[order]
+        thr_n = cfg.threshold * Tb[0, 0]
+        model = K.MODEL_HOMOGRAPHY if kind == "homography" else K.MODEL_AFFINE
+        score_kind = K.SCORE_MAGSAC if cfg.score == "magsac" else K.SCORE_MSAC
+        Mn, score, n_inl, iters, n_lo, n_degen, n_rej = K.ransac_loop(
+            model, np.ascontiguousarray(xs), np.ascontiguousarray(xd), float(thr_n), score_kind,
+            float(cfg.confidence), int(cfg.max_iters), int(min(cfg.min_iters, cfg.max_iters)),
+            scores is not None, seed32, int(cfg.local_optimisation), bool(cfg.sprt))
+        t_loop = time.perf_counter()
+        stats = dict(iterations=int(iters), local_optimisations=int(n_lo), degenerate_samples=int(n_degen),
+                     rejected_models=int(n_rej), score=float(score))
+        if not np.any(Mn):
+            raise EstimationError("no valid minimal sample: the points are degenerate", n_points=n,
+                                  iterations=int(iters), degenerate_samples=int(n_degen))
+        H = np.linalg.inv(Tb) @ Mn @ Ta
+        H = _polish(H, src, dst, cfg, kind)
+        t_refine = time.perf_counter()
+        detail = {}
+
+    H = normalize_homography(H)
+    if kind == "affine":
+        H = H / H[2, 2]
+    residuals = transfer_error(H, src, dst)
+    inliers = residuals <= cfg.threshold
+    n_inl = int(inliers.sum())
+    need = min(n, m + 1)
+    if n_inl < need:
+        raise EstimationError("no model is supported by more than its minimal sample", n_points=n,
+                              best_support=n_inl, iterations=stats.get("iterations", 0))
+    unc, region = _uncertainty(H, src[inliers], dst[inliers], image_size, kind)
+    t_end = time.perf_counter()
+    timings = {"loop": (t_loop - t0) * 1e3, "refine": (t_refine - t_loop) * 1e3, "total": (t_end - t0) * 1e3}
+    return RobustResult(H=H, inliers=inliers, residuals=residuals, corner_uncertainty=unc, region=region,
+                        timings=timings, config=cfg, seed=seed_int, method_detail=detail, **stats)
+
+
+def _polish(H: np.ndarray, src: np.ndarray, dst: np.ndarray, cfg: RobustConfig, kind: str) -> np.ndarray:
+    """Final refinement: LM on the inliers of the current H, repeated while the inlier set changes."""
+    if not cfg.refine or kind != "homography":
+        return H
+    from .solvers import refine_homography
+
+    inl = transfer_error(H, src, dst) <= cfg.threshold
+    for _ in range(3):
+        if inl.sum() < 5:
+            break
+        try:
+            H_new = refine_homography(H, src[inl], dst[inl], max_iters=10)
+        except (EstimationError, InvalidInputError):
+            break
+        new_inl = transfer_error(H_new, src, dst) <= cfg.threshold
+        H = H_new
+        if np.array_equal(new_inl, inl):
+            break
+        inl = new_inl
+    return H
+
+
+def _uncertainty(H, src_in, dst_in, image_size, kind):
+    if image_size is not None:
+        region = (float(image_size[0]), float(image_size[1]))
+    elif src_in.shape[0]:
+        region = (float(src_in[:, 0].max()) + 1.0, float(src_in[:, 1].max()) + 1.0)
+    else:
+        region = (1.0, 1.0)
+    if kind != "homography" or src_in.shape[0] < 5:
+        return None, region
+    from .solvers import corner_covariance, corner_uncertainty
+
+    try:
+        value = corner_uncertainty(corner_covariance(H, src_in, dst_in, *region))
+    except (EstimationError, InvalidInputError, np.linalg.LinAlgError):
+        return None, region
+    return (value if math.isfinite(value) else None), region
+
+
+_OPENCV_FLAGS = {
+    "opencv-ransac": "RANSAC", "opencv-lmeds": "LMEDS", "opencv-rho": "RHO", "opencv-magsac": "USAC_MAGSAC",
+    "opencv-accurate": "USAC_ACCURATE", "opencv-prosac": "USAC_PROSAC", "opencv-default": "USAC_DEFAULT",
+    "opencv-fast": "USAC_FAST",
+}
+assert set(_OPENCV_FLAGS) == set(METHODS) - {"homog"}
+
+
+def _opencv(src, dst, cfg: RobustConfig, seed: int):
+    """Run one of OpenCV's estimators; raise EstimationError when it returns nothing."""
+    import cv2
+
+    flag = getattr(cv2, _OPENCV_FLAGS[cfg.method])
+    cv2.setRNGSeed(int(seed))
+    H, mask = cv2.findHomography(src, dst, flag, float(cfg.threshold), maxIters=int(cfg.max_iters),
+                                 confidence=float(cfg.confidence))
+    if H is None or not np.isfinite(H).all() or abs(np.linalg.det(H)) < 1e-300:
+        raise EstimationError(f"{cfg.method} found no homography", n_points=src.shape[0])
+    n_mask = int(mask.sum()) if mask is not None else 0
+    stats = dict(iterations=0, local_optimisations=0, degenerate_samples=0, rejected_models=0, score=float(n_mask))
+    return H.astype(np.float64), {"opencv_flag": _OPENCV_FLAGS[cfg.method], "opencv_inliers": n_mask}, stats
