@@ -34,38 +34,36 @@ SCORE_MAGSAC = 1
 MODEL_HOMOGRAPHY = 0
 MODEL_AFFINE = 1
 
-# sqrt of the 0.99 quantile of chi^2 with 4 degrees of freedom: MAGSAC++'s sigma_max = tau / K.
-MAGSAC_K = 3.643721188696
-_SQRT_PI_2 = math.sqrt(math.pi) / 2.0
+# MAGSAC++ for 2-D residuals (2 degrees of freedom, as OpenCV uses for homographies):
+# sigma_max = tau_max / K with K = sqrt of the 0.99 quantile of chi^2(2).
+MAGSAC_K = 3.034854258770293
+_SQRT_PI = math.sqrt(math.pi)
+_SQRT_PI_2 = _SQRT_PI / 2.0
 
 
-@njit(cache=True)
-def _upper_gamma_15(x):
-    """Upper incomplete gamma Gamma(3/2, x) in closed form."""
-    sx = math.sqrt(x)
-    return _SQRT_PI_2 * math.erfc(sx) + sx * math.exp(-x)
+@njit
+def _upper_gamma_05(x):
+    """Upper incomplete gamma Gamma(1/2, x) = sqrt(pi) erfc(sqrt(x))."""
+    return _SQRT_PI * math.erfc(math.sqrt(x))
 
 
-@njit(cache=True)
+@njit
 def _magsac_loss(r2, sigma_max, gamma_k):
-    """MAGSAC++ loss of a squared residual (4 DoF), up to a constant factor.
+    """MAGSAC++ loss of a squared residual (2 DoF), up to a constant factor.
 
-    ``sigma_max^2 / 2 * gamma(5/2, x) + r^2 / 4 * (Gamma(3/2, x) - Gamma(3/2, k^2 / 2))`` with
-    ``x = r^2 / (2 sigma_max^2)``: increasing up to the threshold, and its derivative in ``r^2``
-    is the sigma-consensus++ weight ``(Gamma(3/2, x) - Gamma(3/2, k^2 / 2)) / 4``.
+    ``sigma_max^2 / 2 * gamma(3/2, x) + r^2 / 4 * (Gamma(1/2, x) - Gamma(1/2, K^2 / 2))`` with
+    ``x = r^2 / (2 sigma_max^2)``: increasing up to ``K sigma_max``, and its derivative in ``r^2``,
+    ``(Gamma(1/2, x) - Gamma(1/2, K^2 / 2)) / 4``, is the sigma-consensus++ weight.
     """
     x = r2 / (2.0 * sigma_max * sigma_max)
     sx = math.sqrt(x)
-    ex = math.exp(-x)
-    lower_15 = _SQRT_PI_2 * math.erf(sx) - sx * ex
-    lower_25 = 1.5 * lower_15 - x * sx * ex
-    upper_15 = _SQRT_PI_2 * math.erfc(sx) + sx * ex
-    return sigma_max * sigma_max / 2.0 * lower_25 + r2 / 4.0 * (upper_15 - gamma_k)
+    lower_15 = _SQRT_PI_2 * math.erf(sx) - sx * math.exp(-x)
+    return sigma_max * sigma_max / 2.0 * lower_15 + r2 / 4.0 * (_SQRT_PI * math.erfc(sx) - gamma_k)
 
 
-@njit(cache=True)
+@njit
 def point_gain(r2, thr2, kind, sigma_max, gamma_k, loss_max):
-    """Score one point adds: 0 beyond the threshold, up to 1 for a perfect fit."""
+    """Score one point adds: 0 beyond the score radius (``thr2``), up to 1 for a perfect fit."""
     if r2 >= thr2:
         return 0.0
     if kind == SCORE_MSAC:
@@ -73,19 +71,29 @@ def point_gain(r2, thr2, kind, sigma_max, gamma_k, loss_max):
     return 1.0 - _magsac_loss(r2, sigma_max, gamma_k) / loss_max
 
 
-@njit(cache=True)
+@njit
 def point_weight(r2, thr2, kind, sigma_max, gamma_k):
-    """IRLS weight of one point in local optimisation (MSAC: Tukey; MAGSAC++: sigma-consensus++)."""
+    """IRLS weight of one point (MSAC: Tukey's biweight; MAGSAC++: sigma-consensus++), 0 past ``thr2``."""
     if r2 >= thr2:
         return 0.0
     if kind == SCORE_MSAC:
         t = 1.0 - r2 / thr2
-        return t * t  # Tukey's biweight: smooth, so a wide LO radius does not let outliers pull hard
-    return _upper_gamma_15(r2 / (2.0 * sigma_max * sigma_max)) - gamma_k
+        return t * t
+    return _upper_gamma_05(r2 / (2.0 * sigma_max * sigma_max)) - gamma_k
+
+
+@njit(cache=True, nogil=True)
+def weights(r2, thr2, kind, sigma_max):
+    """:func:`point_weight` over an array of squared residuals."""
+    gamma_k = _upper_gamma_05(MAGSAC_K * MAGSAC_K / 2.0)
+    out = np.empty(r2.shape[0])
+    for i in range(r2.shape[0]):
+        out[i] = point_weight(r2[i], thr2, kind, sigma_max, gamma_k)
+    return out
 
 
 # ----------------------------------------------------------------------------- models
-@njit(cache=True)
+@njit
 def residual2(kind, M, x, y, u, v):
     """Squared one-way transfer error of (x, y) -> (u, v) under the model ``M`` (3x3)."""
     w = M[2, 0] * x + M[2, 1] * y + M[2, 2]
@@ -98,7 +106,7 @@ def residual2(kind, M, x, y, u, v):
     return dx * dx + dy * dy
 
 
-@njit(cache=True)
+@njit
 def _collinear(ax, ay, bx, by, cx, cy):
     e1x = bx - ax
     e1y = by - ay
@@ -109,7 +117,7 @@ def _collinear(ax, ay, bx, by, cx, cy):
     return abs(cross) <= 1e-6 * scale, cross
 
 
-@njit(cache=True)
+@njit
 def sample_ok(kind, xs, xd, idx):
     """Screen a minimal sample: no collinear/repeated triple, the same orientation in both images."""
     if kind == MODEL_AFFINE:
@@ -131,7 +139,7 @@ def sample_ok(kind, xs, xd, idx):
     return True
 
 
-@njit(cache=True)
+@njit
 def _solve_linear(A, b, n):
     """Gaussian elimination with partial pivoting on an n x n system (in place). False if singular."""
     scale = 0.0
@@ -170,7 +178,7 @@ def _solve_linear(A, b, n):
     return True
 
 
-@njit(cache=True)
+@njit
 def solve_minimal(kind, xs, xd, idx, M, A, b):
     """Minimal solver into ``M`` (3x3). Homography: the 8x8 system with h33 = 1. False if singular."""
     if kind == MODEL_AFFINE:
@@ -224,7 +232,7 @@ def solve_minimal(kind, xs, xd, idx, M, A, b):
     return True
 
 
-@njit(cache=True)
+@njit
 def weighted_fit(kind, xs, xd, w, M):
     """Weighted least squares on all points with w > 0, into ``M``. False if degenerate.
 
@@ -292,12 +300,13 @@ def weighted_fit(kind, xs, xd, w, M):
 
 
 # ----------------------------------------------------------------------------- scoring
-@njit(cache=True)
-def score_model(kind, M, xs, xd, order, thr2, score_kind, sigma_max, gamma_k, loss_max, best_score,
+@njit
+def score_model(kind, M, xs, xd, order, thr2, score2, score_kind, sigma_max, gamma_k, loss_max, best_score,
                 sprt_A, eps, delta):
     """Score ``M`` over the points in ``order``; stop early when it cannot win.
 
-    Returns (score, inliers, tested, rejected). Two early exits: the exact bound (even if every
+    ``thr2`` is the squared inlier threshold (inlier count, SPRT), ``score2`` the squared radius
+    of the score. Returns (score, inliers, tested, rejected). Two early exits: the exact bound (even if every
     remaining point scored 1 the model would not beat ``best_score``) and Wald's SPRT (the
     likelihood ratio of 'bad model' against 'good model' exceeds ``sprt_A``; Chum & Matas 2008).
     """
@@ -311,9 +320,10 @@ def score_model(kind, M, xs, xd, order, thr2, score_kind, sigma_max, gamma_k, lo
     for j in range(n):
         i = order[j]
         r2 = residual2(kind, M, xs[i, 0], xs[i, 1], xd[i, 0], xd[i, 1])
+        if r2 < score2:
+            score += point_gain(r2, score2, score_kind, sigma_max, gamma_k, loss_max)
         if r2 < thr2:
             inl += 1
-            score += point_gain(r2, thr2, score_kind, sigma_max, gamma_k, loss_max)
             if use_sprt:
                 lam *= up
         elif use_sprt:
@@ -325,7 +335,7 @@ def score_model(kind, M, xs, xd, order, thr2, score_kind, sigma_max, gamma_k, lo
     return score, inl, n, False
 
 
-@njit(cache=True)
+@njit
 def _sprt_threshold(eps, delta, t_model, models_per_sample):
     """Wald's decision threshold A (Chum & Matas 2008, eq. 2 and its fixed-point iteration)."""
     C = (1.0 - delta) * math.log((1.0 - delta) / (1.0 - eps)) + delta * math.log(delta / eps)
@@ -336,7 +346,7 @@ def _sprt_threshold(eps, delta, t_model, models_per_sample):
     return A
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def adaptive_iterations(inlier_ratio, sample_size, confidence, good_sample_reject, max_iters):
     """Iterations for ``confidence`` that one all-inlier sample was drawn (Hartley & Zisserman, eq. 4.18).
 
@@ -355,13 +365,13 @@ def adaptive_iterations(inlier_ratio, sample_size, confidence, good_sample_rejec
 
 
 # ----------------------------------------------------------------------------- local optimisation
-@njit(cache=True)
-def local_optimise(kind, xs, xd, order, M, score, thr2, score_kind, sigma_max, gamma_k, loss_max,
+@njit
+def local_optimise(kind, xs, xd, order, M, score, thr2, score2, score_kind, sigma_max, gamma_k, loss_max,
                    lo_iters, out):
     """Iterated weighted least squares with a shrinking threshold (LO+, Lebeda et al. 2012).
 
-    Starts from ``M`` (score ``score``); each round fits on the points within ``m * threshold``
-    (``m`` from 3 down to 1) with the score's IRLS weights and keeps the fit if it scores better.
+    Starts from ``M`` (score ``score``); each round fits on the points within ``m`` score radii
+    (``m`` from 2 down to 1) with the score's IRLS weights and keeps the fit if it scores better.
     The best model goes to ``out``; returns its score.
     """
     n = xs.shape[0]
@@ -371,18 +381,18 @@ def local_optimise(kind, xs, xd, order, M, score, thr2, score_kind, sigma_max, g
     best_score = score
     cand = np.zeros((3, 3))
     for it in range(lo_iters):
-        # The radius shrinks from 3 thresholds to 1: a model from a sample with one outlier is
-        # right near its three good points, and the wide first rounds let it grow from there.
-        m = 3.0 - 2.0 * (it / max(1, lo_iters - 1))
-        t2 = thr2 * m * m
+        # The radius shrinks from twice the score radius to once: a model from a sample with one
+        # outlier is right near its three good points, and the wide first rounds let it grow.
+        m = 2.0 - (it / max(1, lo_iters - 1))
+        t2 = score2 * m * m
         smax = sigma_max * m
         for i in range(n):
             r2 = residual2(kind, cur, xs[i, 0], xs[i, 1], xd[i, 0], xd[i, 1])
             w[i] = point_weight(r2, t2, score_kind, smax, gamma_k)
         if not weighted_fit(kind, xs, xd, w, cand):
             break
-        s, _, _, _ = score_model(kind, cand, xs, xd, order, thr2, score_kind, sigma_max, gamma_k, loss_max,
-                                 -1.0, -1.0, 0.5, 0.5)
+        s, _, _, _ = score_model(kind, cand, xs, xd, order, thr2, score2, score_kind, sigma_max, gamma_k,
+                                 loss_max, -1.0, -1.0, 0.5, 0.5)
         cur[:, :] = cand
         if s > best_score:
             best_score = s
@@ -392,10 +402,13 @@ def local_optimise(kind, xs, xd, order, M, score, thr2, score_kind, sigma_max, g
 
 
 # ----------------------------------------------------------------------------- the loop
-@njit(cache=True)
-def ransac_loop(kind, xs, xd, thr, score_kind, confidence, max_iters, min_iters, prosac, seed,
+@njit(cache=True, nogil=True)
+def ransac_loop(kind, xs, xd, thr, score_thr, score_kind, confidence, max_iters, min_iters, prosac, seed,
                 lo_iters, use_sprt):
     """The RANSAC loop. Returns (M, score, inliers, iterations, n_lo, n_degenerate, n_rejected).
+
+    ``thr`` is the inlier threshold (counts, stopping rule, SPRT), ``score_thr`` the radius up to
+    which residuals score (MAGSAC++: ``K sigma_max``), both in normalised units.
 
     ``prosac`` non-zero means the points are already sorted best-first and PROSAC's progressive
     sampling is used (Chum & Matas 2005), else uniform sampling. ``M`` is all zeros when no
@@ -405,9 +418,10 @@ def ransac_loop(kind, xs, xd, thr, score_kind, confidence, max_iters, min_iters,
     m = 4 if kind == MODEL_HOMOGRAPHY else 3
     np.random.seed(seed)
     thr2 = thr * thr
-    sigma_max = thr / MAGSAC_K
-    gamma_k = _upper_gamma_15(MAGSAC_K * MAGSAC_K / 2.0)
-    loss_max = _magsac_loss(thr2, sigma_max, gamma_k)
+    score2 = score_thr * score_thr
+    sigma_max = score_thr / MAGSAC_K
+    gamma_k = _upper_gamma_05(MAGSAC_K * MAGSAC_K / 2.0)
+    loss_max = _magsac_loss(score2, sigma_max, gamma_k)
     # SPRT checks points in a random order so that early ones are not special.
     order = np.random.permutation(n)
     best = np.zeros((3, 3))
@@ -480,8 +494,8 @@ def ransac_loop(kind, xs, xd, thr, score_kind, confidence, max_iters, min_iters,
         if not solve_minimal(kind, xs, xd, idx, M, A, b):
             n_degen += 1
             continue
-        s, inl, tested, rejected = score_model(kind, M, xs, xd, order, thr2, score_kind, sigma_max, gamma_k,
-                                               loss_max, best_score, sprt_A, eps, delta)
+        s, inl, tested, rejected = score_model(kind, M, xs, xd, order, thr2, score2, score_kind, sigma_max,
+                                               gamma_k, loss_max, best_score, sprt_A, eps, delta)
         if rejected:
             n_rej += 1
             if use_sprt and tested > 0:
@@ -499,9 +513,9 @@ def ransac_loop(kind, xs, xd, thr, score_kind, confidence, max_iters, min_iters,
             continue
         if s > best_score:
             cand_score = s
-            if lo_iters > 0 and inl >= 2 * m:
-                cand_score = local_optimise(kind, xs, xd, order, M, s, thr2, score_kind, sigma_max, gamma_k,
-                                            loss_max, lo_iters, lo_out)
+            if lo_iters > 0 and inl > m:
+                cand_score = local_optimise(kind, xs, xd, order, M, s, thr2, score2, score_kind, sigma_max,
+                                            gamma_k, loss_max, lo_iters, lo_out)
                 n_lo += 1
                 if cand_score > s:
                     M[:, :] = lo_out
@@ -519,3 +533,224 @@ def ransac_loop(kind, xs, xd, thr, score_kind, confidence, max_iters, min_iters,
                     good_reject = max(good_reject, 1.0 / sprt_A)
             k_limit = adaptive_iterations(ratio, m, confidence, good_reject if use_sprt else 0.0, max_iters)
     return best, best_score, best_inl, it, n_lo, n_degen, n_rej
+
+
+# ----------------------------------------------------------------------------- final refinement
+@njit
+def _lm_accumulate(xs, xd, w, h, fix, JtJ, Jtr):
+    """Weighted cost and normal equations of the one-way transfer error, H entry ``fix`` held."""
+    for p in range(8):
+        Jtr[p] = 0.0
+        for q in range(8):
+            JtJ[p, q] = 0.0
+    cost = 0.0
+    g = np.zeros(9)
+    gv = np.zeros(9)
+    ju = np.zeros(8)
+    jv = np.zeros(8)
+    for i in range(xs.shape[0]):
+        wi = w[i]
+        if wi <= 0.0:
+            continue
+        x, y = xs[i, 0], xs[i, 1]
+        den = h[6] * x + h[7] * y + h[8]
+        if not (abs(den) > 1e-300):
+            return np.inf
+        u = (h[0] * x + h[1] * y + h[2]) / den
+        v = (h[3] * x + h[4] * y + h[5]) / den
+        ru = u - xd[i, 0]
+        rv = v - xd[i, 1]
+        cost += wi * (ru * ru + rv * rv)
+        inv = 1.0 / den
+        # d u / d h: [x, y, 1, 0, 0, 0, -u x, -u y, -u] / den; likewise for v
+        g[0], g[1], g[2] = x * inv, y * inv, inv
+        g[3], g[4], g[5] = 0.0, 0.0, 0.0
+        g[6], g[7], g[8] = -u * x * inv, -u * y * inv, -u * inv
+        gv[0], gv[1], gv[2] = 0.0, 0.0, 0.0
+        gv[3], gv[4], gv[5] = x * inv, y * inv, inv
+        gv[6], gv[7], gv[8] = -v * x * inv, -v * y * inv, -v * inv
+        k = 0
+        for j in range(9):
+            if j != fix:
+                ju[k] = g[j]
+                jv[k] = gv[j]
+                k += 1
+        for p in range(8):
+            Jtr[p] += wi * (ju[p] * ru + jv[p] * rv)
+            for q in range(p, 8):
+                JtJ[p, q] += wi * (ju[p] * ju[q] + jv[p] * jv[q])
+    for p in range(8):
+        for q in range(p):
+            JtJ[p, q] = JtJ[q, p]
+    return cost
+
+
+@njit
+def refine_lm(xs, xd, w, M, iters):
+    """Weighted Levenberg-Marquardt on the one-way transfer error, in place on ``M`` (3x3).
+
+    The entry of largest magnitude is held at its value (8 free parameters), which works for any
+    homography, ``h33 = 0`` included. Returns the final weighted cost.
+    """
+    h = M.ravel().copy()
+    fix = 0
+    for j in range(9):
+        if abs(h[j]) > abs(h[fix]):
+            fix = j
+    h /= h[fix]
+    JtJ = np.zeros((8, 8))
+    Jtr = np.zeros(8)
+    A = np.zeros((8, 8))
+    b = np.zeros(8)
+    cand = np.zeros(9)
+    cost = _lm_accumulate(xs, xd, w, h, fix, JtJ, Jtr)
+    lam = -1.0
+    for _ in range(iters):
+        if lam < 0:
+            mx = 0.0
+            for p in range(8):
+                mx = max(mx, JtJ[p, p])
+            lam = 1e-4 * max(mx, 1e-300)
+        improved = False
+        for _try in range(8):
+            for p in range(8):
+                b[p] = -Jtr[p]
+                for q in range(8):
+                    A[p, q] = JtJ[p, q]
+                A[p, p] += lam * max(JtJ[p, p], 1e-12)
+            if not _solve_linear(A, b, 8):
+                lam *= 10.0
+                continue
+            k = 0
+            for j in range(9):
+                if j == fix:
+                    cand[j] = h[j]
+                else:
+                    cand[j] = h[j] + b[k]
+                    k += 1
+            JtJ_new = np.zeros((8, 8))
+            Jtr_new = np.zeros(8)
+            new_cost = _lm_accumulate(xs, xd, w, cand, fix, JtJ_new, Jtr_new)
+            if new_cost < cost:
+                rel = (cost - new_cost) / max(cost, 1e-300)
+                h[:] = cand
+                cost = new_cost
+                JtJ[:, :] = JtJ_new
+                Jtr[:] = Jtr_new
+                lam = max(lam * 0.1, 1e-15)
+                improved = True
+                break
+            lam *= 10.0
+        if not improved or rel < 1e-10:
+            break
+    for j in range(9):
+        M[j // 3, j % 3] = h[j]
+    return cost
+
+
+@njit(cache=True, nogil=True)
+def polish(xs, xd, M, thr, max_radius, rounds, iters):
+    """Final fit: iteratively reweighted LM with a radius set by the estimated noise.
+
+    Each round estimates the residual scale from the points within ``max_radius`` (the median
+    transfer error of a 2-D Gaussian residual is 1.1774 sigma), fits on the points within
+    ``clip(3.03 sigma, thr, max_radius)`` (the 0.99 radius of a 2-D Gaussian) with full weight and a
+    taper beyond it, and stops when the support no longer changes. In normalised units.
+    """
+    n = xs.shape[0]
+    w = np.zeros(n)
+    r = np.empty(n)
+    prev_cnt = -1
+    for _ in range(rounds):
+        m = 0
+        for i in range(n):
+            r[i] = math.sqrt(residual2(MODEL_HOMOGRAPHY, M, xs[i, 0], xs[i, 1], xd[i, 0], xd[i, 1]))
+        near = r[r < max_radius]
+        if near.shape[0] < 5:
+            break
+        sigma = np.median(near) / 1.1774
+        radius = min(max(3.03 * sigma, thr), max_radius)
+        # Full weight inside the 0.99 radius (least squares is what Gaussian noise wants), then a
+        # biweight taper to zero at 1.5 radii so that the support does not jump.
+        cnt = 0
+        for i in range(n):
+            if r[i] <= radius:
+                w[i] = 1.0
+                cnt += 1
+            elif r[i] < 1.5 * radius:
+                t = (r[i] - radius) / (0.5 * radius)
+                t = 1.0 - t * t
+                w[i] = t * t
+                cnt += 1
+            else:
+                w[i] = 0.0
+        if cnt < 5:
+            break
+        refine_lm(xs, xd, w, M, iters)
+        if cnt == prev_cnt:
+            break
+        prev_cnt = cnt
+    return M
+
+
+@njit(cache=True, nogil=True)
+def corner_covariance(xs, xd, w, M, corners):
+    """First-order covariance (4, 2, 2) of ``corners`` mapped by ``M``, from the points with w > 0.
+
+    ``sigma^2 (J^T J)^-1`` with the entry of largest magnitude held (a minimal parameterisation;
+    the result does not depend on which), sigma from the residuals, ``sqrt(RSS / (2n - 8))``.
+    All in normalised units. Entries are NaN when the normal matrix is singular.
+    """
+    h = M.ravel().copy()
+    fix = 0
+    for j in range(9):
+        if abs(h[j]) > abs(h[fix]):
+            fix = j
+    h /= h[fix]
+    JtJ = np.zeros((8, 8))
+    Jtr = np.zeros(8)
+    cost = _lm_accumulate(xs, xd, w, h, fix, JtJ, Jtr)
+    n = 0
+    for i in range(w.shape[0]):
+        if w[i] > 0:
+            n += 1
+    out = np.full((corners.shape[0], 2, 2), np.nan)
+    if n < 5 or not np.isfinite(cost):
+        return out
+    sigma2 = cost / (2 * n - 8)
+    inv = np.zeros((8, 8))
+    for c in range(8):
+        A = JtJ.copy()
+        e = np.zeros(8)
+        e[c] = 1.0
+        if not _solve_linear(A, e, 8):
+            return out
+        inv[:, c] = e
+    g = np.zeros(9)
+    gv = np.zeros(9)
+    ju = np.zeros(8)
+    jv = np.zeros(8)
+    for k in range(corners.shape[0]):
+        x, y = corners[k, 0], corners[k, 1]
+        den = h[6] * x + h[7] * y + h[8]
+        u = (h[0] * x + h[1] * y + h[2]) / den
+        v = (h[3] * x + h[4] * y + h[5]) / den
+        g[:] = 0.0
+        gv[:] = 0.0
+        g[0], g[1], g[2] = x / den, y / den, 1.0 / den
+        g[6], g[7], g[8] = -u * x / den, -u * y / den, -u / den
+        gv[3], gv[4], gv[5] = x / den, y / den, 1.0 / den
+        gv[6], gv[7], gv[8] = -v * x / den, -v * y / den, -v / den
+        q = 0
+        for j in range(9):
+            if j != fix:
+                ju[q] = g[j]
+                jv[q] = gv[j]
+                q += 1
+        a = ju @ inv
+        b = jv @ inv
+        out[k, 0, 0] = sigma2 * (a @ ju)
+        out[k, 0, 1] = sigma2 * (a @ jv)
+        out[k, 1, 0] = sigma2 * (b @ ju)
+        out[k, 1, 1] = sigma2 * (b @ jv)
+    return out

@@ -36,6 +36,10 @@ class RobustConfig:
         Lower bound (guards against a lucky early sample with an optimistic inlier ratio).
     score : {"magsac", "msac"}
         Hypothesis score: MAGSAC++'s marginalised loss or the truncated quadratic.
+    score_radius : float
+        Radius up to which residuals contribute to the score, in thresholds (>= 1). MAGSAC++'s
+        maximum residual ``K sigma_max``; 2.5 gives OpenCV's 7.5 px at the default 3 px threshold.
+        The inlier mask and the stopping rule always use ``threshold`` itself.
     local_optimisation : int
         Rounds of iterated reweighted least squares on each new best model (0 = off).
     sprt : bool
@@ -51,6 +55,7 @@ class RobustConfig:
     max_iters: int = 10000
     min_iters: int = 20
     score: str = "magsac"
+    score_radius: float = 2.5
     local_optimisation: int = 5
     sprt: bool = True
     refine: bool = True
@@ -71,6 +76,8 @@ def check_robust(c: RobustConfig) -> None:
         v = getattr(c, name)
         if isinstance(v, bool) or not isinstance(v, int):
             raise InvalidInputError(f"{name}: expected an integer, got {v!r}")
+    if not isinstance(c.score_radius, (int, float)) or not (1.0 <= c.score_radius <= 10.0):
+        raise InvalidInputError(f"score_radius: expected a number from 1 to 10, got {c.score_radius!r}")
     if c.max_iters < 1:
         raise InvalidInputError(f"max_iters: expected >= 1, got {c.max_iters}")
     if c.min_iters < 0 or c.local_optimisation < 0:

@@ -246,7 +246,6 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
         if len(image_size) != 2 or not all(float(v) > 0 for v in image_size):
             raise InvalidInputError(f"image_size: expected (width, height) > 0, got {image_size!r}")
     seed32, seed_int = _seed_from(rng)
-    _check_degenerate(src, dst, m)
 
     if cfg.method != "homog":
         H, detail, stats = _opencv(src, dst, cfg, seed32)
@@ -265,17 +264,19 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
         model = K.MODEL_HOMOGRAPHY if kind == "homography" else K.MODEL_AFFINE
         score_kind = K.SCORE_MAGSAC if cfg.score == "magsac" else K.SCORE_MSAC
         Mn, score, n_inl, iters, n_lo, n_degen, n_rej = K.ransac_loop(
-            model, np.ascontiguousarray(xs), np.ascontiguousarray(xd), float(thr_n), score_kind,
+            model, np.ascontiguousarray(xs), np.ascontiguousarray(xd), float(thr_n),
+            float(thr_n * cfg.score_radius), score_kind,
             float(cfg.confidence), int(cfg.max_iters), int(min(cfg.min_iters, cfg.max_iters)),
             scores is not None, seed32, int(cfg.local_optimisation), bool(cfg.sprt))
         t_loop = time.perf_counter()
         stats = dict(iterations=int(iters), local_optimisations=int(n_lo), degenerate_samples=int(n_degen),
                      rejected_models=int(n_rej), score=float(score))
         if not np.any(Mn):
+            _check_degenerate(src, dst, m)  # a precise message for the usual causes
             raise EstimationError("no valid minimal sample: the points are degenerate", n_points=n,
                                   iterations=int(iters), degenerate_samples=int(n_degen))
+        Mn = _polish(Mn, xs, xd, thr_n, cfg, kind)
         H = np.linalg.inv(Tb) @ Mn @ Ta
-        H = _polish(H, src, dst, cfg, kind)
         t_refine = time.perf_counter()
         detail = {}
 
@@ -287,52 +288,49 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
     n_inl = int(inliers.sum())
     need = min(n, m + 1)
     if n_inl < need:
+        _check_degenerate(src, dst, m)
         raise EstimationError("no model is supported by more than its minimal sample", n_points=n,
                               best_support=n_inl, iterations=stats.get("iterations", 0))
-    unc, region = _uncertainty(H, src[inliers], dst[inliers], image_size, kind)
+    unc, region = _uncertainty(H, src, dst, inliers, image_size, kind)
     t_end = time.perf_counter()
     timings = {"loop": (t_loop - t0) * 1e3, "refine": (t_refine - t_loop) * 1e3, "total": (t_end - t0) * 1e3}
     return RobustResult(H=H, inliers=inliers, residuals=residuals, corner_uncertainty=unc, region=region,
                         timings=timings, config=cfg, seed=seed_int, method_detail=detail, **stats)
 
 
-def _polish(H: np.ndarray, src: np.ndarray, dst: np.ndarray, cfg: RobustConfig, kind: str) -> np.ndarray:
-    """Final refinement: LM on the inliers of the current H, repeated while the inlier set changes."""
+def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: RobustConfig, kind: str) -> np.ndarray:
+    """Final refinement in normalised coordinates (see :func:`homog_cli._kernels.polish`)."""
     if not cfg.refine or kind != "homography":
-        return H
-    from .solvers import refine_homography
+        return Mn
+    from . import _kernels as K
 
-    inl = transfer_error(H, src, dst) <= cfg.threshold
-    for _ in range(3):
-        if inl.sum() < 5:
-            break
-        try:
-            H_new = refine_homography(H, src[inl], dst[inl], max_iters=10)
-        except (EstimationError, InvalidInputError):
-            break
-        new_inl = transfer_error(H_new, src, dst) <= cfg.threshold
-        H = H_new
-        if np.array_equal(new_inl, inl):
-            break
-        inl = new_inl
-    return H
+    return K.polish(xs, xd, Mn.copy(), float(thr_n), float(thr_n * cfg.score_radius), 4, 15)
 
 
-def _uncertainty(H, src_in, dst_in, image_size, kind):
+def _uncertainty(H, src, dst, inliers, image_size, kind):
+    """Largest 1-sigma corner semi-axis (px) of ``region`` mapped by H, from the inliers' covariance."""
     if image_size is not None:
         region = (float(image_size[0]), float(image_size[1]))
-    elif src_in.shape[0]:
-        region = (float(src_in[:, 0].max()) + 1.0, float(src_in[:, 1].max()) + 1.0)
+    elif inliers.any():
+        region = (float(src[inliers, 0].max()) + 1.0, float(src[inliers, 1].max()) + 1.0)
     else:
         region = (1.0, 1.0)
-    if kind != "homography" or src_in.shape[0] < 5:
+    if kind != "homography" or inliers.sum() < 5:
         return None, region
-    from .solvers import corner_covariance, corner_uncertainty
+    from . import _kernels as K
+    from .geometry import image_corners
 
     try:
-        value = corner_uncertainty(corner_covariance(H, src_in, dst_in, *region))
-    except (EstimationError, InvalidInputError, np.linalg.LinAlgError):
+        Ta, xs = hartley_normalization(src[inliers])
+        Tb, xd = hartley_normalization(dst[inliers])
+    except EstimationError:
         return None, region
+    Mn = Tb @ H @ np.linalg.inv(Ta)
+    corners = image_corners(*region) @ Ta[:2, :2].T + Ta[:2, 2]
+    cov = K.corner_covariance(xs, xd, np.ones(xs.shape[0]), Mn, corners) / Tb[0, 0] ** 2
+    if not np.isfinite(cov).all():
+        return None, region
+    value = float(np.sqrt(np.linalg.eigvalsh(cov).max()))
     return (value if math.isfinite(value) else None), region
 
 

@@ -1,0 +1,165 @@
+"""Benchmark: homog's robust estimator against OpenCV's, on synthetic two-camera plane scenes.
+
+Run by hand (not in CI); a few minutes on 2 cores:
+
+    python benchmarks/bench_estimator.py                 # the full grid, 30 trials a cell
+    python benchmarks/bench_estimator.py --trials 5      # quicker
+    python benchmarks/bench_estimator.py --json out.json
+
+Every estimator runs in the same process on the same correspondences, single-threaded
+(cv2.setNumThreads(1)). Scenes: two pinhole cameras (f = 800 px, 640x480) look at a random plane;
+the truth H comes from ``homography_from_plane``. Inliers get Gaussian noise of sigma px in both
+images; outliers are uniform in image b. The oracle is DLT + Levenberg-Marquardt on the true
+inliers. Reported per cell and overall: median corner error (HPatches metric, px), success rate at
+1/3/5 px, median ms per call, and ratios to USAC_MAGSAC and to the oracle.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from homog_cli import find_homography  # noqa: E402
+from homog_cli.errors import HomogError  # noqa: E402
+from homog_cli.geometry import apply_homography, corner_error, homography_from_plane, rotation_matrix  # noqa: E402
+from homog_cli.solvers import dlt, refine_homography  # noqa: E402
+
+W, H_IMG = 640, 480
+SIGMAS = (0.5, 1.0, 2.0)
+OUTLIERS = (0.0, 0.3, 0.5, 0.7, 0.8, 0.9)
+SIZES = (100, 500, 2000)
+METHODS = ("homog", "opencv-magsac", "opencv-accurate", "opencv-ransac")
+
+
+def random_scene(rng: np.random.Generator):
+    """A random plane homography between two cameras, through homography_from_plane."""
+    K = np.array([[800.0, 0, (W - 1) / 2], [0, 800.0, (H_IMG - 1) / 2], [0, 0, 1]])
+    for _ in range(1000):
+        tilt = rng.uniform(0, math.radians(40))
+        az = rng.uniform(0, 2 * math.pi)
+        n_a = np.array([math.sin(tilt) * math.cos(az), math.sin(tilt) * math.sin(az), -math.cos(tilt)])
+        d_a = rng.uniform(3, 8)
+        R_ba = rotation_matrix(rng.normal(0, math.radians(12), 3))
+        t_ba = rng.normal(0, 0.6, 3)
+        H = homography_from_plane(K, K, R_ba, t_ba, n_a, d_a)
+        # Keep scenes where image a's corners land at a sane place in front of camera b.
+        c = np.array([[0, 0], [W - 1, 0], [W - 1, H_IMG - 1], [0, H_IMG - 1]], float)
+        w = np.c_[c, np.ones(4)] @ H.T
+        if (w[:, 2] > 0).all():
+            m = apply_homography(H, c)
+            if np.abs(m).max() < 3 * W:
+                return H
+    raise RuntimeError("no scene")
+
+
+def make_problem(rng, sigma, outlier_ratio, n):
+    H = random_scene(rng)
+    n_in = n - int(round(outlier_ratio * n))
+    src = rng.uniform(0, [W - 1, H_IMG - 1], (n, 2))
+    dst = apply_homography(H, src)
+    is_in = np.zeros(n, bool)
+    is_in[:n_in] = True
+    dst[~is_in] = rng.uniform(0, [W - 1, H_IMG - 1], ((~is_in).sum(), 2))
+    src = src + rng.normal(0, sigma, src.shape) * is_in[:, None]
+    dst = dst + rng.normal(0, sigma, dst.shape) * is_in[:, None]
+    perm = rng.permutation(n)
+    return H, src[perm], dst[perm], is_in[perm]
+
+
+def run_one(method, src, dst, is_in, threshold, seed):
+    t = time.perf_counter()
+    try:
+        if method == "oracle":
+            Hs = refine_homography(dlt(src[is_in], dst[is_in]), src[is_in], dst[is_in])
+        else:
+            Hs = find_homography(src, dst, threshold=threshold, confidence=0.999, max_iters=10000,
+                                 rng=seed, method=method).H
+    except HomogError:
+        Hs = None
+    return Hs, (time.perf_counter() - t) * 1e3
+
+
+def summarise(rows):
+    err = np.array([r["err"] for r in rows])
+    ms = np.array([r["ms"] for r in rows])
+    return {"median_err": float(np.median(err)), "succ1": float(np.mean(err < 1)), "succ3": float(np.mean(err < 3)),
+            "succ5": float(np.mean(err < 5)), "median_ms": float(np.median(ms)), "n": len(rows)}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=30)
+    ap.add_argument("--threshold", type=float, default=3.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "bench_estimator.json")
+    ap.add_argument("--quick", action="store_true", help="a smoke run: sigma 1, three outlier ratios, N=500")
+    args = ap.parse_args(argv)
+
+    import cv2
+
+    cv2.setNumThreads(1)
+    sigmas, outliers, sizes = (SIGMAS, OUTLIERS, SIZES) if not args.quick else ((1.0,), (0.0, 0.5, 0.8), (500,))
+    methods = ("oracle",) + METHODS
+    # Warm-up: load compiled code once so that no call pays for it.
+    _, s, d, i = make_problem(np.random.default_rng(123), 1.0, 0.5, 200)
+    for m in METHODS:
+        run_one(m, s, d, i, args.threshold, 0)
+
+    rng = np.random.default_rng(args.seed)
+    results = {m: [] for m in methods}
+    cells = []
+    for sigma in sigmas:
+        for outl in outliers:
+            for n in sizes:
+                cell = {"sigma": sigma, "outliers": outl, "n": n}
+                per = {m: [] for m in methods}
+                for trial in range(args.trials):
+                    H, src, dst, is_in = make_problem(rng, sigma, outl, n)
+                    for m in methods:
+                        Hs, ms = run_one(m, src, dst, is_in, args.threshold, trial)
+                        err = corner_error(Hs, H, W, H_IMG) if Hs is not None else math.inf
+                        row = {"err": err if math.isfinite(err) else 1e9, "ms": ms}
+                        per[m].append(row)
+                        results[m].append(row)
+                cell.update({m: summarise(per[m]) for m in methods})
+                cells.append(cell)
+                h, mg, orc = cell["homog"], cell["opencv-magsac"], cell["oracle"]
+                print(f"sigma={sigma:<4} out={outl:<4} N={n:<5} | homog err {h['median_err']:7.3f} s3 {h['succ3']:.2f} "
+                      f"{h['median_ms']:6.2f} ms | magsac err {mg['median_err']:7.3f} s3 {mg['succ3']:.2f} "
+                      f"{mg['median_ms']:6.2f} ms | oracle {orc['median_err']:.3f} | err/magsac "
+                      f"{h['median_err'] / max(mg['median_err'], 1e-12):.2f} err/oracle "
+                      f"{h['median_err'] / max(orc['median_err'], 1e-12):.2f} ms/magsac "
+                      f"{h['median_ms'] / max(mg['median_ms'], 1e-12):.2f}", flush=True)
+
+    overall = {m: summarise(results[m]) for m in methods}
+    mg = overall["opencv-magsac"]
+    print("\noverall (all cells)")
+    print(f"{'estimator':<18} {'median err':>10} {'succ@1':>7} {'succ@3':>7} {'succ@5':>7} {'median ms':>10} "
+          f"{'err/magsac':>10} {'ms/magsac':>10} {'err/oracle':>10}")
+    for m in methods:
+        o = overall[m]
+        print(f"{m:<18} {o['median_err']:>10.3f} {o['succ1']:>7.2f} {o['succ3']:>7.2f} {o['succ5']:>7.2f} "
+              f"{o['median_ms']:>10.2f} {o['median_err'] / mg['median_err']:>10.2f} "
+              f"{o['median_ms'] / mg['median_ms']:>10.2f} {o['median_err'] / overall['oracle']['median_err']:>10.2f}")
+    # Median error ratio to the oracle over the cells up to 80% outliers (the issue's target).
+    upto80 = [c["homog"]["median_err"] / c["oracle"]["median_err"] for c in cells if c["outliers"] <= 0.8]
+    worst = max(cells, key=lambda c: c["opencv-magsac"]["succ3"] - c["homog"]["succ3"])
+    print(f"\nhomog median err / oracle, cells <= 80% outliers: median {np.median(upto80):.3f}, max {max(upto80):.3f}")
+    print(f"cell where homog trails USAC_MAGSAC most in succ@3: sigma={worst['sigma']} out={worst['outliers']} "
+          f"N={worst['n']}: {worst['homog']['succ3']:.2f} vs {worst['opencv-magsac']['succ3']:.2f}")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps({"cells": cells, "overall": overall, "trials": args.trials,
+                                     "threshold": args.threshold, "seed": args.seed}, indent=1))
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
