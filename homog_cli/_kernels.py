@@ -436,16 +436,16 @@ def ransac_loop(kind, xs, xd, thr, score_thr, score_kind, confidence, max_iters,
     n_degen = 0
     n_rej = 0
     # SPRT state: eps = inlier ratio of a good model, delta = of a bad one (learnt from rejects).
-    # It is off until a first model has been scored in full: a test tuned to a guessed inlier
-    # ratio would throw away the early, partly right models that local optimisation grows.
-    eps = 0.0
-    delta = 0.01
+    # It starts from a lower bound of 2% inliers for a good model and 0.8% for a bad one
+    # (OpenCV's USAC starts there too), and learns both as the run goes.
+    eps = 0.02
+    delta = 0.008
     t_model = 200.0  # cost of a hypothesis in units of one point check
-    sprt_A = -1.0
-    good_reject = 0.0
+    sprt_A = _sprt_threshold(eps, delta, t_model, 1.0) if use_sprt else -1.0
+    good_reject = 1.0 / sprt_A if use_sprt else 0.0
     delta_sum = 0.0
     delta_cnt = 0
-    k_limit = max_iters
+    k_limit = 100 * max_iters
     # PROSAC schedule
     T_N = 200000.0
     n_sub = m
@@ -453,19 +453,22 @@ def ransac_loop(kind, xs, xd, thr, score_thr, score_kind, confidence, max_iters,
     for i in range(m):
         T_n *= (m - i) / (n - i)
     T_np = 1
+    # ``it`` counts hypotheses (samples that pass the screen and solve), which ``max_iters`` caps,
+    # as OpenCV's USAC counts; ``draws`` counts every sample, which the stopping rule of Hartley
+    # and Zisserman is about. Screened-out samples are cheap and known to be contaminated.
     it = 0
-    while it < k_limit or it < min_iters:
-        if it >= max_iters:
-            break
-        it += 1
+    draws = 0
+    max_draws = 100 * max_iters
+    while (draws < k_limit or it < min_iters) and it < max_iters and draws < max_draws:
+        draws += 1
         # --- draw a sample
         if prosac and n_sub < n:
-            if it == T_np and n_sub < n:
+            if draws == T_np and n_sub < n:
                 T_next = T_n * (n_sub + 1) / (n_sub + 1 - m)
                 n_sub += 1
                 T_np = T_np + int(math.ceil(T_next - T_n))
                 T_n = T_next
-            if T_np < it:
+            if T_np < draws:
                 pool = n_sub
                 fixed = -1
             else:
@@ -494,6 +497,7 @@ def ransac_loop(kind, xs, xd, thr, score_thr, score_kind, confidence, max_iters,
         if not solve_minimal(kind, xs, xd, idx, M, A, b):
             n_degen += 1
             continue
+        it += 1
         s, inl, tested, rejected = score_model(kind, M, xs, xd, order, thr2, score2, score_kind, sigma_max,
                                                gamma_k, loss_max, best_score, sprt_A, eps, delta)
         if rejected:
@@ -527,11 +531,11 @@ def ransac_loop(kind, xs, xd, thr, score_thr, score_kind, confidence, max_iters,
                     best_inl += 1
             ratio = best_inl / n
             if use_sprt:
-                eps = min(ratio, 0.999)
+                eps = min(max(ratio, 0.02), 0.999)
                 if eps > 1.5 * delta:
                     sprt_A = _sprt_threshold(eps, delta, t_model, 1.0)
                     good_reject = max(good_reject, 1.0 / sprt_A)
-            k_limit = adaptive_iterations(ratio, m, confidence, good_reject if use_sprt else 0.0, max_iters)
+            k_limit = adaptive_iterations(ratio, m, confidence, good_reject if use_sprt else 0.0, max_draws)
     return best, best_score, best_inl, it, n_lo, n_degen, n_rej
 
 

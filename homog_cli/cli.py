@@ -145,5 +145,95 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
     click.echo(f"wrote {len(rows)} pair(s) to {out} (manifest {out / 'manifest.csv'})")
 
 
+# ----------------------------------------------------------------------------- shared options
+def robust_options(func):
+    """Options of the robust estimator, shared by every command that runs it (defaults: config.py)."""
+    from .config import METHODS, SCORES
+
+    opts = [
+        click.option("--threshold", type=float, default=None, help="Inlier threshold, px in image b [3.0]."),
+        click.option("--confidence", type=float, default=None, help="Stopping confidence in (0, 1) [0.999]."),
+        click.option("--max-iters", type=int, default=None, help="Most minimal samples drawn [10000]."),
+        click.option("--method", type=click.Choice(METHODS), default=None, help="Estimator [homog]."),
+        click.option("--score", type=click.Choice(SCORES), default=None, help="Hypothesis score [magsac]."),
+        click.option("--seed", type=int, default=0, show_default=True, help="Seed: same inputs, same output."),
+        click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
+                     help="TOML preset (see configs/); flags given here win over it."),
+    ]
+    for opt in reversed(opts):
+        func = opt(func)
+    return func
+
+
+def resolve_config(config_file, **flags):
+    """Defaults, then the TOML file, then the flags given on the command line."""
+    import dataclasses
+
+    from .config import Config
+    from .io import read_config
+
+    cfg = read_config(config_file) if config_file else Config()
+    robust = {k: v for k, v in flags.items() if v is not None}
+    if robust:
+        from .config import config_from_dict
+
+        cfg = config_from_dict({"robust": robust}, base=cfg, where="command line")
+    return cfg
+
+
+def write_or_print_json(obj, output, as_json: bool) -> None:
+    """JSON to ``-o FILE`` (atomically) and/or stdout; logs never go to stdout."""
+    from .io import to_json_text, write_json
+
+    if output:
+        write_json(output, obj)
+        log.info("wrote %s", output)
+    if as_json:
+        click.echo(to_json_text(obj), nl=False)
+
+
+def _summary_fit(result) -> str:
+    import numpy as np
+
+    H = result.H
+    rows = "\n".join("  [" + "  ".join(f"{v: .8g}" for v in row) + "]" for row in H)
+    rmse = result.to_dict(include_inliers=False)["rmse"]
+    unc = result.corner_uncertainty
+    return (f"H (maps a to b):\n{rows}\n"
+            f"inliers: {result.n_inliers} / {result.inliers.size} ({100 * result.inlier_ratio:.1f}%)"
+            f" at {result.config.threshold:g} px, rmse {rmse:.3f} px\n"
+            f"corner uncertainty: {'n/a' if unc is None else f'{unc:.3f} px'}\n"
+            f"iterations: {result.iterations}, local optimisations: {result.local_optimisations}, "
+            f"time: {result.timings['total']:.1f} ms ({result.config.method})")
+
+
+@main.command()
+@click.argument("matches", type=str)
+@robust_options
+@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False), default=None, help="Write the JSON result here.")
+@handle_errors
+def fit(matches, threshold, confidence, max_iters, method, score, seed, config_file, as_json, output):
+    """Fit a homography to correspondences: MATCHES is CSV/TSV (header x_a,y_a,x_b,y_b[,score]),
+    .npy of shape (N, 4|5), or - for stdin."""
+    from .io import check_output_file, parse_matches, read_matches
+    from .robust import find_homography
+
+    cfg = resolve_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
+                         method=method, score=score)
+    if output:
+        check_output_file(output)
+    if matches == "-":
+        src, dst, scores = parse_matches(click.get_text_stream("stdin").read(), "stdin")
+    else:
+        src, dst, scores = read_matches(matches)
+    result = find_homography(src, dst, scores=scores, rng=seed, config=cfg.robust)
+    d = result.to_dict()
+    d["config"] = cfg.to_dict()
+    write_or_print_json(d, output, as_json)
+    if not as_json:
+        click.echo(_summary_fit(result))
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -31,7 +31,9 @@ class RobustConfig:
     confidence : float
         Probability, in (0, 1), that the adaptive stopping rule has drawn one all-inlier sample.
     max_iters : int
-        Upper bound on the number of minimal samples.
+        Upper bound on the number of hypotheses: minimal samples that pass the screen (no
+        collinear triple, consistent orientation) and solve. Screened-out samples are drawn on top,
+        up to 100 x max_iters in all, as OpenCV's USAC counts.
     min_iters : int
         Lower bound (guards against a lucky early sample with an optimistic inlier ratio).
     score : {"magsac", "msac"}

@@ -272,3 +272,101 @@ def write_synthetic_pair(out_dir, pair_id: str, scene) -> dict:
     write_image(folder / "b.png", scene.image_b)
     write_json(folder / "truth.json", scene.to_dict())
     return {"id": pair_id, "a": f"{pair_id}/a.png", "b": f"{pair_id}/b.png", "truth": f"{pair_id}/truth.json"}
+
+
+# ----------------------------------------------------------------------------- text, configs, matches
+def read_text(path, what: str = "file") -> str:
+    """Read a UTF-8 text file, or raise InvalidInputError naming it."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError as exc:
+        raise InvalidInputError(f"{path}: no such {what}") from exc
+    except IsADirectoryError as exc:
+        raise InvalidInputError(f"{path}: is a folder, expected a {what}") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InvalidInputError(f"{path}: cannot read the {what} ({exc})") from exc
+
+
+def read_config(path):
+    """Load a TOML preset (``--config FILE.toml``) over the built-in defaults."""
+    from .config import load_config
+
+    return load_config(read_text(path, "config file"), where=str(path))
+
+
+MATCH_COLUMNS = ("x_a", "y_a", "x_b", "y_b")
+
+
+def parse_matches(text: str, where: str = "matches") -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Parse correspondences from CSV or TSV text with the header ``x_a,y_a,x_b,y_b[,score]``.
+
+    Returns ``(src, dst, scores)``; ``scores`` is None without a score column.
+
+    Raises
+    ------
+    InvalidInputError
+        On a missing or wrong header, a row with the wrong number of fields or a non-number (the
+        line is named), NaN or inf (the rows are named), or no rows at all.
+    """
+    lines = text.splitlines()
+    if not lines or not lines[0].strip():
+        raise InvalidInputError(f"{where}: empty; expected a header x_a,y_a,x_b,y_b[,score] and rows")
+    sep = "\t" if "\t" in lines[0] else ","
+    header = [h.strip().lower() for h in lines[0].split(sep)]
+    if tuple(header[:4]) != MATCH_COLUMNS or len(header) > 5 or (len(header) == 5 and header[4] != "score"):
+        raise InvalidInputError(f"{where}: expected the header x_a,y_a,x_b,y_b[,score], got {lines[0].strip()!r}")
+    ncol = len(header)
+    rows = []
+    for lineno, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        fields = line.split(sep)
+        if len(fields) != ncol:
+            raise InvalidInputError(f"{where}:{lineno}: expected {ncol} fields, got {len(fields)}")
+        try:
+            rows.append([float(f) for f in fields])
+        except ValueError as exc:
+            raise InvalidInputError(f"{where}:{lineno}: not a number ({line.strip()!r})") from exc
+    if not rows:
+        raise InvalidInputError(f"{where}: no correspondences after the header")
+    arr = np.asarray(rows, dtype=np.float64)
+    return _split_matches(arr, where, first_line=2)
+
+
+def _split_matches(arr: np.ndarray, where: str, first_line: int | None = None):
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        idx = np.flatnonzero(bad)
+        label = "lines" if first_line is not None else "rows"
+        shown = ", ".join(str(i + (first_line or 0)) for i in idx[:10]) + (", ..." if idx.size > 10 else "")
+        raise InvalidInputError(f"{where}: {idx.size} correspondence(s) hold NaN or inf ({label} {shown})")
+    scores = arr[:, 4].copy() if arr.shape[1] == 5 else None
+    return arr[:, 0:2].copy(), arr[:, 2:4].copy(), scores
+
+
+def read_matches(path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Read correspondences: CSV/TSV (see :func:`parse_matches`), ``.npy`` of shape (N, 4) or (N, 5).
+
+    ``.npy`` files are loaded with ``allow_pickle=False``.
+    """
+    path = Path(path)
+    if path.suffix.lower() == ".npy":
+        try:
+            arr = np.load(path, allow_pickle=False)
+        except FileNotFoundError as exc:
+            raise InvalidInputError(f"{path}: no such file") from exc
+        except (OSError, ValueError) as exc:
+            raise InvalidInputError(f"{path}: not a readable .npy array ({exc})") from exc
+        if arr.ndim != 2 or arr.shape[1] not in (4, 5) or not np.issubdtype(arr.dtype, np.number):
+            raise InvalidInputError(f"{path}: expected a numeric array of shape (N, 4) or (N, 5), got {arr.shape}")
+        return _split_matches(arr.astype(np.float64), str(path))
+    return parse_matches(read_text(path, "matches file"), str(path))
+
+
+def format_matches(src: np.ndarray, dst: np.ndarray, scores: np.ndarray | None = None) -> str:
+    """CSV text with the header that :func:`parse_matches` reads (full float precision)."""
+    cols = [src[:, 0], src[:, 1], dst[:, 0], dst[:, 1]] + ([scores] if scores is not None else [])
+    header = ",".join(MATCH_COLUMNS + (("score",) if scores is not None else ()))
+    body = "\n".join(",".join(repr(float(v)) for v in row) for row in zip(*cols))
+    return header + "\n" + body + ("\n" if body else "")

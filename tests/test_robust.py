@@ -1,0 +1,206 @@
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from homog_cli import find_homography
+from homog_cli.config import METHODS, RobustConfig
+from homog_cli.errors import EstimationError, InvalidInputError
+from homog_cli.geometry import apply_homography, corner_error, transfer_error
+from homog_cli.robust import adaptive_iterations, find_affine
+
+from conftest import random_homography
+
+
+def _problem(rng, n=300, outliers=0.5, sigma=0.5, H=None):
+    H = random_homography(rng) if H is None else H
+    src = rng.uniform(0, 640, (n, 2))
+    dst = apply_homography(H, src) + rng.normal(0, sigma, (n, 2))
+    out_idx = rng.choice(n, int(outliers * n), replace=False)
+    # Gross outliers: at least 40 px from where the truth sends them.
+    dst[out_idx] = apply_homography(H, src[out_idx]) + rng.uniform(40, 200, (out_idx.size, 1)) * \
+        np.stack([np.cos(a := rng.uniform(0, 2 * np.pi, out_idx.size)), np.sin(a)], 1)
+    return H, src, dst, np.sort(out_idx)
+
+
+def test_planted_outliers_found_exactly(rng):
+    H, src, dst, out_idx = _problem(rng, n=400, outliers=0.6, sigma=0.3)
+    r = find_homography(src, dst, threshold=3.0)
+    assert np.array_equal(np.flatnonzero(~r.inliers), out_idx)
+    assert corner_error(r.H, H, 640, 480) < 0.3  # px
+
+
+def test_exact_recovery_on_clean_data(rng):
+    H = random_homography(rng)
+    src = rng.uniform(0, 640, (100, 2))
+    r = find_homography(src, apply_homography(H, src))
+    assert r.inliers.all()
+    assert corner_error(r.H, H, 640, 480) < 1e-8  # px, float64 throughout
+    assert r.H[2, 2] == 1.0
+
+
+def test_exactly_four_points(rng):
+    H = random_homography(rng)
+    src = np.array([[10.0, 10], [600, 20], [620, 450], [30, 400]])
+    r = find_homography(src, apply_homography(H, src))
+    assert r.n_inliers == 4 and corner_error(r.H, H, 640, 480) < 1e-8
+
+
+def test_mask_is_consistent_with_h(rng):
+    _, src, dst, _ = _problem(rng, n=500, outliers=0.4, sigma=1.5)
+    for thr in (1.0, 3.0, 6.0):
+        r = find_homography(src, dst, threshold=thr)
+        err = transfer_error(r.H, src, dst)
+        assert np.array_equal(r.inliers, err <= thr)
+        assert np.allclose(r.residuals, err)
+
+
+def test_seed_reproducibility(rng):
+    _, src, dst, _ = _problem(rng, n=300, outliers=0.7, sigma=1.0)
+    a = find_homography(src, dst, rng=7)
+    b = find_homography(src, dst, rng=7)
+    assert np.array_equal(a.H, b.H) and np.array_equal(a.inliers, b.inliers)  # bit-identical
+    c = find_homography(src, dst, rng=8)
+    assert c.iterations != a.iterations or not np.array_equal(c.H, a.H)
+
+
+@pytest.mark.parametrize("s, row", [
+    (4, {0.05: 3, 0.10: 5, 0.20: 9, 0.25: 13, 0.30: 17, 0.40: 34, 0.50: 72}),
+    (2, {0.05: 2, 0.10: 3, 0.20: 5, 0.25: 6, 0.30: 7, 0.40: 11, 0.50: 17}),
+])
+def test_adaptive_bound_matches_hartley_zisserman_table_4_3(s, row):
+    for outlier_ratio, n in row.items():
+        assert adaptive_iterations(1 - outlier_ratio, confidence=0.99, sample_size=s) == n
+
+
+def test_prosac_scores_find_the_model_with_few_iterations(rng):
+    H, src, dst, out_idx = _problem(rng, n=1000, outliers=0.85, sigma=0.5)
+    scores = np.zeros(len(src))
+    scores[np.setdiff1d(np.arange(len(src)), out_idx)] = 1.0  # good matches scored higher
+    # 200 samples at 15% inliers: uniform sampling draws an all-inlier sample with p ~ 0.1.
+    r = find_homography(src, dst, scores=scores, max_iters=200)
+    assert corner_error(r.H, H, 640, 480) < 0.5
+    failures = 0
+    for seed in range(5):
+        try:
+            u = find_homography(src, dst, max_iters=200, rng=seed)
+            failures += corner_error(u.H, H, 640, 480) > 3
+        except EstimationError:
+            failures += 1
+    assert failures >= 3, failures
+    with pytest.raises(InvalidInputError, match="scores"):
+        find_homography(src, dst, scores=scores[:-1])
+
+
+def test_large_input(rng):
+    _, src, dst, out_idx = _problem(rng, n=100_000, outliers=0.5, sigma=0.5)
+    r = find_homography(src, dst)
+    assert np.array_equal(np.flatnonzero(~r.inliers), out_idx)
+
+
+def test_affine_through_the_same_loop(rng):
+    A = np.array([[1.1, 0.2, 30.0], [-0.15, 0.9, -12.0], [0, 0, 1]])
+    src = rng.uniform(0, 640, (200, 2))
+    dst = apply_homography(A, src)
+    dst[:80] += rng.uniform(30, 100, (80, 2))
+    r = find_affine(src, dst)
+    assert np.allclose(r.H, A, atol=1e-9)
+    assert np.array_equal(np.flatnonzero(~r.inliers), np.arange(80))
+
+
+@pytest.mark.parametrize("method", [m for m in METHODS if m != "homog"])
+def test_opencv_methods_behind_the_same_interface(rng, method):
+    H, src, dst, out_idx = _problem(rng, n=300, outliers=0.3, sigma=0.5)
+    r = find_homography(src, dst, method=method)
+    assert np.array_equal(r.inliers, transfer_error(r.H, src, dst) <= 3.0)
+    assert corner_error(r.H, H, 640, 480) < 5.0
+    assert r.to_dict()["config"]["method"] == method
+
+
+def test_opencv_ek_case_matches_opencv_ransac(opencv_fixtures):
+    p1 = opencv_fixtures["ek_pt1"].astype(np.float64)
+    p2 = opencv_fixtures["ek_pt2"].astype(np.float64)
+    ours = find_homography(p1, p2, threshold=3.0)
+    peer = find_homography(p1, p2, threshold=3.0, method="opencv-ransac")
+    assert ours.n_inliers >= peer.n_inliers >= 8
+    assert np.isfinite(ours.H).all()
+
+
+@pytest.mark.parametrize("kwargs, msg", [
+    (dict(src=np.zeros((3, 2)), dst=np.zeros((3, 2))), "at least 4"),
+    (dict(src=np.zeros((5, 2)), dst=np.zeros((6, 2))), "same number"),
+    (dict(src=np.zeros((5, 3)), dst=np.zeros((5, 3))), r"shape \(N, 2\)"),
+    (dict(src=np.r_[np.zeros((4, 2)), [[np.nan, 1]]], dst=np.zeros((5, 2))), "rows 4"),
+    (dict(threshold=0.0), "threshold"),
+    (dict(threshold=-1.0), "threshold"),
+    (dict(confidence=1.0), "confidence"),
+    (dict(confidence=0.0), "confidence"),
+    (dict(max_iters=0), "max_iters"),
+    (dict(method="bogus"), "method"),
+    (dict(rng=-3), "rng"),
+    (dict(rng="x"), "rng"),
+])
+def test_bad_input_raises_invalid_input(rng, kwargs, msg):
+    base = dict(src=rng.uniform(0, 100, (20, 2)), dst=rng.uniform(0, 100, (20, 2)))
+    base.update(kwargs)
+    with pytest.raises(InvalidInputError, match=msg):
+        find_homography(**base)
+    assert issubclass(InvalidInputError, ValueError)
+
+
+def test_degenerate_data_raises_estimation_error(rng):
+    same = np.ones((10, 2))
+    with pytest.raises(EstimationError, match="coincide") as e:
+        find_homography(same, same)
+    line = np.stack([np.arange(10.0), 3 * np.arange(10.0)], 1)
+    with pytest.raises(EstimationError, match="collinear") as e:
+        find_homography(line, line + 5)
+    assert e.value.counts["n_points"] == 10
+    three = np.array([[0.0, 0], [10, 0], [0, 10]] * 4)
+    with pytest.raises(EstimationError, match="distinct") as e:
+        find_homography(three, three + 1)
+    assert e.value.counts["n_distinct"] == 3
+    # Pure noise: no model is supported beyond its own sample.
+    src = rng.uniform(0, 640, (6, 2))
+    dst = rng.uniform(0, 640, (6, 2))
+    with pytest.raises(EstimationError, match="support") as e:
+        find_homography(src, dst, threshold=0.5)
+    assert "best_support" in e.value.counts
+
+
+def test_result_to_dict_is_json_ready(rng):
+    import json
+
+    _, src, dst, _ = _problem(rng, n=100, outliers=0.2)
+    d = find_homography(src, dst, rng=3, image_size=(640, 480)).to_dict()
+    text = json.dumps(d)
+    assert json.loads(text)["seed"] == 3 and len(d["inliers"]) == 100
+    assert d["corner_uncertainty"] > 0 and d["uncertainty_region"] == [640.0, 480.0]
+    assert {"version", "config", "timings", "iterations"} <= set(d)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), inlier_fraction=st.floats(0.5, 1.0), n=st.integers(30, 400))
+def test_property_recovers_well_conditioned_h(seed, inlier_fraction, n):
+    rng = np.random.default_rng(seed)
+    H = random_homography(rng)
+    src = rng.uniform(0, 640, (n, 2))
+    dst = apply_homography(H, src) + rng.normal(0, 0.3, (n, 2))
+    k = int(round((1 - inlier_fraction) * n))
+    dst[:k] = rng.uniform(0, 640, (k, 2))
+    r = find_homography(src, dst, rng=seed)
+    assert np.isfinite(r.H).all()
+    assert corner_error(r.H, H, 640, 480) < 1.5  # px, with 0.3 px noise and >= 15 inliers
+
+
+def test_second_process_does_not_recompile(tmp_path):
+    code = ("import numpy as np; from homog_cli import find_homography, _kernels as K; "
+            "s = np.random.default_rng(0).uniform(0, 500, (50, 2)); find_homography(s, s * 2 + 1); "
+            "print(len(K.ransac_loop.stats.cache_misses), len(K.ransac_loop.stats.cache_hits))")
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)  # warms the cache
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.split()
+    misses, hits = int(out[0]), int(out[1])
+    assert misses == 0 and hits >= 1, (misses, hits)
