@@ -235,5 +235,183 @@ def fit(matches, threshold, confidence, max_iters, method, score, seed, config_f
         click.echo(_summary_fit(result))
 
 
+def pipeline_options(func):
+    """Options of the two-image pipeline on top of the estimator's."""
+    from .config import DETECTORS
+
+    opts = [
+        click.option("--detector", type=click.Choice(DETECTORS), default=None, help="Feature detector [sift]."),
+        click.option("--max-features", type=int, default=None, help="Keypoints kept per image [8000]."),
+        click.option("--ratio", type=float, default=None, help="Lowe's ratio test [0.8]."),
+        click.option("--escalate/--no-escalate", default=None, help="Retry hard pairs with ASIFT [on]."),
+        click.option("--max-pixels", type=int, default=None, help="Refuse larger images (header) [1e8]."),
+    ]
+    for opt in reversed(opts):
+        func = opt(func)
+    return robust_options(func)
+
+
+def resolve_pipeline_config(config_file, *, threshold, confidence, max_iters, method, score, detector,
+                            max_features, ratio, escalate, max_pixels):
+    """Defaults, then the TOML file, then the command line, for every pipeline section."""
+    from .config import config_from_dict
+
+    cfg = resolve_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
+                         method=method, score=score)
+    sections = {
+        "features": {"detector": detector, "max_features": max_features},
+        "matching": {"ratio": ratio},
+        "pipeline": {"escalate": escalate, "max_pixels": max_pixels},
+    }
+    given = {k: {kk: vv for kk, vv in v.items() if vv is not None} for k, v in sections.items()}
+    given = {k: v for k, v in given.items() if v}
+    return config_from_dict(given, base=cfg, where="command line") if given else cfg
+
+
+def _summary_pair(pair) -> str:
+    r = pair.robust
+    rows = "\n".join("  [" + "  ".join(f"{v: .8g}" for v in row) + "]" for row in r.H)
+    unc = r.corner_uncertainty
+    reasons = "" if not pair.quality.reasons else "\n  - " + "\n  - ".join(pair.quality.reasons)
+    return (f"H (maps a to b):\n{rows}\n"
+            f"verdict: {pair.verdict}{reasons}\n"
+            f"features: {pair.n_features_a} / {pair.n_features_b} ({pair.detector}), matches: {pair.n_matches}, "
+            f"inliers: {r.n_inliers} ({100 * r.inlier_ratio:.1f}%)\n"
+            f"corner uncertainty: {'n/a' if unc is None else f'{unc:.3f} px'}\n"
+            f"time: {pair.timings['total']:.0f} ms" + (" (escalated)" if pair.escalated else ""))
+
+
+@main.command("match")
+@click.argument("image_a", type=str)
+@click.argument("image_b", type=str)
+@click.option("-o", "--output", type=click.Path(dir_okay=False), default=None,
+              help="Write the matches as CSV (x_a,y_a,x_b,y_b,score) here; default stdout.")
+@click.option("--detector", type=click.Choice(__import__("homog_cli.config", fromlist=["DETECTORS"]).DETECTORS),
+              default=None, help="Feature detector [sift].")
+@click.option("--max-features", type=int, default=None, help="Keypoints kept per image [8000].")
+@click.option("--ratio", type=float, default=None, help="Lowe's ratio test [0.8].")
+@click.option("--max-pixels", type=int, default=None, help="Refuse larger images (header) [1e8].")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None, help="TOML preset.")
+@handle_errors
+def match_cmd(image_a, image_b, output, detector, max_features, ratio, max_pixels, config_file):
+    """Detect and match features; write putative matches as the CSV that `homog fit` reads."""
+    from .features import to_grey
+    from .io import atomic_write_text, check_output_file, format_matches, read_image
+    from .pipeline import match_pair
+
+    cfg = resolve_pipeline_config(config_file, threshold=None, confidence=None, max_iters=None, method=None,
+                                  score=None, detector=detector, max_features=max_features, ratio=ratio,
+                                  escalate=None, max_pixels=max_pixels)
+    if output:
+        check_output_file(output)
+    a = read_image(image_a, cfg.pipeline.max_pixels)
+    b = read_image(image_b, cfg.pipeline.max_pixels)
+    (ga, ma), (gb, mb) = to_grey(a), to_grey(b)
+    ka, kb, m, _ = match_pair(ga, gb, cfg, cfg.features.detector, (ma, mb))
+    text = format_matches(ka.points[m.idx_a], kb.points[m.idx_b], m.score)
+    log.info("%d and %d features, %d matches", len(ka), len(kb), len(m))
+    if output:
+        atomic_write_text(output, text)
+    else:
+        click.echo(text, nl=False)
+
+
+@main.command()
+@click.argument("image_a", type=str)
+@click.argument("image_b", type=str)
+@pipeline_options
+@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False), default=None, help="Write the JSON result here.")
+@click.option("--draw-matches", type=click.Path(dir_okay=False), default=None, help="PNG of inliers and outliers.")
+@click.option("--overlay", "overlay_path", type=click.Path(dir_okay=False), default=None,
+              help="PNG of B with A warped into it.")
+@click.option("--overlay-mode", type=click.Choice(["checkerboard", "blend"]), default="checkerboard",
+              show_default=True)
+@click.option("--warped", type=click.Path(dir_okay=False), default=None, help="A warped into B's frame.")
+@handle_errors
+def estimate(image_a, image_b, threshold, confidence, max_iters, method, score, seed, config_file, detector,
+             max_features, ratio, escalate, max_pixels, as_json, output, draw_matches, overlay_path,
+             overlay_mode, warped):
+    """Estimate the homography mapping IMAGE_A to IMAGE_B.
+
+    Exit 0 when H was found with verdict ok or suspect, 1 when estimation failed, 2 for
+    unreadable input or bad usage.
+    """
+    from .errors import EstimationError
+    from .io import check_output_file, read_image, write_image
+    from .pipeline import align_pair
+
+    cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
+                                  method=method, score=score, detector=detector, max_features=max_features,
+                                  ratio=ratio, escalate=escalate, max_pixels=max_pixels)
+    for path in (output, draw_matches, overlay_path, warped):
+        if path:
+            check_output_file(path)
+    a = read_image(image_a, cfg.pipeline.max_pixels)
+    b = read_image(image_b, cfg.pipeline.max_pixels)
+    pair = align_pair(a, b, cfg, rng=seed)
+    d = pair.to_dict()
+    d.update(image_a=image_a, image_b=image_b)
+    if pair.verdict == "failed":
+        # The JSON still says what was found; the exit code says it must not be used.
+        write_or_print_json(d, output, as_json)
+        raise EstimationError("estimation failed: " + "; ".join(pair.quality.reasons),
+                              n_features_a=pair.n_features_a, n_features_b=pair.n_features_b,
+                              n_matches=pair.n_matches, n_inliers=pair.robust.n_inliers)
+    if draw_matches:
+        from .features import draw_matches as draw
+
+        write_image(draw_matches, draw(a, b, pair.points_a, pair.points_b, pair.robust.inliers))
+    if overlay_path or warped:
+        from .stitching import overlay, warp_image
+
+        if overlay_path:
+            write_image(overlay_path, overlay(a, b, pair.H, mode=overlay_mode))
+        if warped:
+            img, mask = warp_image(a, pair.H, (b.shape[1], b.shape[0]), max_pixels=cfg.pipeline.max_pixels)
+            write_image(warped, img)
+    write_or_print_json(d, output, as_json)
+    if not as_json:
+        click.echo(_summary_pair(pair))
+
+
+@main.command()
+@click.option("-o", "--output", "out_dir", default="homog-demo", show_default=True, type=click.Path(),
+              help="Folder for the demo's outputs.")
+@click.option("--preset", default="medium", show_default=True, help="Synthetic scene preset.")
+@click.option("--seed", default=0, show_default=True, type=int)
+@handle_errors
+def demo(out_dir, preset, seed):
+    """Render a synthetic plane scene, estimate its H, compare with the truth, write pictures."""
+    import time
+
+    from .config import Config
+    from .geometry import corner_error
+    from .io import check_output_dir, write_image, write_json
+    from .pipeline import align_pair
+    from .stitching import mosaic, overlay
+    from .synthetic import render_scene, scene_seed
+
+    t0 = time.perf_counter()
+    out = check_output_dir(out_dir)
+    scene = render_scene(preset, rng=scene_seed(seed, 0), seed=seed)
+    pair = align_pair(scene.image_a, scene.image_b, Config(), rng=seed)
+    err = corner_error(pair.H, scene.H, *scene.size)
+    write_image(out / "a.png", scene.image_a)
+    write_image(out / "b.png", scene.image_b)
+    write_image(out / "overlay.png", overlay(scene.image_a, scene.image_b, pair.H))
+    pano, _ = mosaic([scene.image_b, scene.image_a], [__import__("numpy").eye(3), pair.H])
+    write_image(out / "stitched.png", pano)
+    d = pair.to_dict()
+    d["truth"] = scene.to_dict()
+    d["corner_error"] = err
+    write_json(out / "result.json", d)
+    click.echo(f"rendered a {preset} synthetic pair ({scene.texture}, seed {seed}) into {out}/a.png, b.png\n"
+               f"estimated H: verdict {pair.verdict}, {pair.robust.n_inliers} inliers of {pair.n_matches} matches\n"
+               f"error against the truth: {err:.3f} px mean corner error\n"
+               f"wrote {out}/overlay.png (checkerboard of b and a warped into it), {out}/stitched.png, "
+               f"{out}/result.json in {time.perf_counter() - t0:.1f} s")
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

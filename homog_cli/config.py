@@ -12,7 +12,8 @@ from dataclasses import dataclass, field, fields
 
 from .errors import InvalidInputError
 
-__all__ = ["RobustConfig", "Config", "load_config", "config_from_dict", "METHODS", "SCORES"]
+__all__ = ["RobustConfig", "FeatureConfig", "MatchConfig", "QualityConfig", "PipelineConfig", "Config",
+           "load_config", "config_from_dict", "METHODS", "SCORES", "DETECTORS", "MATCHERS"]
 
 #: Estimators behind ``find_homography(method=...)``: ours and OpenCV's, like for like.
 METHODS = ("homog", "opencv-ransac", "opencv-lmeds", "opencv-rho", "opencv-magsac", "opencv-accurate",
@@ -90,11 +91,140 @@ def check_robust(c: RobustConfig) -> None:
         raise InvalidInputError(f"method: expected one of {', '.join(METHODS)}, got {c.method!r}")
 
 
+DETECTORS = ("sift", "rootsift", "orb", "akaze", "brisk", "asift")
+MATCHERS = ("auto", "bf", "flann")
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Feature detection (see :mod:`homog_cli.features`).
+
+    Attributes
+    ----------
+    detector : {"sift", "rootsift", "orb", "akaze", "brisk", "asift"}
+    max_features : int
+        Keep at most this many keypoints per image, strongest first.
+    max_size : int
+        Downscale for detection so that the long side is at most this many px (0 = full size);
+        keypoints are mapped back to full resolution.
+    asift_max_size : int
+        The same for ASIFT (affine view synthesis), which costs about 40 detections.
+    """
+
+    detector: str = "sift"
+    max_features: int = 8000
+    max_size: int = 0
+    asift_max_size: int = 500
+
+    def __post_init__(self):
+        if self.detector not in DETECTORS:
+            raise InvalidInputError(f"detector: expected one of {', '.join(DETECTORS)}, got {self.detector!r}")
+        for name in ("max_features", "max_size", "asift_max_size"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0 or (name == "max_features" and v < 4):
+                raise InvalidInputError(f"{name}: expected a non-negative integer (max_features >= 4), got {v!r}")
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    """Matching (see :mod:`homog_cli.features`).
+
+    Attributes
+    ----------
+    matcher : {"auto", "bf", "flann"}
+        Brute force, FLANN, or FLANN above 4000 descriptors.
+    ratio : float
+        Lowe's ratio test, in (0, 1].
+    mutual : bool
+        Keep only mutual nearest neighbours.
+    guided : bool
+        After a first estimate, re-match under it and refit (recovers matches that the ratio test
+        dropped).
+    guided_radius : float
+        Search radius of guided matching in thresholds (px = guided_radius x threshold).
+    """
+
+    matcher: str = "auto"
+    ratio: float = 0.8
+    mutual: bool = False
+    guided: bool = True
+    guided_radius: float = 2.0
+
+    def __post_init__(self):
+        if self.matcher not in MATCHERS:
+            raise InvalidInputError(f"matcher: expected one of {', '.join(MATCHERS)}, got {self.matcher!r}")
+        if not isinstance(self.ratio, (int, float)) or not 0 < self.ratio <= 1:
+            raise InvalidInputError(f"ratio: expected a number in (0, 1], got {self.ratio!r}")
+        if not isinstance(self.guided_radius, (int, float)) or not self.guided_radius > 0:
+            raise InvalidInputError(f"guided_radius: expected a number > 0, got {self.guided_radius!r}")
+
+
+@dataclass(frozen=True)
+class QualityConfig:
+    """Thresholds of the verdict (see :mod:`homog_cli.quality`).
+
+    Attributes
+    ----------
+    min_inliers : int
+        Fewer inliers: ``failed``.
+    suspect_inliers : int
+        Fewer inliers: ``suspect``.
+    min_inlier_ratio : float
+        Lower inlier ratio (of the matches): ``suspect``.
+    min_coverage : float
+        Smaller fraction of image a's 8x8 grid cells holding an inlier: ``suspect``.
+    max_scale_change : float
+        Larger ratio of the local scales of H across image a (or of its scale to 1): ``suspect``.
+    max_uncertainty : float
+        Larger corner uncertainty (px, 1 sigma): ``suspect``.
+    """
+
+    min_inliers: int = 12
+    suspect_inliers: int = 30
+    min_inlier_ratio: float = 0.1
+    min_coverage: float = 0.1
+    max_scale_change: float = 8.0
+    max_uncertainty: float = 5.0
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """The two-image pipeline (see :mod:`homog_cli.pipeline`).
+
+    Attributes
+    ----------
+    escalate : bool
+        When the verdict is not ``ok``, retry with the ``escalation`` detectors and keep the best
+        verified result (MODS-style; Mishkin, Matas and Perdoch, CVIU 2015).
+    escalation : tuple of str
+        Detectors tried in order, stopping at the first ``ok``.
+    max_pixels : int
+        Refuse images whose header declares more pixels (checked before decoding).
+    """
+
+    escalate: bool = True
+    escalation: tuple = ("asift",)
+    max_pixels: int = 100_000_000
+
+    def __post_init__(self):
+        esc = tuple(self.escalation)
+        object.__setattr__(self, "escalation", esc)
+        bad = [d for d in esc if d not in DETECTORS]
+        if bad:
+            raise InvalidInputError(f"escalation: unknown detector {bad[0]!r}; expected {', '.join(DETECTORS)}")
+        if isinstance(self.max_pixels, bool) or not isinstance(self.max_pixels, int) or self.max_pixels < 1:
+            raise InvalidInputError(f"max_pixels: expected a positive integer, got {self.max_pixels!r}")
+
+
 @dataclass(frozen=True)
 class Config:
     """The whole resolved configuration; one attribute per section of a TOML preset."""
 
     robust: RobustConfig = field(default_factory=RobustConfig)
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    matching: MatchConfig = field(default_factory=MatchConfig)
+    quality: QualityConfig = field(default_factory=QualityConfig)
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -370,3 +370,132 @@ def format_matches(src: np.ndarray, dst: np.ndarray, scores: np.ndarray | None =
     header = ",".join(MATCH_COLUMNS + (("score",) if scores is not None else ()))
     body = "\n".join(",".join(repr(float(v)) for v in row) for row in zip(*cols))
     return header + "\n" + body + ("\n" if body else "")
+
+
+# ----------------------------------------------------------------------------- reading images
+#: Refuse files larger than this before reading them at all.
+MAX_FILE_BYTES = 2 * 1024**3
+
+
+def image_header_size(data: bytes) -> tuple[int, int] | None:
+    """``(width, height)`` declared by the header of a PNG, JPEG, GIF, BMP, PNM or WebP file.
+
+    Read from the first bytes, before any decoding, so that a decompression bomb (a small file
+    declaring a huge image) is refused without allocating it. None for other formats.
+    """
+    import struct
+
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24 and data[12:16] == b"IHDR":
+        return struct.unpack(">II", data[16:24])
+    if data[:2] == b"\xff\xd8":
+        i = 2
+        while i + 9 < len(data):
+            if data[i] != 0xFF:
+                i += 1
+                continue
+            marker = data[i + 1]
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+                i += 2
+                continue
+            seg = struct.unpack(">H", data[i + 2:i + 4])[0]
+            if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
+                h, w = struct.unpack(">HH", data[i + 5:i + 9])
+                return w, h
+            i += 2 + seg
+        return None
+    if data[:6] in (b"GIF87a", b"GIF89a") and len(data) >= 10:
+        return struct.unpack("<HH", data[6:10])
+    if data[:2] == b"BM" and len(data) >= 26:
+        w, h = struct.unpack("<ii", data[18:26])
+        return abs(w), abs(h)
+    if data[:1] == b"P" and data[1:2] in b"123456" and len(data) > 3:
+        tokens, pos = [], 2
+        text = data[:256]
+        while len(tokens) < 2 and pos < len(text):
+            c = text[pos:pos + 1]
+            if c == b"#":
+                while pos < len(text) and text[pos:pos + 1] not in (b"\n", b"\r"):
+                    pos += 1
+            elif c.isdigit():
+                start = pos
+                while pos < len(text) and text[pos:pos + 1].isdigit():
+                    pos += 1
+                tokens.append(int(text[start:pos]))
+                continue
+            pos += 1
+        return (tokens[0], tokens[1]) if len(tokens) == 2 else None
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP" and len(data) >= 30:
+        kind = data[12:16]
+        if kind == b"VP8X":
+            w = 1 + int.from_bytes(data[24:27], "little")
+            h = 1 + int.from_bytes(data[27:30], "little")
+            return w, h
+        if kind == b"VP8L" and len(data) >= 25:
+            bits = int.from_bytes(data[21:25], "little")
+            return 1 + (bits & 0x3FFF), 1 + ((bits >> 14) & 0x3FFF)
+        if kind == b"VP8 " and len(data) >= 30:
+            w, h = struct.unpack("<HH", data[26:30])
+            return w & 0x3FFF, h & 0x3FFF
+    return None
+
+
+def _looks_truncated(data: bytes) -> bool:
+    """PNG without its IEND chunk or JPEG without its end-of-image marker: cut short."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return b"IEND" not in data[-64:]
+    if data[:2] == b"\xff\xd8":
+        return b"\xff\xd9" not in data[-64:]
+    return False
+
+
+def read_image(path, max_pixels: int = 100_000_000) -> np.ndarray:
+    """Read an image file as OpenCV does (BGR/BGRA/grey, 8 or 16 bits), checked first.
+
+    Raises
+    ------
+    InvalidInputError
+        Naming the file: missing, a folder, empty, larger than :data:`MAX_FILE_BYTES`, a header
+        declaring more than ``max_pixels`` pixels (refused before decoding), cut short, or not an
+        image OpenCV can decode.
+    """
+    import cv2
+
+    path = Path(path)
+    if not path.exists():
+        raise InvalidInputError(f"{path}: no such file")
+    if path.is_dir():
+        raise InvalidInputError(f"{path}: is a folder, expected an image file")
+    try:
+        size = path.stat().st_size
+        if size == 0:
+            raise InvalidInputError(f"{path}: empty file (0 bytes), expected an image")
+        if size > MAX_FILE_BYTES:
+            raise InvalidInputError(f"{path}: {size} bytes is more than the {MAX_FILE_BYTES} bytes read at most")
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InvalidInputError(f"{path}: cannot read ({exc.strerror or exc})") from exc
+    dims = image_header_size(data)
+    if dims is not None and dims[0] * dims[1] > max_pixels:
+        raise InvalidInputError(f"{path}: the header declares {dims[0]}x{dims[1]} = {dims[0] * dims[1]} pixels, "
+                                f"more than the limit of {max_pixels} (max_pixels)")
+    if dims is not None and (dims[0] == 0 or dims[1] == 0):
+        raise InvalidInputError(f"{path}: the header declares an empty image ({dims[0]}x{dims[1]})")
+    if _looks_truncated(data):
+        raise InvalidInputError(f"{path}: the file is cut short (truncated image)")
+    _quiet_opencv()
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        raise InvalidInputError(f"{path}: not an image that can be decoded")
+    if dims is None and img.shape[0] * img.shape[1] > max_pixels:
+        raise InvalidInputError(f"{path}: {img.shape[1]}x{img.shape[0]} pixels is more than the limit of {max_pixels}")
+    return img
+
+
+def _quiet_opencv() -> None:
+    """Silence OpenCV's own log lines on stderr: homog reports problems in one line of its own."""
+    import cv2
+
+    try:
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    except AttributeError:  # pragma: no cover - older builds
+        pass

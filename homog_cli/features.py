@@ -1,0 +1,302 @@
+"""Features and matching (OpenCV): detect, describe, match, ratio test, mutual check, guided matching.
+
+Knows OpenCV, not files. Keypoint coordinates follow :mod:`homog_cli.geometry` (pixel centres at
+integers), also when detection ran on a downscaled copy: a point found at ``p`` in a copy scaled
+by ``s`` is at ``(p + 0.5) / s - 0.5`` in the original.
+
+References
+----------
+D. Lowe, "Distinctive image features from scale-invariant keypoints", IJCV 2004 (SIFT, ratio test).
+R. Arandjelovic and A. Zisserman, "Three things everyone should know to improve object
+retrieval", CVPR 2012 (RootSIFT).
+J.-M. Morel and G. Yu, "ASIFT", SIAM J. Imaging Sciences 2009 (affine view synthesis).
+R. Hartley and A. Zisserman, Sec. 4.8 (guided matching).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import FeatureConfig, MatchConfig
+from .errors import InvalidInputError
+
+__all__ = ["Keypoints", "Matches", "to_grey", "detect", "match", "guided_match", "DETECTORS"]
+
+from .config import DETECTORS  # noqa: E402  (one list, declared in config)
+_BINARY = ("orb", "akaze", "brisk")
+
+
+@dataclass(frozen=True)
+class Keypoints:
+    """Detected features of one image.
+
+    Attributes
+    ----------
+    points : (N, 2) float64 array
+        Positions, px of the full-resolution image.
+    sizes : (N,) float64 array
+        Keypoint diameters, px of the full-resolution image (a proxy for localisation noise).
+    descriptors : (N, D) array
+        float32 (SIFT, RootSIFT) or uint8 (binary descriptors, compared by Hamming distance).
+    binary : bool
+    """
+
+    points: np.ndarray
+    sizes: np.ndarray
+    descriptors: np.ndarray
+    binary: bool
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+@dataclass(frozen=True)
+class Matches:
+    """Putative correspondences ``a[idx_a[i]] <-> b[idx_b[i]]`` with a quality ``score`` (higher is better)."""
+
+    idx_a: np.ndarray
+    idx_b: np.ndarray
+    score: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.idx_a.shape[0])
+
+
+def to_grey(image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """8-bit grey copy of any common image, and a validity mask from its alpha channel.
+
+    Accepts ``(H, W)``, ``(H, W, 1)``, ``(H, W, 3)`` (BGR) or ``(H, W, 4)`` (BGRA) arrays of uint8,
+    uint16 or float (float in [0, 1] if its maximum is at most 1). 16-bit and float images are
+    stretched so that their 99.9th percentile maps to 255: the detectors want 8 bits.
+
+    Raises
+    ------
+    InvalidInputError
+        On another shape or dtype, or an empty image.
+    """
+    import cv2
+
+    img = np.asarray(image)
+    if img.ndim not in (2, 3) or img.size == 0 or (img.ndim == 3 and img.shape[2] not in (1, 3, 4)):
+        raise InvalidInputError(f"image: expected (H, W), (H, W, 3) or (H, W, 4), got shape {img.shape}")
+    mask = None
+    if img.ndim == 3 and img.shape[2] == 4:
+        mask = (img[..., 3] > 0).astype(np.uint8) * 255
+        if not mask.any():
+            raise InvalidInputError("image: the alpha channel is zero everywhere")
+        img = img[..., :3]
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[..., 0]
+    if img.dtype == np.uint8:
+        grey = img
+    elif img.dtype == np.uint16 or np.issubdtype(img.dtype, np.floating) or np.issubdtype(img.dtype, np.integer):
+        f = img.astype(np.float32)
+        if not np.isfinite(f).all():
+            raise InvalidInputError("image: holds NaN or inf")
+        if np.issubdtype(img.dtype, np.floating) and f.max() <= 1.0:
+            f = f * 255.0
+        else:
+            hi = float(np.percentile(f, 99.9)) or float(f.max()) or 1.0
+            f = f * (255.0 / hi)
+        grey = np.clip(f, 0, 255).astype(np.uint8)
+    else:
+        raise InvalidInputError(f"image: unsupported dtype {img.dtype}")
+    if grey.ndim == 3:
+        grey = cv2.cvtColor(np.ascontiguousarray(grey), cv2.COLOR_BGR2GRAY)
+    return np.ascontiguousarray(grey), mask
+
+
+def _detector(name: str, max_features: int):
+    import cv2
+
+    if name in ("sift", "rootsift"):
+        return cv2.SIFT_create(nfeatures=max_features)
+    if name == "orb":
+        return cv2.ORB_create(nfeatures=max_features)
+    if name in ("akaze", "brisk"):
+        # OpenCV 5 moved AKAZE and BRISK to the contrib module; 4.x has them at the top level.
+        factory = getattr(cv2, f"{name.upper()}_create", None) or getattr(cv2.xfeatures2d, f"{name.upper()}_create")
+        return factory()
+    if name == "asift":
+        # Fewer features per simulated view: ASIFT multiplies them by the number of views.
+        return cv2.AffineFeature_create(cv2.SIFT_create(nfeatures=max(500, max_features // 8)))
+    raise InvalidInputError(f"detector: expected one of {', '.join(DETECTORS)}, got {name!r}")
+
+
+def detect(grey: np.ndarray, config: FeatureConfig | None = None, mask: np.ndarray | None = None,
+           detector: str | None = None) -> Keypoints:
+    """Detect and describe features of an 8-bit grey image (see :func:`to_grey`).
+
+    Large images are downscaled for detection when ``config.max_size`` is set (the long side at
+    most that many px; ``asift_max_size`` for ASIFT), with keypoints mapped back to full resolution.
+    At most ``max_features`` are kept, strongest first.
+    """
+    import cv2
+
+    cfg = config or FeatureConfig()
+    name = detector or cfg.detector
+    det = _detector(name, cfg.max_features)
+    limit = cfg.asift_max_size if name == "asift" else cfg.max_size
+    h, w = grey.shape[:2]
+    scale = 1.0
+    img, m = grey, mask
+    if limit and max(h, w) > limit:
+        scale = limit / max(h, w)
+        size = (max(1, round(w * scale)), max(1, round(h * scale)))
+        img = cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
+        m = cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST) if mask is not None else None
+        # The actual scale per axis after rounding to whole pixels.
+        sx, sy = size[0] / w, size[1] / h
+    else:
+        sx = sy = 1.0
+    kps, desc = det.detectAndCompute(img, m)
+    if desc is None or not kps:
+        d = 61 if name == "akaze" else (32 if name in ("orb",) else (64 if name == "brisk" else 128))
+        empty = np.zeros((0, d), np.uint8 if name in _BINARY else np.float32)
+        return Keypoints(np.zeros((0, 2)), np.zeros(0), empty, name in _BINARY)
+    if len(kps) > cfg.max_features:
+        order = np.argsort([-k.response for k in kps], kind="stable")[: cfg.max_features]
+        kps = [kps[i] for i in order]
+        desc = desc[order]
+    pts = np.array([k.pt for k in kps], dtype=np.float64)
+    pts[:, 0] = (pts[:, 0] + 0.5) / sx - 0.5
+    pts[:, 1] = (pts[:, 1] + 0.5) / sy - 0.5
+    sizes = np.array([k.size for k in kps], dtype=np.float64) / (0.5 * (sx + sy))
+    if name == "rootsift":
+        desc = desc.astype(np.float32)
+        desc /= np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)
+        desc = np.sqrt(desc)
+    return Keypoints(pts, sizes, np.ascontiguousarray(desc), name in _BINARY)
+
+
+def _knn(desc_a: np.ndarray, desc_b: np.ndarray, binary: bool, matcher: str, k: int = 2):
+    """k nearest neighbours of each row of ``desc_a`` in ``desc_b``: (idx (Na, k), dist (Na, k))."""
+    import cv2
+
+    use_flann = matcher == "flann" or (matcher == "auto" and min(len(desc_a), len(desc_b)) > 4000)
+    if use_flann:
+        if binary:
+            params = dict(algorithm=6, table_number=6, key_size=12, multi_probe_level=1)  # LSH
+        else:
+            params = dict(algorithm=1, trees=4)  # randomised kd-trees
+        flann = cv2.FlannBasedMatcher(params, dict(checks=64))
+        raw = flann.knnMatch(desc_a, desc_b, k=k)
+    else:
+        bf = cv2.BFMatcher(cv2.NORM_HAMMING if binary else cv2.NORM_L2)
+        raw = bf.knnMatch(desc_a, desc_b, k=k)
+    idx = np.full((len(desc_a), k), -1, np.int64)
+    dist = np.full((len(desc_a), k), np.inf)
+    for i, ms in enumerate(raw):  # one small Python loop per query, inside OpenCV's own result type
+        for j, m in enumerate(ms[:k]):
+            idx[i, j] = m.trainIdx
+            dist[i, j] = m.distance
+    return idx, dist
+
+
+def match(a: Keypoints, b: Keypoints, config: MatchConfig | None = None) -> Matches:
+    """Nearest-neighbour matching with Lowe's ratio test and an optional mutual check.
+
+    ``score = 1 - d1 / d2`` (larger is more distinctive) orders PROSAC sampling.
+    """
+    cfg = config or MatchConfig()
+    if len(a) < 2 or len(b) < 2:
+        return Matches(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+    if a.binary != b.binary or a.descriptors.shape[1] != b.descriptors.shape[1]:
+        raise InvalidInputError("match: the two keypoint sets come from different descriptors")
+    idx, dist = _knn(a.descriptors, b.descriptors, a.binary, cfg.matcher)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(dist[:, 1] > 0, dist[:, 0] / dist[:, 1], 1.0)
+    keep = (idx[:, 0] >= 0) & (ratio < cfg.ratio)
+    ia = np.flatnonzero(keep)
+    ib = idx[keep, 0]
+    score = 1.0 - ratio[keep]
+    if cfg.mutual and ia.size:
+        back, _ = _knn(b.descriptors[np.unique(ib)], a.descriptors, a.binary, cfg.matcher, k=1)
+        best_a = dict(zip(np.unique(ib).tolist(), back[:, 0].tolist()))
+        ok = np.array([best_a[j] == i for i, j in zip(ia.tolist(), ib.tolist())], bool)
+        ia, ib, score = ia[ok], ib[ok], score[ok]
+    else:
+        # One a per b: keep the most distinctive when several a chose the same b.
+        order = np.lexsort((-score, ib))
+        first = np.r_[True, ib[order][1:] != ib[order][:-1]]
+        sel = np.sort(order[first])
+        ia, ib, score = ia[sel], ib[sel], score[sel]
+    return Matches(ia.astype(np.int64), ib.astype(np.int64), score.astype(np.float64))
+
+
+def guided_match(a: Keypoints, b: Keypoints, H: np.ndarray, radius: float, ratio: float = 0.9,
+                 max_distance: float = np.inf) -> Matches:
+    """Re-match under a known ``H`` (a -> b): for each keypoint of a, the best descriptor among the
+    keypoints of b within ``radius`` px of its prediction, accepted when it beats the second-best
+    candidate there by ``ratio`` (Hartley & Zisserman, Sec. 4.8) and its descriptor distance is
+    at most ``max_distance`` (which guards the keypoints with a single candidate).
+
+    Recovers correct matches that the global ratio test dropped because of repeated texture.
+    """
+    from scipy.spatial import cKDTree
+
+    from .geometry import apply_homography
+
+    if len(a) == 0 or len(b) == 0:
+        return Matches(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+    pred = apply_homography(H, a.points)
+    ok = np.isfinite(pred).all(axis=1)
+    tree = cKDTree(b.points)
+    cand = tree.query_ball_point(pred[ok], r=radius)
+    src_idx = np.flatnonzero(ok)
+    lens = np.fromiter((len(c) for c in cand), np.int64, len(cand))
+    if lens.sum() == 0:
+        return Matches(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+    qa = np.repeat(src_idx, lens)
+    qb = np.fromiter((j for c in cand for j in c), np.int64, int(lens.sum()))
+    da, db = a.descriptors[qa], b.descriptors[qb]
+    if a.binary:
+        dist = np.unpackbits(np.bitwise_xor(da, db), axis=1).sum(axis=1).astype(np.float64)
+    else:
+        dist = np.sqrt(((da.astype(np.float32) - db.astype(np.float32)) ** 2).sum(axis=1)).astype(np.float64)
+    # Per query: best and second-best candidate distance.
+    order = np.lexsort((dist, qa))
+    qa_s, qb_s, d_s = qa[order], qb[order], dist[order]
+    start = np.r_[0, np.flatnonzero(qa_s[1:] != qa_s[:-1]) + 1]
+    n_c = np.diff(np.r_[start, qa_s.size])
+    best = d_s[start]
+    second = np.where(n_c > 1, d_s[np.minimum(start + 1, qa_s.size - 1)], np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.where(second > 0, best / second, 1.0)
+    keep = (r < ratio) & (best <= max_distance)
+    ia, ib, score = qa_s[start][keep], qb_s[start][keep], 1.0 - r[keep]
+    order = np.lexsort((-score, ib))
+    first = np.r_[True, ib[order][1:] != ib[order][:-1]] if ib.size else np.zeros(0, bool)
+    sel = np.sort(order[first])
+    return Matches(ia[sel], ib[sel], score[sel])
+
+
+def draw_matches(image_a: np.ndarray, image_b: np.ndarray, points_a: np.ndarray, points_b: np.ndarray,
+                 inliers: np.ndarray, max_lines: int = 2000) -> np.ndarray:
+    """Side-by-side picture of the two images with inliers (green) and outliers (red) joined.
+
+    At most ``max_lines`` of each kind are drawn (evenly subsampled) so that a large set stays legible.
+    """
+    import cv2
+
+    from .stitching import _as_bgr8
+
+    a, b = _as_bgr8(image_a), _as_bgr8(image_b)
+    h = max(a.shape[0], b.shape[0])
+    canvas = np.zeros((h, a.shape[1] + b.shape[1], 3), np.uint8)
+    canvas[: a.shape[0], : a.shape[1]] = a
+    canvas[: b.shape[0], a.shape[1]:] = b
+    off = np.array([a.shape[1], 0.0])
+    for sel, colour in ((~inliers, (0, 0, 255)), (inliers, (0, 200, 0))):
+        idx = np.flatnonzero(sel)
+        if idx.size > max_lines:
+            idx = idx[np.linspace(0, idx.size - 1, max_lines).astype(int)]
+        for i in idx:  # drawing is not a hot path; OpenCV draws one line per call
+            p = tuple(int(round(v)) for v in points_a[i])
+            q = tuple(int(round(v)) for v in points_b[i] + off)
+            cv2.line(canvas, p, q, colour, 1, cv2.LINE_AA)
+            cv2.circle(canvas, p, 2, colour, -1, cv2.LINE_AA)
+            cv2.circle(canvas, q, 2, colour, -1, cv2.LINE_AA)
+    return canvas

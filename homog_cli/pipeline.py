@@ -1,0 +1,260 @@
+"""Two-image pipeline: features -> matches -> robust estimation -> guided matching -> verdict,
+with escalation for hard pairs.
+
+:func:`align_pair` is the main job of homog. The cheap path (SIFT, ratio test, our RANSAC, one
+round of guided matching) runs first; only when its verdict is not ``ok`` does it escalate to
+the detectors of ``config.pipeline.escalation`` (ASIFT by default: affine view synthesis, for
+large viewpoint changes, as in MODS) and keep the best verified result.
+
+References
+----------
+D. Mishkin, J. Matas and M. Perdoch, "MODS: Fast and robust method for two-view matching",
+CVIU 141, 2015.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import __version__
+from .config import Config
+from .errors import EstimationError, InvalidInputError
+from .features import Keypoints, Matches, detect, guided_match, match, to_grey
+from .quality import Quality, assess
+from .robust import RobustResult, find_homography
+
+__all__ = ["PairResult", "align_pair", "match_pair"]
+
+_RANK = {"ok": 2, "suspect": 1, "failed": 0}
+
+
+@dataclass(frozen=True)
+class PairResult:
+    """Everything :func:`align_pair` found.
+
+    Attributes
+    ----------
+    H : (3, 3) array
+        Maps image a to image b (:mod:`homog_cli.geometry` conventions).
+    robust : RobustResult
+        The estimate on ``points_a``/``points_b``.
+    quality : Quality
+    points_a, points_b : (M, 2) arrays
+        The final correspondences (``robust.inliers`` marks the inliers).
+    scores : (M,) array
+    size_a, size_b : (width, height)
+    n_features_a, n_features_b, n_matches : int
+        Of the attempt that was kept.
+    detector : str
+        The detector of the attempt that was kept.
+    escalated : bool
+        Whether escalation ran.
+    attempts : tuple of dict
+        One summary per attempt (detector, counts, verdict, ms).
+    timings : dict
+        Milliseconds: ``features``, ``matching``, ``estimation``, ``guided``, ``escalation``, ``total``.
+    config : Config
+    seed : int or None
+    """
+
+    robust: RobustResult
+    quality: Quality
+    points_a: np.ndarray
+    points_b: np.ndarray
+    scores: np.ndarray
+    size_a: tuple
+    size_b: tuple
+    n_features_a: int
+    n_features_b: int
+    n_matches: int
+    detector: str
+    escalated: bool
+    attempts: tuple
+    timings: dict
+    config: Config
+    seed: int | None = None
+    keypoints: tuple = field(default=(), repr=False)
+
+    @property
+    def H(self) -> np.ndarray:
+        return self.robust.H
+
+    @property
+    def verdict(self) -> str:
+        return self.quality.verdict
+
+    def to_dict(self) -> dict:
+        """The JSON ``homog estimate --json`` prints."""
+        r = self.robust
+        return {
+            "H": r.H.tolist(),
+            "verdict": self.quality.verdict,
+            "reasons": list(self.quality.reasons),
+            "quality": self.quality.metrics,
+            "size_a": list(self.size_a),
+            "size_b": list(self.size_b),
+            "n_features_a": self.n_features_a,
+            "n_features_b": self.n_features_b,
+            "n_matches": self.n_matches,
+            "n_inliers": r.n_inliers,
+            "inlier_ratio": r.inlier_ratio,
+            "corner_uncertainty": r.corner_uncertainty,
+            "detector": self.detector,
+            "escalated": self.escalated,
+            "attempts": list(self.attempts),
+            "estimator": {"iterations": r.iterations, "local_optimisations": r.local_optimisations,
+                          "degenerate_samples": r.degenerate_samples, "rejected_models": r.rejected_models},
+            "timings": {k: round(float(v), 3) for k, v in self.timings.items()},
+            "config": self.config.to_dict(),
+            "seed": self.seed,
+            "version": __version__,
+        }
+
+
+@dataclass
+class _Attempt:
+    detector: str
+    keypoints: tuple
+    matches: Matches
+    robust: RobustResult | None
+    quality: Quality | None
+    src: np.ndarray
+    dst: np.ndarray
+    scores: np.ndarray
+    error: str | None
+    timings: dict
+
+    def summary(self) -> dict:
+        d = {"detector": self.detector, "n_features_a": len(self.keypoints[0]), "n_features_b": len(self.keypoints[1]),
+             "n_matches": len(self.matches), "ms": round(sum(self.timings.values()), 3)}
+        if self.robust is not None:
+            d.update(n_inliers=self.robust.n_inliers, verdict=self.quality.verdict)
+        else:
+            d.update(n_inliers=0, verdict="failed", error=self.error)
+        return d
+
+    def rank(self):
+        if self.robust is None:
+            return (-1, 0)
+        return (_RANK[self.quality.verdict], self.robust.n_inliers)
+
+
+def match_pair(grey_a, grey_b, config: Config, detector: str, masks=(None, None)):
+    """Detect and match one pair of grey images: ``(keypoints_a, keypoints_b, matches, timings)``."""
+    t0 = time.perf_counter()
+    ka = detect(grey_a, config.features, masks[0], detector=detector)
+    kb = detect(grey_b, config.features, masks[1], detector=detector)
+    t1 = time.perf_counter()
+    m = match(ka, kb, config.matching)
+    t2 = time.perf_counter()
+    return ka, kb, m, {"features": (t1 - t0) * 1e3, "matching": (t2 - t1) * 1e3}
+
+
+def _descriptor_distance(ka: Keypoints, kb: Keypoints, ia, ib) -> np.ndarray:
+    da, db = ka.descriptors[ia], kb.descriptors[ib]
+    if ka.binary:
+        return np.unpackbits(np.bitwise_xor(da, db), axis=1).sum(axis=1).astype(np.float64)
+    return np.sqrt(((da.astype(np.float32) - db.astype(np.float32)) ** 2).sum(axis=1)).astype(np.float64)
+
+
+def _attempt(grey_a, grey_b, masks, size_a, config: Config, detector: str, rng) -> _Attempt:
+    ka, kb, m, timings = match_pair(grey_a, grey_b, config, detector, masks)
+    src, dst, scores = ka.points[m.idx_a], kb.points[m.idx_b], m.score
+    att = _Attempt(detector, (ka, kb), m, None, None, src, dst, scores, None, timings)
+    t0 = time.perf_counter()
+    try:
+        r = find_homography(src, dst, scores=scores, rng=rng, config=config.robust, image_size=size_a)
+    except (EstimationError, InvalidInputError) as exc:
+        att.error = f"{len(m)} matches from {len(ka)} and {len(kb)} features: {exc}"
+        timings["estimation"] = (time.perf_counter() - t0) * 1e3
+        return att
+    t1 = time.perf_counter()
+    timings["estimation"] = (t1 - t0) * 1e3
+    if config.matching.guided and r.n_inliers >= 8:
+        # Guided matching: search around the prediction of the first H, with a descriptor
+        # distance bound taken from the accepted inliers so lone candidates are still checked.
+        d_in = _descriptor_distance(ka, kb, m.idx_a[r.inliers], m.idx_b[r.inliers])
+        g = guided_match(ka, kb, r.H, radius=config.matching.guided_radius * config.robust.threshold,
+                         ratio=0.9, max_distance=float(np.percentile(d_in, 95)) * 1.25)
+        if len(g) > r.n_inliers:
+            gsrc, gdst = ka.points[g.idx_a], kb.points[g.idx_b]
+            try:
+                r2 = find_homography(gsrc, gdst, scores=g.score, rng=rng, config=config.robust, image_size=size_a)
+            except (EstimationError, InvalidInputError):
+                r2 = None
+            if r2 is not None and r2.n_inliers > r.n_inliers:
+                r, src, dst, scores, m = r2, gsrc, gdst, g.score, g
+        timings["guided"] = (time.perf_counter() - t1) * 1e3
+    att.robust, att.src, att.dst, att.scores, att.matches = r, src, dst, scores, m
+    att.quality = assess(r, src, size_a, n_matches=len(m), config=config.quality)
+    return att
+
+
+def align_pair(image_a, image_b, config: Config | None = None, *, rng=0) -> PairResult:
+    """Estimate the homography mapping image a to image b.
+
+    Parameters
+    ----------
+    image_a, image_b : arrays
+        As :func:`~homog_cli.features.to_grey` accepts: grey, BGR or BGRA; 8 bits, 16 bits or
+        float. An alpha channel masks where features are detected.
+    config : Config, optional
+        Every option (:mod:`homog_cli.config`); the defaults otherwise.
+    rng : int, numpy Generator or None
+        Seed of the robust estimator; the same inputs and seed give the same result.
+
+    Returns
+    -------
+    PairResult
+        With ``quality.verdict`` ``ok`` or ``suspect``, or ``failed`` with its reasons (the best
+        estimate found is still returned, so that a caller can look at it).
+
+    Raises
+    ------
+    InvalidInputError
+        Images of an unsupported shape or dtype.
+    EstimationError
+        No attempt produced any homography (too few features or matches, degenerate matches);
+        the message carries the features and matches counted.
+    """
+    cfg = config or Config()
+    t0 = time.perf_counter()
+    grey_a, mask_a = to_grey(image_a)
+    grey_b, mask_b = to_grey(image_b)
+    size_a = (grey_a.shape[1], grey_a.shape[0])
+    size_b = (grey_b.shape[1], grey_b.shape[0])
+    seed = rng if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool) else None
+
+    attempts = [_attempt(grey_a, grey_b, (mask_a, mask_b), size_a, cfg, cfg.features.detector, rng)]
+    escalated = False
+    t_esc = time.perf_counter()
+    if cfg.pipeline.escalate and attempts[0].rank()[0] < _RANK["ok"]:
+        escalated = True
+        for det in cfg.pipeline.escalation:
+            if det == cfg.features.detector:
+                continue
+            attempts.append(_attempt(grey_a, grey_b, (mask_a, mask_b), size_a, cfg, det, rng))
+            if attempts[-1].rank()[0] == _RANK["ok"]:
+                break
+    t_end = time.perf_counter()
+    best = max(attempts, key=lambda a: a.rank())
+    if best.robust is None:
+        first = attempts[0]
+        raise EstimationError(
+            "no homography found: " + "; ".join(f"{a.detector}: {a.error}" for a in attempts),
+            n_features_a=len(first.keypoints[0]), n_features_b=len(first.keypoints[1]),
+            n_matches=len(first.matches))
+    timings = {k: float(sum(a.timings.get(k, 0.0) for a in attempts[:1]))
+               for k in ("features", "matching", "estimation", "guided")}
+    timings["escalation"] = (t_end - t_esc) * 1e3 if escalated else 0.0
+    timings["total"] = (t_end - t0) * 1e3
+    return PairResult(
+        robust=best.robust, quality=best.quality, points_a=best.src, points_b=best.dst, scores=best.scores,
+        size_a=size_a, size_b=size_b, n_features_a=len(best.keypoints[0]), n_features_b=len(best.keypoints[1]),
+        n_matches=len(best.matches), detector=best.detector, escalated=escalated,
+        attempts=tuple(a.summary() for a in attempts), timings=timings, config=cfg, seed=seed,
+        keypoints=best.keypoints)
