@@ -658,7 +658,8 @@ def polish(xs, xd, M, thr, max_radius, rounds, iters):
 
     Each round estimates the residual scale from the points within ``max_radius`` (the median
     transfer error of a 2-D Gaussian residual is 1.1774 sigma), fits on the points within
-    ``clip(3.03 sigma, thr, max_radius)`` (the 0.99 radius of a 2-D Gaussian) with full weight and a
+    ``clip(4 sigma, thr, max_radius)`` (past the 0.999 radius of a 2-D Gaussian: residuals mix the
+    noise of both images, mapped by a Jacobian that varies, so their tail is heavier) with full weight and a
     taper beyond it, and stops when the support no longer changes. In normalised units.
     """
     n = xs.shape[0]
@@ -673,7 +674,7 @@ def polish(xs, xd, M, thr, max_radius, rounds, iters):
         if near.shape[0] < 5:
             break
         sigma = np.median(near) / 1.1774
-        radius = min(max(3.03 * sigma, thr), max_radius)
+        radius = min(max(4.0 * sigma, thr), max_radius)
         # Full weight inside the 0.99 radius (least squares is what Gaussian noise wants), then a
         # biweight taper to zero at 1.5 radii so that the support does not jump.
         cnt = 0
