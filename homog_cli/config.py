@@ -114,7 +114,7 @@ class FeatureConfig:
     detector: str = "sift"
     max_features: int = 8000
     max_size: int = 0
-    asift_max_size: int = 500
+    asift_max_size: int = 640
 
     def __post_init__(self):
         if self.detector not in DETECTORS:

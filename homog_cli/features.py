@@ -131,7 +131,8 @@ def detect(grey: np.ndarray, config: FeatureConfig | None = None, mask: np.ndarr
 
     Large images are downscaled for detection when ``config.max_size`` is set (the long side at
     most that many px; ``asift_max_size`` for ASIFT), with keypoints mapped back to full resolution.
-    At most ``max_features`` are kept, strongest first.
+    At most ``max_features`` are kept, strongest first (2.5 times as many for ASIFT, which pools
+    about 40 simulated views).
     """
     import cv2
 
@@ -152,12 +153,14 @@ def detect(grey: np.ndarray, config: FeatureConfig | None = None, mask: np.ndarr
     else:
         sx = sy = 1.0
     kps, desc = det.detectAndCompute(img, m)
+    # ASIFT pools ~40 simulated views: it keeps more than a single view would.
+    cap = int(2.5 * cfg.max_features) if name == "asift" else cfg.max_features
     if desc is None or not kps:
         d = 61 if name == "akaze" else (32 if name in ("orb",) else (64 if name == "brisk" else 128))
         empty = np.zeros((0, d), np.uint8 if name in _BINARY else np.float32)
         return Keypoints(np.zeros((0, 2)), np.zeros(0), empty, name in _BINARY)
-    if len(kps) > cfg.max_features:
-        order = np.argsort([-k.response for k in kps], kind="stable")[: cfg.max_features]
+    if len(kps) > cap:
+        order = np.argsort([-k.response for k in kps], kind="stable")[:cap]
         kps = [kps[i] for i in order]
         desc = desc[order]
     pts = np.array([k.pt for k in kps], dtype=np.float64)

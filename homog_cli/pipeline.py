@@ -138,9 +138,11 @@ class _Attempt:
         return d
 
     def rank(self):
+        """Verdict first, then precision: the smaller corner uncertainty, then more inliers."""
         if self.robust is None:
-            return (-1, 0)
-        return (_RANK[self.quality.verdict], self.robust.n_inliers)
+            return (-1, 0.0, 0)
+        unc = self.robust.corner_uncertainty
+        return (_RANK[self.quality.verdict], -(unc if unc is not None else np.inf), self.robust.n_inliers)
 
 
 def match_pair(grey_a, grey_b, config: Config, detector: str, masks=(None, None)):
@@ -194,6 +196,31 @@ def _attempt(grey_a, grey_b, masks, size_a, config: Config, detector: str, rng) 
     return att
 
 
+def _guided_attempt(base: _Attempt, H: np.ndarray, size_a, config: Config, rng, label: str) -> _Attempt:
+    """Guided matching of ``base``'s keypoints under ``H`` and a refit: the precision of the first
+    (full-resolution) features with the geometry that a stronger detector found."""
+    t0 = time.perf_counter()
+    ka, kb = base.keypoints
+    if len(base.matches):
+        d_all = _descriptor_distance(ka, kb, base.matches.idx_a, base.matches.idx_b)
+        max_distance = float(np.percentile(d_all, 90)) * 1.25
+    else:
+        max_distance = np.inf
+    g = guided_match(ka, kb, H, radius=config.matching.guided_radius * config.robust.threshold, ratio=0.9,
+                     max_distance=max_distance)
+    src, dst = ka.points[g.idx_a], kb.points[g.idx_b]
+    att = _Attempt(label, base.keypoints, g, None, None, src, dst, g.score, None, {})
+    try:
+        r = find_homography(src, dst, scores=g.score, rng=rng, config=config.robust, image_size=size_a)
+    except (EstimationError, InvalidInputError) as exc:
+        att.error = f"{len(g)} guided matches: {exc}"
+    else:
+        att.robust = r
+        att.quality = assess(r, src, size_a, n_matches=len(g), config=config.quality)
+    att.timings = {"guided": (time.perf_counter() - t0) * 1e3}
+    return att
+
+
 def align_pair(image_a, image_b, config: Config | None = None, *, rng=0) -> PairResult:
     """Estimate the homography mapping image a to image b.
 
@@ -237,8 +264,13 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0) -> Pair
         for det in cfg.pipeline.escalation:
             if det == cfg.features.detector:
                 continue
-            attempts.append(_attempt(grey_a, grey_b, (mask_a, mask_b), size_a, cfg, det, rng))
-            if attempts[-1].rank()[0] == _RANK["ok"]:
+            att = _attempt(grey_a, grey_b, (mask_a, mask_b), size_a, cfg, det, rng)
+            attempts.append(att)
+            if att.robust is not None and att.quality.verdict != "failed" and len(attempts[0].keypoints[0]):
+                # The escalated detector (ASIFT runs on a smaller copy) found the geometry; the
+                # full-resolution features matched under it are usually more precise.
+                attempts.append(_guided_attempt(attempts[0], att.robust.H, size_a, cfg, rng, f"{det}+guided"))
+            if max(a.rank()[0] for a in attempts[1:]) == _RANK["ok"]:
                 break
     t_end = time.perf_counter()
     best = max(attempts, key=lambda a: a.rank())

@@ -273,7 +273,8 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
                      rejected_models=int(n_rej), score=float(score))
         if not np.any(Mn):
             _check_degenerate(src, dst, m)  # a precise message for the usual causes
-            raise EstimationError("no valid minimal sample: the points are degenerate", n_points=n,
+            raise EstimationError("no valid minimal sample: every sample had a collinear triple or flipped "
+                                  "orientation (degenerate or mirrored correspondences)", n_points=n,
                                   iterations=int(iters), degenerate_samples=int(n_degen))
         Mn = _polish(Mn, xs, xd, thr_n, cfg, kind)
         H = np.linalg.inv(Tb) @ Mn @ Ta

@@ -1,0 +1,131 @@
+import dataclasses
+
+import cv2
+import numpy as np
+import pytest
+
+from homog_cli.config import Config, FeatureConfig, MatchConfig, PipelineConfig
+from homog_cli.errors import EstimationError, InvalidInputError
+from homog_cli.features import detect, match, to_grey
+from homog_cli.geometry import corner_error
+from homog_cli.pipeline import align_pair
+from homog_cli.quality import assess
+from homog_cli.robust import find_homography
+from homog_cli.synthetic import render_scene, scene_seed
+
+
+@pytest.fixture(scope="module")
+def medium_scene():
+    return render_scene("medium", rng=scene_seed(11, 0))
+
+
+def test_align_pair_recovers_synthetic_truth(medium_scene):
+    pair = align_pair(medium_scene.image_a, medium_scene.image_b, rng=0)
+    assert pair.verdict == "ok", pair.quality.reasons
+    assert corner_error(pair.H, medium_scene.H, *medium_scene.size) < 0.5  # px
+    d = pair.to_dict()
+    assert {"H", "verdict", "reasons", "timings", "config", "seed", "version", "n_inliers"} <= set(d)
+
+
+def test_align_pair_is_deterministic(medium_scene):
+    a = align_pair(medium_scene.image_a, medium_scene.image_b, rng=3)
+    b = align_pair(medium_scene.image_a, medium_scene.image_b, rng=3)
+    assert np.array_equal(a.H, b.H) and np.array_equal(a.robust.inliers, b.robust.inliers)
+
+
+def test_guided_matching_adds_inliers():
+    scene = render_scene("hard", rng=scene_seed(2, 0))
+    on = align_pair(scene.image_a, scene.image_b, Config(pipeline=PipelineConfig(escalate=False)))
+    off = align_pair(scene.image_a, scene.image_b,
+                     Config(matching=MatchConfig(guided=False), pipeline=PipelineConfig(escalate=False)))
+    assert on.robust.n_inliers > off.robust.n_inliers
+    assert corner_error(on.H, scene.H, *scene.size) <= corner_error(off.H, scene.H, *scene.size) + 0.2
+
+
+def test_downscaled_detection_maps_keypoints_back_exactly():
+    # b is rendered at twice the size, so only b is downscaled for detection: a half-pixel slip in
+    # mapping its keypoints back would show as ~0.5 px of corner error.
+    scene = render_scene("easy", rng=scene_seed(4, 0))
+    big = render_scene("easy", rng=scene_seed(4, 0), width=1280, height=960)
+    S = np.array([[2.0, 0, 0.5], [0, 2.0, 0.5], [0, 0, 1]])  # pixel centres: x_big = 2 x + 0.5
+    H_truth = np.linalg.inv(S) @ big.H @ S  # a (640x480 grid of the big a) -> b at 640x480
+    cfg = Config(features=FeatureConfig(max_size=640), pipeline=PipelineConfig(escalate=False))
+    small_a = cv2.resize(big.image_a, (640, 480), interpolation=cv2.INTER_AREA)
+    pair = align_pair(small_a, big.image_b, cfg)
+    H_small_to_big = S @ H_truth @ np.linalg.inv(S) @ S  # a small -> b big
+    H_expected = big.H @ S
+    assert corner_error(pair.H, H_expected, 640, 480) < 0.3
+    del scene, H_small_to_big
+
+
+def test_input_kinds(medium_scene):
+    a, b = medium_scene.image_a, medium_scene.image_b
+    grey_a = cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)
+    kinds = {
+        "grey": (grey_a, cv2.cvtColor(b, cv2.COLOR_BGR2GRAY)),
+        "16bit": ((a.astype(np.uint16) * 257), (b.astype(np.uint16) * 257)),
+        "rgba": (cv2.cvtColor(a, cv2.COLOR_BGR2BGRA), cv2.cvtColor(b, cv2.COLOR_BGR2BGRA)),
+        "float": (a.astype(np.float32) / 255, b.astype(np.float32) / 255),
+    }
+    for name, (x, y) in kinds.items():
+        pair = align_pair(x, y, Config(pipeline=PipelineConfig(escalate=False)))
+        assert corner_error(pair.H, medium_scene.H, *medium_scene.size) < 0.5, name
+    with pytest.raises(InvalidInputError, match="shape"):
+        to_grey(np.zeros((4, 4, 2), np.uint8))
+    with pytest.raises(InvalidInputError, match="alpha"):
+        to_grey(np.zeros((4, 4, 4), np.uint8))
+
+
+def test_alpha_masks_detection(medium_scene):
+    a = cv2.cvtColor(medium_scene.image_a, cv2.COLOR_BGR2BGRA)
+    a[:, 320:, 3] = 0
+    grey, mask = to_grey(a)
+    k = detect(grey, FeatureConfig(), mask)
+    assert len(k) > 50 and k.points[:, 0].max() < 322
+
+
+def test_identical_pair_gives_identity(medium_scene):
+    pair = align_pair(medium_scene.image_a, medium_scene.image_a)
+    assert corner_error(pair.H, np.eye(3), *medium_scene.size) < 0.05
+
+
+def test_textureless_pair_raises_with_counts():
+    flat = np.full((240, 320, 3), 128, np.uint8)
+    with pytest.raises(EstimationError) as e:
+        align_pair(flat, flat)
+    assert e.value.counts["n_features_a"] == 0 and "n_matches" in e.value.counts
+
+
+@pytest.mark.parametrize("detector", ["sift", "rootsift", "orb", "akaze", "brisk"])
+def test_detectors(medium_scene, detector):
+    cfg = Config(features=FeatureConfig(detector=detector), pipeline=PipelineConfig(escalate=False))
+    pair = align_pair(medium_scene.image_a, medium_scene.image_b, cfg)
+    assert corner_error(pair.H, medium_scene.H, *medium_scene.size) < 2.0, detector
+
+
+def test_mutual_check_keeps_a_subset(medium_scene):
+    ga, _ = to_grey(medium_scene.image_a)
+    gb, _ = to_grey(medium_scene.image_b)
+    ka, kb = detect(ga), detect(gb)
+    plain = match(ka, kb)
+    mutual = match(ka, kb, MatchConfig(mutual=True))
+    assert 0 < len(mutual) <= len(plain)
+    assert len(np.unique(plain.idx_b)) == len(plain)  # one a per b
+
+
+def test_quality_verdicts(rng):
+    src = rng.uniform(0, 640, (200, 2))
+    mirror = np.array([[-1.0, 0, 640], [0, 1, 0], [0, 0, 1]])
+    # Our sampler screens out orientation-flipping samples, so OpenCV's fits the mirror here.
+    r = find_homography(src, src @ mirror[:2, :2].T + mirror[:2, 2], method="opencv-ransac")
+    q = assess(r, src, (640, 480))
+    assert q.verdict == "failed" and any("mirror" in s for s in q.reasons)
+    good = find_homography(src, src + [3.0, 1.0])
+    assert assess(good, src, (640, 480)).verdict == "ok"
+    few = find_homography(src[:8], src[:8] + 1.0)
+    q = assess(few, src[:8], (640, 480))
+    assert q.verdict == "failed" and "inliers" in q.reasons[0]
+    corner = src[(src[:, 0] < 60) & (src[:, 1] < 60)]
+    if len(corner) >= 30:
+        q = assess(find_homography(corner, corner + 2.0), corner, (640, 480))
+        assert q.verdict == "suspect" and any("cover" in s for s in q.reasons)
