@@ -224,7 +224,7 @@ def fit(matches, threshold, confidence, max_iters, method, score, seed, config_f
     if output:
         check_output_file(output)
     if matches == "-":
-        src, dst, scores = parse_matches(click.get_text_stream("stdin").read(), "stdin")
+        src, dst, scores = parse_matches(sys.stdin.read(), "stdin")
     else:
         src, dst, scores = read_matches(matches)
     result = find_homography(src, dst, scores=scores, rng=seed, config=cfg.robust)
