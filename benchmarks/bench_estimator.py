@@ -28,6 +28,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from homog_cli import find_homography  # noqa: E402
+from homog_cli.config import RobustConfig  # noqa: E402
 from homog_cli.errors import HomogError  # noqa: E402
 from homog_cli.geometry import apply_homography, corner_error, homography_from_plane, rotation_matrix  # noqa: E402
 from homog_cli.solvers import dlt, refine_homography  # noqa: E402
@@ -36,7 +37,7 @@ W, H_IMG = 640, 480
 SIGMAS = (0.5, 1.0, 2.0)
 OUTLIERS = (0.0, 0.3, 0.5, 0.7, 0.8, 0.9)
 SIZES = (100, 500, 2000)
-METHODS = ("homog", "opencv-magsac", "opencv-accurate", "opencv-ransac")
+METHODS = ("homog", "homog-msac", "opencv-magsac", "opencv-accurate", "opencv-ransac")
 
 
 def random_scene(rng: np.random.Generator):
@@ -80,8 +81,10 @@ def run_one(method, src, dst, is_in, threshold, seed):
         if method == "oracle":
             Hs = refine_homography(dlt(src[is_in], dst[is_in]), src[is_in], dst[is_in])
         else:
+            # "homog-msac": our loop with the MSAC score instead of MAGSAC++ (to choose the default).
+            config = RobustConfig(score="msac") if method == "homog-msac" else None
             Hs = find_homography(src, dst, threshold=threshold, confidence=0.999, max_iters=10000,
-                                 rng=seed, method=method).H
+                                 rng=seed, method=None if config else method, config=config).H
     except HomogError:
         Hs = None
     return Hs, (time.perf_counter() - t) * 1e3
@@ -155,8 +158,19 @@ def main(argv=None):
     print(f"\nhomog median err / oracle, cells <= 80% outliers: median {np.median(upto80):.3f}, max {max(upto80):.3f}")
     print(f"cell where homog trails USAC_MAGSAC most in succ@3: sigma={worst['sigma']} out={worst['outliers']} "
           f"N={worst['n']}: {worst['homog']['succ3']:.2f} vs {worst['opencv-magsac']['succ3']:.2f}")
+    # Scale: 100 000 correspondences at 50% outliers (sigma 1), median of 5 runs each.
+    scale = {}
+    for m in ("homog", "opencv-magsac"):
+        times = []
+        for k in range(5):
+            _, src, dst, is_in = make_problem(np.random.default_rng(1000 + k), 1.0, 0.5, 100_000)
+            times.append(run_one(m, src, dst, is_in, args.threshold, k)[1])
+        scale[m] = float(np.median(times))
+    print(f"100 000 correspondences, 50% outliers: homog {scale['homog']:.0f} ms, USAC_MAGSAC "
+          f"{scale['opencv-magsac']:.0f} ms ({scale['homog'] / scale['opencv-magsac']:.2f}x)")
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps({"cells": cells, "overall": overall, "trials": args.trials,
+    args.json.write_text(json.dumps({"cells": cells, "overall": overall, "scale_100k_ms": scale,
+                                     "trials": args.trials,
                                      "threshold": args.threshold, "seed": args.seed}, indent=1))
     print(f"wrote {args.json}")
 

@@ -541,6 +541,53 @@ def ransac_loop(kind, xs, xd, thr, score_thr, score_kind, confidence, max_iters,
 
 # ----------------------------------------------------------------------------- final refinement
 @njit
+def _fixed_entry(M):
+    """``M`` as a 9-vector scaled so that its largest-magnitude entry is 1, and that entry's index.
+
+    Holding that entry fixed leaves a minimal 8-parameter update valid for any homography,
+    ``h33 = 0`` included.
+    """
+    h = M.ravel().copy()
+    fix = 0
+    for j in range(9):
+        if abs(h[j]) > abs(h[fix]):
+            fix = j
+    h /= h[fix]
+    return h, fix
+
+
+@njit
+def _point_jacobian(h, fix, x, y, ju, jv):
+    """Map (x, y) by ``h``; fill ``ju``, ``jv`` (8,) with the derivatives of (u, v) w.r.t. the free
+    entries. Returns (u, v, ok); ok is False at the horizon."""
+    den = h[6] * x + h[7] * y + h[8]
+    if not (abs(den) > 1e-300):
+        return 0.0, 0.0, False
+    inv = 1.0 / den
+    u = (h[0] * x + h[1] * y + h[2]) * inv
+    v = (h[3] * x + h[4] * y + h[5]) * inv
+    # d u / d h = [x, y, 1, 0, 0, 0, -u x, -u y, -u] / den; d v / d h likewise on entries 3..8.
+    k = 0
+    for j in range(9):
+        if j == fix:
+            continue
+        r = j // 3
+        c = j % 3
+        base = x if c == 0 else (y if c == 1 else 1.0)
+        if r == 0:
+            ju[k] = base * inv
+            jv[k] = 0.0
+        elif r == 1:
+            ju[k] = 0.0
+            jv[k] = base * inv
+        else:
+            ju[k] = -u * base * inv
+            jv[k] = -v * base * inv
+        k += 1
+    return u, v, True
+
+
+@njit
 def _lm_accumulate(xs, xd, w, h, fix, JtJ, Jtr):
     """Weighted cost and normal equations of the one-way transfer error, H entry ``fix`` held."""
     for p in range(8):
@@ -548,37 +595,18 @@ def _lm_accumulate(xs, xd, w, h, fix, JtJ, Jtr):
         for q in range(8):
             JtJ[p, q] = 0.0
     cost = 0.0
-    g = np.zeros(9)
-    gv = np.zeros(9)
     ju = np.zeros(8)
     jv = np.zeros(8)
     for i in range(xs.shape[0]):
         wi = w[i]
         if wi <= 0.0:
             continue
-        x, y = xs[i, 0], xs[i, 1]
-        den = h[6] * x + h[7] * y + h[8]
-        if not (abs(den) > 1e-300):
+        u, v, ok = _point_jacobian(h, fix, xs[i, 0], xs[i, 1], ju, jv)
+        if not ok:
             return np.inf
-        u = (h[0] * x + h[1] * y + h[2]) / den
-        v = (h[3] * x + h[4] * y + h[5]) / den
         ru = u - xd[i, 0]
         rv = v - xd[i, 1]
         cost += wi * (ru * ru + rv * rv)
-        inv = 1.0 / den
-        # d u / d h: [x, y, 1, 0, 0, 0, -u x, -u y, -u] / den; likewise for v
-        g[0], g[1], g[2] = x * inv, y * inv, inv
-        g[3], g[4], g[5] = 0.0, 0.0, 0.0
-        g[6], g[7], g[8] = -u * x * inv, -u * y * inv, -u * inv
-        gv[0], gv[1], gv[2] = 0.0, 0.0, 0.0
-        gv[3], gv[4], gv[5] = x * inv, y * inv, inv
-        gv[6], gv[7], gv[8] = -v * x * inv, -v * y * inv, -v * inv
-        k = 0
-        for j in range(9):
-            if j != fix:
-                ju[k] = g[j]
-                jv[k] = gv[j]
-                k += 1
         for p in range(8):
             Jtr[p] += wi * (ju[p] * ru + jv[p] * rv)
             for q in range(p, 8):
@@ -596,12 +624,7 @@ def refine_lm(xs, xd, w, M, iters):
     The entry of largest magnitude is held at its value (8 free parameters), which works for any
     homography, ``h33 = 0`` included. Returns the final weighted cost.
     """
-    h = M.ravel().copy()
-    fix = 0
-    for j in range(9):
-        if abs(h[j]) > abs(h[fix]):
-            fix = j
-    h /= h[fix]
+    h, fix = _fixed_entry(M)
     JtJ = np.zeros((8, 8))
     Jtr = np.zeros(8)
     A = np.zeros((8, 8))
@@ -706,12 +729,7 @@ def corner_covariance(xs, xd, w, M, corners):
     the result does not depend on which), sigma from the residuals, ``sqrt(RSS / (2n - 8))``.
     All in normalised units. Entries are NaN when the normal matrix is singular.
     """
-    h = M.ravel().copy()
-    fix = 0
-    for j in range(9):
-        if abs(h[j]) > abs(h[fix]):
-            fix = j
-    h /= h[fix]
+    h, fix = _fixed_entry(M)
     JtJ = np.zeros((8, 8))
     Jtr = np.zeros(8)
     cost = _lm_accumulate(xs, xd, w, h, fix, JtJ, Jtr)
@@ -731,27 +749,12 @@ def corner_covariance(xs, xd, w, M, corners):
         if not _solve_linear(A, e, 8):
             return out
         inv[:, c] = e
-    g = np.zeros(9)
-    gv = np.zeros(9)
     ju = np.zeros(8)
     jv = np.zeros(8)
     for k in range(corners.shape[0]):
-        x, y = corners[k, 0], corners[k, 1]
-        den = h[6] * x + h[7] * y + h[8]
-        u = (h[0] * x + h[1] * y + h[2]) / den
-        v = (h[3] * x + h[4] * y + h[5]) / den
-        g[:] = 0.0
-        gv[:] = 0.0
-        g[0], g[1], g[2] = x / den, y / den, 1.0 / den
-        g[6], g[7], g[8] = -u * x / den, -u * y / den, -u / den
-        gv[3], gv[4], gv[5] = x / den, y / den, 1.0 / den
-        gv[6], gv[7], gv[8] = -v * x / den, -v * y / den, -v / den
-        q = 0
-        for j in range(9):
-            if j != fix:
-                ju[q] = g[j]
-                jv[q] = gv[j]
-                q += 1
+        _, _, ok = _point_jacobian(h, fix, corners[k, 0], corners[k, 1], ju, jv)
+        if not ok:
+            return np.full((corners.shape[0], 2, 2), np.nan)
         a = ju @ inv
         b = jv @ inv
         out[k, 0, 0] = sigma2 * (a @ ju)

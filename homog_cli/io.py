@@ -116,6 +116,19 @@ def check_output_file(path) -> Path:
     return path
 
 
+def read_text(path, what: str = "file") -> str:
+    """Read a UTF-8 text file, or raise InvalidInputError naming it."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError as exc:
+        raise InvalidInputError(f"{path}: no such {what}") from exc
+    except IsADirectoryError as exc:
+        raise InvalidInputError(f"{path}: is a folder, expected a {what}") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InvalidInputError(f"{path}: cannot read the {what} ({exc})") from exc
+
+
 # ----------------------------------------------------------------------------- images
 def encode_image(path, image: np.ndarray) -> bytes:
     """Encode ``image`` (uint8 or uint16, grey, BGR or BGRA) by the extension of ``path``."""
@@ -157,15 +170,11 @@ def read_json(path):
     InvalidInputError
         If the file is missing, unreadable or not JSON.
     """
-    path = Path(path)
+    text = read_text(path, "JSON file")
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError as exc:
-        raise InvalidInputError(f"{path}: no such file") from exc
-    except IsADirectoryError as exc:
-        raise InvalidInputError(f"{path}: is a folder, expected a JSON file") from exc
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InvalidInputError(f"{path}: not a readable JSON file ({exc})") from exc
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InvalidInputError(f"{path}: not valid JSON ({exc})") from exc
 
 
 def read_homography(path) -> np.ndarray:
@@ -179,12 +188,7 @@ def read_homography(path) -> np.ndarray:
     from .geometry import check_homography
 
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError as exc:
-        raise InvalidInputError(f"{path}: no such file") from exc
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InvalidInputError(f"{path}: cannot read a homography ({exc})") from exc
+    text = read_text(path, "homography file")
     stripped = text.lstrip()
     if stripped.startswith("{"):
         try:
@@ -230,12 +234,7 @@ def read_manifest(path) -> list[dict]:
         If the file is missing, lacks the ``id,a,b`` columns, or repeats an id.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError as exc:
-        raise InvalidInputError(f"{path}: no such file") from exc
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InvalidInputError(f"{path}: cannot read the manifest ({exc})") from exc
+    text = read_text(path, "manifest")
     reader = csv.DictReader(io.StringIO(text))
     missing = [c for c in ("id", "a", "b") if c not in (reader.fieldnames or [])]
     if missing:
@@ -275,19 +274,6 @@ def write_synthetic_pair(out_dir, pair_id: str, scene) -> dict:
 
 
 # ----------------------------------------------------------------------------- text, configs, matches
-def read_text(path, what: str = "file") -> str:
-    """Read a UTF-8 text file, or raise InvalidInputError naming it."""
-    path = Path(path)
-    try:
-        return path.read_text(encoding="utf-8")
-    except FileNotFoundError as exc:
-        raise InvalidInputError(f"{path}: no such {what}") from exc
-    except IsADirectoryError as exc:
-        raise InvalidInputError(f"{path}: is a folder, expected a {what}") from exc
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InvalidInputError(f"{path}: cannot read the {what} ({exc})") from exc
-
-
 def read_config(path):
     """Load a TOML preset (``--config FILE.toml``) over the built-in defaults."""
     from .config import load_config
