@@ -12,7 +12,7 @@ import numpy as np
 from .errors import CanvasError, InvalidInputError
 from .geometry import apply_homography, check_homography
 
-__all__ = ["warp_image", "overlay", "outline", "canvas_bounds", "mosaic"]
+__all__ = ["warp_image", "warp_to_canvas", "overlay", "outline", "canvas_bounds", "mosaic"]
 
 _INTERP = {"nearest": 0, "linear": 1, "cubic": 2, "lanczos": 4, "area": 3}
 
@@ -80,6 +80,42 @@ def warp_image(image: np.ndarray, H, size: tuple[int, int], *, interpolation: st
         src_mask = image[..., 3].copy()
     mask = cv2.warpPerspective(src_mask, H, (w, h), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
     return out, mask
+
+
+def warp_to_canvas(image: np.ndarray, H, size: tuple[int, int] | None = None, *, interpolation: str = "linear",
+                   max_pixels: int = 100_000_000) -> tuple[np.ndarray, np.ndarray]:
+    """Warp ``image`` by ``H`` into an output of ``size``, or into its own bounding canvas.
+
+    Returns ``(rgba, H_out)``: the warped image with an alpha channel marking valid pixels (BGRA,
+    or grey + alpha as BGRA for a grey input; same bit depth as the input) and the homography that
+    maps the input's pixels to the output's (``T @ H`` with the canvas offset ``T``).
+
+    Raises
+    ------
+    CanvasError
+        The horizon of ``H`` crosses the image, or the output exceeds ``max_pixels`` (both checked
+        before anything is allocated).
+    """
+    import cv2
+
+    H = check_homography(H)
+    h_img, w_img = image.shape[:2]
+    if size is None:
+        x0, y0, x1, y1 = canvas_bounds(H, w_img, h_img)
+        ox, oy = np.floor(x0 + 0.5), np.floor(y0 + 0.5)
+        w, h = int(np.ceil(x1 + 0.5) - ox), int(np.ceil(y1 + 0.5) - oy)
+        _check_canvas(w, h, max_pixels, "warp")
+        T = np.array([[1.0, 0, -ox], [0, 1.0, -oy], [0, 0, 1]])
+    else:
+        w, h = int(size[0]), int(size[1])
+        _check_canvas(w, h, max_pixels, "warp")
+        T = np.eye(3)
+    H_out = T @ H
+    warped, mask = warp_image(image, H_out, (w, h), interpolation=interpolation, max_pixels=max_pixels)
+    colour = cv2.cvtColor(warped, cv2.COLOR_GRAY2BGR) if warped.ndim == 2 else warped[..., :3]
+    full = np.iinfo(image.dtype).max if np.issubdtype(image.dtype, np.integer) else 1.0
+    alpha = ((mask > 0) * full).astype(image.dtype)
+    return np.dstack([colour, alpha]), H_out
 
 
 def _as_bgr8(img: np.ndarray) -> np.ndarray:
