@@ -119,12 +119,16 @@ def main(verbose: int, quiet: int, debug: bool) -> None:
 @click.option("--width", default=640, show_default=True, type=int)
 @click.option("--height", default=480, show_default=True, type=int)
 @click.option("--grey", is_flag=True, help="Single-channel images (smaller files).")
+@click.option("--views", default=2, show_default=True, type=int,
+              help="Views per scene; above 2, a strip of overlapping views with the truth of each to view 0.")
 @handle_errors
-def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: int, grey: bool) -> None:
+def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: int, grey: bool,
+          views: int) -> None:
     """Render synthetic pairs of a textured plane with their ground-truth H.
 
     Writes OUT/ID/a.png, OUT/ID/b.png, OUT/ID/truth.json per pair and OUT/manifest.csv
-    (columns id,a,b,truth; paths relative to OUT).
+    (columns id,a,b,truth; paths relative to OUT). With --views K (K != 2): OUT/ID/view0..K-1.png,
+    OUT/ID/strip.json (the H of each view to view 0) and a manifest of consecutive pairs.
     """
     from .errors import InvalidInputError
     from .io import check_output_dir, write_manifest, write_synthetic_pair
@@ -134,6 +138,16 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
         raise InvalidInputError(f"--count: expected a positive integer, got {count}")
     presets = parse_presets(preset)
     out = check_output_dir(out_dir)
+    if views != 2:
+        from .io import write_synthetic_strip
+        from .synthetic import iter_strips
+
+        rows = []
+        for strip_id, strip in iter_strips(count, presets, seed, views=views, width=width, height=height, grey=grey):
+            rows.extend(write_synthetic_strip(out, strip_id, strip))
+        write_manifest(out / "manifest.csv", rows)
+        click.echo(f"wrote {count} strip(s) of {views} views to {out} (manifest {out / 'manifest.csv'})")
+        return
     rows = []
     with click.progressbar(length=count, label="rendering", file=sys.stderr,
                            hidden=not sys.stderr.isatty()) as bar:
@@ -430,6 +444,67 @@ def warp(image, h_path, output, ref, size, inverse, interpolation, max_pixels):
     write_image(output, rgba)
     log.info("wrote %s (%dx%d); H into the output: %s", output, rgba.shape[1], rgba.shape[0], H_out.tolist())
     click.echo(f"wrote {output} ({rgba.shape[1]}x{rgba.shape[0]})")
+
+
+@main.command()
+@click.argument("images", nargs=-1, required=True, type=str)
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Output mosaic (PNG: RGBA).")
+@click.option("--ref", type=str, default=None,
+              help="Reference image (a path given above, or its index); default the best connected.")
+@click.option("--blend", type=click.Choice(["feather", "multiband", "none"]), default="feather", show_default=True)
+@click.option("--gain/--no-gain", default=False, show_default=True, help="Equalise exposure first.")
+@click.option("--crop", is_flag=True, help="Crop to the largest rectangle fully covered.")
+@click.option("--seams", is_flag=True, help="Cut overlaps along dynamic-programming seams.")
+@click.option("--partial", is_flag=True, help="Stitch the connected images and skip the others.")
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON on stdout.")
+@click.option("--report", type=click.Path(dir_okay=False), default=None, help="Write the JSON report here.")
+@pipeline_options
+@handle_errors
+def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, report, threshold, confidence,
+           max_iters, method, score, seed, config_file, detector, max_features, ratio, escalate, max_pixels):
+    """Stitch two or more IMAGES of a plane into one mosaic.
+
+    Pairwise homographies from the pipeline, the reference chosen (--ref, default the best
+    connected), the others chained to it along a maximum spanning tree of verified inlier counts.
+    """
+    from .errors import InvalidInputError
+    from .io import check_output_file, read_image, write_image
+    from .pipeline import stitch_images
+
+    cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
+                                  method=method, score=score, detector=detector, max_features=max_features,
+                                  ratio=ratio, escalate=escalate, max_pixels=max_pixels)
+    if len(images) < 2:
+        raise InvalidInputError(f"stitch: expected at least two images, got {len(images)}")
+    check_output_file(output)
+    if report:
+        check_output_file(report)
+    reference = None
+    if ref is not None:
+        if ref in images:
+            reference = images.index(ref)
+        elif ref.isdigit() and int(ref) < len(images):
+            reference = int(ref)
+        else:
+            raise InvalidInputError(f"--ref: {ref!r} is neither one of the images nor an index below {len(images)}")
+    pics = [read_image(p, cfg.pipeline.max_pixels) for p in images]
+    result = stitch_images(pics, cfg, reference=reference, blend=blend, gain=gain, crop=crop, seams=seams,
+                           partial=partial, names=list(images), rng=seed)
+    pano = result.pano
+    from pathlib import Path
+
+    if Path(output).suffix.lower() in (".jpg", ".jpeg", ".bmp", ".ppm", ".pgm"):
+        pano = pano[..., :3]
+    write_image(output, pano)
+    d = result.to_dict(list(images))
+    d.update(config=cfg.to_dict(), seed=seed, output=output)
+    for name in d["skipped"]:
+        log.warning("skipped %s: it connects to no other image", name)
+    write_or_print_json(d, report, as_json)
+    if not as_json:
+        click.echo(f"stitched {len(result.used)} of {len(images)} images into {output} "
+                   f"({pano.shape[1]}x{pano.shape[0]}), reference {images[result.reference]}"
+                   + (f"; skipped {', '.join(d['skipped'])}" if d["skipped"] else ""))
 
 
 @main.command()

@@ -22,7 +22,8 @@ import numpy as np
 from .config import FeatureConfig, MatchConfig
 from .errors import InvalidInputError
 
-__all__ = ["Keypoints", "Matches", "to_grey", "detect", "match", "guided_match", "DETECTORS"]
+__all__ = ["Keypoints", "Matches", "to_grey", "to_bgr8", "detect", "match", "guided_match", "draw_matches",
+           "DETECTORS"]
 
 from .config import DETECTORS  # noqa: E402  (one list, declared in config)
 _BINARY = ("orb", "akaze", "brisk")
@@ -276,6 +277,16 @@ def guided_match(a: Keypoints, b: Keypoints, H: np.ndarray, radius: float, ratio
     return Matches(ia[sel], ib[sel], score[sel])
 
 
+def to_bgr8(img: np.ndarray) -> np.ndarray:
+    """A BGR uint8 copy of any image :func:`to_grey` accepts (colour kept when it is 8-bit colour)."""
+    import cv2
+
+    if img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] in (3, 4):
+        return np.ascontiguousarray(img[..., :3])
+    grey, _ = to_grey(img)
+    return cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
+
+
 def draw_matches(image_a: np.ndarray, image_b: np.ndarray, points_a: np.ndarray, points_b: np.ndarray,
                  inliers: np.ndarray, max_lines: int = 2000) -> np.ndarray:
     """Side-by-side picture of the two images with inliers (green) and outliers (red) joined.
@@ -284,9 +295,7 @@ def draw_matches(image_a: np.ndarray, image_b: np.ndarray, points_a: np.ndarray,
     """
     import cv2
 
-    from .stitching import _as_bgr8
-
-    a, b = _as_bgr8(image_a), _as_bgr8(image_b)
+    a, b = to_bgr8(image_a), to_bgr8(image_b)
     h = max(a.shape[0], b.shape[0])
     canvas = np.zeros((h, a.shape[1] + b.shape[1], 3), np.uint8)
     canvas[: a.shape[0], : a.shape[1]] = a

@@ -485,3 +485,28 @@ def _quiet_opencv() -> None:
         cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     except AttributeError:  # pragma: no cover - older builds
         pass
+
+
+def write_synthetic_strip(out_dir, strip_id: str, strip) -> list[dict]:
+    """Write a strip as ``out_dir/strip_id/view{k}.png``, ``strip.json`` (each view's H to view 0)
+    and one truth JSON per consecutive pair; returns the manifest rows of those pairs."""
+    import numpy as np
+
+    folder = Path(out_dir) / strip_id
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InvalidInputError(f"{folder}: cannot create the folder ({exc.strerror or exc})") from exc
+    for k, img in enumerate(strip.images):
+        write_image(folder / f"view{k}.png", img)
+    write_json(folder / "strip.json", strip.to_dict())
+    rows = []
+    for k in range(len(strip.images) - 1):
+        # H(k -> k+1) = H(k+1 -> ref)^-1 H(k -> ref)
+        H = np.linalg.inv(strip.H_to_ref[k + 1]) @ strip.H_to_ref[k]
+        H = H / H[2, 2]
+        write_json(folder / f"pair{k}.json", {"H": H.tolist(), "convention": "x_b ~ H @ [x_a, y_a, 1]",
+                                             "a": f"view{k}.png", "b": f"view{k + 1}.png"})
+        rows.append({"id": f"{strip_id}-{k}", "a": f"{strip_id}/view{k}.png", "b": f"{strip_id}/view{k + 1}.png",
+                     "truth": f"{strip_id}/pair{k}.json"})
+    return rows

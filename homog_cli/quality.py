@@ -95,6 +95,9 @@ def assess(result, points_a: np.ndarray, size_a: tuple[int, int], n_matches: int
         if coverage < cfg.min_coverage:
             suspect.append(f"inliers cover {100 * coverage:.0f}% of image a (< {100 * cfg.min_coverage:.0f}%)")
 
+    Hn = H / np.linalg.norm(H)
+    if abs(np.linalg.det(Hn)) < 1e-12:
+        failed.append("H is singular (degenerate estimate)")
     det, w = local_scales(H, w_a, h_a)
     mirrored = bool(np.any(det[w > 0] < 0))
     horizon = bool(np.any(w <= 0) and np.any(w > 0)) or bool(np.all(w <= 0))

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import CanvasError, InvalidInputError
+from .features import to_bgr8
 from .geometry import apply_homography, check_homography
 
 __all__ = ["warp_image", "warp_to_canvas", "overlay", "outline", "canvas_bounds", "mosaic"]
@@ -118,24 +119,11 @@ def warp_to_canvas(image: np.ndarray, H, size: tuple[int, int] | None = None, *,
     return np.dstack([colour, alpha]), H_out
 
 
-def _as_bgr8(img: np.ndarray) -> np.ndarray:
-    import cv2
-
-    from .features import to_grey
-
-    if img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3:
-        return img
-    if img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 4:
-        return img[..., :3].copy()
-    grey, _ = to_grey(img)
-    return cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
-
-
 def overlay(image_a: np.ndarray, image_b: np.ndarray, H, *, mode: str = "checkerboard", tile: int = 64) -> np.ndarray:
     """B with A warped into its frame: a ``checkerboard`` of the two or a 50/50 ``blend`` (BGR uint8)."""
     if mode not in ("checkerboard", "blend"):
         raise InvalidInputError(f"overlay mode: expected 'checkerboard' or 'blend', got {mode!r}")
-    a, b = _as_bgr8(image_a), _as_bgr8(image_b)
+    a, b = to_bgr8(image_a), to_bgr8(image_b)
     warped, mask = warp_image(a, H, (b.shape[1], b.shape[0]))
     valid = mask > 0
     out = b.copy()
@@ -148,31 +136,16 @@ def overlay(image_a: np.ndarray, image_b: np.ndarray, H, *, mode: str = "checker
     return out
 
 
-def mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, max_pixels: int = 100_000_000,
-           blend: str = "feather") -> tuple[np.ndarray, np.ndarray]:
-    """Composite images into one canvas; ``transforms[i]`` maps image i into the reference frame.
+BLENDERS = ("feather", "multiband", "none")
 
-    The canvas covers every warped outline; each image is warped one at a time (peak memory a
-    small multiple of the canvas). ``feather`` weights each pixel by its distance to its image's
-    border; ``none`` lets later images overwrite earlier ones.
 
-    Returns
-    -------
-    pano : (h, w, 4) uint8 BGRA, alpha = union of the footprints
-    offsets : (3, 3) array
-        The translation T so that ``T @ transforms[i]`` maps image i into the canvas.
-
-    Raises
-    ------
-    CanvasError
-        Horizon through an image, or a canvas above ``max_pixels`` (before allocating).
-    """
-    import cv2
-
-    if blend not in ("feather", "none"):
-        raise InvalidInputError(f"blend: expected 'feather' or 'none', got {blend!r}")
-    bounds = [canvas_bounds(T, im.shape[1], im.shape[0], name=f"image {i}") for i, (im, T) in
-              enumerate(zip(images, transforms))]
+def plan_canvas(sizes: list[tuple[int, int]], transforms: list[np.ndarray], max_pixels: int,
+                names: list[str] | None = None) -> tuple[int, int, np.ndarray]:
+    """Canvas ``(width, height, T)`` covering every image's warped outline; ``T @ transforms[i]`` maps
+    image i into it. Refuses, before allocating, a horizon through an image or a canvas above
+    ``max_pixels`` (:class:`~homog_cli.errors.CanvasError`, naming the image)."""
+    names = names or [f"image {i}" for i in range(len(sizes))]
+    bounds = [canvas_bounds(T, w, h, name=n) for (w, h), T, n in zip(sizes, transforms, names)]
     x0 = min(b[0] for b in bounds)
     y0 = min(b[1] for b in bounds)
     x1 = max(b[2] for b in bounds)
@@ -181,32 +154,227 @@ def mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, max_pixels
     ox, oy = np.floor(x0 + 0.5), np.floor(y0 + 0.5)
     w = int(np.ceil(x1 + 0.5) - ox)
     h = int(np.ceil(y1 + 0.5) - oy)
+    if w * h > max_pixels:
+        big = max(range(len(bounds)), key=lambda i: (bounds[i][2] - bounds[i][0]) * (bounds[i][3] - bounds[i][1]))
+        raise CanvasError(f"mosaic: a {w}x{h} canvas ({w * h:.3g} pixels) is more than max_pixels = {max_pixels:.3g}; "
+                          f"{names[big]} spreads the most")
     _check_canvas(w, h, max_pixels, "mosaic")
-    T = np.array([[1.0, 0, -ox], [0, 1.0, -oy], [0, 0, 1]])
-    acc = np.zeros((h, w, 3), np.float32)
-    wsum = np.zeros((h, w), np.float32)
-    for im, Hi in zip(images, transforms):
-        bgr = _as_bgr8(im)
-        Hc = T @ Hi
-        warped = cv2.warpPerspective(bgr, Hc, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        src_w = np.ones(bgr.shape[:2], np.float32)
-        if blend == "feather":
-            inner = np.zeros((bgr.shape[0] + 2, bgr.shape[1] + 2), np.uint8)
-            inner[1:-1, 1:-1] = 255
-            src_w = cv2.distanceTransform(inner, cv2.DIST_L2, 3)[1:-1, 1:-1].astype(np.float32)
-        wmap = cv2.warpPerspective(src_w, Hc, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        if blend == "none":
-            sel = wmap > 0
-            acc[sel] = warped[sel]
-            wsum[sel] = 1.0
-        else:
-            acc += warped.astype(np.float32) * wmap[..., None]
-            wsum += wmap
-    out = np.zeros((h, w, 4), np.uint8)
-    valid = wsum > 0
-    if blend == "none":
-        out[..., :3] = np.clip(acc, 0, 255).astype(np.uint8)
+    return w, h, np.array([[1.0, 0, -ox], [0, 1.0, -oy], [0, 0, 1]])
+
+
+def _footprint_roi(H: np.ndarray, w_img: int, h_img: int, W: int, H_c: int):
+    """Integer bounding box (x, y, w, h) of an image's footprint in the canvas, clipped to it."""
+    x0, y0, x1, y1 = canvas_bounds(H, w_img, h_img)
+    xa, ya = max(0, int(np.floor(x0 + 0.5))), max(0, int(np.floor(y0 + 0.5)))
+    xb, yb = min(W, int(np.ceil(x1 + 0.5)) + 1), min(H_c, int(np.ceil(y1 + 0.5)) + 1)
+    return xa, ya, max(0, xb - xa), max(0, yb - ya)
+
+
+def _warp_roi(img: np.ndarray, H: np.ndarray, roi, flags: int, border: int = 0):
+    """Warp into the canvas sub-rectangle ``roi`` only (peak memory: that rectangle)."""
+    import cv2
+
+    x, y, w, h = roi
+    Hs = np.array([[1.0, 0, -x], [0, 1.0, -y], [0, 0, 1]]) @ H
+    return cv2.warpPerspective(img, Hs, (w, h), flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+
+
+def _border_distance(h: int, w: int) -> np.ndarray:
+    """Distance of each pixel to the image border (feather weights), float32, >= 1 inside."""
+    import cv2
+
+    inner = np.zeros((h + 2, w + 2), np.uint8)
+    inner[1:-1, 1:-1] = 255
+    return cv2.distanceTransform(inner, cv2.DIST_L2, 3)[1:-1, 1:-1].astype(np.float32)
+
+
+def gain_compensation(images: list[np.ndarray], transforms: list[np.ndarray], size: tuple[int, int],
+                      sigma_n: float = 10.0, sigma_g: float = 0.1, work_pixels: int = 500_000) -> np.ndarray:
+    """One gain per image that equalises their mean intensities where they overlap.
+
+    Minimises ``sum_ij N_ij ((g_i I_ij - g_j I_ji)^2 / sigma_n^2 + (1 - g_i)^2 / sigma_g^2)`` on a
+    downscaled canvas (Brown and Lowe, "Automatic panoramic image stitching", IJCV 2007, Sec. 6).
+    """
+    import cv2
+
+    W, Hc = size
+    s = min(1.0, float(np.sqrt(work_pixels / max(1, W * Hc))))
+    S = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]])
+    w, h = max(1, int(round(W * s))), max(1, int(round(Hc * s)))
+    greys, masks = [], []
+    for img, T in zip(images, transforms):
+        g = cv2.cvtColor(to_bgr8(img), cv2.COLOR_BGR2GRAY).astype(np.float32)
+        greys.append(cv2.warpPerspective(g, S @ T, (w, h), flags=cv2.INTER_LINEAR))
+        masks.append(cv2.warpPerspective(np.ones(g.shape, np.uint8), S @ T, (w, h), flags=cv2.INTER_NEAREST) > 0)
+    n = len(images)
+    A = np.zeros((n, n))
+    b = np.zeros(n)
+    for i in range(n):
+        for j in range(n):
+            if i == j:
+                continue
+            both = masks[i] & masks[j]
+            N = float(both.sum())
+            if N == 0:
+                continue
+            Iij, Iji = float(greys[i][both].mean()), float(greys[j][both].mean())
+            A[i, i] += N * (Iij**2 / sigma_n**2 + 1.0 / sigma_g**2)
+            A[i, j] -= N * Iij * Iji / sigma_n**2
+            b[i] += N / sigma_g**2
+    for i in range(n):
+        if A[i, i] == 0:  # overlaps nothing: leave it alone
+            A[i, i], b[i] = 1.0, 1.0
+    return np.linalg.solve(A, b)
+
+
+def largest_covered_rectangle(mask: np.ndarray, work_side: int = 400) -> tuple[int, int, int, int]:
+    """``(x, y, w, h)`` of the largest axis-aligned rectangle inside ``mask > 0``.
+
+    Found on a copy whose long side is ``work_side`` (largest rectangle under a histogram, row by
+    row), then mapped back and shrunk by one work cell so that it stays inside the mask.
+    """
+    import cv2
+
+    H, W = mask.shape
+    s = min(1.0, work_side / max(H, W))
+    small = mask if s == 1.0 else cv2.resize(mask, (max(1, int(W * s)), max(1, int(H * s))),
+                                             interpolation=cv2.INTER_AREA)
+    full = small >= (255 if small.dtype == np.uint8 else 1)
+    h, w = full.shape
+    heights = np.zeros(w, np.int64)
+    best = (0, 0, 0, 0, 0)
+    for r in range(h):  # O(h * w) on the small copy: a few hundred rows
+        heights = np.where(full[r], heights + 1, 0)
+        stack = []
+        for c in range(w + 1):
+            cur = heights[c] if c < w else 0
+            start = c
+            while stack and stack[-1][1] >= cur:
+                start, hgt = stack.pop()
+                area = hgt * (c - start)
+                if area > best[0]:
+                    best = (area, start, r - hgt + 1, c - start, hgt)
+            stack.append((start, cur))
+    _, x, y, bw, bh = best
+    if bw == 0:
+        return 0, 0, 0, 0
+    inv = 1.0 / s
+    x0, y0 = int(np.ceil((x + 1) * inv)) if s < 1 else x, int(np.ceil((y + 1) * inv)) if s < 1 else y
+    x1, y1 = int(np.floor((x + bw - 1) * inv)) if s < 1 else x + bw, int(np.floor((y + bh - 1) * inv)) if s < 1 else y + bh
+    return x0, y0, max(0, x1 - x0), max(0, y1 - y0)
+
+
+def mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, blend: str = "feather", gain: bool = False,
+           crop: bool = False, seams: bool = False, max_pixels: int = 100_000_000,
+           names: list[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Composite images into one canvas; ``transforms[i]`` maps image i into the reference frame.
+
+    The canvas covers every warped outline (sampled along the edges, not just the corners) and is
+    checked before anything is allocated. Images are warped one at a time into their footprint's
+    rectangle, so peak memory stays a small multiple of the canvas. Blenders: ``feather`` (weights
+    = distance to the image border), ``multiband`` (Laplacian pyramid, Burt and Adelson 1983, by
+    OpenCV's detail blender), ``none`` (later images overwrite earlier ones). ``gain`` equalises
+    exposure first (:func:`gain_compensation`); ``seams`` cuts overlaps along a dynamic-programming
+    seam (OpenCV's DpSeamFinder, on a downscaled canvas); ``crop`` keeps the largest rectangle that
+    every pixel of which is covered.
+
+    Returns
+    -------
+    pano : (h, w, 4) uint8 BGRA
+        Alpha = the union of the footprints.
+    T : (3, 3) array
+        ``T @ transforms[i]`` maps image i into ``pano`` (crop included).
+
+    Raises
+    ------
+    CanvasError
+        Horizon through an image, or a canvas above ``max_pixels``.
+    InvalidInputError
+        Unknown blender, or lists of different lengths.
+    """
+    import cv2
+
+    if blend not in BLENDERS:
+        raise InvalidInputError(f"blend: expected one of {', '.join(BLENDERS)}, got {blend!r}")
+    if len(images) != len(transforms) or not images:
+        raise InvalidInputError("mosaic: expected as many transforms as images (at least one)")
+    transforms = [check_homography(T, f"transform {i}") for i, T in enumerate(transforms)]
+    sizes = [(im.shape[1], im.shape[0]) for im in images]
+    W, Hc, T0 = plan_canvas(sizes, transforms, max_pixels, names)
+    Tc = [T0 @ T for T in transforms]
+    gains = gain_compensation(images, Tc, (W, Hc)) if gain and len(images) > 1 else np.ones(len(images))
+    seam_masks = _seam_masks(images, Tc, (W, Hc)) if seams and len(images) > 1 else None
+
+    coverage = np.zeros((Hc, W), np.uint8)
+    if blend == "multiband":
+        blender = cv2.detail.MultiBandBlender(0, 5)
+        blender.prepare((0, 0, W, Hc))
     else:
-        out[valid, :3] = np.clip(acc[valid] / wsum[valid, None] + 0.5, 0, 255).astype(np.uint8)
-    out[..., 3] = np.where(valid, 255, 0).astype(np.uint8)
-    return out, T
+        acc = np.zeros((Hc, W, 3), np.float32)
+        wsum = np.zeros((Hc, W), np.float32)
+    for i, (im, T) in enumerate(zip(images, Tc)):
+        roi = _footprint_roi(T, im.shape[1], im.shape[0], W, Hc)
+        x, y, w, h = roi
+        if w == 0 or h == 0:
+            continue
+        bgr = to_bgr8(im)
+        if gains[i] != 1.0:
+            bgr = np.clip(bgr.astype(np.float32) * gains[i], 0, 255).astype(np.uint8)
+        warped = _warp_roi(bgr, T, roi, cv2.INTER_LINEAR)
+        foot = _warp_roi(np.full(bgr.shape[:2], 255, np.uint8), T, roi, cv2.INTER_NEAREST)
+        coverage[y:y + h, x:x + w] |= foot
+        use = foot if seam_masks is None else cv2.bitwise_and(foot, seam_masks[i][y:y + h, x:x + w])
+        if blend == "multiband":
+            blender.feed(warped.astype(np.int16), use, (x, y))
+            continue
+        if blend == "none":
+            sel = use > 0
+            acc[y:y + h, x:x + w][sel] = warped[sel]
+            wsum[y:y + h, x:x + w][sel] = 1.0
+            continue
+        wmap = _warp_roi(_border_distance(*bgr.shape[:2]), T, roi, cv2.INTER_LINEAR) * (use > 0)
+        acc[y:y + h, x:x + w] += warped.astype(np.float32) * wmap[..., None]
+        wsum[y:y + h, x:x + w] += wmap
+    pano = np.zeros((Hc, W, 4), np.uint8)
+    if blend == "multiband":
+        res, _ = blender.blend(None, None)
+        pano[..., :3] = np.clip(res, 0, 255).astype(np.uint8)
+    elif blend == "none":
+        pano[..., :3] = np.clip(acc, 0, 255).astype(np.uint8)
+    else:
+        valid = wsum > 0
+        pano[valid, :3] = np.clip(acc[valid] / wsum[valid, None] + 0.5, 0, 255).astype(np.uint8)
+    pano[..., 3] = np.where(coverage > 0, 255, 0).astype(np.uint8)
+    pano[coverage == 0, :3] = 0
+    if crop:
+        x, y, w, h = largest_covered_rectangle(pano[..., 3])
+        if w == 0 or h == 0:
+            raise CanvasError("crop: no rectangle is fully covered")
+        pano = np.ascontiguousarray(pano[y:y + h, x:x + w])
+        T0 = np.array([[1.0, 0, -x], [0, 1.0, -y], [0, 0, 1]]) @ T0
+    return pano, T0
+
+
+def _seam_masks(images, Tc, size, work_pixels: int = 400_000):
+    """Per-image masks (canvas size, uint8) cut along dynamic-programming seams in the overlaps."""
+    import cv2
+
+    W, Hc = size
+    s = min(1.0, float(np.sqrt(work_pixels / max(1, W * Hc))))
+    S = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]])
+    w, h = max(1, int(round(W * s))), max(1, int(round(Hc * s)))
+    imgs, masks = [], []
+    for im, T in zip(images, Tc):
+        bgr = to_bgr8(im)
+        imgs.append(cv2.warpPerspective(bgr, S @ T, (w, h), flags=cv2.INTER_LINEAR).astype(np.float32))
+        masks.append(cv2.UMat(cv2.warpPerspective(np.full(bgr.shape[:2], 255, np.uint8), S @ T, (w, h),
+                                                  flags=cv2.INTER_NEAREST)))
+    finder = cv2.detail.DpSeamFinder("COLOR")
+    out = finder.find(imgs, [(0, 0)] * len(imgs), masks)
+    full = []
+    for m in out:
+        m = m.get() if isinstance(m, cv2.UMat) else m
+        big = cv2.resize(m, (W, Hc), interpolation=cv2.INTER_NEAREST)
+        # A little dilation so that the cut still blends across a few pixels.
+        full.append(cv2.dilate(big, np.ones((5, 5), np.uint8)))
+    return full

@@ -559,3 +559,126 @@ def iter_suite(count: int, presets: list[str], seed: int = 0, *, width: int = 64
         scene = render_scene(name, rng=scene_seed(seed, i), width=width, height=height, index=i, seed=seed,
                              grey=grey)
         yield f"{name}-{i:04d}", scene
+
+
+@dataclass(frozen=True)
+class SyntheticStrip:
+    """K overlapping views of one textured plane with the truth of each view to the reference.
+
+    Attributes
+    ----------
+    images : list of (height, width[, 3]) uint8 arrays
+    H_to_ref : list of (3, 3) arrays
+        ``H_to_ref[k]`` maps view k to view ``reference`` (``reference`` maps to itself: identity).
+    reference : int
+    texture, preset : str
+    seed : int
+    H_plane : list of (3, 3) arrays
+        Plane (texture pixel) -> view k, from which a ground-truth mosaic is rendered.
+    """
+
+    images: list
+    H_to_ref: list
+    reference: int
+    texture: str
+    preset: str
+    seed: int
+    H_plane: list = field(default_factory=list, repr=False)
+    _texture_pixels: np.ndarray | None = field(default=None, repr=False)
+
+    def render_mosaic(self, T_canvas: np.ndarray, width: int, height: int) -> np.ndarray:
+        """The ideal mosaic straight from the plane: the reference frame mapped by ``T_canvas``
+        into a ``width x height`` canvas (float32, same channels as the views)."""
+        import cv2
+
+        H_tc = T_canvas @ self.H_plane[self.reference]
+        view = render_view(self._texture_pixels, H_tc, width, height)
+        if self.images[0].ndim == 2:
+            view = cv2.cvtColor(np.clip(view, 0, 255).astype(np.float32)[..., ::-1], cv2.COLOR_BGR2GRAY)
+        else:
+            view = view[..., ::-1]
+        return view
+
+    def to_dict(self) -> dict:
+        return {
+            "reference": self.reference,
+            "views": [{"image": f"view{k}.png", "H": H.tolist()} for k, H in enumerate(self.H_to_ref)],
+            "convention": "H maps view k to the reference view: x_ref ~ H @ [x_k, y_k, 1]",
+            "texture": self.texture, "preset": self.preset, "seed": int(self.seed), "version": __version__,
+        }
+
+
+def render_strip(views: int = 3, preset: str = "easy", *, rng=0, width: int = 640, height: int = 480,
+                 overlap: float = 0.5, texture: str | None = None, seed: int | None = None,
+                 grey: bool = False) -> SyntheticStrip:
+    """Render ``views`` overlapping views of one plane, side by side along the plane's x axis.
+
+    Each camera looks down at the plane from about one focal length (one texture pixel per image
+    pixel) with the preset's tilt and roll scaled down to a quarter (strips are mostly frontal,
+    like scans of documents, floors or maps) and the preset's nuisances on every view but the
+    reference. ``overlap`` is the fraction of a view shared with the next. The reference is
+    view 0; ``H_to_ref[k]`` comes from :func:`homography_from_plane`.
+
+    Raises
+    ------
+    InvalidInputError
+        ``views`` outside 1..16, ``overlap`` outside (0, 1), an unknown preset or texture.
+    """
+    import cv2
+
+    if not isinstance(views, (int, np.integer)) or not 1 <= views <= 16:
+        raise InvalidInputError(f"views: expected an integer from 1 to 16, got {views!r}")
+    if not 0 < overlap < 1:
+        raise InvalidInputError(f"overlap: expected a fraction in (0, 1), got {overlap!r}")
+    if preset not in PRESETS:
+        raise InvalidInputError(f"unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
+    p = PRESETS[preset]
+    gen = np.random.default_rng(rng)
+    seed = seed if seed is not None else (rng if isinstance(rng, (int, np.integer)) else 0)
+    tex_name = texture if texture is not None else TEXTURES[int(gen.integers(len(TEXTURES)))]
+    step = (1.0 - overlap) * width
+    tiles = max(3, int(np.ceil((width + step * (views - 1) + width) / 512)) + 1)
+    tex = plane_texture(tex_name, gen, tiles=tiles)
+    f = width * 1.2
+    K = _intrinsics(f, width, height)
+    ez = np.array([0.0, 0.0, 1.0])
+    start = np.array([tex.shape[1] / 2 - step * (views - 1) / 2, tex.shape[0] / 2, 0.0])
+    poses, H_plane = [], []
+    for k in range(views):
+        target = start + np.array([k * step, gen.uniform(-0.03, 0.03) * height, 0.0])
+        tilt = math.radians(gen.uniform(0, p.max_tilt / 4))
+        az = gen.uniform(0, 2 * math.pi)
+        dist = f * math.exp(gen.uniform(*np.log(np.sqrt(p.scale))))
+        C = target + dist * np.array([math.sin(tilt) * math.cos(az), math.sin(tilt) * math.sin(az), -math.cos(tilt)])
+        R, t = _look_at(C, target, math.radians(gen.uniform(-p.max_roll / 4, p.max_roll / 4)))
+        poses.append((R, t))
+        H_plane.append(_plane_to_image(K, R, t, np.zeros(3), np.eye(3)[0], np.eye(3)[1]))
+    R0, t0 = poses[0]
+    H_to_ref = []
+    for R, t in poses:
+        R_0k = R0 @ R.T
+        t_0k = t0 - R_0k @ t
+        n_k = R @ ez
+        d_k = float(-n_k @ t)
+        H_to_ref.append(homography_from_plane(K, K, R_0k, t_0k, n_k, d_k))
+    images = []
+    for k in range(views):
+        view = render_view(tex, H_plane[k], width, height)
+        nz = Nuisances() if k == 0 else Nuisances(
+            gain=_draw(gen, p.gain), gamma=_draw(gen, p.gamma), noise_sigma=_draw(gen, p.noise_sigma),
+            blur_sigma=_draw(gen, p.blur_sigma), jpeg_quality=_draw(gen, p.jpeg_quality, integer=True))
+        img = _degrade(view, gen, nz, photometric=k > 0)[..., ::-1].copy()
+        images.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if grey else img)
+    return SyntheticStrip(images=images, H_to_ref=H_to_ref, reference=0, texture=tex_name, preset=preset,
+                          seed=int(seed), H_plane=H_plane, _texture_pixels=tex)
+
+
+def iter_strips(count: int, presets: list[str], seed: int = 0, *, views: int = 3, width: int = 640,
+                height: int = 480, grey: bool = False):
+    """Yield ``(strip_id, SyntheticStrip)`` like :func:`iter_suite`, ids ``{preset}-strip-{i:04d}``."""
+    if not isinstance(count, (int, np.integer)) or count < 1:
+        raise InvalidInputError(f"count: expected a positive integer, got {count!r}")
+    for i in range(int(count)):
+        name = presets[i % len(presets)]
+        yield f"{name}-strip-{i:04d}", render_strip(views, name, rng=scene_seed(seed, i), width=width,
+                                                      height=height, seed=seed, grey=grey)
