@@ -37,7 +37,7 @@ W, H_IMG = 640, 480
 SIGMAS = (0.5, 1.0, 2.0)
 OUTLIERS = (0.0, 0.3, 0.5, 0.7, 0.8, 0.9)
 SIZES = (100, 500, 2000)
-METHODS = ("homog", "homog-msac", "opencv-magsac", "opencv-accurate", "opencv-ransac")
+METHODS = ("homog", "homog-magsac", "opencv-magsac", "opencv-accurate", "opencv-ransac")
 
 
 def random_scene(rng: np.random.Generator):
@@ -81,8 +81,8 @@ def run_one(method, src, dst, is_in, threshold, seed):
         if method == "oracle":
             Hs = refine_homography(dlt(src[is_in], dst[is_in]), src[is_in], dst[is_in])
         else:
-            # "homog-msac": our loop with the MSAC score instead of MAGSAC++ (to choose the default).
-            config = RobustConfig(score="msac") if method == "homog-msac" else None
+            # "homog-magsac": our loop with the MAGSAC++ score instead of the default MSAC.
+            config = RobustConfig(score="magsac") if method == "homog-magsac" else None
             Hs = find_homography(src, dst, threshold=threshold, confidence=0.999, max_iters=10000,
                                  rng=seed, method=None if config else method, config=config).H
     except HomogError:

@@ -169,7 +169,7 @@ def robust_options(func):
         click.option("--confidence", type=float, default=None, help="Stopping confidence in (0, 1) [0.999]."),
         click.option("--max-iters", type=int, default=None, help="Most minimal samples drawn [10000]."),
         click.option("--method", type=click.Choice(METHODS), default=None, help="Estimator [homog]."),
-        click.option("--score", type=click.Choice(SCORES), default=None, help="Hypothesis score [magsac]."),
+        click.option("--score", type=click.Choice(SCORES), default=None, help="Hypothesis score [msac]."),
         click.option("--seed", type=int, default=0, show_default=True, help="Seed: same inputs, same output."),
         click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
                      help="TOML preset (see configs/); flags given here win over it."),
