@@ -163,8 +163,14 @@ def _descriptor_distance(ka: Keypoints, kb: Keypoints, ia, ib) -> np.ndarray:
     return np.sqrt(((da.astype(np.float32) - db.astype(np.float32)) ** 2).sum(axis=1)).astype(np.float64)
 
 
-def _attempt(grey_a, grey_b, masks, size_a, config: Config, detector: str, rng) -> _Attempt:
-    ka, kb, m, timings = match_pair(grey_a, grey_b, config, detector, masks)
+def _attempt(grey_a, grey_b, masks, size_a, config: Config, detector: str, rng, keypoints=None) -> _Attempt:
+    if keypoints is not None:  # detected once per image by the caller (stitching)
+        t0 = time.perf_counter()
+        ka, kb = keypoints
+        m = match(ka, kb, config.matching)
+        timings = {"features": 0.0, "matching": (time.perf_counter() - t0) * 1e3}
+    else:
+        ka, kb, m, timings = match_pair(grey_a, grey_b, config, detector, masks)
     src, dst, scores = ka.points[m.idx_a], kb.points[m.idx_b], m.score
     att = _Attempt(detector, (ka, kb), m, None, None, src, dst, scores, None, timings)
     t0 = time.perf_counter()
@@ -221,7 +227,7 @@ def _guided_attempt(base: _Attempt, H: np.ndarray, size_a, config: Config, rng, 
     return att
 
 
-def align_pair(image_a, image_b, config: Config | None = None, *, rng=0) -> PairResult:
+def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoints=None) -> PairResult:
     """Estimate the homography mapping image a to image b.
 
     Parameters
@@ -233,6 +239,9 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0) -> Pair
         Every option (:mod:`homog_cli.config`); the defaults otherwise.
     rng : int, numpy Generator or None
         Seed of the robust estimator; the same inputs and seed give the same result.
+    keypoints : (Keypoints, Keypoints), optional
+        Features of both images already detected with ``config.features`` (the first attempt then
+        only matches); escalation detects its own.
 
     Returns
     -------
@@ -256,7 +265,7 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0) -> Pair
     size_b = (grey_b.shape[1], grey_b.shape[0])
     seed = rng if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool) else None
 
-    attempts = [_attempt(grey_a, grey_b, (mask_a, mask_b), size_a, cfg, cfg.features.detector, rng)]
+    attempts = [_attempt(grey_a, grey_b, (mask_a, mask_b), size_a, cfg, cfg.features.detector, rng, keypoints)]
     escalated = False
     t_esc = time.perf_counter()
     if cfg.pipeline.escalate and attempts[0].rank()[0] < _RANK["ok"]:
@@ -377,9 +386,15 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
     t0 = time.perf_counter()
     H_pair, weights, edges = {}, {}, {}
 
+    # Features once per image, not once per pair.
+    feats = []
+    for img in images:
+        grey, mask = to_grey(img)
+        feats.append(detect(grey, cfg.features, mask))
+
     def try_pair(i, j, pair_cfg):
         try:
-            pair = align_pair(images[i], images[j], pair_cfg, rng=rng)
+            pair = align_pair(images[i], images[j], pair_cfg, rng=rng, keypoints=(feats[i], feats[j]))
         except EstimationError as exc:
             edges[(i, j)] = {"i": i, "j": j, "verdict": "failed", "n_inliers": 0, "error": str(exc)}
             return
