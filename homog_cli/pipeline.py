@@ -392,7 +392,24 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
         grey, mask = to_grey(img)
         feats.append(detect(grey, cfg.features, mask))
 
+    def subsample(k: Keypoints, n: int = 600) -> Keypoints:
+        if len(k) <= n:
+            return k
+        idx = np.linspace(0, len(k) - 1, n).astype(np.int64)
+        return Keypoints(k.points[idx], k.sizes[idx], k.descriptors[idx], k.binary)
+
+    small = [subsample(f) for f in feats]
+
+    def overlaps(i, j) -> bool:
+        # Pre-screen on ~600 features of each image: pairs that share nothing are common in a
+        # strip, and full matching is the dearest step. A real overlap keeps >= 12 of them.
+        return len(match(small[i], small[j], cfg.matching)) >= 12
+
     def try_pair(i, j, pair_cfg):
+        if pair_cfg is cheap and not overlaps(i, j):
+            edges[(i, j)] = {"i": i, "j": j, "verdict": "failed", "n_inliers": 0,
+                             "error": "no overlap (fewer than 12 matches among 600 features each)"}
+            return
         try:
             pair = align_pair(images[i], images[j], pair_cfg, rng=rng, keypoints=(feats[i], feats[j]))
         except EstimationError as exc:
