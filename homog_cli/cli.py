@@ -507,6 +507,148 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
                    + (f"; skipped {', '.join(d['skipped'])}" if d["skipped"] else ""))
 
 
+class _Progress:
+    """A one-line progress report on stderr: pairs done, pairs/s, failures so far."""
+
+    def __init__(self, total: int, label: str):
+        import time
+
+        self.total, self.label, self.done, self.failed = total, label, 0, 0
+        self.t0 = time.perf_counter()
+        self.tty = sys.stderr.isatty()
+
+    def __call__(self, rec) -> None:
+        import time
+
+        self.done += 1
+        self.failed += rec.get("status") != "ok"
+        rate = self.done / max(time.perf_counter() - self.t0, 1e-9)
+        line = f"{self.label}: {self.done}/{self.total} pairs, {rate:.2f} pairs/s, {self.failed} failed"
+        if self.tty:
+            click.echo("\r" + line, err=True, nl=False)
+        elif self.done == self.total or self.done % 25 == 0:
+            log.info(line)
+
+    def close(self) -> None:
+        if self.tty and self.done:
+            click.echo("", err=True)
+
+
+@main.command()
+@click.argument("manifest", type=str)
+@click.option("-o", "--output", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Folder for results.ndjson (and overlays/).")
+@click.option("--workers", default=1, show_default=True, type=int, help="Worker processes.")
+@click.option("--resume", is_flag=True, help="Skip pairs already recorded with the same inputs and config.")
+@click.option("--save-overlays", is_flag=True, help="Write OUTDIR/overlays/<id>.png for each solved pair.")
+@click.option("--scheduler", default=None, help="dask.distributed scheduler address (tcp://host:port).")
+@click.option("--scheduler-file", default=None, type=click.Path(dir_okay=False), help="dask scheduler JSON file.")
+@pipeline_options
+@handle_errors
+def batch(manifest, out_dir, workers, resume, save_overlays, scheduler, scheduler_file, threshold, confidence,
+          max_iters, method, score, seed, config_file, detector, max_features, ratio, escalate, max_pixels):
+    """Align every pair of MANIFEST (CSV id,a,b[,truth]); one JSON line per pair in OUTDIR/results.ndjson.
+
+    Exit 0 when every pair was solved, 1 when any failed (each is recorded with its error), 130 when
+    interrupted (every line written is complete; --resume goes on).
+    """
+    from .batch import RESULTS_NAME, run_batch
+    from .io import read_manifest
+
+    cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
+                                  method=method, score=score, detector=detector, max_features=max_features,
+                                  ratio=ratio, escalate=escalate, max_pixels=max_pixels)
+    rows = read_manifest(manifest)
+    bar = _Progress(len(rows), "batch")
+    try:
+        summary = run_batch(rows, cfg, out_dir, seed=seed, workers=workers, resume=resume,
+                            save_overlays=save_overlays, scheduler=scheduler or scheduler_file, progress=bar)
+    finally:
+        bar.close()
+    click.echo(f"{summary.done} pair(s) run, {summary.skipped} already recorded, {summary.failed} failed "
+               f"in {summary.seconds:.1f} s -> {out_dir}/{RESULTS_NAME}")
+    if summary.interrupted:
+        click.echo("homog: interrupted; every line written is complete (--resume goes on)", err=True)
+        sys.exit(130)
+    if summary.failed:
+        sys.exit(EXIT_FAILED)
+
+
+@main.command("eval")
+@click.argument("manifest", type=str)
+@click.option("--results", "results_path", default=None, type=click.Path(dir_okay=False),
+              help="Score a batch's results.ndjson instead of running the pipeline.")
+@click.option("--estimators", default="homog", show_default=True,
+              help="Comma-separated robust methods run in the same pipeline, side by side.")
+@click.option("--baseline", "baseline_path", default=None, type=click.Path(dir_okay=False),
+              help="Compare with this baseline; exit 1 naming every regressed pair.")
+@click.option("--save-baseline", default=None, type=click.Path(dir_okay=False), help="Write a baseline here.")
+@click.option("--abs-tol", default=0.1, show_default=True, type=float, help="Regression tolerance, px.")
+@click.option("--rel-tol", default=0.25, show_default=True, type=float, help="Regression tolerance, relative.")
+@click.option("--junit", default=None, type=click.Path(dir_okay=False), help="JUnit XML, one testcase per pair.")
+@click.option("--markdown", default=None, type=click.Path(dir_okay=False), help="Markdown table of the summary.")
+@click.option("--plot", default=None, type=click.Path(dir_okay=False), help="PNG of the cumulative error curves.")
+@click.option("--json", "as_json", is_flag=True, help="Print the full evaluation as JSON on stdout.")
+@click.option("--workers", default=1, show_default=True, type=int)
+@pipeline_options
+@handle_errors
+def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, abs_tol, rel_tol, junit, markdown,
+             plot, as_json, workers, threshold, confidence, max_iters, method, score, seed, config_file, detector,
+             max_features, ratio, escalate, max_pixels):
+    """Score the pipeline against the ground truth of MANIFEST (CSV id,a,b,truth[,points])."""
+    import json as _json
+
+    from .batch import _load_existing, evaluate_manifest
+    from .evaluation import compare, junit_xml, markdown_table, plot_curves
+    from .io import atomic_write_text, check_output_file, read_json, read_manifest, write_image, write_json
+
+    cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
+                                  method=method, score=score, detector=detector, max_features=max_features,
+                                  ratio=ratio, escalate=escalate, max_pixels=max_pixels)
+    for path in (save_baseline, junit, markdown, plot):
+        if path:
+            check_output_file(path)
+    rows = read_manifest(manifest)
+    names = tuple(e.strip() for e in estimators.split(",") if e.strip())
+    results = None
+    if results_path:
+        from pathlib import Path
+
+        from .errors import InvalidInputError
+
+        if not Path(results_path).is_file():
+            raise InvalidInputError(f"{results_path}: no such results file")
+        results = _load_existing(Path(results_path))
+    baseline = read_json(baseline_path) if baseline_path else None
+    bar = _Progress(len(rows) * len(names), "eval")
+    try:
+        ev = evaluate_manifest(rows, cfg, estimators=names, seed=seed, results=results, workers=workers,
+                               progress=bar)
+    finally:
+        bar.close()
+    first = ev.scores[names[0]]
+    regressions = compare(first, baseline, abs_tol=abs_tol, rel_tol=rel_tol) if baseline is not None else None
+    if save_baseline:
+        write_json(save_baseline, ev.baseline(names[0]))
+    if junit:
+        atomic_write_text(junit, junit_xml(first, regressions))
+    if markdown:
+        atomic_write_text(markdown, markdown_table(ev))
+    if plot:
+        write_image(plot, plot_curves(ev))
+    d = ev.to_dict()
+    d.update(config=cfg.to_dict(), seed=seed, regressions=regressions)
+    if as_json:
+        click.echo(_json.dumps(d, indent=2, sort_keys=True, default=str))
+    else:
+        click.echo(markdown_table(ev), nl=False)
+    if regressions:
+        for r in regressions:
+            click.echo(f"homog: regression: {r['id']}: {r['why']}", err=True)
+        click.echo(f"homog: error: {len(regressions)} pair(s) regressed against {baseline_path}", err=True)
+        sys.exit(EXIT_FAILED)
+
+
 @main.command()
 @click.option("-o", "--output", "out_dir", default="homog-demo", show_default=True, type=click.Path(),
               help="Folder for the demo's outputs.")

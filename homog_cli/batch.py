@@ -1,0 +1,294 @@
+"""Many pairs: manifest rows in, one NDJSON line per pair out, on a process pool or a dask cluster.
+
+Every pair is independent and seeded, so its ``H`` is the same whatever the executor and the
+number of workers. Lines are appended as pairs finish (in completion order; ``id`` names the pair)
+by the parent process only, each written whole and flushed, so an interrupted batch leaves only
+complete lines; ``resume`` skips the pairs already recorded with the same inputs and config.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import re
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+
+from . import __version__
+from .config import Config
+from .errors import HomogError, InvalidInputError
+
+__all__ = ["sanitise_id", "pair_key", "run_pair", "run_batch", "evaluate_manifest", "BatchSummary", "RESULTS_NAME"]
+
+RESULTS_NAME = "results.ndjson"
+_SAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def sanitise_id(pair_id: str) -> str:
+    """A file-name-safe form of a pair id that can never leave its folder.
+
+    Characters outside ``[A-Za-z0-9._-]`` become ``_``, leading dots are dropped (no ``..``, no
+    hidden files), the length is capped, and when anything changed a short hash of the original id
+    is appended so that two ids never share a name.
+    """
+    safe = _SAFE.sub("_", pair_id).lstrip(".")[:80] or "pair"
+    if safe != pair_id:
+        safe = f"{safe}-{hashlib.sha256(pair_id.encode()).hexdigest()[:8]}"
+    return safe
+
+
+def _digest(path) -> str:
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+    except OSError:
+        return "unreadable"
+    return h.hexdigest()
+
+
+def pair_key(row: dict, config: Config, seed: int) -> str:
+    """What makes a result reusable: the id, the bytes of both images, the config and the seed."""
+    payload = {"id": row["id"], "a": _digest(row["a"]), "b": _digest(row["b"]), "config": config.to_dict(),
+               "seed": seed, "version": __version__}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:32]
+
+
+def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, save_overlays: bool = False,
+             key: str | None = None) -> dict:
+    """Align one manifest row; never raises for a bad pair: the record says ``status: failed``."""
+    from .io import read_image, write_image
+    from .pipeline import align_pair
+
+    t0 = time.perf_counter()
+    rec = {"id": row["id"], "a": str(row["a"]), "b": str(row["b"]), "key": key, "seed": seed}
+    try:
+        a = read_image(row["a"], config.pipeline.max_pixels)
+        b = read_image(row["b"], config.pipeline.max_pixels)
+        pair = align_pair(a, b, config, rng=seed)
+        d = pair.to_dict()
+        rec.update(status="ok" if pair.verdict != "failed" else "failed", H=d["H"], verdict=d["verdict"],
+                   reasons=d["reasons"], n_features_a=d["n_features_a"], n_features_b=d["n_features_b"],
+                   n_matches=d["n_matches"], n_inliers=d["n_inliers"], corner_uncertainty=d["corner_uncertainty"],
+                   detector=d["detector"], timings=d["timings"], size_a=d["size_a"])
+        if pair.verdict == "failed":
+            rec["error"] = "estimation failed: " + "; ".join(pair.quality.reasons)
+        if save_overlays and out_dir is not None and pair.verdict != "failed":
+            from .stitching import overlay
+
+            folder = Path(out_dir) / "overlays"
+            folder.mkdir(exist_ok=True)
+            write_image(folder / f"{sanitise_id(row['id'])}.png", overlay(a, b, pair.H))
+    except HomogError as exc:
+        rec.update(status="failed", error=str(exc).splitlines()[0])
+    except MemoryError:
+        rec.update(status="failed", error="out of memory")
+    except Exception as exc:  # a bug must not stop the batch either; it is recorded
+        rec.update(status="failed", error=f"internal error: {type(exc).__name__}: {exc}")
+    rec["seconds"] = round(time.perf_counter() - t0, 4)
+    return rec
+
+
+def _init_worker():
+    import cv2
+
+    cv2.setNumThreads(1)  # one OpenCV thread per worker: the pool is the parallelism
+
+
+@dataclass
+class BatchSummary:
+    total: int
+    done: int
+    skipped: int
+    failed: int
+    seconds: float
+    interrupted: bool = False
+
+
+def _load_existing(results: Path) -> list[dict]:
+    """Complete, parseable lines of an earlier run (a torn last line is dropped)."""
+    if not results.exists():
+        return []
+    out = []
+    for line in results.read_text(encoding="utf-8", errors="replace").splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(rec, dict) and "id" in rec:
+            out.append(rec)
+    return out
+
+
+def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, workers: int = 1, resume: bool = False,
+              save_overlays: bool = False, scheduler: str | None = None, progress=None) -> BatchSummary:
+    """Run every manifest row and append its record to ``out_dir/results.ndjson``.
+
+    Parameters
+    ----------
+    rows : list of dict
+        From :func:`homog_cli.io.read_manifest` (``id``, ``a``, ``b`` resolved).
+    workers : int
+        Processes (spawned, one OpenCV thread each); 1 runs in this process.
+    resume : bool
+        Skip pairs already recorded with the same key (:func:`pair_key`); records of other keys
+        for the same ids are dropped, so the file never holds an id twice.
+    scheduler : str, optional
+        Address of a dask.distributed scheduler (``tcp://host:port``), or a path to a scheduler
+        JSON file: run the same work there (needs ``pip install 'homog[dask]'``).
+    progress : callable, optional
+        Called with each record as it is written.
+
+    Raises
+    ------
+    InvalidInputError
+        ``workers < 1``, an unwritable ``out_dir``, or dask missing for ``scheduler``.
+    """
+    from .io import check_output_dir
+
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise InvalidInputError(f"workers: expected a positive integer, got {workers!r}")
+    out = check_output_dir(out_dir)
+    results = out / RESULTS_NAME
+    t0 = time.perf_counter()
+    keys = {r["id"]: pair_key(r, config, seed) for r in rows}
+    existing = _load_existing(results) if resume else []
+    keep = [rec for rec in existing if keys.get(rec["id"]) == rec.get("key")]
+    done_ids = {rec["id"] for rec in keep}
+    if resume:
+        # Rewrite without stale or duplicate lines before appending.
+        from .io import atomic_write_text
+
+        seen, lines = set(), []
+        for rec in keep:
+            if rec["id"] not in seen:
+                seen.add(rec["id"])
+                lines.append(json.dumps(rec, sort_keys=True))
+        atomic_write_text(results, "".join(line + "\n" for line in lines))
+    elif results.exists():
+        results.unlink()
+    todo = [r for r in rows if r["id"] not in done_ids]
+    summary = BatchSummary(total=len(rows), done=0, skipped=len(rows) - len(todo), failed=0, seconds=0.0)
+    args = [(r, config, seed, str(out), save_overlays, keys[r["id"]]) for r in todo]
+
+    fh = open(results, "a", encoding="utf-8")  # noqa: SIM115 - kept open for the run, closed below
+
+    def emit(rec):
+        fh.write(json.dumps(rec, sort_keys=True) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+        summary.done += 1
+        summary.failed += rec["status"] != "ok"
+        if progress:
+            progress(rec)
+
+    try:
+        if scheduler:
+            _run_dask(scheduler, args, emit)
+        elif workers == 1 or len(args) <= 1:
+            _init_worker()
+            for a in args:
+                emit(run_pair(*a))
+        else:
+            import multiprocessing as mp
+
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                     initializer=_init_worker) as pool:
+                pending = {pool.submit(run_pair, *a) for a in args}
+                try:
+                    while pending:
+                        finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                        for f in finished:
+                            emit(f.result())
+                except KeyboardInterrupt:
+                    for f in pending:
+                        f.cancel()
+                    raise
+    except KeyboardInterrupt:
+        summary.interrupted = True
+    finally:
+        fh.close()
+    summary.seconds = time.perf_counter() - t0
+    return summary
+
+
+def _run_dask(scheduler: str, args: list, emit) -> None:
+    try:
+        from distributed import Client, as_completed
+    except ImportError as exc:
+        raise InvalidInputError("--scheduler needs dask.distributed: pip install 'homog[dask]'") from exc
+    if os.path.exists(scheduler):
+        client = Client(scheduler_file=scheduler)
+    else:
+        client = Client(scheduler)
+    try:
+        futures = [client.submit(run_pair, *a, pure=False) for a in args]
+        for fut in as_completed(futures):
+            emit(fut.result())
+    finally:
+        client.close()
+
+
+# ----------------------------------------------------------------------------- evaluation runs
+def _score_record(rec: dict, row: dict, estimator: str):
+    """A :class:`~homog_cli.evaluation.PairScore` from a batch record and its manifest row."""
+    import numpy as np
+
+    from .evaluation import PairScore
+    from .geometry import corner_error, transfer_error
+    from .io import read_homography, read_image, read_matches
+
+    if row.get("truth") is None:
+        raise InvalidInputError(f"pair {row['id']!r}: the manifest gives no truth (column 'truth')")
+    H_true = read_homography(row["truth"])
+    secs = float(rec.get("seconds", 0.0))
+    if rec.get("status") != "ok" or rec.get("H") is None:
+        return PairScore(row["id"], estimator, math.inf, secs, "failed", rec.get("error", ""))
+    H = np.asarray(rec["H"], float)
+    size = rec.get("size_a")
+    if size is None:
+        img = read_image(row["a"])
+        size = (img.shape[1], img.shape[0])
+    err = corner_error(H, H_true, *size)
+    point_err = None
+    if row.get("points"):
+        src, dst, _ = read_matches(row["points"])
+        point_err = float(np.mean(transfer_error(H, src, dst)))
+    return PairScore(row["id"], estimator, err, secs, "ok", "", point_err)
+
+
+def evaluate_manifest(rows: list[dict], config: Config, *, estimators=("homog",), seed: int = 0,
+                      results: list[dict] | None = None, workers: int = 1, progress=None):
+    """Run (or read from ``results``) every pair for each estimator and score it against its truth.
+
+    ``estimators`` are robust methods of :data:`homog_cli.config.METHODS` run inside the same
+    pipeline (``homog`` is the default configuration). Returns an
+    :class:`~homog_cli.evaluation.Evaluation`.
+    """
+    import dataclasses
+    import tempfile
+
+    from .config import METHODS
+    from .evaluation import Evaluation
+
+    bad = [e for e in estimators if e not in METHODS]
+    if bad:
+        raise InvalidInputError(f"estimators: unknown {bad[0]!r}; expected some of {', '.join(METHODS)}")
+    scores = {}
+    for est in estimators:
+        if results is not None and est == estimators[0]:
+            by_id = {r["id"]: r for r in results}
+            recs = [by_id.get(row["id"], {"status": "failed", "error": "no result recorded"}) for row in rows]
+        else:
+            cfg = dataclasses.replace(config, robust=dataclasses.replace(config.robust, method=est))
+            with tempfile.TemporaryDirectory(prefix="homog-eval-") as tmp:
+                run_batch(rows, cfg, tmp, seed=seed, workers=workers, progress=progress)
+                by_id = {r["id"]: r for r in _load_existing(Path(tmp) / RESULTS_NAME)}
+            recs = [by_id[row["id"]] for row in rows]
+        scores[est] = [_score_record(rec, row, est) for rec, row in zip(recs, rows)]
+    return Evaluation(scores)

@@ -1,0 +1,192 @@
+"""Evaluation against ground truth: per-pair corner error, success rates, AUC, baselines, reports.
+
+The metric is the mean corner error of image a (:func:`homog_cli.geometry.corner_error`, the
+HPatches metric) in px; a failed pair counts as an infinite error. ``AUC@t`` is the area under the
+cumulative error curve from 0 to ``t`` px divided by ``t`` (1 = every pair exact).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import __version__
+from .errors import InvalidInputError
+
+__all__ = ["PairScore", "Evaluation", "summarise", "auc", "compare", "junit_xml", "markdown_table",
+           "plot_curves", "SUCCESS_PX", "AUC_PX"]
+
+SUCCESS_PX = (1, 3, 5, 10)
+AUC_PX = (3, 5, 10)
+
+
+@dataclass(frozen=True)
+class PairScore:
+    id: str
+    estimator: str
+    error: float  # px, inf when failed
+    seconds: float
+    status: str  # ok | failed
+    message: str = ""
+    point_error: float | None = None
+
+
+def auc(errors: np.ndarray, t: float) -> float:
+    """Area under the cumulative curve of ``errors`` from 0 to ``t``, over ``t`` (exact, piecewise)."""
+    e = np.sort(np.asarray(errors, float))
+    n = e.size
+    if n == 0:
+        return 0.0
+    e = np.minimum(e, t)
+    # recall(x) = #(e <= x) / n is a step function; its integral over [0, t] is sum(t - e_i) / n.
+    return float(np.sum(t - e) / (n * t))
+
+
+def summarise(scores: list[PairScore]) -> dict:
+    """Success at 1/3/5/10 px, AUC@3/5/10, median error, failures, median and total time."""
+    e = np.array([s.error for s in scores], float)
+    finite = e[np.isfinite(e)]
+    secs = np.array([s.seconds for s in scores], float)
+    return {
+        "n": len(scores),
+        "success": {f"{t}px": float(np.mean(e < t)) if e.size else 0.0 for t in SUCCESS_PX},
+        "auc": {f"{t}px": auc(np.where(np.isfinite(e), e, np.inf), t) for t in AUC_PX},
+        # None when more than half failed (JSON has no infinity).
+        "median_error": float(np.median(e)) if e.size and np.isfinite(np.median(e)) else None,
+        "failures": int(sum(s.status != "ok" for s in scores)),
+        "median_seconds": float(np.median(secs)) if secs.size else None,
+        "total_seconds": float(secs.sum()),
+        "finite_mean_error": float(finite.mean()) if finite.size else None,
+    }
+
+
+@dataclass
+class Evaluation:
+    """Scores of every estimator on every pair, with their summaries."""
+
+    scores: dict  # estimator -> list[PairScore]
+    summaries: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.summaries = {k: summarise(v) for k, v in self.scores.items()}
+
+    def to_dict(self) -> dict:
+        return {
+            "estimators": list(self.scores),
+            "summary": self.summaries,
+            "pairs": {k: [{"id": s.id, "error": (None if not math.isfinite(s.error) else s.error),
+                           "status": s.status, "seconds": s.seconds, "message": s.message,
+                           "point_error": s.point_error} for s in v] for k, v in self.scores.items()},
+            "version": __version__,
+        }
+
+    def baseline(self, estimator: str | None = None) -> dict:
+        """The per-pair errors of one estimator, as ``--save-baseline`` writes them."""
+        estimator = estimator or next(iter(self.scores))
+        return {"estimator": estimator, "version": __version__,
+                "pairs": {s.id: (None if not math.isfinite(s.error) else round(s.error, 6))
+                          for s in self.scores[estimator]},
+                "summary": self.summaries[estimator]}
+
+
+def compare(scores: list[PairScore], baseline: dict, *, abs_tol: float = 0.1, rel_tol: float = 0.25,
+            solved_px: float = 10.0) -> list[dict]:
+    """Pairs that regressed against ``baseline``: error above ``base * (1 + rel_tol) + abs_tol`` px,
+    or failed where the baseline had an error under ``solved_px``. Pairs absent from the baseline are
+    not judged.
+
+    Raises
+    ------
+    InvalidInputError
+        A baseline without a ``pairs`` table.
+    """
+    if not isinstance(baseline, dict) or not isinstance(baseline.get("pairs"), dict):
+        raise InvalidInputError("baseline: expected a JSON object with a 'pairs' table (as --save-baseline writes)")
+    regressions = []
+    for s in scores:
+        if s.id not in baseline["pairs"]:
+            continue
+        base = baseline["pairs"][s.id]
+        base = math.inf if base is None else float(base)
+        limit = base * (1 + rel_tol) + abs_tol
+        if not math.isfinite(s.error) and base < solved_px:
+            regressions.append({"id": s.id, "error": None, "baseline": base, "by": None,
+                                "why": f"failed ({s.message}); baseline {base:.3f} px"})
+        elif math.isfinite(s.error) and s.error > limit:
+            regressions.append({"id": s.id, "error": s.error, "baseline": None if not math.isfinite(base) else base,
+                                "by": s.error - base,
+                                "why": f"{s.error:.3f} px against {base:.3f} px (+{s.error - base:.3f} px)"})
+    return regressions
+
+
+def junit_xml(scores: list[PairScore], regressions: list[dict] | None, name: str = "homog eval",
+              success_px: float = 3.0) -> str:
+    """JUnit XML, one testcase per pair: a failure when it regressed (or, without a baseline, when its
+    error is not under ``success_px``)."""
+    from xml.sax.saxutils import quoteattr
+
+    judge_by_baseline = regressions is not None
+    regressed = {r["id"]: r for r in (regressions or [])}
+    cases, failures = [], 0
+    for s in scores:
+        attrs = f'classname={quoteattr(name)} name={quoteattr(s.id)} time="{s.seconds:.3f}"'
+        msg = None
+        if s.id in regressed:
+            msg = "regressed: " + regressed[s.id]["why"]
+        elif not judge_by_baseline and not s.error < success_px:
+            msg = f"error {s.error:.3f} px is not under {success_px} px"
+        if msg:
+            failures += 1
+            cases.append(f"  <testcase {attrs}><failure message={quoteattr(msg)}/></testcase>")
+        else:
+            cases.append(f"  <testcase {attrs}/>")
+    total = sum(s.seconds for s in scores)
+    return (f'<?xml version="1.0" encoding="utf-8"?>\n<testsuite name={quoteattr(name)} tests="{len(scores)}" '
+            f'failures="{failures}" errors="0" time="{total:.3f}">\n' + "\n".join(cases) + "\n</testsuite>\n")
+
+
+def markdown_table(ev: Evaluation) -> str:
+    """The summary of every estimator as a Markdown table."""
+    head = ("| estimator | " + " | ".join(f"@{t}px" for t in SUCCESS_PX) + " | " + " | ".join(f"AUC@{t}" for t in AUC_PX)
+            + " | median err (px) | failures | median s |")
+    sep = "|" + "---|" * (3 + len(SUCCESS_PX) + len(AUC_PX) + 1)
+    rows = []
+    for name, s in ev.summaries.items():
+        med = "inf" if s["median_error"] is None or not math.isfinite(s["median_error"]) else f"{s['median_error']:.3f}"
+        rows.append(f"| {name} | " + " | ".join(f"{s['success'][f'{t}px']:.2f}" for t in SUCCESS_PX) + " | "
+                    + " | ".join(f"{s['auc'][f'{t}px']:.3f}" for t in AUC_PX)
+                    + f" | {med} | {s['failures']} | {s['median_seconds']:.2f} |")
+    return "\n".join([head, sep, *rows]) + "\n"
+
+
+def plot_curves(ev: Evaluation, max_px: float = 10.0, size=(720, 480)) -> np.ndarray:
+    """Cumulative error curves (fraction of pairs under x px, x from 0 to ``max_px``) drawn with
+    OpenCV as a BGR image; one colour per estimator, legend included."""
+    import cv2
+
+    w, h = size
+    img = np.full((h, w, 3), 255, np.uint8)
+    x0, y0, x1, y1 = 60, 20, w - 20, h - 50
+    cv2.rectangle(img, (x0, y0), (x1, y1), (0, 0, 0), 1)
+    for t in range(0, int(max_px) + 1):
+        x = int(x0 + (x1 - x0) * t / max_px)
+        cv2.line(img, (x, y1), (x, y1 + 5), (0, 0, 0), 1)
+        cv2.putText(img, str(t), (x - 5, y1 + 20), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    for f in (0, 0.25, 0.5, 0.75, 1.0):
+        y = int(y1 - (y1 - y0) * f)
+        cv2.line(img, (x0 - 5, y), (x0, y), (0, 0, 0), 1)
+        cv2.putText(img, f"{f:.2f}", (x0 - 45, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "mean corner error (px)", (x0 + 180, h - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1,
+                cv2.LINE_AA)
+    colours = [(200, 60, 0), (0, 140, 0), (0, 0, 220), (160, 0, 160), (0, 140, 200), (90, 90, 90)]
+    xs = np.linspace(0, max_px, 200)
+    for k, (name, scores) in enumerate(ev.scores.items()):
+        e = np.array([s.error for s in scores], float)
+        frac = [(e <= x).mean() if e.size else 0.0 for x in xs]
+        pts = np.array([[x0 + (x1 - x0) * x / max_px, y1 - (y1 - y0) * f] for x, f in zip(xs, frac)], np.int32)
+        colour = colours[k % len(colours)]
+        cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)
+        cv2.putText(img, name, (x1 - 200, y1 - 20 - 18 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1, cv2.LINE_AA)
+    return img
