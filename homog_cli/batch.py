@@ -217,6 +217,12 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
     return summary
 
 
+def _run_pair_single_threaded(*args):
+    """:func:`run_pair` in a dask worker, with one OpenCV thread like a pool worker."""
+    _init_worker()
+    return run_pair(*args)
+
+
 def _run_dask(scheduler: str, args: list, emit) -> None:
     try:
         from distributed import Client, as_completed
@@ -227,7 +233,7 @@ def _run_dask(scheduler: str, args: list, emit) -> None:
     else:
         client = Client(scheduler)
     try:
-        futures = [client.submit(run_pair, *a, pure=False) for a in args]
+        futures = [client.submit(_run_pair_single_threaded, *a, pure=False) for a in args]
         for fut in as_completed(futures):
             emit(fut.result())
     finally:

@@ -186,6 +186,9 @@ def _knn(desc_a: np.ndarray, desc_b: np.ndarray, binary: bool, matcher: str, k: 
         else:
             params = dict(algorithm=1, trees=4)  # randomised kd-trees
         flann = cv2.FlannBasedMatcher(params, dict(checks=64))
+        # FLANN's randomised trees draw from OpenCV's global generator: seed it so that the same
+        # images give the same matches in any process, any number of times.
+        cv2.setRNGSeed(0x5EED)
         raw = flann.knnMatch(desc_a, desc_b, k=k)
     else:
         bf = cv2.BFMatcher(cv2.NORM_HAMMING if binary else cv2.NORM_L2)

@@ -33,6 +33,13 @@ def test_align_pair_is_deterministic(medium_scene):
     assert np.array_equal(a.H, b.H) and np.array_equal(a.robust.inliers, b.robust.inliers)
 
 
+def test_flann_matching_is_deterministic(medium_scene):
+    cfg = Config(matching=MatchConfig(matcher="flann"), pipeline=PipelineConfig(escalate=False))
+    a = align_pair(medium_scene.image_a, medium_scene.image_b, cfg)
+    b = align_pair(medium_scene.image_a, medium_scene.image_b, cfg)
+    assert np.array_equal(a.H, b.H) and a.n_matches == b.n_matches
+
+
 def test_guided_matching_adds_inliers():
     scene = render_scene("hard", rng=scene_seed(2, 0))
     on = align_pair(scene.image_a, scene.image_b, Config(pipeline=PipelineConfig(escalate=False)))
