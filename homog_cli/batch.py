@@ -66,6 +66,10 @@ def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, s
     from .pipeline import align_pair
 
     t0 = time.perf_counter()
+    if os.environ.get("HOMOG_FAULT_CRASH_ID") == row["id"]:
+        # Fault injection for the reliability tests: this worker dies the way an out-of-memory
+        # kill or a crash in native code would, without cleanup.
+        os._exit(70)
     rec = {"id": row["id"], "a": str(row["a"]), "b": str(row["b"]), "key": key, "seed": seed}
     try:
         a = read_image(row["a"], config.pipeline.max_pixels)
@@ -170,18 +174,25 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
                 seen.add(rec["id"])
                 lines.append(json.dumps(rec, sort_keys=True))
         atomic_write_text(results, "".join(line + "\n" for line in lines))
-    elif results.exists():
+    elif results.is_file():
         results.unlink()
     todo = [r for r in rows if r["id"] not in done_ids]
     summary = BatchSummary(total=len(rows), done=0, skipped=len(rows) - len(todo), failed=0, seconds=0.0)
     args = [(r, config, seed, str(out), save_overlays, keys[r["id"]]) for r in todo]
 
-    fh = open(results, "a", encoding="utf-8")  # noqa: SIM115 - kept open for the run, closed below
+    try:
+        fh = open(results, "a", encoding="utf-8")  # noqa: SIM115 - kept open for the run, closed below
+    except OSError as exc:
+        raise InvalidInputError(f"{results}: cannot open the results file for writing ({exc.strerror or exc})") from exc
 
     def emit(rec):
-        fh.write(json.dumps(rec, sort_keys=True) + "\n")
-        fh.flush()
-        os.fsync(fh.fileno())
+        try:
+            fh.write(json.dumps(rec, sort_keys=True) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        except OSError as exc:
+            raise HomogError(f"{results}: cannot write ({exc.strerror or exc}); every line before this pair is "
+                             f"complete, and --resume goes on from there") from exc
         summary.done += 1
         summary.failed += rec["status"] != "ok"
         if progress:
@@ -195,26 +206,75 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
             for a in args:
                 emit(run_pair(*a))
         else:
-            import multiprocessing as mp
-
-            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                     initializer=_init_worker) as pool:
-                pending = {pool.submit(run_pair, *a) for a in args}
-                try:
-                    while pending:
-                        finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                        for f in finished:
-                            emit(f.result())
-                except KeyboardInterrupt:
-                    for f in pending:
-                        f.cancel()
-                    raise
+            _run_pool(args, workers, emit)
     except KeyboardInterrupt:
         summary.interrupted = True
     finally:
         fh.close()
     summary.seconds = time.perf_counter() - t0
     return summary
+
+
+def _new_pool(workers: int):
+    import multiprocessing as mp
+
+    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_init_worker)
+
+
+def _isolated(a) -> dict:
+    """Retry one pair alone in a fresh process; a second death marks it failed."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    with _new_pool(1) as pool:
+        try:
+            return pool.submit(run_pair, *a).result()
+        except BrokenProcessPool:
+            row, _, seed, _, _, key = a
+            return {"id": row["id"], "a": str(row["a"]), "b": str(row["b"]), "key": key, "seed": seed,
+                    "status": "failed", "error": "the worker process died on this pair twice", "seconds": 0.0}
+
+
+def _run_pool(args: list, workers: int, emit) -> None:
+    """A spawned pool that keeps at most ``workers`` pairs in flight, so that when a worker dies
+    (killed, out of memory, a crash in native code) the pairs it may have held are known: each is
+    retried once alone, and recorded as failed if it dies again; the batch goes on."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    queue = iter(args)
+    inflight = {}
+    pool = _new_pool(workers)
+    try:
+        def fill():
+            while len(inflight) < workers:
+                a = next(queue, None)
+                if a is None:
+                    return
+                inflight[pool.submit(run_pair, *a)] = a
+
+        fill()
+        while inflight:
+            done, _ = wait(inflight, return_when=FIRST_COMPLETED)
+            broken = []
+            for f in done:
+                a = inflight.pop(f)
+                try:
+                    emit(f.result())
+                except BrokenProcessPool:
+                    broken.append(a)
+            if broken:
+                broken += list(inflight.values())
+                inflight.clear()
+                pool.shutdown(wait=False, cancel_futures=True)
+                for a in broken:
+                    emit(_isolated(a))
+                pool = _new_pool(workers)
+            fill()
+    except KeyboardInterrupt:
+        for f in inflight:
+            f.cancel()
+        raise
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
 
 
 def _run_pair_single_threaded(*args):

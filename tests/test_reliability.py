@@ -1,0 +1,110 @@
+"""Faults and hostile conditions: dying workers, Ctrl-C, a full disk, determinism of outputs."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from homog_cli.batch import RESULTS_NAME, run_batch
+from homog_cli.cli import main
+from homog_cli.config import Config, PipelineConfig
+from homog_cli.errors import HomogError
+from homog_cli.io import read_manifest
+
+from conftest import SUITE
+
+FAST = Config(pipeline=PipelineConfig(escalate=False))
+
+
+def _lines(folder):
+    return [json.loads(line) for line in (Path(folder) / RESULTS_NAME).read_text().splitlines()]
+
+
+def test_a_worker_that_dies_is_retried_once_then_failed_and_the_batch_finishes(tmp_path, monkeypatch):
+    rows = read_manifest(SUITE / "manifest.csv")[:5]
+    monkeypatch.setenv("HOMOG_FAULT_CRASH_ID", rows[2]["id"])
+    s = run_batch(rows, FAST, tmp_path / "out", workers=2)
+    recs = {r["id"]: r for r in _lines(tmp_path / "out")}
+    assert sorted(recs) == sorted(r["id"] for r in rows)  # every pair, once
+    assert recs[rows[2]["id"]]["status"] == "failed" and "died" in recs[rows[2]["id"]]["error"]
+    assert all(recs[r["id"]]["status"] == "ok" for r in rows if r["id"] != rows[2]["id"])
+    assert s.failed == 1
+
+
+def test_ctrl_c_leaves_complete_lines_and_resume_finishes(tmp_path):
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "homog_cli.cli", "batch", str(SUITE / "manifest.csv"), "-o", str(out),
+           "--workers", "2", "--no-escalate"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    results = out / RESULTS_NAME
+    deadline = time.time() + 240
+    while time.time() < deadline and not (results.exists() and results.read_text().count("\n") >= 2):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    recs = _lines(out)  # every line parses: none is torn
+    assert 2 <= len(recs) < 24
+    res = CliRunner().invoke(main, ["batch", str(SUITE / "manifest.csv"), "-o", str(out), "--resume",
+                                    "--no-escalate"])
+    assert res.exit_code == 0, res.output
+    ids = [r["id"] for r in _lines(out)]
+    assert len(ids) == 24 and len(set(ids)) == 24
+
+
+def test_disk_full_is_a_clear_error_and_corrupts_nothing(tmp_path, monkeypatch):
+    rows = read_manifest(SUITE / "manifest.csv")[:3]
+    calls = {"n": 0}
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        calls["n"] += 1
+        if calls["n"] >= 2:
+            raise OSError(28, "No space left on device")
+        return real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    with pytest.raises(HomogError, match="No space left"):
+        run_batch(rows, FAST, tmp_path / "out")
+    monkeypatch.undo()
+    recs = _lines(tmp_path / "out")  # what is there parses
+    assert recs and recs[0]["id"] == rows[0]["id"]
+
+
+def test_unwritable_results_file_is_exit_2(tmp_path):
+    out = tmp_path / "out"
+    (out / RESULTS_NAME).mkdir(parents=True)  # a folder where the results file should be
+    res = CliRunner().invoke(main, ["batch", str(SUITE / "manifest.csv"), "-o", str(out), "--no-escalate"])
+    assert res.exit_code == 2 and "results file" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+
+
+VARYING = {"timings", "seconds", "ms"}
+
+
+def _strip(obj):
+    if isinstance(obj, dict):
+        return {k: _strip(v) for k, v in obj.items() if k not in VARYING}
+    if isinstance(obj, list):
+        return [_strip(v) for v in obj]
+    return obj
+
+
+def test_same_command_twice_gives_the_same_json_apart_from_timings(tmp_path):
+    row = read_manifest(SUITE / "manifest.csv")[3]
+    outs = []
+    for k in range(2):
+        res = CliRunner().invoke(main, ["estimate", str(row["a"]), str(row["b"]), "--json"])
+        assert res.exit_code == 0, res.output
+        outs.append(_strip(json.loads(res.stdout)))
+    assert outs[0] == outs[1]
+    for k in range(2):
+        run_batch([row], FAST, tmp_path / f"b{k}")
+    assert _strip(_lines(tmp_path / "b0")) == _strip(_lines(tmp_path / "b1"))
