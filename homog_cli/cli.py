@@ -195,6 +195,15 @@ def resolve_config(config_file, **flags):
     return cfg
 
 
+def _check_outputs(*paths) -> None:
+    """Before any work: every output that was asked for can be written."""
+    from .io import check_output_file
+
+    for path in paths:
+        if path:
+            check_output_file(path)
+
+
 def write_or_print_json(obj, output, as_json: bool) -> None:
     """JSON to ``-o FILE`` (atomically) and/or stdout; logs never go to stdout."""
     from .io import to_json_text, write_json
@@ -358,9 +367,7 @@ def estimate(image_a, image_b, threshold, confidence, max_iters, method, score, 
     cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
                                   method=method, score=score, detector=detector, max_features=max_features,
                                   ratio=ratio, escalate=escalate, max_pixels=max_pixels)
-    for path in (output, draw_matches, overlay_path, warped):
-        if path:
-            check_output_file(path)
+    _check_outputs(output, draw_matches, overlay_path, warped)
     a = read_image(image_a, cfg.pipeline.max_pixels)
     b = read_image(image_b, cfg.pipeline.max_pixels)
     pair = align_pair(a, b, cfg, rng=seed)
@@ -605,9 +612,7 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
     cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
                                   method=method, score=score, detector=detector, max_features=max_features,
                                   ratio=ratio, escalate=escalate, max_pixels=max_pixels)
-    for path in (save_baseline, junit, markdown, plot):
-        if path:
-            check_output_file(path)
+    _check_outputs(save_baseline, junit, markdown, plot)
     rows = read_manifest(manifest)
     names = tuple(e.strip() for e in estimators.split(",") if e.strip())
     results = None

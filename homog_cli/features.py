@@ -21,6 +21,7 @@ import numpy as np
 
 from .config import FeatureConfig, MatchConfig
 from .errors import InvalidInputError
+from .geometry import apply_homography, pixel_scale
 
 __all__ = ["Keypoints", "Matches", "to_grey", "to_bgr8", "detect", "match", "guided_match", "draw_matches",
            "DETECTORS"]
@@ -164,9 +165,7 @@ def detect(grey: np.ndarray, config: FeatureConfig | None = None, mask: np.ndarr
         order = np.argsort([-k.response for k in kps], kind="stable")[:cap]
         kps = [kps[i] for i in order]
         desc = desc[order]
-    pts = np.array([k.pt for k in kps], dtype=np.float64)
-    pts[:, 0] = (pts[:, 0] + 0.5) / sx - 0.5
-    pts[:, 1] = (pts[:, 1] + 0.5) / sy - 0.5
+    pts = apply_homography(pixel_scale(1.0 / sx, 1.0 / sy), np.array([k.pt for k in kps], dtype=np.float64))
     sizes = np.array([k.size for k in kps], dtype=np.float64) / (0.5 * (sx + sy))
     if name == "rootsift":
         desc = desc.astype(np.float32)

@@ -51,6 +51,7 @@ __all__ = [
     "image_corners",
     "corner_error",
     "rotation_matrix",
+    "pixel_scale",
 ]
 
 #: Below this ratio ``|H[2, 2]| / ||H||_F`` the homography is scaled to unit norm instead.
@@ -198,6 +199,16 @@ def hartley_normalization(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     s = np.sqrt(2.0) / mean_dist
     T = np.array([[s, 0.0, -s * centroid[0]], [0.0, s, -s * centroid[1]], [0.0, 0.0, 1.0]])
     return T, centred * s
+
+
+def pixel_scale(sx: float, sy: float | None = None) -> np.ndarray:
+    """The homography of resizing an image by ``(sx, sy)`` under the pixel-centre convention.
+
+    Pixel edges scale, so a centre at ``x`` goes to ``sx (x + 0.5) - 0.5``: the matrix
+    ``[[sx, 0, (sx - 1) / 2], [0, sy, (sy - 1) / 2], [0, 0, 1]]`` (what ``cv2.resize`` does).
+    """
+    sy = sx if sy is None else sy
+    return np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
 
 
 # ----------------------------------------------------------------------------- plane model

@@ -11,7 +11,7 @@ import numpy as np
 
 from .errors import CanvasError, InvalidInputError
 from .features import to_bgr8
-from .geometry import apply_homography, check_homography
+from .geometry import apply_homography, check_homography, pixel_scale
 
 __all__ = ["warp_image", "warp_to_canvas", "overlay", "outline", "canvas_bounds", "mosaic"]
 
@@ -188,6 +188,12 @@ def _border_distance(h: int, w: int) -> np.ndarray:
     return cv2.distanceTransform(inner, cv2.DIST_L2, 3)[1:-1, 1:-1].astype(np.float32)
 
 
+def _work_canvas(W: int, H: int, work_pixels: int) -> tuple[np.ndarray, int, int]:
+    """A downscaled stand-in of a ``W x H`` canvas with at most ``work_pixels``: ``(S, w, h)``."""
+    s = min(1.0, float(np.sqrt(work_pixels / max(1, W * H))))
+    return pixel_scale(s), max(1, int(round(W * s))), max(1, int(round(H * s)))
+
+
 def gain_compensation(images: list[np.ndarray], transforms: list[np.ndarray], size: tuple[int, int],
                       sigma_n: float = 10.0, sigma_g: float = 0.1, work_pixels: int = 500_000) -> np.ndarray:
     """One gain per image that equalises their mean intensities where they overlap.
@@ -198,9 +204,7 @@ def gain_compensation(images: list[np.ndarray], transforms: list[np.ndarray], si
     import cv2
 
     W, Hc = size
-    s = min(1.0, float(np.sqrt(work_pixels / max(1, W * Hc))))
-    S = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]])
-    w, h = max(1, int(round(W * s))), max(1, int(round(Hc * s)))
+    S, w, h = _work_canvas(W, Hc, work_pixels)
     greys, masks = [], []
     for img, T in zip(images, transforms):
         g = cv2.cvtColor(to_bgr8(img), cv2.COLOR_BGR2GRAY).astype(np.float32)
@@ -360,9 +364,7 @@ def _seam_masks(images, Tc, size, work_pixels: int = 400_000):
     import cv2
 
     W, Hc = size
-    s = min(1.0, float(np.sqrt(work_pixels / max(1, W * Hc))))
-    S = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]])
-    w, h = max(1, int(round(W * s))), max(1, int(round(Hc * s)))
+    S, w, h = _work_canvas(W, Hc, work_pixels)
     imgs, masks = [], []
     for im, T in zip(images, Tc):
         bgr = to_bgr8(im)

@@ -28,7 +28,7 @@ import numpy as np
 
 from . import __version__
 from .errors import InvalidInputError
-from .geometry import apply_homography, homography_from_plane, normalize_homography, rotation_matrix
+from .geometry import apply_homography, homography_from_plane, normalize_homography, pixel_scale, rotation_matrix
 
 __all__ = [
     "Nuisances",
@@ -233,7 +233,7 @@ def render_view(texture: np.ndarray, H_tv: np.ndarray, width: int, height: int, 
         # Capped: only a plane seen nearly edge-on gets here, and a huge kernel costs minutes.
         sigma = min(4.0, 0.5 * math.sqrt(residual**2 - 1.0))
         src = cv2.GaussianBlur(src, (0, 0), sigma, borderType=cv2.BORDER_REFLECT101)
-    S = np.array([[s, 0.0, (s - 1) / 2.0], [0.0, s, (s - 1) / 2.0], [0.0, 0.0, 1.0]])
+    S = pixel_scale(s)
     mode = cv2.BORDER_REFLECT101 if border == "reflect" else cv2.BORDER_CONSTANT
     fine = cv2.warpPerspective(src, S @ H_tv, (width * s, height * s), flags=cv2.INTER_LINEAR,
                                borderMode=mode, borderValue=0)

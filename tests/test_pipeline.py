@@ -50,19 +50,16 @@ def test_guided_matching_adds_inliers():
 
 
 def test_downscaled_detection_maps_keypoints_back_exactly():
-    # b is rendered at twice the size, so only b is downscaled for detection: a half-pixel slip in
+    # b is rendered at twice the size and only b is downscaled for detection: a half-pixel slip in
     # mapping its keypoints back would show as ~0.5 px of corner error.
-    scene = render_scene("easy", rng=scene_seed(4, 0))
+    from homog_cli.geometry import pixel_scale
+
     big = render_scene("easy", rng=scene_seed(4, 0), width=1280, height=960)
-    S = np.array([[2.0, 0, 0.5], [0, 2.0, 0.5], [0, 0, 1]])  # pixel centres: x_big = 2 x + 0.5
-    H_truth = np.linalg.inv(S) @ big.H @ S  # a (640x480 grid of the big a) -> b at 640x480
-    cfg = Config(features=FeatureConfig(max_size=640), pipeline=PipelineConfig(escalate=False))
     small_a = cv2.resize(big.image_a, (640, 480), interpolation=cv2.INTER_AREA)
+    cfg = Config(features=FeatureConfig(max_size=640), pipeline=PipelineConfig(escalate=False))
     pair = align_pair(small_a, big.image_b, cfg)
-    H_small_to_big = S @ H_truth @ np.linalg.inv(S) @ S  # a small -> b big
-    H_expected = big.H @ S
+    H_expected = big.H @ pixel_scale(2.0)  # small a -> big a -> big b
     assert corner_error(pair.H, H_expected, 640, 480) < 0.3
-    del scene, H_small_to_big
 
 
 def test_input_kinds(medium_scene):
