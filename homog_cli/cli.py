@@ -109,6 +109,16 @@ def main(verbose: int, quiet: int, debug: bool) -> None:
     _setup_logging(verbose, quiet)
 
 
+def _note_cold_cache() -> None:
+    """Say so on stderr when numba has not compiled the estimator yet (the first run pays ~20-60 s)."""
+    from pathlib import Path
+
+    cache = Path(__file__).resolve().parent / "__pycache__"
+    if not any(cache.glob("_kernels.ransac_loop-*.nbi")):
+        click.echo("homog: compiling the estimator's kernels once (20-60 s); later runs load them from the cache",
+                   err=True)
+
+
 @main.command()
 @click.option("-o", "--output", "out_dir", required=True, type=click.Path(),
               help="Folder to write the pairs and manifest.csv into.")
@@ -673,6 +683,7 @@ def demo(out_dir, preset, seed):
 
     t0 = time.perf_counter()
     out = check_output_dir(out_dir)
+    _note_cold_cache()
     scene = render_scene(preset, rng=scene_seed(seed, 0), seed=seed)
     pair = align_pair(scene.image_a, scene.image_b, Config(), rng=seed)
     err = corner_error(pair.H, scene.H, *scene.size)
