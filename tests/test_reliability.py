@@ -41,7 +41,10 @@ def test_ctrl_c_leaves_complete_lines_and_resume_finishes(tmp_path):
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "homog_cli.cli", "batch", str(SUITE / "manifest.csv"), "-o", str(out),
            "--workers", "2", "--no-escalate"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # A shell without job control starts background jobs with SIGINT ignored, and children inherit
+    # that: give the batch the default disposition, as a terminal would.
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     results = out / RESULTS_NAME
     deadline = time.time() + 240
     while time.time() < deadline and not (results.exists() and results.read_text().count("\n") >= 2):
