@@ -175,29 +175,39 @@ def detect(grey: np.ndarray, config: FeatureConfig | None = None, mask: np.ndarr
 
 
 def _knn(desc_a: np.ndarray, desc_b: np.ndarray, binary: bool, matcher: str, k: int = 2):
-    """k nearest neighbours of each row of ``desc_a`` in ``desc_b``: (idx (Na, k), dist (Na, k))."""
+    """k nearest neighbours of each row of ``desc_a`` in ``desc_b``: (idx (Na, k), dist (Na, k)).
+
+    Both paths return arrays straight from OpenCV (no per-match Python objects): brute force by
+    ``cv2.batchDistance``, approximate by a FLANN index (randomised kd-trees for float descriptors,
+    LSH for binary ones). Missing neighbours have index -1 and distance inf.
+    """
     import cv2
 
+    k = min(k, len(desc_b))
     use_flann = matcher == "flann" or (matcher == "auto" and min(len(desc_a), len(desc_b)) > 4000)
     if use_flann:
-        if binary:
-            params = dict(algorithm=6, table_number=6, key_size=12, multi_probe_level=1)  # LSH
-        else:
-            params = dict(algorithm=1, trees=4)  # randomised kd-trees
-        flann = cv2.FlannBasedMatcher(params, dict(checks=64))
+        params = (dict(algorithm=6, table_number=6, key_size=12, multi_probe_level=1) if binary
+                  else dict(algorithm=1, trees=4))
         # FLANN's randomised trees draw from OpenCV's global generator: seed it so that the same
         # images give the same matches in any process, any number of times.
         cv2.setRNGSeed(0x5EED)
-        raw = flann.knnMatch(desc_a, desc_b, k=k)
+        index = cv2.flann_Index(np.ascontiguousarray(desc_b), params)
+        idx, dist = index.knnSearch(np.ascontiguousarray(desc_a), k, params=dict(checks=64))
+        idx = idx.astype(np.int64)
+        dist = dist.astype(np.float64)
+        if not binary:
+            dist = np.sqrt(np.maximum(dist, 0.0))  # the kd-tree reports squared L2
     else:
-        bf = cv2.BFMatcher(cv2.NORM_HAMMING if binary else cv2.NORM_L2)
-        raw = bf.knnMatch(desc_a, desc_b, k=k)
-    idx = np.full((len(desc_a), k), -1, np.int64)
-    dist = np.full((len(desc_a), k), np.inf)
-    for i, ms in enumerate(raw):  # one small Python loop per query, inside OpenCV's own result type
-        for j, m in enumerate(ms[:k]):
-            idx[i, j] = m.trainIdx
-            dist[i, j] = m.distance
+        norm = cv2.NORM_HAMMING if binary else cv2.NORM_L2
+        dist, idx = cv2.batchDistance(np.ascontiguousarray(desc_a), np.ascontiguousarray(desc_b),
+                                      cv2.CV_32S if binary else cv2.CV_32F, normType=norm, K=k)
+        idx = idx.astype(np.int64)
+        dist = dist.astype(np.float64)
+    bad = idx < 0
+    dist[bad] = np.inf
+    if idx.shape[1] < 2:  # a single candidate in b: no ratio test possible
+        idx = np.concatenate([idx, np.full((len(idx), 1), -1, np.int64)], axis=1)
+        dist = np.concatenate([dist, np.full((len(dist), 1), np.inf)], axis=1)
     return idx, dist
 
 
@@ -219,9 +229,11 @@ def match(a: Keypoints, b: Keypoints, config: MatchConfig | None = None) -> Matc
     ib = idx[keep, 0]
     score = 1.0 - ratio[keep]
     if cfg.mutual and ia.size:
-        back, _ = _knn(b.descriptors[np.unique(ib)], a.descriptors, a.binary, cfg.matcher, k=1)
-        best_a = dict(zip(np.unique(ib).tolist(), back[:, 0].tolist()))
-        ok = np.array([best_a[j] == i for i, j in zip(ia.tolist(), ib.tolist())], bool)
+        ub = np.unique(ib)
+        back, _ = _knn(b.descriptors[ub], a.descriptors, a.binary, cfg.matcher, k=1)
+        best_a = np.full(len(b), -1, np.int64)
+        best_a[ub] = back[:, 0]
+        ok = best_a[ib] == ia
         ia, ib, score = ia[ok], ib[ok], score[ok]
     else:
         # One a per b: keep the most distinctive when several a chose the same b.

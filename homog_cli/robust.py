@@ -305,7 +305,27 @@ def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: R
         return Mn
     from . import _kernels as K
 
-    return K.polish(xs, xd, Mn.copy(), float(thr_n), float(thr_n * cfg.score_radius), 4, 15)
+    def support(M):
+        return int((_residuals_n(M, xs, xd) <= thr_n).sum())
+
+    before = support(Mn)
+    wide = K.polish(xs, xd, Mn.copy(), float(thr_n), float(thr_n * cfg.score_radius), 4, 15)
+    if support(wide) >= before:
+        return wide
+    # The noise-adaptive radius let near-model outliers pull the fit away from the consensus the
+    # loop found (seen on strongly foreshortened pairs); refit within the threshold instead, and
+    # never return a model with less support than the loop's.
+    tight = K.polish(xs, xd, Mn.copy(), float(thr_n), float(thr_n), 4, 15)
+    best = max((wide, tight, Mn), key=support)
+    return best
+
+
+def _residuals_n(M: np.ndarray, xs: np.ndarray, xd: np.ndarray) -> np.ndarray:
+    """One-way transfer errors in normalised units (vectorised)."""
+    p = xs @ M[:, :2].T + M[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.hypot(p[:, 0] / p[:, 2] - xd[:, 0], p[:, 1] / p[:, 2] - xd[:, 1])
+    return np.where(np.isfinite(r), r, np.inf)
 
 
 def _uncertainty(H, src, dst, inliers, image_size, kind):
