@@ -15,6 +15,7 @@ import sys
 import click
 
 from . import __version__
+from .config import DETECTORS  # light: dataclasses and constants only
 
 log = logging.getLogger("homog")
 
@@ -319,8 +320,7 @@ def _summary_pair(pair) -> str:
 @click.argument("image_b", type=str)
 @click.option("-o", "--output", type=click.Path(dir_okay=False), default=None,
               help="Write the matches as CSV (x_a,y_a,x_b,y_b,score) here; default stdout.")
-@click.option("--detector", type=click.Choice(__import__("homog_cli.config", fromlist=["DETECTORS"]).DETECTORS),
-              default=None, help="Feature detector [sift].")
+@click.option("--detector", type=click.Choice(DETECTORS), default=None, help="Feature detector [sift].")
 @click.option("--max-features", type=int, default=None, help="Keypoints kept per image [8000].")
 @click.option("--ratio", type=float, default=None, help="Lowe's ratio test [0.8].")
 @click.option("--max-pixels", type=int, default=None, help="Refuse larger images (header) [1e8].")
@@ -674,6 +674,8 @@ def demo(out_dir, preset, seed):
     """Render a synthetic plane scene, estimate its H, compare with the truth, write pictures."""
     import time
 
+    import numpy as np
+
     from .config import Config
     from .geometry import corner_error
     from .io import check_output_dir, write_image, write_json
@@ -690,7 +692,7 @@ def demo(out_dir, preset, seed):
     write_image(out / "a.png", scene.image_a)
     write_image(out / "b.png", scene.image_b)
     write_image(out / "overlay.png", overlay(scene.image_a, scene.image_b, pair.H))
-    pano, _ = mosaic([scene.image_b, scene.image_a], [__import__("numpy").eye(3), pair.H])
+    pano, _ = mosaic([scene.image_b, scene.image_a], [np.eye(3), pair.H])
     write_image(out / "stitched.png", pano)
     d = pair.to_dict()
     d["truth"] = scene.to_dict()
