@@ -161,10 +161,12 @@ def detect(grey: np.ndarray, config: FeatureConfig | None = None, mask: np.ndarr
         d = 61 if name == "akaze" else (32 if name in ("orb",) else (64 if name == "brisk" else 128))
         empty = np.zeros((0, d), np.uint8 if name in _BINARY else np.float32)
         return Keypoints(np.zeros((0, 2)), np.zeros(0), empty, name in _BINARY)
-    if len(kps) > cap:
-        order = np.argsort([-k.response for k in kps], kind="stable")[:cap]
-        kps = [kps[i] for i in order]
-        desc = desc[order]
+    # Strongest first, ties broken by position and shape: detectors that run in parallel threads
+    # (ASIFT's views) return their keypoints in varying order, and the result must not depend on it.
+    attrs = np.array([(k.response, k.pt[0], k.pt[1], k.size, k.angle) for k in kps])
+    order = np.lexsort((attrs[:, 4], attrs[:, 3], attrs[:, 2], attrs[:, 1], -attrs[:, 0]))[:cap]
+    kps = [kps[i] for i in order]
+    desc = desc[order]
     pts = apply_homography(pixel_scale(1.0 / sx, 1.0 / sy), np.array([k.pt for k in kps], dtype=np.float64))
     sizes = np.array([k.size for k in kps], dtype=np.float64) / (0.5 * (sx + sy))
     if name == "rootsift":

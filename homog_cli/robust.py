@@ -308,16 +308,18 @@ def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: R
     def support(M):
         return int((_residuals_n(M, xs, xd) <= thr_n).sum())
 
-    before = support(Mn)
     wide = K.polish(xs, xd, Mn.copy(), float(thr_n), float(thr_n * cfg.score_radius), 4, 15)
-    if support(wide) >= before:
-        return wide
-    # The noise-adaptive radius let near-model outliers pull the fit away from the consensus the
-    # loop found (seen on strongly foreshortened pairs); refit within the threshold instead, and
-    # never return a model with less support than the loop's.
     tight = K.polish(xs, xd, Mn.copy(), float(thr_n), float(thr_n), 4, 15)
-    best = max((wide, tight, Mn), key=support)
-    return best
+    # Two fits from the loop's model: out to a noise-adaptive radius (the accurate one when the
+    # noise is large: it trades a few points at the threshold for the many beyond it, keeping
+    # >= 86% of the consensus on bench_estimator's scenes up to sigma = 2 px), and within the
+    # threshold, which climbs to the largest consensus. When the wide fit keeps less than 85% of
+    # the best consensus, near-model outliers have pulled it off (a foreshortened real pair: 80%).
+    # (A loss of 10 points or fewer is noise on small sets, not a pull.)
+    best = max(support(Mn), support(tight))
+    if support(wide) >= 0.85 * best or best - support(wide) <= 10:
+        return wide
+    return tight if support(tight) >= support(Mn) else Mn
 
 
 def _residuals_n(M: np.ndarray, xs: np.ndarray, xd: np.ndarray) -> np.ndarray:
