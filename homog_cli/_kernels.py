@@ -690,7 +690,6 @@ def polish(xs, xd, M, thr, max_radius, rounds, iters):
     r = np.empty(n)
     prev_cnt = -1
     for _ in range(rounds):
-        m = 0
         for i in range(n):
             r[i] = math.sqrt(residual2(MODEL_HOMOGRAPHY, M, xs[i, 0], xs[i, 1], xd[i, 0], xd[i, 1]))
         near = r[r < max_radius]

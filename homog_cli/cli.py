@@ -192,8 +192,6 @@ def robust_options(func):
 
 def resolve_config(config_file, **flags):
     """Defaults, then the TOML file, then the flags given on the command line."""
-    import dataclasses
-
     from .config import Config
     from .io import read_config
 
@@ -227,8 +225,6 @@ def write_or_print_json(obj, output, as_json: bool) -> None:
 
 
 def _summary_fit(result) -> str:
-    import numpy as np
-
     H = result.H
     rows = "\n".join("  [" + "  ".join(f"{v: .8g}" for v in row) + "]" for row in H)
     rmse = result.to_dict(include_inliers=False)["rmse"]
@@ -371,7 +367,7 @@ def estimate(image_a, image_b, threshold, confidence, max_iters, method, score, 
     unreadable input or bad usage.
     """
     from .errors import EstimationError
-    from .io import check_output_file, read_image, write_image
+    from .io import read_image, write_image
     from .pipeline import align_pair
 
     cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
@@ -617,7 +613,7 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
 
     from .batch import _load_existing, evaluate_manifest
     from .evaluation import compare, junit_xml, markdown_table, plot_curves
-    from .io import atomic_write_text, check_output_file, read_json, read_manifest, write_image, write_json
+    from .io import atomic_write_text, read_json, read_manifest, write_image, write_json
 
     cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
                                   method=method, score=score, detector=detector, max_features=max_features,

@@ -36,3 +36,23 @@ def opencv_fixtures():
         pytest.skip(f"OpenCV fixtures not found at {OPENCV_FIXTURES} (the shared data folder is absent)")
     with np.load(OPENCV_FIXTURES, allow_pickle=False) as d:
         return {k: d[k] for k in d.files}
+
+
+def plain_opencv_pipeline(a, b, threshold: float = 3.0, confidence: float = 0.999):
+    """The peer pipeline: SIFT, ratio 0.8, USAC_MAGSAC; H (a -> b) or None."""
+    import cv2
+
+    sift = cv2.SIFT_create()
+    ga = a if a.ndim == 2 else cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)
+    gb = b if b.ndim == 2 else cv2.cvtColor(b, cv2.COLOR_BGR2GRAY)
+    ka, da = sift.detectAndCompute(ga, None)
+    kb, db = sift.detectAndCompute(gb, None)
+    if da is None or db is None:
+        return None
+    good = [m for m, n in cv2.BFMatcher().knnMatch(da, db, k=2) if m.distance < 0.8 * n.distance]
+    if len(good) < 4:
+        return None
+    pa = np.float64([ka[m.queryIdx].pt for m in good])
+    pb = np.float64([kb[m.trainIdx].pt for m in good])
+    H, _ = cv2.findHomography(pa, pb, cv2.USAC_MAGSAC, threshold, maxIters=10000, confidence=confidence)
+    return H

@@ -3,7 +3,6 @@ plain OpenCV pipeline (SIFT, ratio 0.8, USAC_MAGSAC at 3 px) computed in the sam
 
 import json
 
-import cv2
 import numpy as np
 import pytest
 
@@ -12,7 +11,7 @@ from homog_cli.geometry import corner_error
 from homog_cli.io import read_homography, read_image
 from homog_cli.pipeline import align_pair
 
-from conftest import REAL_DATA
+from conftest import REAL_DATA, plain_opencv_pipeline
 
 SOLVED_PX = 3.0
 
@@ -22,21 +21,6 @@ def _pairs():
     if not manifest.exists():
         pytest.skip(f"real image pairs not found at {REAL_DATA} (the shared data folder is absent)")
     return json.loads(manifest.read_text())["pairs"]
-
-
-def _baseline(a, b):
-    sift = cv2.SIFT_create()
-    ga = a if a.ndim == 2 else cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)
-    gb = b if b.ndim == 2 else cv2.cvtColor(b, cv2.COLOR_BGR2GRAY)
-    ka, da = sift.detectAndCompute(ga, None)
-    kb, db = sift.detectAndCompute(gb, None)
-    good = [m for m, n in cv2.BFMatcher().knnMatch(da, db, k=2) if m.distance < 0.8 * n.distance]
-    if len(good) < 4:
-        return None
-    pa = np.float64([ka[m.queryIdx].pt for m in good])
-    pb = np.float64([kb[m.trainIdx].pt for m in good])
-    H, _ = cv2.findHomography(pa, pb, cv2.USAC_MAGSAC, 3.0, maxIters=10000, confidence=0.999)
-    return H
 
 
 def test_homog_solves_at_least_as_many_real_pairs_as_plain_opencv():
@@ -50,7 +34,7 @@ def test_homog_solves_at_least_as_many_real_pairs_as_plain_opencv():
             e_homog = corner_error(align_pair(a, b, rng=0).H, H_true, *size)
         except HomogError:
             e_homog = np.inf
-        Hb = _baseline(a, b)
+        Hb = plain_opencv_pipeline(a, b)
         e_base = corner_error(Hb, H_true, *size) if Hb is not None else np.inf
         rows.append((p["a"], p["b"], e_homog, e_base))
     ours = sum(r[2] < SOLVED_PX for r in rows)

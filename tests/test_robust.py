@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from homog_cli import find_homography
-from homog_cli.config import METHODS, RobustConfig
+from homog_cli.config import METHODS
 from homog_cli.errors import EstimationError, InvalidInputError
 from homog_cli.geometry import apply_homography, corner_error, transfer_error
 from homog_cli.robust import adaptive_iterations, find_affine

@@ -9,28 +9,14 @@ from homog_cli.geometry import apply_homography, corner_error
 from homog_cli.io import read_manifest
 from homog_cli.synthetic import PRESETS, iter_suite, render_scene, render_view, scene_seed
 
-from conftest import SUITE
-
-
-def _sift_magsac(a, b):
-    sift = cv2.SIFT_create(4000)
-    ga = a if a.ndim == 2 else cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)
-    gb = b if b.ndim == 2 else cv2.cvtColor(b, cv2.COLOR_BGR2GRAY)
-    ka, da = sift.detectAndCompute(ga, None)
-    kb, db = sift.detectAndCompute(gb, None)
-    pairs = cv2.BFMatcher().knnMatch(da, db, k=2)
-    good = [m for m, n in pairs if m.distance < 0.8 * n.distance]
-    pa = np.float64([ka[m.queryIdx].pt for m in good])
-    pb = np.float64([kb[m.trainIdx].pt for m in good])
-    H, _ = cv2.findHomography(pa, pb, cv2.USAC_MAGSAC, 1.0, maxIters=10000, confidence=0.9999)
-    return H
+from conftest import SUITE, plain_opencv_pipeline
 
 
 def test_independent_estimate_agrees_with_truth_on_easy_scenes():
     errs = []
     for i in range(6):
         scene = render_scene("easy", rng=scene_seed(7, i))
-        H = _sift_magsac(scene.image_a, scene.image_b)
+        H = plain_opencv_pipeline(scene.image_a, scene.image_b, threshold=1.0, confidence=0.9999)
         errs.append(corner_error(H, scene.H, *scene.size))
     # A half-pixel slip in the renderer shows up as >= 0.5 px here.
     assert np.median(errs) < 0.5, errs
