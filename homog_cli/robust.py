@@ -316,10 +316,11 @@ def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: R
     # threshold, which climbs to the largest consensus. When the wide fit keeps less than 85% of
     # the best consensus, near-model outliers have pulled it off (a foreshortened real pair: 80%).
     # (A loss of 10 points or fewer is noise on small sets, not a pull.)
-    best = max(support(Mn), support(tight))
-    if support(wide) >= 0.85 * best or best - support(wide) <= 10:
+    s_loop, s_tight, s_wide = support(Mn), support(tight), support(wide)
+    best = max(s_loop, s_tight)
+    if s_wide >= 0.85 * best or best - s_wide <= 10:
         return wide
-    return tight if support(tight) >= support(Mn) else Mn
+    return tight if s_tight >= s_loop else Mn
 
 
 def _residuals_n(M: np.ndarray, xs: np.ndarray, xd: np.ndarray) -> np.ndarray:
