@@ -289,8 +289,7 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
             "no homography found: " + "; ".join(f"{a.detector}: {a.error}" for a in attempts),
             n_features_a=len(first.keypoints[0]), n_features_b=len(first.keypoints[1]),
             n_matches=len(first.matches))
-    timings = {k: float(sum(a.timings.get(k, 0.0) for a in attempts[:1]))
-               for k in ("features", "matching", "estimation", "guided")}
+    timings = {k: float(attempts[0].timings.get(k, 0.0)) for k in ("features", "matching", "estimation", "guided")}
     timings["escalation"] = (t_end - t_esc) * 1e3 if escalated else 0.0
     timings["total"] = (t_end - t0) * 1e3
     return PairResult(

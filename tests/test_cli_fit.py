@@ -79,18 +79,15 @@ def test_fit_config_file_and_flag_precedence(matches, tmp_path):
 
 def test_fit_bad_input(tmp_path, matches):
     r = CliRunner()
-    nan = tmp_path / "nan.csv"
-    nan.write_text("x_a,y_a,x_b,y_b\n1,2,3,4\n1,nan,3,4\n5,6,inf,8\n")
-    _one_line_error(r.invoke(main, ["fit", str(nan)]), 2, "lines 3, 4")
-    short = tmp_path / "short.csv"
-    short.write_text("x_a,y_a,x_b,y_b\n1,2,3,4\n5,6,7,8\n")
-    _one_line_error(r.invoke(main, ["fit", str(short)]), 2, "at least 4")
-    header = tmp_path / "header.csv"
-    header.write_text("a,b,c,d\n1,2,3,4\n")
-    _one_line_error(r.invoke(main, ["fit", str(header)]), 2, "header")
-    ragged = tmp_path / "ragged.csv"
-    ragged.write_text("x_a,y_a,x_b,y_b\n1,2,3\n")
-    _one_line_error(r.invoke(main, ["fit", str(ragged)]), 2, ":2:")
+    for name, text, needle in (
+        ("nan", "x_a,y_a,x_b,y_b\n1,2,3,4\n1,nan,3,4\n5,6,inf,8\n", "lines 3, 4"),
+        ("short", "x_a,y_a,x_b,y_b\n1,2,3,4\n5,6,7,8\n", "at least 4"),
+        ("header", "a,b,c,d\n1,2,3,4\n", "header"),
+        ("ragged", "x_a,y_a,x_b,y_b\n1,2,3\n", ":2:"),
+    ):
+        path = tmp_path / f"{name}.csv"
+        path.write_text(text)
+        _one_line_error(r.invoke(main, ["fit", str(path)]), 2, needle)
     _one_line_error(r.invoke(main, ["fit", str(tmp_path / "missing.csv")]), 2, "no such")
     _one_line_error(r.invoke(main, ["fit", str(matches[3]), "--threshold", "0"]), 2, "threshold")
     _one_line_error(r.invoke(main, ["fit", str(matches[3]), "--confidence", "1.5"]), 2, "confidence")

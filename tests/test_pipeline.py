@@ -127,7 +127,6 @@ def test_quality_verdicts(rng):
     few = find_homography(src[:8], src[:8] + 1.0)
     q = assess(few, src[:8], (640, 480))
     assert q.verdict == "failed" and "inliers" in q.reasons[0]
-    corner = src[(src[:, 0] < 60) & (src[:, 1] < 60)]
-    if len(corner) >= 30:
-        q = assess(find_homography(corner, corner + 2.0), corner, (640, 480))
-        assert q.verdict == "suspect" and any("cover" in s for s in q.reasons)
+    corner = rng.uniform(0, 60, (40, 2))  # every inlier in one corner cell of image a
+    q = assess(find_homography(corner, corner + 2.0), corner, (640, 480))
+    assert q.verdict == "suspect" and any("cover" in s for s in q.reasons)
