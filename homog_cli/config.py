@@ -202,11 +202,26 @@ class PipelineConfig:
         Detectors tried in order, stopping at the first ``ok``.
     max_pixels : int
         Refuse images whose header declares more pixels (checked before decoding).
+    track : bool
+        Refine a verified H at full resolution: corners of image a inside the overlap are tracked
+        into image b warped by H (Lucas-Kanade), and H is refitted to the tracks; kept when the
+        refit is at least as well verified and more certain.
+    track_points : int
+        Most corners tracked.
+    track_threshold : float
+        Inlier threshold of the refit to the tracks, px in image b (tracks are sub-pixel).
+    stitch_detect_scale : float
+        Stitching detects features on copies scaled by this (in (0, 1]) and relies on tracking
+        for full-resolution precision; 1 = full size.
     """
 
     escalate: bool = True
     escalation: tuple = ("asift",)
     max_pixels: int = 100_000_000
+    track: bool = True
+    track_points: int = 2000
+    track_threshold: float = 1.0
+    stitch_detect_scale: float = 0.5
 
     def __post_init__(self):
         esc = tuple(self.escalation)
@@ -216,6 +231,12 @@ class PipelineConfig:
             raise InvalidInputError(f"escalation: unknown detector {bad[0]!r}; expected {', '.join(DETECTORS)}")
         if isinstance(self.max_pixels, bool) or not isinstance(self.max_pixels, int) or self.max_pixels < 1:
             raise InvalidInputError(f"max_pixels: expected a positive integer, got {self.max_pixels!r}")
+        if isinstance(self.track_points, bool) or not isinstance(self.track_points, int) or self.track_points < 8:
+            raise InvalidInputError(f"track_points: expected an integer >= 8, got {self.track_points!r}")
+        for name, lo, hi in (("track_threshold", 0.0, 100.0), ("stitch_detect_scale", 0.0, 1.0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo < v <= hi:
+                raise InvalidInputError(f"{name}: expected a number in ({lo:g}, {hi:g}], got {v!r}")
 
 
 @dataclass(frozen=True)

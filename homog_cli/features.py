@@ -23,7 +23,7 @@ from .config import FeatureConfig, MatchConfig
 from .errors import InvalidInputError
 from .geometry import apply_homography, pixel_scale
 
-__all__ = ["Keypoints", "Matches", "to_grey", "to_bgr8", "detect", "match", "guided_match", "draw_matches",
+__all__ = ["Keypoints", "Matches", "to_grey", "to_bgr8", "detect", "match", "guided_match", "refine_matches", "track", "draw_matches",
            "DETECTORS"]
 
 from .config import DETECTORS  # noqa: E402  (one list, declared in config)
@@ -176,12 +176,43 @@ def detect(grey: np.ndarray, config: FeatureConfig | None = None, mask: np.ndarr
     return Keypoints(pts, sizes, np.ascontiguousarray(desc), name in _BINARY)
 
 
+def _knn_l2(desc_a: np.ndarray, desc_b: np.ndarray, k: int, block: int = 1 << 24):
+    """Exact k (1 or 2) nearest neighbours in L2 by one matrix product per block of rows.
+
+    ``|a - b|^2 = |a|^2 - 2 a.b + |b|^2``: the ranking needs only ``2 a.b - |b|^2``, which a
+    single-precision GEMM gives 4-6 times faster than ``cv2.batchDistance``'s loop. Blocks of rows
+    keep the score matrix under ``block`` entries (64 MB).
+    """
+    a = np.ascontiguousarray(desc_a, dtype=np.float32)
+    b = np.ascontiguousarray(desc_b, dtype=np.float32)
+    na, nb = a.shape[0], b.shape[0]
+    idx = np.full((na, k), -1, np.int64)
+    dist = np.full((na, k), np.inf)
+    if na == 0 or nb == 0:
+        return idx, dist
+    bb = np.einsum("ij,ij->i", b, b)
+    aa = np.einsum("ij,ij->i", a, a).astype(np.float64)
+    step = max(1, block // nb)
+    for s in range(0, na, step):
+        score = a[s:s + step] @ b.T
+        score *= 2.0
+        score -= bb
+        rows = np.arange(score.shape[0])
+        for j in range(k):  # k <= 2: the best, masked out, then the next
+            best = score.argmax(axis=1)
+            idx[s:s + step, j] = best
+            dist[s:s + step, j] = np.sqrt(np.maximum(aa[s:s + step] - score[rows, best], 0.0))
+            score[rows, best] = -np.inf
+    return idx, dist
+
+
 def _knn(desc_a: np.ndarray, desc_b: np.ndarray, binary: bool, matcher: str, k: int = 2):
     """k nearest neighbours of each row of ``desc_a`` in ``desc_b``: (idx (Na, k), dist (Na, k)).
 
-    Both paths return arrays straight from OpenCV (no per-match Python objects): brute force by
-    ``cv2.batchDistance``, approximate by a FLANN index (randomised kd-trees for float descriptors,
-    LSH for binary ones). Missing neighbours have index -1 and distance inf.
+    Every path returns arrays, with no per-match Python objects: brute force by a matrix product
+    (float descriptors, :func:`_knn_l2`) or ``cv2.batchDistance`` (binary ones, Hamming distance),
+    approximate by a FLANN index (randomised kd-trees for float descriptors, LSH for binary ones).
+    Missing neighbours have index -1 and distance inf.
     """
     import cv2
 
@@ -199,12 +230,13 @@ def _knn(desc_a: np.ndarray, desc_b: np.ndarray, binary: bool, matcher: str, k: 
         dist = dist.astype(np.float64)
         if not binary:
             dist = np.sqrt(np.maximum(dist, 0.0))  # the kd-tree reports squared L2
-    else:
-        norm = cv2.NORM_HAMMING if binary else cv2.NORM_L2
+    elif binary:
         dist, idx = cv2.batchDistance(np.ascontiguousarray(desc_a), np.ascontiguousarray(desc_b),
-                                      cv2.CV_32S if binary else cv2.CV_32F, normType=norm, K=k)
+                                      cv2.CV_32S, normType=cv2.NORM_HAMMING, K=k)
         idx = idx.astype(np.int64)
         dist = dist.astype(np.float64)
+    else:
+        idx, dist = _knn_l2(desc_a, desc_b, k)
     bad = idx < 0
     dist[bad] = np.inf
     if idx.shape[1] < 2:  # a single candidate in b: no ratio test possible
@@ -291,6 +323,159 @@ def guided_match(a: Keypoints, b: Keypoints, H: np.ndarray, radius: float, ratio
     first = np.r_[True, ib[order][1:] != ib[order][:-1]] if ib.size else np.zeros(0, bool)
     sel = np.sort(order[first])
     return Matches(ia[sel], ib[sel], score[sel])
+
+
+def _tone_curve(grey_a: np.ndarray, grey_b: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The monotone 256-entry table that maps b's grey levels onto a's distribution (histogram
+    specification over ``mask``; Gonzalez and Woods, Sec. 3.3)."""
+    ha = cv2_hist(grey_a, mask)
+    hb = cv2_hist(grey_b, mask)
+    ca = np.cumsum(ha) / max(ha.sum(), 1.0)
+    cb = np.cumsum(hb) / max(hb.sum(), 1.0)
+    # Level v of b goes to the level of a at the same quantile: mid-bin quantiles, interpolated.
+    qa = ca - 0.5 * ha / max(ha.sum(), 1.0)
+    qb = cb - 0.5 * hb / max(hb.sum(), 1.0)
+    keep = ha > 0
+    lut = np.interp(qb, qa[keep], np.arange(256.0)[keep]) if keep.any() else np.arange(256.0)
+    return np.clip(lut + 0.5, 0, 255).astype(np.uint8)
+
+
+def cv2_hist(grey: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """256-bin histogram of a uint8 image under a mask, float64."""
+    import cv2
+
+    return cv2.calcHist([grey], [0], mask, [256], [0, 256]).ravel().astype(np.float64)
+
+
+def refine_matches(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, points_a: np.ndarray,
+                   window: int = 21, max_shift: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel correspondences at full resolution: where each ``points_a`` lies in image b.
+
+    Image b is warped into image a's frame by ``H`` (a -> b), which removes the rotation, scale
+    and foreshortening between the two; the patch around each point of a is then tracked into
+    that warped copy by pyramidal Lucas-Kanade (Bouguet's implementation in OpenCV), starting at
+    the point itself, and the tracked position is mapped back through ``H``. Keypoints found on
+    a downscaled copy, or by a detector with coarse localisation, thus get the precision of the
+    full-resolution pixels.
+
+    Parameters
+    ----------
+    grey_a, grey_b : 2-D uint8 arrays
+    H : (3, 3) array
+        Maps a to b; accurate to a few px (the tracker's basin).
+    points_a : (N, 2) float64 array
+        Points of a, px.
+    window : int
+        Side of the tracked patch, px.
+    max_shift : float
+        Tracks that move further than this from the prediction of ``H`` (px of a) are dropped.
+
+    Returns
+    -------
+    points_b : (N, 2) float64 array
+        The refined positions in b (NaN where the track failed).
+    ok : (N,) bool array
+        Tracked, within ``max_shift``, and inside image b.
+
+    References
+    ----------
+    B. D. Lucas and T. Kanade, "An iterative image registration technique with an application to
+    stereo vision", IJCAI 1981. J.-Y. Bouguet, "Pyramidal implementation of the Lucas Kanade
+    feature tracker", Intel, 2000.
+    """
+    import cv2
+
+    from .geometry import translation
+
+    pts = np.asarray(points_a, dtype=np.float64).reshape(-1, 2)
+    n = pts.shape[0]
+    out = np.full((n, 2), np.nan)
+    if n == 0:
+        return out, np.zeros(0, bool)
+    # Only the region around the points is warped: a small overlap in a large image stays cheap.
+    h_a, w_a = grey_a.shape[:2]
+    pad = window + 4
+    x0 = int(max(0, np.floor(pts[:, 0].min()) - pad))
+    y0 = int(max(0, np.floor(pts[:, 1].min()) - pad))
+    x1 = int(min(w_a, np.ceil(pts[:, 0].max()) + pad + 1))
+    y1 = int(min(h_a, np.ceil(pts[:, 1].max()) + pad + 1))
+    roi_a = np.ascontiguousarray(grey_a[y0:y1, x0:x1])
+    M = np.asarray(H, dtype=np.float64) @ translation(x0, y0)
+    # dst(x) = b(M x): b resampled on a's pixel grid (WARP_INVERSE_MAP: M maps dst to src).
+    warped = cv2.warpPerspective(grey_b, M, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                 borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    # Lucas-Kanade assumes equal brightness; a gain, offset or gamma between the views biases the
+    # tracks by tenths of a pixel. Map b's grey levels onto a's first, by matching their
+    # histograms over the overlap (any monotone tone curve, estimated from aligned pixels).
+    valid = cv2.warpPerspective(np.full(grey_b.shape[:2], 255, np.uint8), M, (x1 - x0, y1 - y0),
+                                flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP)
+    if np.count_nonzero(valid) > 100:
+        warped = cv2.LUT(warped, _tone_curve(roi_a, warped, valid))
+    p0 = (pts - [x0, y0]).astype(np.float32).reshape(-1, 1, 2)
+    p1, status, _ = cv2.calcOpticalFlowPyrLK(
+        roi_a, warped, p0, p0.copy(), winSize=(window, window), maxLevel=1,
+        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.003),
+        flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    p1 = p1.reshape(-1, 2).astype(np.float64)
+    ok = status.reshape(-1).astype(bool) & np.isfinite(p1).all(axis=1)
+    ok &= np.hypot(*(p1 - p0.reshape(-1, 2)).T) <= max_shift
+    q = apply_homography(H, p1 + [x0, y0])
+    h_b, w_b = grey_b.shape[:2]
+    ok &= np.isfinite(q).all(axis=1) & (q[:, 0] >= 0) & (q[:, 0] <= w_b - 1) & (q[:, 1] >= 0) & (q[:, 1] <= h_b - 1)
+    out[ok] = q[ok]
+    return out, ok
+
+
+def track(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, max_points: int = 2000,
+          masks=(None, None), window: int = 21, max_shift: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """Correspondences by tracking corners of a into b under a known ``H`` (a -> b).
+
+    Shi-Tomasi corners (well conditioned for Lucas-Kanade, unlike blob centres, which slide along
+    edges) are picked in the part of image a that ``H`` maps inside image b, spread out over it,
+    and tracked with :func:`refine_matches`.
+
+    Parameters
+    ----------
+    grey_a, grey_b : 2-D uint8 arrays
+    H : (3, 3) array
+    max_points : int
+        Most corners.
+    masks : (mask_a, mask_b), optional
+        uint8 masks of valid pixels (alpha), or None.
+    window, max_shift
+        As :func:`refine_matches`.
+
+    Returns
+    -------
+    points_a, points_b : (M, 2) float64 arrays
+        The successful tracks only (M may be 0).
+
+    References
+    ----------
+    J. Shi and C. Tomasi, "Good features to track", CVPR 1994.
+    """
+    import cv2
+
+    h_a, w_a = grey_a.shape[:2]
+    valid_b = masks[1] if masks[1] is not None else np.full(grey_b.shape[:2], 255, np.uint8)
+    overlap = cv2.warpPerspective(valid_b, np.asarray(H, dtype=np.float64), (w_a, h_a),
+                                  flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP)
+    if masks[0] is not None:
+        overlap = cv2.bitwise_and(overlap, masks[0])
+    # Keep whole windows inside the overlap.
+    overlap = cv2.erode(overlap, np.ones((window, window), np.uint8))
+    area = int(np.count_nonzero(overlap))
+    empty = np.zeros((0, 2))
+    if area < window * window:
+        return empty, empty
+    spacing = max(3.0, 0.5 * np.sqrt(area / max_points))
+    corners = cv2.goodFeaturesToTrack(grey_a, maxCorners=int(max_points), qualityLevel=0.01,
+                                      minDistance=spacing, mask=overlap, blockSize=7)
+    if corners is None:
+        return empty, empty
+    pts = corners.reshape(-1, 2).astype(np.float64)
+    q, ok = refine_matches(grey_a, grey_b, H, pts, window=window, max_shift=max_shift)
+    return pts[ok], q[ok]
 
 
 def to_bgr8(img: np.ndarray) -> np.ndarray:

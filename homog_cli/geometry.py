@@ -45,6 +45,7 @@ __all__ = [
     "normalize_homography",
     "apply_homography",
     "hartley_normalization",
+    "translation",
     "homography_from_plane",
     "transfer_error",
     "symmetric_transfer_error",
@@ -209,6 +210,11 @@ def pixel_scale(sx: float, sy: float | None = None) -> np.ndarray:
     """
     sy = sx if sy is None else sy
     return np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+
+
+def translation(tx: float, ty: float) -> np.ndarray:
+    """The homography ``x -> x + (tx, ty)``."""
+    return np.array([[1.0, 0.0, tx], [0.0, 1.0, ty], [0.0, 0.0, 1.0]])
 
 
 # ----------------------------------------------------------------------------- plane model

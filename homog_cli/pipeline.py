@@ -23,7 +23,7 @@ import numpy as np
 from . import __version__
 from .config import Config
 from .errors import EstimationError, InvalidInputError
-from .features import Keypoints, Matches, detect, guided_match, match, to_grey
+from .features import Keypoints, Matches, detect, guided_match, match, to_grey, track
 from .quality import Quality, assess
 from .robust import RobustResult, find_homography
 
@@ -56,7 +56,8 @@ class PairResult:
     attempts : tuple of dict
         One summary per attempt (detector, counts, verdict, ms).
     timings : dict
-        Milliseconds: ``features``, ``matching``, ``estimation``, ``guided``, ``escalation``, ``total``.
+        Milliseconds: ``features``, ``matching``, ``estimation``, ``guided``, ``escalation``, ``track``,
+        ``total``.
     config : Config
     seed : int or None
     """
@@ -227,6 +228,28 @@ def _guided_attempt(base: _Attempt, H: np.ndarray, size_a, config: Config, rng, 
     return att
 
 
+def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config, rng) -> _Attempt:
+    """Full-resolution tracks of corners under ``base``'s H and a refit to them (Lucas-Kanade
+    refinement): features found on a downscaled copy, or localised coarsely, get sub-pixel
+    precision. Only the tracks are kept: the refit has a tight threshold."""
+    t0 = time.perf_counter()
+    pc = config.pipeline
+    pa, pb = track(grey_a, grey_b, base.robust.H, max_points=pc.track_points, masks=masks,
+                   max_shift=config.robust.threshold)
+    m = Matches(np.arange(len(pa)), np.arange(len(pa)), np.ones(len(pa)))
+    att = _Attempt(f"{base.detector}+track", base.keypoints, m, None, None, pa, pb, m.score, None, {})
+    try:
+        r = find_homography(pa, pb, rng=rng, config=dataclasses.replace(config.robust, threshold=pc.track_threshold),
+                            image_size=size_a)
+    except (EstimationError, InvalidInputError) as exc:
+        att.error = f"{len(pa)} tracks: {exc}"
+    else:
+        att.robust = r
+        att.quality = assess(r, pa, size_a, n_matches=len(pa), config=config.quality)
+    att.timings = {"track": (time.perf_counter() - t0) * 1e3}
+    return att
+
+
 def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoints=None) -> PairResult:
     """Estimate the homography mapping image a to image b.
 
@@ -283,6 +306,13 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
                 break
     t_end = time.perf_counter()
     best = max(attempts, key=lambda a: a.rank())
+    t_track = 0.0
+    if cfg.pipeline.track and best.robust is not None and best.quality.verdict != "failed":
+        tracked = _track_attempt(best, grey_a, grey_b, (mask_a, mask_b), size_a, cfg, rng)
+        attempts.append(tracked)
+        t_track = tracked.timings["track"]
+        # Kept when at least as well verified and more certain (the rank's second key).
+        best = max(attempts, key=lambda a: a.rank())
     if best.robust is None:
         first = attempts[0]
         raise EstimationError(
@@ -291,7 +321,8 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
             n_matches=len(first.matches))
     timings = {k: float(attempts[0].timings.get(k, 0.0)) for k in ("features", "matching", "estimation", "guided")}
     timings["escalation"] = (t_end - t_esc) * 1e3 if escalated else 0.0
-    timings["total"] = (t_end - t0) * 1e3
+    timings["track"] = t_track
+    timings["total"] = (time.perf_counter() - t0) * 1e3
     return PairResult(
         robust=best.robust, quality=best.quality, points_a=best.src, points_b=best.dst, scores=best.scores,
         size_a=size_a, size_b=size_b, n_features_a=len(best.keypoints[0]), n_features_b=len(best.keypoints[1]),
@@ -385,11 +416,18 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
     t0 = time.perf_counter()
     H_pair, weights, edges = {}, {}, {}
 
-    # Features once per image, not once per pair.
+    # Features once per image, not once per pair, on copies scaled by stitch_detect_scale (half
+    # size by default: detection is the dearest step, and tracking at full resolution restores
+    # the precision; see align_pair).
     feats = []
+    scale = cfg.pipeline.stitch_detect_scale
     for img in images:
         grey, mask = to_grey(img)
-        feats.append(detect(grey, cfg.features, mask))
+        fcfg = cfg.features
+        if scale < 1.0 and cfg.pipeline.track:
+            limit = max(64, round(scale * max(grey.shape[:2])))
+            fcfg = dataclasses.replace(fcfg, max_size=min(limit, fcfg.max_size or limit))
+        feats.append(detect(grey, fcfg, mask))
 
     def subsample(k: Keypoints, n: int = 600) -> Keypoints:
         if len(k) <= n:

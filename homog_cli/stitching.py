@@ -11,7 +11,7 @@ import numpy as np
 
 from .errors import CanvasError, InvalidInputError
 from .features import to_bgr8
-from .geometry import apply_homography, check_homography, pixel_scale
+from .geometry import apply_homography, check_homography, pixel_scale, translation
 
 __all__ = ["warp_image", "warp_to_canvas", "overlay", "outline", "canvas_bounds", "mosaic"]
 
@@ -106,7 +106,7 @@ def warp_to_canvas(image: np.ndarray, H, size: tuple[int, int] | None = None, *,
         ox, oy = np.floor(x0 + 0.5), np.floor(y0 + 0.5)
         w, h = int(np.ceil(x1 + 0.5) - ox), int(np.ceil(y1 + 0.5) - oy)
         _check_canvas(w, h, max_pixels, "warp")
-        T = np.array([[1.0, 0, -ox], [0, 1.0, -oy], [0, 0, 1]])
+        T = translation(-ox, -oy)
     else:
         w, h = int(size[0]), int(size[1])
         _check_canvas(w, h, max_pixels, "warp")
@@ -159,7 +159,7 @@ def plan_canvas(sizes: list[tuple[int, int]], transforms: list[np.ndarray], max_
         raise CanvasError(f"mosaic: a {w}x{h} canvas ({w * h:.3g} pixels) is more than max_pixels = {max_pixels:.3g}; "
                           f"{names[big]} spreads the most")
     _check_canvas(w, h, max_pixels, "mosaic")
-    return w, h, np.array([[1.0, 0, -ox], [0, 1.0, -oy], [0, 0, 1]])
+    return w, h, translation(-ox, -oy)
 
 
 def _footprint_roi(H: np.ndarray, w_img: int, h_img: int, W: int, H_c: int):
@@ -175,7 +175,7 @@ def _warp_roi(img: np.ndarray, H: np.ndarray, roi, flags: int, border: int = 0):
     import cv2
 
     x, y, w, h = roi
-    Hs = np.array([[1.0, 0, -x], [0, 1.0, -y], [0, 0, 1]]) @ H
+    Hs = translation(-x, -y) @ H
     return cv2.warpPerspective(img, Hs, (w, h), flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
 
 
@@ -313,6 +313,8 @@ def mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, blend: str
     if blend == "multiband":
         blender = cv2.detail.MultiBandBlender(0, 5)
         blender.prepare((0, 0, W, Hc))
+    elif blend == "none":
+        out = np.zeros((Hc, W, 3), np.uint8)
     else:
         acc = np.zeros((Hc, W, 3), np.float32)
         wsum = np.zeros((Hc, W), np.float32)
@@ -332,24 +334,28 @@ def mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, blend: str
             blender.feed(warped.astype(np.int16), use, (x, y))
             continue
         if blend == "none":
-            sel = use > 0
-            acc[y:y + h, x:x + w][sel] = warped[sel]
-            wsum[y:y + h, x:x + w][sel] = 1.0
+            # Later images overwrite earlier ones (copyto with a mask: no boolean-index copies).
+            cv2.copyTo(warped, use, out[y:y + h, x:x + w])
             continue
-        wmap = _warp_roi(_border_distance(*bgr.shape[:2]), T, roi, cv2.INTER_LINEAR) * (use > 0)
-        acc[y:y + h, x:x + w] += warped.astype(np.float32) * wmap[..., None]
+        # Feather weights: the distance to the image's border, warped, zero outside ``use``.
+        wmap = _warp_roi(_border_distance(*bgr.shape[:2]), T, roi, cv2.INTER_LINEAR)
+        wmap *= use > 0
+        wmap3 = cv2.merge([wmap, wmap, wmap])
+        cv2.accumulateProduct(warped.astype(np.float32), wmap3, acc[y:y + h, x:x + w])
         wsum[y:y + h, x:x + w] += wmap
-    pano = np.zeros((Hc, W, 4), np.uint8)
+    # OpenCV's element-wise routines below, not numpy indexing: on a many-megapixel canvas the
+    # strided and boolean-indexed copies cost more than all the warps.
     if blend == "multiband":
         res, _ = blender.blend(None, None)
-        pano[..., :3] = np.clip(res, 0, 255).astype(np.uint8)
+        colour = cv2.convertScaleAbs(np.maximum(res, 0))  # int16 -> uint8, saturated (no abs of ringing)
     elif blend == "none":
-        pano[..., :3] = np.clip(acc, 0, 255).astype(np.uint8)
+        colour = out
     else:
-        valid = wsum > 0
-        pano[valid, :3] = np.clip(acc[valid] / wsum[valid, None] + 0.5, 0, 255).astype(np.uint8)
-    pano[..., 3] = np.where(coverage > 0, 255, 0).astype(np.uint8)
-    pano[coverage == 0, :3] = 0
+        # acc / wsum, rounded and saturated to uint8; acc is 0 wherever wsum is.
+        np.maximum(wsum, 1e-12, out=wsum)
+        colour = cv2.convertScaleAbs(cv2.divide(acc, cv2.merge([wsum, wsum, wsum])))
+    colour = cv2.bitwise_and(colour, colour, mask=coverage)
+    pano = cv2.merge([*cv2.split(colour), coverage])
     if crop:
         x, y, w, h = largest_covered_rectangle(pano[..., 3])
         if w == 0 or h == 0:

@@ -40,9 +40,10 @@ def test_flann_matching_is_deterministic(medium_scene):
 
 def test_guided_matching_adds_inliers():
     scene = render_scene("hard", rng=scene_seed(2, 0))
-    on = align_pair(scene.image_a, scene.image_b, Config(pipeline=PipelineConfig(escalate=False)))
+    # Tracking off: it would replace the matches that this test counts.
+    on = align_pair(scene.image_a, scene.image_b, Config(pipeline=PipelineConfig(escalate=False, track=False)))
     off = align_pair(scene.image_a, scene.image_b,
-                     Config(matching=MatchConfig(guided=False), pipeline=PipelineConfig(escalate=False)))
+                     Config(matching=MatchConfig(guided=False), pipeline=PipelineConfig(escalate=False, track=False)))
     assert on.robust.n_inliers > off.robust.n_inliers
     assert corner_error(on.H, scene.H, *scene.size) <= corner_error(off.H, scene.H, *scene.size) + 0.2
 
@@ -54,7 +55,8 @@ def test_downscaled_detection_maps_keypoints_back_exactly():
 
     big = render_scene("easy", rng=scene_seed(4, 0), width=1280, height=960)
     small_a = cv2.resize(big.image_a, (640, 480), interpolation=cv2.INTER_AREA)
-    cfg = Config(features=FeatureConfig(max_size=640), pipeline=PipelineConfig(escalate=False))
+    # Tracking off: it would hide a slip in the keypoints.
+    cfg = Config(features=FeatureConfig(max_size=640), pipeline=PipelineConfig(escalate=False, track=False))
     pair = align_pair(small_a, big.image_b, cfg)
     H_expected = big.H @ pixel_scale(2.0)  # small a -> big a -> big b
     assert corner_error(pair.H, H_expected, 640, 480) < 0.3
@@ -130,3 +132,48 @@ def test_quality_verdicts(rng):
     corner = rng.uniform(0, 60, (40, 2))  # every inlier in one corner cell of image a
     q = assess(find_homography(corner, corner + 2.0), corner, (640, 480))
     assert q.verdict == "suspect" and any("cover" in s for s in q.reasons)
+
+
+def test_exact_l2_matching_agrees_with_opencv_brute_force(rng):
+    # The matrix-product k-NN must rank as cv2.batchDistance does (distinct random descriptors,
+    # so that no ties hide a disagreement) and report the same distances.
+    from homog_cli.features import _knn_l2
+
+    a = rng.uniform(0, 200, (700, 128)).astype(np.float32)
+    b = rng.uniform(0, 200, (900, 128)).astype(np.float32)
+    idx, dist = _knn_l2(a, b, 2, block=50_000)  # several blocks of rows
+    d_cv, i_cv = cv2.batchDistance(a, b, cv2.CV_32F, normType=cv2.NORM_L2, K=2)
+    assert np.array_equal(idx, i_cv.astype(np.int64))
+    assert np.allclose(dist, d_cv, rtol=1e-4)
+
+
+@pytest.mark.parametrize("tone", ["same", "gain and gamma"])
+def test_tracking_recovers_subpixel_correspondences(tone):
+    # Corners tracked under an H that is off by ~1.5 px land on the truth to within a few
+    # hundredths of a pixel, also when b's exposure differs (gain 1.25, gamma 0.85).
+    from homog_cli.features import track
+    from homog_cli.geometry import apply_homography
+
+    scene = render_scene("easy", rng=scene_seed(7, 0))
+    ga, _ = to_grey(scene.image_a)
+    gb, _ = to_grey(scene.image_b)
+    if tone != "same":
+        gb = np.clip(255.0 * (1.25 * gb / 255.0) ** 0.85, 0, 255).astype(np.uint8)
+    H_off = np.array([[1, 0, 1.2], [0, 1, -0.9], [0, 0, 1.0]]) @ scene.H
+    pa, pb = track(ga, gb, H_off, max_points=800)
+    assert len(pa) > 300
+    err = np.hypot(*(pb - apply_homography(scene.H, pa)).T)
+    assert np.median(err) < 0.05 and np.percentile(err, 90) < 0.15, np.percentile(err, [50, 90])
+
+
+def test_tracking_refines_a_coarse_estimate():
+    # Features found on a quarter-size copy give a coarse H; the tracked refit is several
+    # times closer to the truth, and is what align_pair keeps.
+    scene = render_scene("medium", rng=scene_seed(3, 0))
+    coarse = Config(features=FeatureConfig(max_size=200), pipeline=PipelineConfig(escalate=False, track=False))
+    fine = Config(features=FeatureConfig(max_size=200), pipeline=PipelineConfig(escalate=False))
+    a = align_pair(scene.image_a, scene.image_b, coarse)
+    b = align_pair(scene.image_a, scene.image_b, fine)
+    e_a, e_b = corner_error(a.H, scene.H, *scene.size), corner_error(b.H, scene.H, *scene.size)
+    assert b.detector == "sift+track" and b.timings["track"] > 0
+    assert e_b < 0.2 and e_b < 0.5 * e_a, (e_a, e_b)
