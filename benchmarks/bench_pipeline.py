@@ -13,6 +13,13 @@ pair, the time ratio to the plain pipeline on the pairs it solves, and escalatio
 
 from __future__ import annotations
 
+import os
+
+# One thread everywhere, as cv2.setNumThreads(1) does for OpenCV: numpy's BLAS (homog's matching)
+# would otherwise use both cores while the peers use one.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 import argparse
 import json
 import math

@@ -19,6 +19,13 @@ and wall time are their own. Measured:
 
 from __future__ import annotations
 
+import os
+
+# One thread everywhere, as cv2.setNumThreads(1) does for OpenCV: numpy's BLAS (homog's matching)
+# would otherwise use both cores while the peers use one.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 import argparse
 import json
 import multiprocessing as mp

@@ -274,6 +274,8 @@ def pipeline_options(func):
         click.option("--max-features", type=int, default=None, help="Keypoints kept per image [8000]."),
         click.option("--ratio", type=float, default=None, help="Lowe's ratio test [0.8]."),
         click.option("--escalate/--no-escalate", default=None, help="Retry hard pairs with ASIFT [on]."),
+        click.option("--track/--no-track", default=None,
+                     help="Refine the verified H by tracking corners at full resolution [on]."),
         click.option("--max-pixels", type=int, default=None, help="Refuse larger images (header) [1e8]."),
     ]
     for opt in reversed(opts):
@@ -282,7 +284,7 @@ def pipeline_options(func):
 
 
 def resolve_pipeline_config(config_file, *, threshold, confidence, max_iters, method, score, detector,
-                            max_features, ratio, escalate, max_pixels):
+                            max_features, ratio, escalate, max_pixels, track=None, detect_scale=None):
     """Defaults, then the TOML file, then the command line, for every pipeline section."""
     from .config import config_from_dict
 
@@ -291,7 +293,8 @@ def resolve_pipeline_config(config_file, *, threshold, confidence, max_iters, me
     sections = {
         "features": {"detector": detector, "max_features": max_features},
         "matching": {"ratio": ratio},
-        "pipeline": {"escalate": escalate, "max_pixels": max_pixels},
+        "pipeline": {"escalate": escalate, "max_pixels": max_pixels, "track": track,
+                     "stitch_detect_scale": detect_scale},
     }
     given = {k: {kk: vv for kk, vv in v.items() if vv is not None} for k, v in sections.items()}
     given = {k: v for k, v in given.items() if v}
@@ -305,7 +308,8 @@ def _summary_pair(pair) -> str:
     reasons = "" if not pair.quality.reasons else "\n  - " + "\n  - ".join(pair.quality.reasons)
     return (f"H (maps a to b):\n{rows}\n"
             f"verdict: {pair.verdict}{reasons}\n"
-            f"features: {pair.n_features_a} / {pair.n_features_b} ({pair.detector}), matches: {pair.n_matches}, "
+            f"features: {pair.n_features_a} / {pair.n_features_b} ({pair.detector}), "
+            f"{'tracked corners' if pair.detector.endswith('+track') else 'matches'}: {pair.n_matches}, "
             f"inliers: {r.n_inliers} ({100 * r.inlier_ratio:.1f}%)\n"
             f"corner uncertainty: {'n/a' if unc is None else f'{unc:.3f} px'}\n"
             f"time: {pair.timings['total']:.0f} ms" + (" (escalated)" if pair.escalated else ""))
@@ -359,7 +363,7 @@ def match_cmd(image_a, image_b, output, detector, max_features, ratio, max_pixel
 @click.option("--warped", type=click.Path(dir_okay=False), default=None, help="A warped into B's frame.")
 @handle_errors
 def estimate(image_a, image_b, threshold, confidence, max_iters, method, score, seed, config_file, detector,
-             max_features, ratio, escalate, max_pixels, as_json, output, draw_matches, overlay_path,
+             max_features, ratio, escalate, track, max_pixels, as_json, output, draw_matches, overlay_path,
              overlay_mode, warped):
     """Estimate the homography mapping IMAGE_A to IMAGE_B.
 
@@ -372,7 +376,7 @@ def estimate(image_a, image_b, threshold, confidence, max_iters, method, score, 
 
     cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
                                   method=method, score=score, detector=detector, max_features=max_features,
-                                  ratio=ratio, escalate=escalate, max_pixels=max_pixels)
+                                  ratio=ratio, escalate=escalate, track=track, max_pixels=max_pixels)
     _check_outputs(output, draw_matches, overlay_path, warped)
     a = read_image(image_a, cfg.pipeline.max_pixels)
     b = read_image(image_b, cfg.pipeline.max_pixels)
@@ -471,10 +475,13 @@ def warp(image, h_path, output, ref, size, inverse, interpolation, max_pixels):
 @click.option("--partial", is_flag=True, help="Stitch the connected images and skip the others.")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON on stdout.")
 @click.option("--report", type=click.Path(dir_okay=False), default=None, help="Write the JSON report here.")
+@click.option("--detect-scale", type=float, default=None,
+              help="Detect features on copies scaled by this; tracking restores full precision [0.5].")
 @pipeline_options
 @handle_errors
-def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, report, threshold, confidence,
-           max_iters, method, score, seed, config_file, detector, max_features, ratio, escalate, max_pixels):
+def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, report, detect_scale, threshold,
+           confidence, max_iters, method, score, seed, config_file, detector, max_features, ratio, escalate, track,
+           max_pixels):
     """Stitch two or more IMAGES of a plane into one mosaic.
 
     Pairwise homographies from the pipeline, the reference chosen (--ref, default the best
@@ -486,7 +493,8 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
 
     cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
                                   method=method, score=score, detector=detector, max_features=max_features,
-                                  ratio=ratio, escalate=escalate, max_pixels=max_pixels)
+                                  ratio=ratio, escalate=escalate, track=track, max_pixels=max_pixels,
+                                  detect_scale=detect_scale)
     if len(images) < 2:
         raise InvalidInputError(f"stitch: expected at least two images, got {len(images)}")
     check_output_file(output)
@@ -559,7 +567,7 @@ class _Progress:
 @pipeline_options
 @handle_errors
 def batch(manifest, out_dir, workers, resume, save_overlays, scheduler, scheduler_file, threshold, confidence,
-          max_iters, method, score, seed, config_file, detector, max_features, ratio, escalate, max_pixels):
+          max_iters, method, score, seed, config_file, detector, max_features, ratio, escalate, track, max_pixels):
     """Align every pair of MANIFEST (CSV id,a,b[,truth]); one JSON line per pair in OUTDIR/results.ndjson.
 
     Exit 0 when every pair was solved, 1 when any failed (each is recorded with its error), 130 when
@@ -570,7 +578,7 @@ def batch(manifest, out_dir, workers, resume, save_overlays, scheduler, schedule
 
     cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
                                   method=method, score=score, detector=detector, max_features=max_features,
-                                  ratio=ratio, escalate=escalate, max_pixels=max_pixels)
+                                  ratio=ratio, escalate=escalate, track=track, max_pixels=max_pixels)
     rows = read_manifest(manifest)
     bar = _Progress(len(rows), "batch")
     try:
@@ -607,7 +615,7 @@ def batch(manifest, out_dir, workers, resume, save_overlays, scheduler, schedule
 @handle_errors
 def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, abs_tol, rel_tol, junit, markdown,
              plot, as_json, workers, threshold, confidence, max_iters, method, score, seed, config_file, detector,
-             max_features, ratio, escalate, max_pixels):
+             max_features, ratio, escalate, track, max_pixels):
     """Score the pipeline against the ground truth of MANIFEST (CSV id,a,b,truth[,points])."""
     import json as _json
 
@@ -617,7 +625,7 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
 
     cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
                                   method=method, score=score, detector=detector, max_features=max_features,
-                                  ratio=ratio, escalate=escalate, max_pixels=max_pixels)
+                                  ratio=ratio, escalate=escalate, track=track, max_pixels=max_pixels)
     _check_outputs(save_baseline, junit, markdown, plot)
     rows = read_manifest(manifest)
     names = tuple(e.strip() for e in estimators.split(",") if e.strip())

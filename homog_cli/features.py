@@ -328,8 +328,8 @@ def guided_match(a: Keypoints, b: Keypoints, H: np.ndarray, radius: float, ratio
 def _tone_curve(grey_a: np.ndarray, grey_b: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """The monotone 256-entry table that maps b's grey levels onto a's distribution (histogram
     specification over ``mask``; Gonzalez and Woods, Sec. 3.3)."""
-    ha = cv2_hist(grey_a, mask)
-    hb = cv2_hist(grey_b, mask)
+    ha = _histogram(grey_a, mask)
+    hb = _histogram(grey_b, mask)
     ca = np.cumsum(ha) / max(ha.sum(), 1.0)
     cb = np.cumsum(hb) / max(hb.sum(), 1.0)
     # Level v of b goes to the level of a at the same quantile: mid-bin quantiles, interpolated.
@@ -340,7 +340,7 @@ def _tone_curve(grey_a: np.ndarray, grey_b: np.ndarray, mask: np.ndarray) -> np.
     return np.clip(lut + 0.5, 0, 255).astype(np.uint8)
 
 
-def cv2_hist(grey: np.ndarray, mask: np.ndarray) -> np.ndarray:
+def _histogram(grey: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """256-bin histogram of a uint8 image under a mask, float64."""
     import cv2
 

@@ -1,15 +1,20 @@
 """Two-image pipeline: features -> matches -> robust estimation -> guided matching -> verdict,
-with escalation for hard pairs.
+with escalation for hard pairs and tracking for precision.
 
 :func:`align_pair` is the main job of homog. The cheap path (SIFT, ratio test, our RANSAC, one
 round of guided matching) runs first; only when its verdict is not ``ok`` does it escalate to
 the detectors of ``config.pipeline.escalation`` (ASIFT by default: affine view synthesis, for
-large viewpoint changes, as in MODS) and keep the best verified result.
+large viewpoint changes, as in MODS) and keep the best verified result. Last, the kept H is
+refined by tracking corners at full resolution into image b warped by it (Lucas-Kanade, after
+matching the two views' tone curves) and refitting with a tight threshold: keypoints are
+localised to a few tenths of a pixel, tracks under a good H to a few hundredths.
 
 References
 ----------
 D. Mishkin, J. Matas and M. Perdoch, "MODS: Fast and robust method for two-view matching",
 CVIU 141, 2015.
+J. Shi and C. Tomasi, "Good features to track", CVPR 1994 (corners that track well).
+S. Baker and I. Matthews, "Lucas-Kanade 20 years on: a unifying framework", IJCV 56, 2004.
 """
 
 from __future__ import annotations
@@ -48,9 +53,11 @@ class PairResult:
     scores : (M,) array
     size_a, size_b : (width, height)
     n_features_a, n_features_b, n_matches : int
-        Of the attempt that was kept.
+        Of the attempt that was kept (for a ``+track`` attempt, ``n_matches`` counts the tracked
+        corners, and ``points_a``/``points_b`` are those tracks).
     detector : str
-        The detector of the attempt that was kept.
+        The detector of the attempt that was kept; ``+guided`` when the full-resolution features
+        were re-matched under an escalated detector's H, ``+track`` when tracking refined it.
     escalated : bool
         Whether escalation ran.
     attempts : tuple of dict
