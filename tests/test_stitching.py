@@ -140,3 +140,37 @@ def test_cli_warp_modes(tmp_path):
     sing.write_text("1 0 0\n0 0 0\n0 0 1\n")
     res = r.invoke(main, ["warp", str(a), "--H", str(sing), "-o", str(out)])
     assert res.exit_code == 2 and "singular" in res.stderr
+
+
+def test_half_size_detection_with_tracking_is_precise():
+    # The default stitching detects on half-size copies (fast) and tracks at full resolution:
+    # it must be at least as close to the truth as full-size detection without tracking.
+    from homog_cli.config import Config, PipelineConfig
+
+    strip = render_strip(3, "medium", rng=301, seed=301)
+    slow = Config(pipeline=PipelineConfig(track=False, stitch_detect_scale=1.0))
+
+    def worst(result):
+        T0 = np.linalg.inv(result.transforms[0])
+        return max(corner_error(T0 @ result.transforms[k], strip.H_to_ref[k], 640, 480) for k in range(3))
+
+    fast_err = worst(stitch_images(strip.images, reference=0))
+    slow_err = worst(stitch_images(strip.images, slow, reference=0))
+    assert fast_err < 0.2 and fast_err <= slow_err, (fast_err, slow_err)
+
+
+def test_cli_stitch_detection_and_tracking_options(tmp_path):
+    strip = render_strip(2, "easy", rng=6, texture="astronaut")
+    paths = []
+    for k, im in enumerate(strip.images):
+        paths.append(tmp_path / f"v{k}.png")
+        cv2.imwrite(str(paths[-1]), im)
+    out = tmp_path / "pano.png"
+    r = CliRunner()
+    res = r.invoke(main, ["stitch", *map(str, paths), "-o", str(out), "--json", "--detect-scale", "1", "--no-track"])
+    assert res.exit_code == 0, res.output
+    cfg = json.loads(res.stdout)["config"]["pipeline"]
+    assert cfg["track"] is False and cfg["stitch_detect_scale"] == 1.0
+    out.unlink()
+    res = r.invoke(main, ["stitch", *map(str, paths), "-o", str(out), "--detect-scale", "0"])
+    assert res.exit_code == 2 and "stitch_detect_scale" in res.stderr and not out.exists()
