@@ -146,6 +146,15 @@ def main(argv=None):
             ps = np.median([r["psnr"] for r in ok]) if ok else float("nan")
             print(f"{views:>5} {kind:<13} {len(ok)}/{len(rs):<6} {reg:>14.3f} {ps:>12.1f} "
                   f"{np.median([r['seconds'] for r in rs]):>9.2f} {max(r['max_rss_mb'] for r in rs):>7.0f}")
+    # Time ratio where both produced a mosaic (a fast failure is no time to match).
+    by_key = {}
+    for r in rows:
+        by_key.setdefault((r["views"], r["seed"]), {})[r["kind"]] = r
+    ratios = {v: [p["homog"]["seconds"] / p["cv2.Stitcher"]["seconds"] for (vv, _), p in by_key.items()
+                  if vv == v and "error" not in p["homog"] and "error" not in p["cv2.Stitcher"]] for v in (2, 3, 5)}
+    print("homog time / cv2.Stitcher time where both stitched: "
+          + ", ".join(f"{v} views median {np.median(x):.2f}x (max {max(x):.2f}x, {len(x)} strips)"
+                      for v, x in ratios.items() if x))
     homog_corners = [max(r["corner_errors"]) for r in rows if "corner_errors" in r]
     if homog_corners:
         print(f"homog: worst view corner error against the truth per strip: median {np.median(homog_corners):.3f} px, "
