@@ -252,7 +252,13 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
         att.error = f"{len(pa)} tracks: {exc}"
     else:
         att.robust = r
-        att.quality = assess(r, pa, size_a, n_matches=len(pa), config=config.quality)
+        q = assess(r, pa, size_a, n_matches=len(pa), config=config.quality)
+        if _RANK[q.verdict] > _RANK[base.quality.verdict]:
+            # Tracks start at the prediction of base's H: they refine it, they do not verify it
+            # independently, so they never raise its verdict.
+            q = dataclasses.replace(q, verdict=base.quality.verdict, reasons=tuple(base.quality.reasons)
+                                    + ("verdict of the feature matches kept (tracking refines, it does not verify)",))
+        att.quality = q
     att.timings = {"track": (time.perf_counter() - t0) * 1e3}
     return att
 

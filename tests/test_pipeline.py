@@ -177,3 +177,21 @@ def test_tracking_refines_a_coarse_estimate():
     e_a, e_b = corner_error(a.H, scene.H, *scene.size), corner_error(b.H, scene.H, *scene.size)
     assert b.detector == "sift+track" and b.timings["track"] > 0
     assert e_b < 0.2 and e_b < 0.5 * e_a, (e_a, e_b)
+
+
+def test_tracking_never_raises_the_verdict():
+    # Tracks start at the prediction of the H they refine: a suspect estimate stays suspect.
+    import dataclasses
+
+    from homog_cli.pipeline import _attempt, _track_attempt
+
+    scene = render_scene("easy", rng=scene_seed(8, 0))
+    ga, _ = to_grey(scene.image_a)
+    gb, _ = to_grey(scene.image_b)
+    cfg = Config()
+    base = _attempt(ga, gb, (None, None), scene.size, cfg, "sift", 0)
+    assert base.quality.verdict == "ok"
+    base.quality = dataclasses.replace(base.quality, verdict="suspect", reasons=("made suspect by the test",))
+    tracked = _track_attempt(base, ga, gb, (None, None), scene.size, cfg, 0)
+    assert tracked.quality.verdict == "suspect" and "made suspect by the test" in tracked.quality.reasons
+    assert corner_error(tracked.robust.H, scene.H, *scene.size) < 0.1
