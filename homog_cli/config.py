@@ -203,11 +203,11 @@ class PipelineConfig:
     max_pixels : int
         Refuse images whose header declares more pixels (checked before decoding).
     track : bool
-        Refine a verified H at full resolution: corners of image a inside the overlap are tracked
-        into image b warped by H (Lucas-Kanade), and H is refitted to the tracks; kept when the
+        Refine a verified H at full resolution: corners inside the overlap are tracked into the
+        other image warped by H (Lucas-Kanade), and H is refitted to the tracks; kept when the
         refit is at least as well verified and more certain.
     track_points : int
-        Most corners tracked.
+        Most corners tracked, half from each image.
     track_threshold : float
         Inlier threshold of the refit to the tracks, px in image b (tracks are sub-pixel).
     stitch_detect_scale : float

@@ -238,11 +238,20 @@ def _guided_attempt(base: _Attempt, H: np.ndarray, size_a, config: Config, rng, 
 def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config, rng) -> _Attempt:
     """Full-resolution tracks of corners under ``base``'s H and a refit to them (Lucas-Kanade
     refinement): features found on a downscaled copy, or localised coarsely, get sub-pixel
-    precision. Only the tracks are kept: the refit has a tight threshold."""
+    precision. Only the tracks are kept: the refit has a tight threshold.
+
+    Half the corners come from each image (a's tracked into b under H, b's into a under H^-1):
+    a track is biased where its two patches differ in sharpness or sampling, and the two
+    directions are biased oppositely, so the pooled fit is the more accurate (on the synthetic
+    suite's hard pairs, 0.03-0.23 px against 0.09-0.29 px for one direction)."""
     t0 = time.perf_counter()
     pc = config.pipeline
-    pa, pb = track(grey_a, grey_b, base.robust.H, max_points=pc.track_points, masks=masks,
+    H = base.robust.H
+    n_a = pc.track_points // 2
+    pa, pb = track(grey_a, grey_b, H, max_points=n_a, masks=masks, max_shift=config.robust.threshold)
+    qb, qa = track(grey_b, grey_a, np.linalg.inv(H), max_points=pc.track_points - n_a, masks=masks[::-1],
                    max_shift=config.robust.threshold)
+    pa, pb = np.vstack([pa, qa]), np.vstack([pb, qb])
     m = Matches(np.arange(len(pa)), np.arange(len(pa)), np.ones(len(pa)))
     att = _Attempt(f"{base.detector}+track", base.keypoints, m, None, None, pa, pb, m.score, None, {})
     try:
