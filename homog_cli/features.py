@@ -21,7 +21,7 @@ import numpy as np
 
 from .config import FeatureConfig, MatchConfig
 from .errors import InvalidInputError
-from .geometry import apply_homography, pixel_scale
+from .geometry import apply_homography, pixel_scale, translation
 
 __all__ = ["Keypoints", "Matches", "to_grey", "to_bgr8", "detect", "match", "guided_match", "refine_matches", "track", "draw_matches",
            "DETECTORS"]
@@ -384,8 +384,6 @@ def refine_matches(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, points
     feature tracker", Intel, 2000.
     """
     import cv2
-
-    from .geometry import translation
 
     pts = np.asarray(points_a, dtype=np.float64).reshape(-1, 2)
     n = pts.shape[0]
