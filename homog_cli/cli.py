@@ -703,7 +703,8 @@ def demo(out_dir, preset, seed):
     d["corner_error"] = err
     write_json(out / "result.json", d)
     click.echo(f"rendered a {preset} synthetic pair ({scene.texture}, seed {seed}) into {out}/a.png, b.png\n"
-               f"estimated H: verdict {pair.verdict}, {pair.robust.n_inliers} inliers of {pair.n_matches} matches\n"
+               f"estimated H: verdict {pair.verdict}, {pair.robust.n_inliers} inliers of {pair.n_matches} "
+               f"{'tracked corners' if pair.detector.endswith('+track') else 'matches'} ({pair.detector})\n"
                f"error against the truth: {err:.3f} px mean corner error\n"
                f"wrote {out}/overlay.png (checkerboard of b and a warped into it), {out}/stitched.png, "
                f"{out}/result.json in {time.perf_counter() - t0:.1f} s")
