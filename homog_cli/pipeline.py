@@ -35,6 +35,8 @@ from .robust import RobustResult, find_homography
 __all__ = ["PairResult", "StitchResult", "align_pair", "match_pair", "stitch_images"]
 
 _RANK = {"ok": 2, "suspect": 1, "failed": 0}
+#: Tracks that may raise a verdict: at least this many inliers, and this fraction of the tracks.
+_TRACK_VERIFIES = (100, 0.8)
 
 
 @dataclass(frozen=True)
@@ -262,11 +264,15 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
     else:
         att.robust = r
         q = assess(r, pa, size_a, n_matches=len(pa), config=config.quality)
-        if _RANK[q.verdict] > _RANK[base.quality.verdict]:
-            # Tracks start at the prediction of base's H: they refine it, they do not verify it
-            # independently, so they never raise its verdict.
-            q = dataclasses.replace(q, verdict=base.quality.verdict, reasons=tuple(base.quality.reasons)
-                                    + ("verdict of the feature matches kept (tracking refines, it does not verify)",))
+        strong = r.n_inliers >= _TRACK_VERIFIES[0] and r.inlier_ratio >= _TRACK_VERIFIES[1]
+        if _RANK[q.verdict] > _RANK[base.quality.verdict] and not strong:
+            # Tracks start at the prediction of base's H. Many of them agreeing to a pixel is
+            # photometric evidence for it (under a wrong H, Lucas-Kanade loses most tracks and the
+            # rest scatter: 7-39 tracks, 24-67% consistent, on unrelated views), but a few are not:
+            # then they refine the H without raising its verdict.
+            q = dataclasses.replace(q, verdict=base.quality.verdict, reasons=tuple(base.quality.reasons) + (
+                f"verdict of the feature matches kept: {r.n_inliers} of {len(pa)} tracks agree "
+                f"(raising it takes {_TRACK_VERIFIES[0]} and {_TRACK_VERIFIES[1]:.0%})",))
         att.quality = q
     att.timings = {"track": (time.perf_counter() - t0) * 1e3}
     return att

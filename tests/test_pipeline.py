@@ -1,3 +1,5 @@
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -179,19 +181,36 @@ def test_tracking_refines_a_coarse_estimate():
     assert e_b < 0.2 and e_b < 0.5 * e_a, (e_a, e_b)
 
 
-def test_tracking_never_raises_the_verdict():
-    # Tracks start at the prediction of the H they refine: a suspect estimate stays suspect.
-    import dataclasses
-
+def test_tracking_raises_a_verdict_only_on_strong_evidence():
+    # Tracks start at the prediction of the H they refine: a handful of them agreeing leaves a
+    # suspect estimate suspect; hundreds agreeing to a pixel (photometric evidence) make it ok.
     from homog_cli.pipeline import _attempt, _track_attempt
 
     scene = render_scene("easy", rng=scene_seed(8, 0))
     ga, _ = to_grey(scene.image_a)
     gb, _ = to_grey(scene.image_b)
-    cfg = Config()
-    base = _attempt(ga, gb, (None, None), scene.size, cfg, "sift", 0)
+    base = _attempt(ga, gb, (None, None), scene.size, Config(), "sift", 0)
     assert base.quality.verdict == "ok"
     base.quality = dataclasses.replace(base.quality, verdict="suspect", reasons=("made suspect by the test",))
-    tracked = _track_attempt(base, ga, gb, (None, None), scene.size, cfg, 0)
-    assert tracked.quality.verdict == "suspect" and "made suspect by the test" in tracked.quality.reasons
-    assert corner_error(tracked.robust.H, scene.H, *scene.size) < 0.1
+    few = Config(pipeline=PipelineConfig(track_points=60))
+    weak = _track_attempt(base, ga, gb, (None, None), scene.size, few, 0)
+    assert weak.robust.n_inliers < 100
+    assert weak.quality.verdict == "suspect" and "made suspect by the test" in weak.quality.reasons
+    strong = _track_attempt(base, ga, gb, (None, None), scene.size, Config(), 0)
+    assert strong.robust.n_inliers >= 100 and strong.quality.verdict == "ok"
+    assert corner_error(strong.robust.H, scene.H, *scene.size) < 0.1
+
+
+def test_tracks_under_a_wrong_homography_do_not_verify_it():
+    # Views of two different scenes, "aligned" by one scene's H: the tracks must not make it ok.
+    from homog_cli.pipeline import _attempt, _track_attempt
+
+    s1, s2 = render_scene("easy", rng=scene_seed(0, 0)), render_scene("easy", rng=scene_seed(10, 0))
+    ga, _ = to_grey(s1.image_a)
+    gb_true, _ = to_grey(s1.image_b)
+    gb, _ = to_grey(s2.image_b)
+    base = _attempt(ga, gb_true, (None, None), s1.size, Config(), "sift", 0)
+    assert base.quality.verdict == "ok"
+    base.quality = dataclasses.replace(base.quality, verdict="suspect")
+    wrong = _track_attempt(base, ga, gb, (None, None), s1.size, Config(), 0)
+    assert wrong.robust is None or wrong.quality.verdict != "ok"
