@@ -467,11 +467,17 @@ def track(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, max_points: int
     if area < window * window:
         return empty, empty
     spacing = max(3.0, 0.5 * np.sqrt(area / max_points))
-    corners = cv2.goodFeaturesToTrack(grey_a, maxCorners=int(max_points), qualityLevel=0.01,
-                                      minDistance=spacing, mask=overlap, blockSize=7)
+    # Corners are searched in the overlap's bounding box only (a strip's overlap is a fraction
+    # of each view); the box keeps a margin so that the corner measure near its edge is exact.
+    x, y, w, h = cv2.boundingRect(overlap)
+    m = 4
+    x0, y0, x1, y1 = max(0, x - m), max(0, y - m), min(w_a, x + w + m), min(h_a, y + h + m)
+    corners = cv2.goodFeaturesToTrack(np.ascontiguousarray(grey_a[y0:y1, x0:x1]), maxCorners=int(max_points),
+                                      qualityLevel=0.01, minDistance=spacing,
+                                      mask=np.ascontiguousarray(overlap[y0:y1, x0:x1]), blockSize=7)
     if corners is None:
         return empty, empty
-    pts = corners.reshape(-1, 2).astype(np.float64)
+    pts = corners.reshape(-1, 2).astype(np.float64) + [x0, y0]
     q, ok = refine_matches(grey_a, grey_b, H, pts, window=window, max_shift=max_shift)
     return pts[ok], q[ok]
 
