@@ -1,4 +1,5 @@
-"""Features and matching (OpenCV): detect, describe, match, ratio test, mutual check, guided matching.
+"""Features and matching (OpenCV): detect, describe, match, ratio test, mutual check, guided
+matching, and tracking under a known H (sub-pixel correspondences at full resolution).
 
 Knows OpenCV, not files. Keypoint coordinates follow :mod:`homog_cli.geometry` (pixel centres at
 integers), also when detection ran on a downscaled copy: a point found at ``p`` in a copy scaled
@@ -11,6 +12,8 @@ R. Arandjelovic and A. Zisserman, "Three things everyone should know to improve 
 retrieval", CVPR 2012 (RootSIFT).
 J.-M. Morel and G. Yu, "ASIFT", SIAM J. Imaging Sciences 2009 (affine view synthesis).
 R. Hartley and A. Zisserman, Sec. 4.8 (guided matching).
+J. Shi and C. Tomasi, "Good features to track", CVPR 1994; J.-Y. Bouguet, "Pyramidal implementation
+of the Lucas Kanade feature tracker", Intel, 2000 (tracking).
 """
 
 from __future__ import annotations
@@ -23,8 +26,8 @@ from .config import FeatureConfig, MatchConfig
 from .errors import InvalidInputError
 from .geometry import apply_homography, pixel_scale, translation
 
-__all__ = ["Keypoints", "Matches", "to_grey", "to_bgr8", "detect", "match", "guided_match", "refine_matches", "track", "draw_matches",
-           "DETECTORS"]
+__all__ = ["Keypoints", "Matches", "to_grey", "to_bgr8", "detect", "match", "guided_match", "refine_matches",
+           "track", "draw_matches", "DETECTORS"]
 
 from .config import DETECTORS  # noqa: E402  (one list, declared in config)
 _BINARY = ("orb", "akaze", "brisk")
