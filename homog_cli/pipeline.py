@@ -243,9 +243,9 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
     precision. Only the tracks are kept: the refit has a tight threshold.
 
     Half the corners come from each image (a's tracked into b under H, b's into a under H^-1):
-    a track is biased where its two patches differ in sharpness or sampling, and the two
-    directions are biased oppositely, so the pooled fit is the more accurate (on the synthetic
-    suite's hard pairs, 0.03-0.23 px against 0.09-0.29 px for one direction)."""
+    a track is biased where its two patches differ in sharpness or sampling, the two directions
+    tend to be biased oppositely, and the pooled fit is the more accurate (on five of the
+    synthetic suite's hard pairs, 0.03-0.57 px against 0.09-0.90 px for one direction)."""
     t0 = time.perf_counter()
     pc = config.pipeline
     H = base.robust.H
