@@ -245,7 +245,7 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
     Half the corners come from each image (a's tracked into b under H, b's into a under H^-1):
     a track is biased where its two patches differ in sharpness or sampling, the two directions
     tend to be biased oppositely, and the pooled fit is the more accurate (on five of the
-    synthetic suite's hard pairs, 0.03-0.57 px against 0.09-0.90 px for one direction)."""
+    synthetic suite's pairs, 0.05-0.57 px against 0.09-0.90 px for one direction)."""
     t0 = time.perf_counter()
     pc = config.pipeline
     H = base.robust.H
