@@ -676,6 +676,17 @@ def refine_lm(xs, xd, w, M, iters):
 
 
 @njit(cache=True, nogil=True)
+def support(xs, xd, M, thr):
+    """Number of points whose one-way transfer error under the homography ``M`` is at most ``thr``."""
+    thr2 = thr * thr
+    n = 0
+    for i in range(xs.shape[0]):
+        if residual2(MODEL_HOMOGRAPHY, M, xs[i, 0], xs[i, 1], xd[i, 0], xd[i, 1]) <= thr2:
+            n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
 def polish(xs, xd, M, thr, max_radius, rounds, iters):
     """Final fit: iteratively reweighted LM with a radius set by the estimated noise.
 

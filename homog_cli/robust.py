@@ -247,6 +247,7 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
             raise InvalidInputError(f"image_size: expected (width, height) > 0, got {image_size!r}")
     seed32, seed_int = _seed_from(rng)
 
+    normalised = None
     if cfg.method != "homog":
         H, detail, stats = _opencv(src, dst, cfg, seed32)
         t_loop = time.perf_counter()
@@ -256,6 +257,7 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
 
         Ta, xs = hartley_normalization(src)
         Tb, xd = hartley_normalization(dst)
+        normalised = (Ta, xs, Tb, xd)  # in the input's order, for the uncertainty
         order = np.arange(n)
         if scores is not None:
             order = np.argsort(-scores, kind="stable")
@@ -292,7 +294,7 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
         _check_degenerate(src, dst, m)
         raise EstimationError("no model is supported by more than its minimal sample", n_points=n,
                               best_support=n_inl, iterations=stats.get("iterations", 0))
-    unc, region = _uncertainty(H, src, dst, inliers, image_size, kind)
+    unc, region = _uncertainty(H, src, dst, inliers, image_size, kind, normalised)
     t_end = time.perf_counter()
     timings = {"loop": (t_loop - t0) * 1e3, "refine": (t_refine - t_loop) * 1e3, "total": (t_end - t0) * 1e3}
     return RobustResult(H=H, inliers=inliers, residuals=residuals, corner_uncertainty=unc, region=region,
@@ -306,7 +308,7 @@ def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: R
     from . import _kernels as K
 
     def support(M):
-        return int((_residuals_n(M, xs, xd) <= thr_n).sum())
+        return int(K.support(xs, xd, M, float(thr_n)))
 
     wide = K.polish(xs, xd, Mn.copy(), float(thr_n), float(thr_n * cfg.score_radius), 4, 15)
     tight = K.polish(xs, xd, Mn.copy(), float(thr_n), float(thr_n), 4, 15)
@@ -323,16 +325,12 @@ def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: R
     return tight if s_tight >= s_loop else Mn
 
 
-def _residuals_n(M: np.ndarray, xs: np.ndarray, xd: np.ndarray) -> np.ndarray:
-    """One-way transfer errors in normalised units (vectorised)."""
-    p = xs @ M[:, :2].T + M[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r = np.hypot(p[:, 0] / p[:, 2] - xd[:, 0], p[:, 1] / p[:, 2] - xd[:, 1])
-    return np.where(np.isfinite(r), r, np.inf)
+def _uncertainty(H, src, dst, inliers, image_size, kind, normalised=None):
+    """Largest 1-sigma corner semi-axis (px) of ``region`` mapped by H, from the inliers' covariance.
 
-
-def _uncertainty(H, src, dst, inliers, image_size, kind):
-    """Largest 1-sigma corner semi-axis (px) of ``region`` mapped by H, from the inliers' covariance."""
+    ``normalised`` = ``(Ta, xs, Tb, xd)``: a Hartley normalisation of all the points already made
+    (the loop's). First-order propagation to the corners does not depend on which similarity
+    normalises the problem, so reusing it saves normalising the inliers again."""
     if image_size is not None:
         region = (float(image_size[0]), float(image_size[1]))
     elif inliers.any():
@@ -344,11 +342,15 @@ def _uncertainty(H, src, dst, inliers, image_size, kind):
     from . import _kernels as K
     from .geometry import image_corners
 
-    try:
-        Ta, xs = hartley_normalization(src[inliers])
-        Tb, xd = hartley_normalization(dst[inliers])
-    except EstimationError:
-        return None, region
+    if normalised is not None:
+        Ta, xs, Tb, xd = normalised
+        xs, xd = np.ascontiguousarray(xs[inliers]), np.ascontiguousarray(xd[inliers])
+    else:
+        try:
+            Ta, xs = hartley_normalization(src[inliers])
+            Tb, xd = hartley_normalization(dst[inliers])
+        except EstimationError:
+            return None, region
     Mn = Tb @ H @ np.linalg.inv(Ta)
     corners = image_corners(*region) @ Ta[:2, :2].T + Ta[:2, 2]
     cov = K.corner_covariance(xs, xd, np.ones(xs.shape[0]), Mn, corners) / Tb[0, 0] ** 2
