@@ -301,6 +301,11 @@ def resolve_pipeline_config(config_file, *, threshold, confidence, max_iters, me
     return config_from_dict(given, base=cfg, where="command line") if given else cfg
 
 
+def _correspondences(pair) -> str:
+    """What ``pair.n_matches`` counts: tracked corners when tracking made the kept estimate."""
+    return "tracked corners" if pair.detector.endswith("+track") else "matches"
+
+
 def _summary_pair(pair) -> str:
     r = pair.robust
     rows = "\n".join("  [" + "  ".join(f"{v: .8g}" for v in row) + "]" for row in r.H)
@@ -309,7 +314,7 @@ def _summary_pair(pair) -> str:
     return (f"H (maps a to b):\n{rows}\n"
             f"verdict: {pair.verdict}{reasons}\n"
             f"features: {pair.n_features_a} / {pair.n_features_b} ({pair.detector}), "
-            f"{'tracked corners' if pair.detector.endswith('+track') else 'matches'}: {pair.n_matches}, "
+            f"{_correspondences(pair)}: {pair.n_matches}, "
             f"inliers: {r.n_inliers} ({100 * r.inlier_ratio:.1f}%)\n"
             f"corner uncertainty: {'n/a' if unc is None else f'{unc:.3f} px'}\n"
             f"time: {pair.timings['total']:.0f} ms" + (" (escalated)" if pair.escalated else ""))
@@ -476,7 +481,8 @@ def warp(image, h_path, output, ref, size, inverse, interpolation, max_pixels):
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON on stdout.")
 @click.option("--report", type=click.Path(dir_okay=False), default=None, help="Write the JSON report here.")
 @click.option("--detect-scale", type=float, default=None,
-              help="Detect features on copies scaled by this; tracking restores full precision [0.5].")
+              help="Detect features on copies scaled by this; tracking restores full precision "
+                   "(full size with --no-track) [0.5].")
 @pipeline_options
 @handle_errors
 def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, report, detect_scale, threshold,
@@ -704,7 +710,7 @@ def demo(out_dir, preset, seed):
     write_json(out / "result.json", d)
     click.echo(f"rendered a {preset} synthetic pair ({scene.texture}, seed {seed}) into {out}/a.png, b.png\n"
                f"estimated H: verdict {pair.verdict}, {pair.robust.n_inliers} inliers of {pair.n_matches} "
-               f"{'tracked corners' if pair.detector.endswith('+track') else 'matches'} ({pair.detector})\n"
+               f"{_correspondences(pair)} ({pair.detector})\n"
                f"error against the truth: {err:.3f} px mean corner error\n"
                f"wrote {out}/overlay.png (checkerboard of b and a warped into it), {out}/stitched.png, "
                f"{out}/result.json in {time.perf_counter() - t0:.1f} s")

@@ -212,7 +212,7 @@ class PipelineConfig:
         Inlier threshold of the refit to the tracks, px in image b (tracks are sub-pixel).
     stitch_detect_scale : float
         Stitching detects features on copies scaled by this (in (0, 1]) and relies on tracking
-        for full-resolution precision; 1 = full size.
+        for full-resolution precision; 1 = full size. Ignored (full size) when ``track`` is off.
     """
 
     escalate: bool = True

@@ -420,8 +420,8 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
 
     Estimates every pairwise homography with :func:`align_pair`, keeps the verified ones (verdict
     ``ok``; a ``suspect`` pair would bend the whole chain), picks the reference (``reference``,
-    else the image with the most verified inliers), chains the others to it along the maximum spanning tree of verified inlier counts,
-    and composites with :func:`homog_cli.stitching.mosaic`.
+    else the image with the most verified inliers), chains the others to it along the maximum
+    spanning tree of verified inlier counts, and composites with :func:`homog_cli.stitching.mosaic`.
 
     Raises
     ------

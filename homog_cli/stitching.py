@@ -361,7 +361,7 @@ def mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, blend: str
         if w == 0 or h == 0:
             raise CanvasError("crop: no rectangle is fully covered")
         pano = np.ascontiguousarray(pano[y:y + h, x:x + w])
-        T0 = np.array([[1.0, 0, -x], [0, 1.0, -y], [0, 0, 1]]) @ T0
+        T0 = translation(-x, -y) @ T0
     return pano, T0
 
 
