@@ -50,7 +50,8 @@ def _job(kind: str, views: int, seed: int, preset: str, queue):
     strip = render_strip(views, preset, rng=seed, seed=seed)
     out = {"kind": kind, "views": views, "seed": seed, "preset": preset}
     if kind == "homog":
-        from homog_cli.pipeline import align_pair, stitch_images
+        from homog_cli.mosaic import stitch_images
+        from homog_cli.pipeline import align_pair
 
         align_pair(strip.images[0], strip.images[0])  # load compiled code before timing
         t = time.perf_counter()

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import re
 import time
@@ -22,7 +21,7 @@ from . import __version__
 from .config import Config
 from .errors import HomogError, InvalidInputError
 
-__all__ = ["sanitise_id", "pair_key", "run_pair", "run_batch", "evaluate_manifest", "BatchSummary", "RESULTS_NAME"]
+__all__ = ["sanitise_id", "pair_key", "run_pair", "run_batch", "load_results", "BatchSummary", "RESULTS_NAME"]
 
 RESULTS_NAME = "results.ndjson"
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
@@ -114,8 +113,8 @@ class BatchSummary:
     interrupted: bool = False
 
 
-def _load_existing(results: Path) -> list[dict]:
-    """Complete, parseable lines of an earlier run (a torn last line is dropped)."""
+def load_results(results: Path) -> list[dict]:
+    """The records of a ``results.ndjson``: complete, parseable lines (a torn last line is dropped)."""
     if not results.exists():
         return []
     out = []
@@ -161,7 +160,7 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
     results = out / RESULTS_NAME
     t0 = time.perf_counter()
     keys = {r["id"]: pair_key(r, config, seed) for r in rows}
-    existing = _load_existing(results) if resume else []
+    existing = load_results(results) if resume else []
     keep = [rec for rec in existing if keys.get(rec["id"]) == rec.get("key")]
     done_ids = {rec["id"] for rec in keep}
     if resume:
@@ -298,63 +297,3 @@ def _run_dask(scheduler: str, args: list, emit) -> None:
             emit(fut.result())
     finally:
         client.close()
-
-
-# ----------------------------------------------------------------------------- evaluation runs
-def _score_record(rec: dict, row: dict, estimator: str):
-    """A :class:`~homog_cli.evaluation.PairScore` from a batch record and its manifest row."""
-    import numpy as np
-
-    from .evaluation import PairScore
-    from .geometry import corner_error, transfer_error
-    from .io import read_homography, read_image, read_matches
-
-    if row.get("truth") is None:
-        raise InvalidInputError(f"pair {row['id']!r}: the manifest gives no truth (column 'truth')")
-    H_true = read_homography(row["truth"])
-    secs = float(rec.get("seconds", 0.0))
-    if rec.get("status") != "ok" or rec.get("H") is None:
-        return PairScore(row["id"], estimator, math.inf, secs, "failed", rec.get("error", ""))
-    H = np.asarray(rec["H"], float)
-    size = rec.get("size_a")
-    if size is None:
-        img = read_image(row["a"])
-        size = (img.shape[1], img.shape[0])
-    err = corner_error(H, H_true, *size)
-    point_err = None
-    if row.get("points"):
-        src, dst, _ = read_matches(row["points"])
-        point_err = float(np.mean(transfer_error(H, src, dst)))
-    return PairScore(row["id"], estimator, err, secs, "ok", "", point_err)
-
-
-def evaluate_manifest(rows: list[dict], config: Config, *, estimators=("homog",), seed: int = 0,
-                      results: list[dict] | None = None, workers: int = 1, progress=None):
-    """Run (or read from ``results``) every pair for each estimator and score it against its truth.
-
-    ``estimators`` are robust methods of :data:`homog_cli.config.METHODS` run inside the same
-    pipeline (``homog`` is the default configuration). Returns an
-    :class:`~homog_cli.evaluation.Evaluation`.
-    """
-    import dataclasses
-    import tempfile
-
-    from .config import METHODS
-    from .evaluation import Evaluation
-
-    bad = [e for e in estimators if e not in METHODS]
-    if bad:
-        raise InvalidInputError(f"estimators: unknown {bad[0]!r}; expected some of {', '.join(METHODS)}")
-    scores = {}
-    for est in estimators:
-        if results is not None and est == estimators[0]:
-            by_id = {r["id"]: r for r in results}
-            recs = [by_id.get(row["id"], {"status": "failed", "error": "no result recorded"}) for row in rows]
-        else:
-            cfg = dataclasses.replace(config, robust=dataclasses.replace(config.robust, method=est))
-            with tempfile.TemporaryDirectory(prefix="homog-eval-") as tmp:
-                run_batch(rows, cfg, tmp, seed=seed, workers=workers, progress=progress)
-                by_id = {r["id"]: r for r in _load_existing(Path(tmp) / RESULTS_NAME)}
-            recs = [by_id[row["id"]] for row in rows]
-        scores[est] = [_score_record(rec, row, est) for rec, row in zip(recs, rows)]
-    return Evaluation(scores)

@@ -9,14 +9,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from . import __version__
+from .config import Config
 from .errors import InvalidInputError
 
 __all__ = ["PairScore", "Evaluation", "summarise", "auc", "compare", "junit_xml", "markdown_table",
-           "plot_curves", "SUCCESS_PX", "AUC_PX"]
+           "plot_curves", "evaluate_manifest", "SUCCESS_PX", "AUC_PX"]
 
 SUCCESS_PX = (1, 3, 5, 10)
 AUC_PX = (3, 5, 10)
@@ -190,3 +192,60 @@ def plot_curves(ev: Evaluation, max_px: float = 10.0, size=(720, 480)) -> np.nda
         cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)
         cv2.putText(img, name, (x1 - 200, y1 - 20 - 18 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1, cv2.LINE_AA)
     return img
+
+
+# ----------------------------------------------------------------------------- evaluation runs
+def _score_record(rec: dict, row: dict, estimator: str):
+    """A :class:`PairScore` from a batch record and its manifest row."""
+    from .geometry import corner_error, transfer_error
+    from .io import read_homography, read_image, read_matches
+
+    if row.get("truth") is None:
+        raise InvalidInputError(f"pair {row['id']!r}: the manifest gives no truth (column 'truth')")
+    H_true = read_homography(row["truth"])
+    secs = float(rec.get("seconds", 0.0))
+    if rec.get("status") != "ok" or rec.get("H") is None:
+        return PairScore(row["id"], estimator, math.inf, secs, "failed", rec.get("error", ""))
+    H = np.asarray(rec["H"], float)
+    size = rec.get("size_a")
+    if size is None:
+        img = read_image(row["a"])
+        size = (img.shape[1], img.shape[0])
+    err = corner_error(H, H_true, *size)
+    point_err = None
+    if row.get("points"):
+        src, dst, _ = read_matches(row["points"])
+        point_err = float(np.mean(transfer_error(H, src, dst)))
+    return PairScore(row["id"], estimator, err, secs, "ok", "", point_err)
+
+
+def evaluate_manifest(rows: list[dict], config: Config, *, estimators=("homog",), seed: int = 0,
+                      results: list[dict] | None = None, workers: int = 1, progress=None):
+    """Run (or read from ``results``) every pair for each estimator and score it against its truth.
+
+    ``estimators`` are robust methods of :data:`homog_cli.config.METHODS` run inside the same
+    pipeline (``homog`` is the default configuration). Returns an
+    :class:`~homog_cli.evaluation.Evaluation`.
+    """
+    import dataclasses
+    import tempfile
+
+    from .batch import RESULTS_NAME, load_results, run_batch
+    from .config import METHODS
+    
+    bad = [e for e in estimators if e not in METHODS]
+    if bad:
+        raise InvalidInputError(f"estimators: unknown {bad[0]!r}; expected some of {', '.join(METHODS)}")
+    scores = {}
+    for est in estimators:
+        if results is not None and est == estimators[0]:
+            by_id = {r["id"]: r for r in results}
+            recs = [by_id.get(row["id"], {"status": "failed", "error": "no result recorded"}) for row in rows]
+        else:
+            cfg = dataclasses.replace(config, robust=dataclasses.replace(config.robust, method=est))
+            with tempfile.TemporaryDirectory(prefix="homog-eval-") as tmp:
+                run_batch(rows, cfg, tmp, seed=seed, workers=workers, progress=progress)
+                by_id = {r["id"]: r for r in load_results(Path(tmp) / RESULTS_NAME)}
+            recs = [by_id[row["id"]] for row in rows]
+        scores[est] = [_score_record(rec, row, est) for rec, row in zip(recs, rows)]
+    return Evaluation(scores)

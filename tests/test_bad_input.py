@@ -96,10 +96,19 @@ def test_bad_input(files, args, code, needle):
         assert not __import__("pathlib").Path(out).is_file()
 
 
-def test_debug_shows_the_traceback(files):
+@pytest.mark.parametrize("where", ["before", "after"])
+def test_debug_shows_the_traceback(files, where):
+    # Without --debug the CLI turns the error into SystemExit(2); with it the library's own
+    # exception propagates (CliRunner keeps it), wherever the flag is typed.
+    from homog_cli.errors import InvalidInputError
+
     _, d = files
-    res = CliRunner().invoke(main, ["--debug", "estimate", str(d / "text.png"), str(d / "b.png")])
-    assert res.exit_code != 0 and res.exception is not None
+    args = ["estimate", str(d / "text.png"), str(d / "b.png")]
+    argv = ["--debug", *args] if where == "before" else [*args, "--debug"]
+    res = CliRunner().invoke(main, argv)
+    assert isinstance(res.exception, InvalidInputError), repr(res.exception)
+    plain = CliRunner().invoke(main, args)
+    assert isinstance(plain.exception, SystemExit) and plain.exit_code == 2
 
 
 @pytest.mark.parametrize("kind", ["16bit", "grey", "rgba", "palette"])

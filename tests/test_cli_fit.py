@@ -107,5 +107,9 @@ def test_fit_estimation_failure_is_exit_1(tmp_path):
 def test_fit_debug_shows_traceback(tmp_path):
     line = tmp_path / "line.csv"
     line.write_text("x_a,y_a,x_b,y_b\n" + "".join(f"{i},{2 * i},{i + 1},{2 * i + 1}\n" for i in range(10)))
+    from homog_cli.errors import EstimationError
+
     res = CliRunner().invoke(main, ["--debug", "fit", str(line)])
-    assert res.exit_code != 0 and res.exception is not None
+    assert isinstance(res.exception, EstimationError), repr(res.exception)
+    res = CliRunner().invoke(main, ["fit", str(line), "--debug"])
+    assert isinstance(res.exception, EstimationError), repr(res.exception)

@@ -9,7 +9,7 @@ from click.testing import CliRunner
 from homog_cli.cli import main
 from homog_cli.errors import CanvasError, EstimationError
 from homog_cli.geometry import corner_error
-from homog_cli.pipeline import stitch_images
+from homog_cli.mosaic import stitch_images
 from homog_cli.stitching import mosaic, warp_image, warp_to_canvas
 from homog_cli.synthetic import render_strip
 

@@ -1,0 +1,285 @@
+"""Shared pieces of the command line: the click group, error handling, shared options, output.
+
+No maths here. Results go to stdout (or ``-o FILE``), logs and progress to stderr. Exit codes:
+0 success, 1 an estimate could not be made (``HomogError``), 2 bad usage or unreadable input
+(``InvalidInputError`` and click's usage errors). No traceback reaches the user unless ``--debug``.
+Heavy modules (numpy, OpenCV) are imported inside the commands so that ``homog --help`` is fast.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import sys
+
+import click
+
+from .. import __version__
+
+log = logging.getLogger("homog")
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERNAL = 0, 1, 2, 3
+
+
+class _Ctx:
+    """Process-wide CLI state: the flags -v/-q/--debug may come before or after the subcommand."""
+
+    debug = False
+    verbose = 0
+    quiet = 0
+
+
+def _setup_logging(verbose: int, quiet: int) -> None:
+    level = logging.WARNING - 10 * verbose + 10 * quiet
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("homog: %(message)s"))
+    root = logging.getLogger("homog")
+    root.handlers[:] = [handler]
+    root.setLevel(max(logging.DEBUG, min(level, logging.CRITICAL)))
+    root.propagate = False
+
+
+def _fail(message: str, code: int) -> None:
+    click.echo(f"homog: error: {message}", err=True)
+    sys.exit(code)
+
+
+def handle_errors(func):
+    """Turn library errors into one line on stderr and the documented exit code.
+
+    ``InvalidInputError`` -> 2, any other ``HomogError`` -> 1, Ctrl-C -> 130, and any other
+    exception (a bug in homog) -> 3 with "internal error, please report"; ``--debug`` re-raises
+    instead, so that the traceback is shown.
+    """
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        from ..errors import HomogError, InvalidInputError
+
+        try:
+            return func(*args, **kwargs)
+        except (click.exceptions.Exit, click.ClickException, click.Abort):
+            raise
+        except InvalidInputError as exc:
+            if _Ctx.debug:
+                raise
+            _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__, EXIT_USAGE)
+        except HomogError as exc:
+            if _Ctx.debug:
+                raise
+            _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__, EXIT_FAILED)
+        except KeyboardInterrupt:
+            click.echo("homog: interrupted", err=True)
+            sys.exit(130)
+        except Exception as exc:  # a bug: its own exit code, never 1 ("no estimate")
+            if _Ctx.debug:
+                raise
+            first = str(exc).splitlines()[0] if str(exc) else ""
+            _fail(f"internal error, please report: {type(exc).__name__}: {first} "
+                  f"(run again with --debug for the traceback)", EXIT_INTERNAL)
+
+    return wrapper
+
+
+def _set_verbose(ctx, param, value):
+    if value:
+        _Ctx.verbose += value
+        _setup_logging(_Ctx.verbose, _Ctx.quiet)
+
+
+def _set_quiet(ctx, param, value):
+    if value:
+        _Ctx.quiet += value
+        _setup_logging(_Ctx.verbose, _Ctx.quiet)
+
+
+def _set_debug(ctx, param, value):
+    if value:
+        _Ctx.debug = True
+
+
+def verbosity_options(func):
+    """-v/-q/--debug, added to the group and to every subcommand (users type them at either end)."""
+    opts = [
+        click.option("-v", "--verbose", count=True, expose_value=False, callback=_set_verbose, is_eager=True,
+                     help="More log output on stderr (repeatable): -v each stage with its time and counts."),
+        click.option("-q", "--quiet", count=True, expose_value=False, callback=_set_quiet, is_eager=True,
+                     help="Less log output on stderr (repeatable)."),
+        click.option("--debug", is_flag=True, expose_value=False, callback=_set_debug, is_eager=True,
+                     help="Show tracebacks instead of one-line errors."),
+    ]
+    for opt in reversed(opts):
+        func = opt(func)
+    return func
+
+
+class HomogGroup(click.Group):
+    """A click group whose usage errors are one line on stderr (exit 2), like every other error,
+    and whose subcommands all take -v/-q/--debug."""
+
+    def command(self, *args, **kwargs):
+        register = super().command(*args, **kwargs)
+
+        def decorator(func):
+            return register(verbosity_options(func))
+
+        return decorator
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        _Ctx.debug, _Ctx.verbose, _Ctx.quiet = False, 0, 0
+        _setup_logging(0, 0)
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        try:
+            super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.ClickException as exc:
+            hint = ""
+            ctx = getattr(exc, "ctx", None)
+            if isinstance(exc, click.UsageError) and ctx is not None:
+                hint = f" (see '{ctx.command_path} --help')"
+            click.echo(f"homog: error: {exc.format_message()}{hint}", err=True)
+            sys.exit(exc.exit_code)
+        except click.exceptions.Exit as exc:
+            sys.exit(exc.exit_code)
+        except click.Abort:
+            click.echo("homog: aborted", err=True)
+            sys.exit(130)
+        sys.exit(0)
+
+
+@click.group(cls=HomogGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="homog")
+@verbosity_options
+def main() -> None:
+    """Robust plane-homography estimation: align, warp and stitch images of a plane.
+
+    H always maps the first image (a, source) to the second (b, destination):
+    x_b ~ H @ [x_a, y_a, 1], pixel centres at integer coordinates, origin top-left.
+    Exit codes: 0 success, 1 estimation failed, 2 bad usage or unreadable input, 3 internal error.
+    -v/-q/--debug may be given before or after the command.
+    """
+
+
+# ----------------------------------------------------------------------------- shared options
+def robust_options(func):
+    """Options of the robust estimator, shared by every command that runs it (defaults: config.py)."""
+    from ..config import METHODS, SCORES
+
+    opts = [
+        click.option("--threshold", type=float, default=None, help="Inlier threshold, px in image b [3.0]."),
+        click.option("--confidence", type=float, default=None, help="Stopping confidence in (0, 1) [0.999]."),
+        click.option("--max-iters", type=int, default=None, help="Most minimal samples drawn [10000]."),
+        click.option("--method", type=click.Choice(METHODS), default=None, help="Estimator [homog]."),
+        click.option("--score", type=click.Choice(SCORES), default=None, help="Hypothesis score [msac]."),
+        click.option("--seed", type=int, default=0, show_default=True, help="Seed: same inputs, same output."),
+        click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
+                     help="TOML preset (see configs/); flags given here win over it."),
+    ]
+    for opt in reversed(opts):
+        func = opt(func)
+    return func
+
+
+def resolve_config(config_file, **flags):
+    """Defaults, then the TOML file, then the flags given on the command line."""
+    from ..config import Config
+    from ..io import read_config
+
+    cfg = read_config(config_file) if config_file else Config()
+    robust = {k: v for k, v in flags.items() if v is not None}
+    if robust:
+        from ..config import config_from_dict
+
+        cfg = config_from_dict({"robust": robust}, base=cfg, where="command line")
+    return cfg
+
+
+def _check_outputs(*paths) -> None:
+    """Before any work: every output that was asked for can be written."""
+    from ..io import check_output_file
+
+    for path in paths:
+        if path:
+            check_output_file(path)
+
+
+def write_or_print_json(obj, output, as_json: bool) -> None:
+    """JSON to ``-o FILE`` (atomically) and/or stdout; logs never go to stdout."""
+    from ..io import to_json_text, write_json
+
+    if output:
+        write_json(output, obj)
+        log.info("wrote %s", output)
+    if as_json:
+        click.echo(to_json_text(obj), nl=False)
+
+
+def pipeline_options(func):
+    """Options of the two-image pipeline on top of the estimator's."""
+    from ..config import DETECTORS
+
+    opts = [
+        click.option("--detector", type=click.Choice(DETECTORS), default=None, help="Feature detector [sift]."),
+        click.option("--max-features", type=int, default=None, help="Keypoints kept per image [8000]."),
+        click.option("--ratio", type=float, default=None, help="Lowe's ratio test [0.8]."),
+        click.option("--escalate/--no-escalate", default=None, help="Retry hard pairs with ASIFT [on]."),
+        click.option("--track/--no-track", default=None,
+                     help="Refine the verified H by tracking corners at full resolution [on]."),
+        click.option("--max-pixels", type=int, default=None, help="Refuse larger images (header) [1e8]."),
+    ]
+    for opt in reversed(opts):
+        func = opt(func)
+    return robust_options(func)
+
+
+def resolve_pipeline_config(config_file, *, threshold, confidence, max_iters, method, score, detector,
+                            max_features, ratio, escalate, max_pixels, track=None, detect_scale=None):
+    """Defaults, then the TOML file, then the command line, for every pipeline section."""
+    from ..config import config_from_dict
+
+    cfg = resolve_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
+                         method=method, score=score)
+    sections = {
+        "features": {"detector": detector, "max_features": max_features},
+        "matching": {"ratio": ratio},
+        "pipeline": {"escalate": escalate, "max_pixels": max_pixels, "track": track,
+                     "stitch_detect_scale": detect_scale},
+    }
+    given = {k: {kk: vv for kk, vv in v.items() if vv is not None} for k, v in sections.items()}
+    given = {k: v for k, v in given.items() if v}
+    return config_from_dict(given, base=cfg, where="command line") if given else cfg
+
+
+
+class _Progress:
+    """A one-line progress report on stderr: pairs done, pairs/s, failures so far."""
+
+    def __init__(self, total: int, label: str):
+        import time
+
+        self.total, self.label, self.done, self.failed = total, label, 0, 0
+        self.t0 = time.perf_counter()
+        self.tty = sys.stderr.isatty()
+
+    def __call__(self, rec) -> None:
+        import time
+
+        self.done += 1
+        self.failed += rec.get("status") != "ok"
+        rate = self.done / max(time.perf_counter() - self.t0, 1e-9)
+        line = f"{self.label}: {self.done}/{self.total} pairs, {rate:.2f} pairs/s, {self.failed} failed"
+        if self.tty:
+            click.echo("\r" + line, err=True, nl=False)
+        elif self.done == self.total or self.done % 25 == 0:
+            log.info(line)
+
+    def close(self) -> None:
+        if self.tty and self.done:
+            click.echo("", err=True)
+
+
+
+
+def _correspondences(pair) -> str:
+    """What ``pair.n_matches`` counts: tracked corners when tracking made the kept estimate."""
+    return "tracked corners" if pair.detector.endswith("+track") else "matches"

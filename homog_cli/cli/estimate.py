@@ -1,0 +1,80 @@
+"""``homog estimate``: the main job, H between two images."""
+
+from __future__ import annotations
+
+
+import click
+
+from ._common import (_check_outputs, _correspondences, handle_errors, main,
+                      pipeline_options, resolve_pipeline_config, write_or_print_json)
+
+
+def _summary_pair(pair) -> str:
+    r = pair.robust
+    rows = "\n".join("  [" + "  ".join(f"{v: .8g}" for v in row) + "]" for row in r.H)
+    unc = r.corner_uncertainty
+    reasons = "" if not pair.quality.reasons else "\n  - " + "\n  - ".join(pair.quality.reasons)
+    return (f"H (maps a to b):\n{rows}\n"
+            f"verdict: {pair.verdict}{reasons}\n"
+            f"features: {pair.n_features_a} / {pair.n_features_b} ({pair.detector}), "
+            f"{_correspondences(pair)}: {pair.n_matches}, "
+            f"inliers: {r.n_inliers} ({100 * r.inlier_ratio:.1f}%)\n"
+            f"corner uncertainty: {'n/a' if unc is None else f'{unc:.3f} px'}\n"
+            f"time: {pair.timings['total']:.0f} ms" + (" (escalated)" if pair.escalated else ""))
+
+
+@main.command()
+@click.argument("image_a", type=str)
+@click.argument("image_b", type=str)
+@pipeline_options
+@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False), default=None, help="Write the JSON result here.")
+@click.option("--draw-matches", type=click.Path(dir_okay=False), default=None, help="PNG of inliers and outliers.")
+@click.option("--overlay", "overlay_path", type=click.Path(dir_okay=False), default=None,
+              help="PNG of B with A warped into it.")
+@click.option("--overlay-mode", type=click.Choice(["checkerboard", "blend"]), default="checkerboard",
+              show_default=True)
+@click.option("--warped", type=click.Path(dir_okay=False), default=None, help="A warped into B's frame.")
+@handle_errors
+def estimate(image_a, image_b, threshold, confidence, max_iters, method, score, seed, config_file, detector,
+             max_features, ratio, escalate, track, max_pixels, as_json, output, draw_matches, overlay_path,
+             overlay_mode, warped):
+    """Estimate the homography mapping IMAGE_A to IMAGE_B.
+
+    Exit 0 when H was found with verdict ok or suspect, 1 when estimation failed, 2 for
+    unreadable input or bad usage.
+    """
+    from ..errors import EstimationError
+    from ..io import read_image, write_image
+    from ..pipeline import align_pair
+
+    cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
+                                  method=method, score=score, detector=detector, max_features=max_features,
+                                  ratio=ratio, escalate=escalate, track=track, max_pixels=max_pixels)
+    _check_outputs(output, draw_matches, overlay_path, warped)
+    a = read_image(image_a, cfg.pipeline.max_pixels)
+    b = read_image(image_b, cfg.pipeline.max_pixels)
+    pair = align_pair(a, b, cfg, rng=seed)
+    d = pair.to_dict()
+    d.update(image_a=image_a, image_b=image_b)
+    if pair.verdict == "failed":
+        # The JSON still says what was found; the exit code says it must not be used.
+        write_or_print_json(d, output, as_json)
+        raise EstimationError("estimation failed: " + "; ".join(pair.quality.reasons),
+                              n_features_a=pair.n_features_a, n_features_b=pair.n_features_b,
+                              n_matches=pair.n_matches, n_inliers=pair.robust.n_inliers)
+    if draw_matches:
+        from ..features import draw_matches as draw
+
+        write_image(draw_matches, draw(a, b, pair.points_a, pair.points_b, pair.robust.inliers))
+    if overlay_path or warped:
+        from ..stitching import overlay, warp_image
+
+        if overlay_path:
+            write_image(overlay_path, overlay(a, b, pair.H, mode=overlay_mode))
+        if warped:
+            img, mask = warp_image(a, pair.H, (b.shape[1], b.shape[0]), max_pixels=cfg.pipeline.max_pixels)
+            write_image(warped, img)
+    write_or_print_json(d, output, as_json)
+    if not as_json:
+        click.echo(_summary_pair(pair))

@@ -1,0 +1,83 @@
+"""``homog eval``: score against the ground truth, compare with a baseline."""
+
+from __future__ import annotations
+
+import sys
+
+import click
+
+from ._common import (EXIT_FAILED, _check_outputs, _Progress, handle_errors, main,
+                      pipeline_options, resolve_pipeline_config)
+
+
+@main.command("eval")
+@click.argument("manifest", type=str)
+@click.option("--results", "results_path", default=None, type=click.Path(dir_okay=False),
+              help="Score a batch's results.ndjson instead of running the pipeline.")
+@click.option("--estimators", default="homog", show_default=True,
+              help="Comma-separated robust methods run in the same pipeline, side by side.")
+@click.option("--baseline", "baseline_path", default=None, type=click.Path(dir_okay=False),
+              help="Compare with this baseline; exit 1 naming every regressed pair.")
+@click.option("--save-baseline", default=None, type=click.Path(dir_okay=False), help="Write a baseline here.")
+@click.option("--abs-tol", default=0.1, show_default=True, type=float, help="Regression tolerance, px.")
+@click.option("--rel-tol", default=0.25, show_default=True, type=float, help="Regression tolerance, relative.")
+@click.option("--junit", default=None, type=click.Path(dir_okay=False), help="JUnit XML, one testcase per pair.")
+@click.option("--markdown", default=None, type=click.Path(dir_okay=False), help="Markdown table of the summary.")
+@click.option("--plot", default=None, type=click.Path(dir_okay=False), help="PNG of the cumulative error curves.")
+@click.option("--json", "as_json", is_flag=True, help="Print the full evaluation as JSON on stdout.")
+@click.option("--workers", default=1, show_default=True, type=int)
+@pipeline_options
+@handle_errors
+def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, abs_tol, rel_tol, junit, markdown,
+             plot, as_json, workers, threshold, confidence, max_iters, method, score, seed, config_file, detector,
+             max_features, ratio, escalate, track, max_pixels):
+    """Score the pipeline against the ground truth of MANIFEST (CSV id,a,b,truth[,points])."""
+    import json as _json
+
+    from ..batch import load_results
+    from ..evaluation import compare, evaluate_manifest, junit_xml, markdown_table, plot_curves
+    from ..io import atomic_write_text, read_json, read_manifest, write_image, write_json
+
+    cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
+                                  method=method, score=score, detector=detector, max_features=max_features,
+                                  ratio=ratio, escalate=escalate, track=track, max_pixels=max_pixels)
+    _check_outputs(save_baseline, junit, markdown, plot)
+    rows = read_manifest(manifest)
+    names = tuple(e.strip() for e in estimators.split(",") if e.strip())
+    results = None
+    if results_path:
+        from pathlib import Path
+
+        from ..errors import InvalidInputError
+
+        if not Path(results_path).is_file():
+            raise InvalidInputError(f"{results_path}: no such results file")
+        results = load_results(Path(results_path))
+    baseline = read_json(baseline_path) if baseline_path else None
+    bar = _Progress(len(rows) * len(names), "eval")
+    try:
+        ev = evaluate_manifest(rows, cfg, estimators=names, seed=seed, results=results, workers=workers,
+                               progress=bar)
+    finally:
+        bar.close()
+    first = ev.scores[names[0]]
+    regressions = compare(first, baseline, abs_tol=abs_tol, rel_tol=rel_tol) if baseline is not None else None
+    if save_baseline:
+        write_json(save_baseline, ev.baseline(names[0]))
+    if junit:
+        atomic_write_text(junit, junit_xml(first, regressions))
+    if markdown:
+        atomic_write_text(markdown, markdown_table(ev))
+    if plot:
+        write_image(plot, plot_curves(ev))
+    d = ev.to_dict()
+    d.update(config=cfg.to_dict(), seed=seed, regressions=regressions)
+    if as_json:
+        click.echo(_json.dumps(d, indent=2, sort_keys=True, default=str))
+    else:
+        click.echo(markdown_table(ev), nl=False)
+    if regressions:
+        for r in regressions:
+            click.echo(f"homog: regression: {r['id']}: {r['why']}", err=True)
+        click.echo(f"homog: error: {len(regressions)} pair(s) regressed against {baseline_path}", err=True)
+        sys.exit(EXIT_FAILED)

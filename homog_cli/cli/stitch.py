@@ -1,0 +1,75 @@
+"""``homog stitch``: many images of a plane into one mosaic."""
+
+from __future__ import annotations
+
+
+import click
+
+from ._common import (handle_errors, log, main,
+                      pipeline_options, resolve_pipeline_config, write_or_print_json)
+
+
+@main.command()
+@click.argument("images", nargs=-1, required=True, type=str)
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Output mosaic (PNG: RGBA).")
+@click.option("--ref", type=str, default=None,
+              help="Reference image (a path given above, or its index); default the best connected.")
+@click.option("--blend", type=click.Choice(["feather", "multiband", "none"]), default="feather", show_default=True)
+@click.option("--gain/--no-gain", default=False, show_default=True, help="Equalise exposure first.")
+@click.option("--crop", is_flag=True, help="Crop to the largest rectangle fully covered.")
+@click.option("--seams", is_flag=True, help="Cut overlaps along dynamic-programming seams.")
+@click.option("--partial", is_flag=True, help="Stitch the connected images and skip the others.")
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON on stdout.")
+@click.option("--report", type=click.Path(dir_okay=False), default=None, help="Write the JSON report here.")
+@click.option("--detect-scale", type=float, default=None,
+              help="Detect features on copies scaled by this; tracking restores full precision "
+                   "(full size with --no-track) [0.5].")
+@pipeline_options
+@handle_errors
+def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, report, detect_scale, threshold,
+           confidence, max_iters, method, score, seed, config_file, detector, max_features, ratio, escalate, track,
+           max_pixels):
+    """Stitch two or more IMAGES of a plane into one mosaic.
+
+    Pairwise homographies from the pipeline, the reference chosen (--ref, default the best
+    connected), the others chained to it along a maximum spanning tree of verified inlier counts.
+    """
+    from ..errors import InvalidInputError
+    from ..io import check_output_file, read_image, write_image
+    from ..mosaic import stitch_images
+
+    cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
+                                  method=method, score=score, detector=detector, max_features=max_features,
+                                  ratio=ratio, escalate=escalate, track=track, max_pixels=max_pixels,
+                                  detect_scale=detect_scale)
+    if len(images) < 2:
+        raise InvalidInputError(f"stitch: expected at least two images, got {len(images)}")
+    check_output_file(output)
+    if report:
+        check_output_file(report)
+    reference = None
+    if ref is not None:
+        if ref in images:
+            reference = images.index(ref)
+        elif ref.isdigit() and int(ref) < len(images):
+            reference = int(ref)
+        else:
+            raise InvalidInputError(f"--ref: {ref!r} is neither one of the images nor an index below {len(images)}")
+    pics = [read_image(p, cfg.pipeline.max_pixels) for p in images]
+    result = stitch_images(pics, cfg, reference=reference, blend=blend, gain=gain, crop=crop, seams=seams,
+                           partial=partial, names=list(images), rng=seed)
+    pano = result.pano
+    from pathlib import Path
+
+    if Path(output).suffix.lower() in (".jpg", ".jpeg", ".bmp", ".ppm", ".pgm"):
+        pano = pano[..., :3]
+    write_image(output, pano)
+    d = result.to_dict(list(images))
+    d.update(config=cfg.to_dict(), seed=seed, output=output)
+    for name in d["skipped"]:
+        log.warning("skipped %s: it connects to no other image", name)
+    write_or_print_json(d, report, as_json)
+    if not as_json:
+        click.echo(f"stitched {len(result.used)} of {len(images)} images into {output} "
+                   f"({pano.shape[1]}x{pano.shape[0]}), reference {images[result.reference]}"
+                   + (f"; skipped {', '.join(d['skipped'])}" if d["skipped"] else ""))
