@@ -14,7 +14,7 @@ import os
 import re
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import __version__
@@ -76,6 +76,7 @@ def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, s
         pair = align_pair(a, b, config, rng=seed)
         d = pair.to_dict()
         rec.update(status="ok" if pair.verdict != "failed" else "failed", H=d["H"], verdict=d["verdict"],
+                   attempts=d["attempts"],
                    reasons=d["reasons"], n_features_a=d["n_features_a"], n_features_b=d["n_features_b"],
                    n_matches=d["n_matches"], n_inliers=d["n_inliers"], corner_uncertainty=d["corner_uncertainty"],
                    detector=d["detector"], timings=d["timings"], size_a=d["size_a"])
@@ -103,22 +104,73 @@ def _init_worker():
     cv2.setNumThreads(1)  # one OpenCV thread per worker: the pool is the parallelism
 
 
+#: How often a pool worker checks that the batch process that started it is still alive (s).
+_ORPHAN_POLL_S = 0.5
+
+
+def _exit_when_orphaned(parent_pid: int) -> None:
+    """In a pool worker: exit as soon as the batch process is gone.
+
+    A batch killed by ``kill -9`` or the OOM killer runs no cleanup, and its workers would stay
+    alive, re-parented, holding their memory. The worker's parent id changes when that happens,
+    so a daemon thread polls it (portable, and unlike ``PR_SET_PDEATHSIG`` it does not depend on
+    which thread of the parent spawned the worker).
+    """
+    import threading
+
+    def watch():
+        while True:
+            time.sleep(_ORPHAN_POLL_S)
+            if os.getppid() != parent_pid:
+                os._exit(75)
+
+    threading.Thread(target=watch, name="homog-orphan-watch", daemon=True).start()
+
+
+def _init_pool_worker(parent_pid: int):
+    _init_worker()
+    _exit_when_orphaned(parent_pid)
+
+
 @dataclass
 class BatchSummary:
+    """What :func:`run_batch` did, and the state of the results file it leaves.
+
+    Attributes
+    ----------
+    total : int
+        Pairs in the manifest.
+    done, skipped, failed : int
+        Pairs run by this call, reused from the results file, and failed among those run.
+    seconds : float
+    interrupted : bool
+    failed_ids : list of str
+        Every pair of the manifest whose record in the results file is failed, whichever run wrote
+        it: the state of the results, which the exit code reports.
+    missing_ids : list of str
+        Pairs of the manifest with no record (only after an interruption).
+    """
+
     total: int
     done: int
     skipped: int
     failed: int
     seconds: float
     interrupted: bool = False
+    failed_ids: list = field(default_factory=list)
+    missing_ids: list = field(default_factory=list)
 
 
 def load_results(results: Path) -> list[dict]:
     """The records of a ``results.ndjson``: complete, parseable lines (a torn last line is dropped)."""
     if not results.exists():
         return []
+    try:
+        text = results.read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        raise InvalidInputError(f"{results}: cannot read the results file ({exc.strerror or exc})") from exc
     out = []
-    for line in results.read_text(encoding="utf-8", errors="replace").splitlines():
+    for line in text.splitlines():
         try:
             rec = json.loads(line)
         except json.JSONDecodeError:
@@ -129,7 +181,8 @@ def load_results(results: Path) -> list[dict]:
 
 
 def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, workers: int = 1, resume: bool = False,
-              save_overlays: bool = False, scheduler: str | None = None, progress=None) -> BatchSummary:
+              retry_failed: bool = False, overwrite: bool = False, save_overlays: bool = False,
+              scheduler: str | None = None, progress=None) -> BatchSummary:
     """Run every manifest row and append its record to ``out_dir/results.ndjson``.
 
     Parameters
@@ -141,6 +194,11 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
     resume : bool
         Skip pairs already recorded with the same key (:func:`pair_key`); records of other keys
         for the same ids are dropped, so the file never holds an id twice.
+    retry_failed : bool
+        Resume, and run again the pairs whose record is failed.
+    overwrite : bool
+        Replace a results file that already holds records; without it (and without ``resume``)
+        such a file is an error, so that a second batch never silently destroys the first's.
     scheduler : str, optional
         Address of a dask.distributed scheduler (``tcp://host:port``), or a path to a scheduler
         JSON file: run the same work there (needs ``pip install 'homog[dask]'``).
@@ -150,7 +208,8 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
     Raises
     ------
     InvalidInputError
-        ``workers < 1``, an unwritable ``out_dir``, or dask missing for ``scheduler``.
+        ``workers < 1``, an unwritable ``out_dir``, dask missing for ``scheduler``, or results
+        already in ``out_dir`` without ``resume``, ``retry_failed`` or ``overwrite``.
     """
     from .io import check_output_dir
 
@@ -160,8 +219,14 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
     results = out / RESULTS_NAME
     t0 = time.perf_counter()
     keys = {r["id"]: pair_key(r, config, seed) for r in rows}
-    existing = load_results(results) if resume else []
-    keep = [rec for rec in existing if keys.get(rec["id"]) == rec.get("key")]
+    resume = resume or retry_failed
+    existing = load_results(results) if (resume or not overwrite) else []
+    if existing and not resume:
+        raise InvalidInputError(f"{results}: holds {len(existing)} record(s) of an earlier batch; "
+                                f"--resume goes on from them, --retry-failed also reruns the failed ones, "
+                                f"--overwrite replaces them")
+    keep = [rec for rec in existing if keys.get(rec["id"]) == rec.get("key")
+            and not (retry_failed and rec.get("status") != "ok")]
     done_ids = {rec["id"] for rec in keep}
     if resume:
         # Rewrite without stale or duplicate lines before appending.
@@ -211,13 +276,18 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
     finally:
         fh.close()
     summary.seconds = time.perf_counter() - t0
+    # The exit code reports the results, not this run: read back what the file now holds.
+    state = {rec["id"]: rec for rec in load_results(results)}
+    summary.failed_ids = [r["id"] for r in rows if r["id"] in state and state[r["id"]].get("status") != "ok"]
+    summary.missing_ids = [r["id"] for r in rows if r["id"] not in state]
     return summary
 
 
 def _new_pool(workers: int):
     import multiprocessing as mp
 
-    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_init_worker)
+    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                               initializer=_init_pool_worker, initargs=(os.getpid(),))
 
 
 def _isolated(a) -> dict:

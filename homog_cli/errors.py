@@ -7,7 +7,7 @@ No module here imports click: library callers catch these as ordinary Python exc
 
 from __future__ import annotations
 
-__all__ = ["HomogError", "InvalidInputError", "EstimationError", "CanvasError"]
+__all__ = ["HomogError", "InvalidInputError", "EstimationError", "StitchError", "CanvasError"]
 
 
 class HomogError(Exception):
@@ -36,6 +36,24 @@ class EstimationError(HomogError, RuntimeError):
             detail = ", ".join(f"{k}={v}" for k, v in counts.items())
             message = f"{message} ({detail})"
         super().__init__(message)
+
+
+class StitchError(EstimationError):
+    """Images of a mosaic that connect to no other.
+
+    Attributes
+    ----------
+    unconnected : list of dict
+        One per image left out: ``image`` (its name) and ``best`` (its best pair tried: ``with``,
+        ``verdict``, ``n_inliers``, ``reasons`` or ``error``; None when no pair was tried).
+    pairs : list of dict
+        Every pair tried, with its verdict, as in a stitch report.
+    """
+
+    def __init__(self, message: str, *, unconnected: list, pairs: list, **counts):
+        super().__init__(message, **counts)
+        self.unconnected = unconnected
+        self.pairs = pairs
 
 
 class CanvasError(HomogError):

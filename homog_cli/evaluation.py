@@ -18,7 +18,7 @@ from .config import Config
 from .errors import InvalidInputError
 
 __all__ = ["PairScore", "Evaluation", "summarise", "auc", "compare", "junit_xml", "markdown_table",
-           "plot_curves", "evaluate_manifest", "SUCCESS_PX", "AUC_PX"]
+           "plot_curves", "evaluate_manifest", "some_ids", "SUCCESS_PX", "AUC_PX"]
 
 SUCCESS_PX = (1, 3, 5, 10)
 AUC_PX = (3, 5, 10)
@@ -70,6 +70,7 @@ class Evaluation:
 
     scores: dict  # estimator -> list[PairScore]
     summaries: dict = field(default_factory=dict)
+    missing: list = field(default_factory=list)  # ids without a record in the results scored (as failed)
 
     def __post_init__(self):
         self.summaries = {k: summarise(v) for k, v in self.scores.items()}
@@ -81,6 +82,7 @@ class Evaluation:
             "pairs": {k: [{"id": s.id, "error": (None if not math.isfinite(s.error) else s.error),
                            "status": s.status, "seconds": s.seconds, "message": s.message,
                            "point_error": s.point_error} for s in v] for k, v in self.scores.items()},
+            "missing": list(self.missing),
             "version": __version__,
         }
 
@@ -223,6 +225,13 @@ def evaluate_manifest(rows: list[dict], config: Config, *, estimators=("homog",)
                       results: list[dict] | None = None, workers: int = 1, progress=None):
     """Run (or read from ``results``) every pair for each estimator and score it against its truth.
 
+    Raises
+    ------
+    InvalidInputError
+        An unknown estimator, a pair without truth (checked before anything runs), or ``results``
+        that hold no record of any pair of the manifest (those of another manifest). Pairs of the
+        manifest missing from ``results`` are scored as failed and listed in ``missing``.
+
     ``estimators`` are robust methods of :data:`homog_cli.config.METHODS` run inside the same
     pipeline (``homog`` is the default configuration). Returns an
     :class:`~homog_cli.evaluation.Evaluation`.
@@ -236,10 +245,23 @@ def evaluate_manifest(rows: list[dict], config: Config, *, estimators=("homog",)
     bad = [e for e in estimators if e not in METHODS]
     if bad:
         raise InvalidInputError(f"estimators: unknown {bad[0]!r}; expected some of {', '.join(METHODS)}")
-    scores = {}
+    no_truth = [row["id"] for row in rows if row.get("truth") is None]
+    if no_truth:
+        # Checked before anything runs: a manifest without truth cannot be scored.
+        raise InvalidInputError(f"manifest: {len(no_truth)} of {len(rows)} pair(s) have no truth (column 'truth'): "
+                                + some_ids(no_truth))
+    scores, missing = {}, []
+    if results is not None:
+        recorded = {r["id"] for r in results}
+        missing = [row["id"] for row in rows if row["id"] not in recorded]
+        if len(missing) == len(rows):
+            raise InvalidInputError(f"results: no record matches a pair of the manifest (missing: {some_ids(missing)}); "
+                                    "are they the results of another manifest?")
     for est in estimators:
         if results is not None and est == estimators[0]:
             by_id = {r["id"]: r for r in results}
+            # A pair without a record counts as failed, never as skipped: a CI job must not pass
+            # because half its results are missing.
             recs = [by_id.get(row["id"], {"status": "failed", "error": "no result recorded"}) for row in rows]
         else:
             cfg = dataclasses.replace(config, robust=dataclasses.replace(config.robust, method=est))
@@ -248,4 +270,9 @@ def evaluate_manifest(rows: list[dict], config: Config, *, estimators=("homog",)
                 by_id = {r["id"]: r for r in load_results(Path(tmp) / RESULTS_NAME)}
             recs = [by_id[row["id"]] for row in rows]
         scores[est] = [_score_record(rec, row, est) for rec, row in zip(recs, rows)]
-    return Evaluation(scores)
+    return Evaluation(scores, missing=missing)
+
+
+def some_ids(ids: list, most: int = 10) -> str:
+    """Up to ``most`` ids joined by commas, and how many more: ``"a, b and 3 more"``."""
+    return ", ".join(ids[:most]) + (f" and {len(ids) - most} more" if len(ids) > most else "")

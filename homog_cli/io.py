@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import io
 import json
+import logging
 import os
 import tempfile
 from pathlib import Path
@@ -18,6 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InvalidInputError
+
+_log = logging.getLogger("homog")
 
 __all__ = [
     "atomic_write_bytes",
@@ -28,6 +32,11 @@ __all__ = [
     "write_json",
     "read_json",
     "read_homography",
+    "read_image",
+    "load_image",
+    "LoadedImage",
+    "image_header",
+    "apply_orientation",
     "write_manifest",
     "read_manifest",
     "write_synthetic_pair",
@@ -363,66 +372,84 @@ def format_matches(src: np.ndarray, dst: np.ndarray, scores: np.ndarray | None =
 MAX_FILE_BYTES = 2 * 1024**3
 
 
-def image_header_size(data: bytes) -> tuple[int, int] | None:
-    """``(width, height)`` declared by the header of a PNG, JPEG, GIF, BMP, PNM or WebP file.
+def image_header(path) -> tuple[str, tuple[int, int], int, list[str]]:
+    """What the file's header declares, read by Pillow without decoding any pixel.
 
-    Read from the first bytes, before any decoding, so that a decompression bomb (a small file
-    declaring a huge image) is refused without allocating it. None for other formats.
+    Returns ``(format, (width, height), orientation, warnings)``: Pillow's format name (``PNG``,
+    ``JPEG``, ``TIFF``, ``WEBP``, ...), the largest page of a multi-page file (TIFF, GIF, WebP:
+    OpenCV decodes the first, but none may exceed the limit), the EXIF Orientation tag (1 when
+    absent) and the warnings met on the way (a corrupt EXIF block is ignored, never fatal).
+
+    Raises
+    ------
+    InvalidInputError
+        When Pillow does not recognise the format: such a file cannot be checked against the pixel
+        limit before decoding, so it is refused (see :data:`CHECKED_FORMATS`).
     """
-    import struct
+    import warnings
 
-    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24 and data[12:16] == b"IHDR":
-        return struct.unpack(">II", data[16:24])
-    if data[:2] == b"\xff\xd8":
-        i = 2
-        while i + 9 < len(data):
-            if data[i] != 0xFF:
-                i += 1
-                continue
-            marker = data[i + 1]
-            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-                i += 2
-                continue
-            seg = struct.unpack(">H", data[i + 2:i + 4])[0]
-            if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
-                h, w = struct.unpack(">HH", data[i + 5:i + 9])
-                return w, h
-            i += 2 + seg
-        return None
-    if data[:6] in (b"GIF87a", b"GIF89a") and len(data) >= 10:
-        return struct.unpack("<HH", data[6:10])
-    if data[:2] == b"BM" and len(data) >= 26:
-        w, h = struct.unpack("<ii", data[18:26])
-        return abs(w), abs(h)
-    if data[:1] == b"P" and data[1:2] in b"123456" and len(data) > 3:
-        tokens, pos = [], 2
-        text = data[:256]
-        while len(tokens) < 2 and pos < len(text):
-            c = text[pos:pos + 1]
-            if c == b"#":
-                while pos < len(text) and text[pos:pos + 1] not in (b"\n", b"\r"):
-                    pos += 1
-            elif c.isdigit():
-                start = pos
-                while pos < len(text) and text[pos:pos + 1].isdigit():
-                    pos += 1
-                tokens.append(int(text[start:pos]))
-                continue
-            pos += 1
-        return (tokens[0], tokens[1]) if len(tokens) == 2 else None
-    if data[:4] == b"RIFF" and data[8:12] == b"WEBP" and len(data) >= 30:
-        kind = data[12:16]
-        if kind == b"VP8X":
-            w = 1 + int.from_bytes(data[24:27], "little")
-            h = 1 + int.from_bytes(data[27:30], "little")
-            return w, h
-        if kind == b"VP8L" and len(data) >= 25:
-            bits = int.from_bytes(data[21:25], "little")
-            return 1 + (bits & 0x3FFF), 1 + ((bits >> 14) & 0x3FFF)
-        if kind == b"VP8 " and len(data) >= 30:
-            w, h = struct.unpack("<HH", data[26:30])
-            return w & 0x3FFF, h & 0x3FFF
-    return None
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    # The pixel limit is ours (max_pixels): Pillow's own bomb guard would refuse on its limit.
+    Image.MAX_IMAGE_PIXELS = None
+    notes = []
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with Image.open(path) as im:
+                fmt = im.format or "unknown"
+                w, h = im.size
+                n_frames = getattr(im, "n_frames", 1) if fmt in _MULTI_PAGE else 1
+                for k in range(1, min(n_frames, _MAX_PAGES_CHECKED)):
+                    im.seek(k)
+                    w, h = max(w, im.size[0]), max(h, im.size[1])
+                orientation = 1
+                try:
+                    orientation = int(im.getexif().get(_EXIF_ORIENTATION, 1) or 1)
+                except Exception as exc:  # noqa: BLE001 - any corrupt EXIF block is ignored
+                    notes.append(f"{path}: unreadable EXIF block ignored ({type(exc).__name__})")
+                if orientation not in range(1, 9):
+                    notes.append(f"{path}: EXIF orientation {orientation} is not 1-8; ignored")
+                    orientation = 1
+    except UnidentifiedImageError as exc:
+        raise InvalidInputError(f"{path}: not an image that can be decoded (a format homog can check before "
+                                f"decoding: {', '.join(CHECKED_FORMATS)})") from exc
+    except (OSError, SyntaxError, ValueError, EOFError) as exc:
+        raise InvalidInputError(f"{path}: not an image that can be decoded ({exc})") from exc
+    return fmt, (int(w), int(h)), orientation, notes
+
+
+#: Formats whose header homog checks (through Pillow) before OpenCV decodes anything.
+CHECKED_FORMATS = ("PNG", "JPEG", "TIFF (and BigTIFF)", "WebP", "BMP", "GIF", "PNM", "JPEG 2000", "TGA",
+                   "Sun raster")
+_MULTI_PAGE = ("TIFF", "GIF", "WEBP", "MPO")
+_MAX_PAGES_CHECKED = 4096
+_EXIF_ORIENTATION = 0x0112
+
+
+def apply_orientation(image: np.ndarray, orientation: int) -> np.ndarray:
+    """The stored pixels turned into the displayed frame by an EXIF Orientation value (1-8).
+
+    The eight values are the four rotations and their mirrors (EXIF 2.3, tag 0x0112); 6, a
+    phone held upright, is a quarter turn clockwise. Returns a view where possible.
+    """
+    o = int(orientation)
+    if o == 2:
+        return image[:, ::-1]
+    if o == 3:
+        return image[::-1, ::-1]
+    if o == 4:
+        return image[::-1]
+    if o == 5:
+        return np.swapaxes(image, 0, 1)
+    if o == 6:
+        return np.rot90(image, k=-1)
+    if o == 7:
+        return np.rot90(image, k=1)[::-1]
+    if o == 8:
+        return np.rot90(image, k=1)
+    return image
 
 
 def _looks_truncated(data: bytes) -> bool:
@@ -434,15 +461,52 @@ def _looks_truncated(data: bytes) -> bool:
     return False
 
 
-def read_image(path, max_pixels: int = 100_000_000) -> np.ndarray:
-    """Read an image file as OpenCV does (BGR/BGRA/grey, 8 or 16 bits), checked first.
+@dataclasses.dataclass(frozen=True)
+class LoadedImage:
+    """An image as read, with what was done to it.
+
+    Attributes
+    ----------
+    pixels : array
+        BGR/BGRA/grey, 8 or 16 bits, in the displayed frame unless orientation was ignored.
+    path : str
+    format : str
+        Pillow's name of the file format.
+    stored_size : (width, height)
+        As stored in the file (before orientation).
+    orientation : int
+        The file's EXIF Orientation tag (1 = none).
+    orientation_applied : bool
+        Whether ``pixels`` were turned by it (False for 1 or with ``ignore_orientation``).
+    """
+
+    pixels: np.ndarray
+    path: str
+    format: str
+    stored_size: tuple
+    orientation: int
+    orientation_applied: bool
+
+    def to_dict(self) -> dict:
+        return {"path": self.path, "format": self.format, "stored_size": list(self.stored_size),
+                "size": [int(self.pixels.shape[1]), int(self.pixels.shape[0])],
+                "orientation": self.orientation, "orientation_applied": self.orientation_applied}
+
+
+def load_image(path, max_pixels: int = 100_000_000, *, ignore_orientation: bool = False) -> LoadedImage:
+    """Read an image file, checked first, in the orientation a viewer shows it.
+
+    The header (read by Pillow, no pixel decoded) is checked against ``max_pixels`` for every
+    format, every page of a multi-page file included; then OpenCV decodes the first page
+    unchanged (8/16 bits, alpha kept) and the EXIF Orientation tag, as OpenCV's ``imread``
+    honours it, turns it into the displayed frame (``ignore_orientation`` keeps the stored frame).
 
     Raises
     ------
     InvalidInputError
-        Naming the file: missing, a folder, empty, larger than :data:`MAX_FILE_BYTES`, a header
-        declaring more than ``max_pixels`` pixels (refused before decoding), cut short, or not an
-        image OpenCV can decode.
+        Naming the file: missing, a folder, empty, larger than :data:`MAX_FILE_BYTES`, a format
+        whose header cannot be checked, a header declaring more than ``max_pixels`` pixels
+        (refused before decoding), cut short, or not an image OpenCV can decode.
     """
     import cv2
 
@@ -457,24 +521,39 @@ def read_image(path, max_pixels: int = 100_000_000) -> np.ndarray:
             raise InvalidInputError(f"{path}: empty file (0 bytes), expected an image")
         if size > MAX_FILE_BYTES:
             raise InvalidInputError(f"{path}: {size} bytes is more than the {MAX_FILE_BYTES} bytes read at most")
+    except OSError as exc:
+        raise InvalidInputError(f"{path}: cannot read ({exc.strerror or exc})") from exc
+    fmt, dims, orientation, notes = image_header(path)
+    if dims[0] * dims[1] > max_pixels:
+        raise InvalidInputError(f"{path}: the header declares {dims[0]}x{dims[1]} = {dims[0] * dims[1]} pixels, "
+                                f"more than the limit of {max_pixels} (max_pixels)")
+    if dims[0] == 0 or dims[1] == 0:
+        raise InvalidInputError(f"{path}: the header declares an empty image ({dims[0]}x{dims[1]})")
+    try:
         data = path.read_bytes()
     except OSError as exc:
         raise InvalidInputError(f"{path}: cannot read ({exc.strerror or exc})") from exc
-    dims = image_header_size(data)
-    if dims is not None and dims[0] * dims[1] > max_pixels:
-        raise InvalidInputError(f"{path}: the header declares {dims[0]}x{dims[1]} = {dims[0] * dims[1]} pixels, "
-                                f"more than the limit of {max_pixels} (max_pixels)")
-    if dims is not None and (dims[0] == 0 or dims[1] == 0):
-        raise InvalidInputError(f"{path}: the header declares an empty image ({dims[0]}x{dims[1]})")
     if _looks_truncated(data):
         raise InvalidInputError(f"{path}: the file is cut short (truncated image)")
+    for note in notes:  # only for a file that is read: a refusal is its one line
+        _log.warning("%s", note)
     _quiet_opencv()
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    del data
     if img is None or img.size == 0:
         raise InvalidInputError(f"{path}: not an image that can be decoded")
-    if dims is None and img.shape[0] * img.shape[1] > max_pixels:
+    if img.shape[0] * img.shape[1] > max_pixels:  # belt and braces: the decoder disagreed with the header
         raise InvalidInputError(f"{path}: {img.shape[1]}x{img.shape[0]} pixels is more than the limit of {max_pixels}")
-    return img
+    stored = (int(img.shape[1]), int(img.shape[0]))
+    applied = orientation != 1 and not ignore_orientation
+    if applied:
+        img = np.ascontiguousarray(apply_orientation(img, orientation))
+    return LoadedImage(img, str(path), fmt, stored, orientation, applied)
+
+
+def read_image(path, max_pixels: int = 100_000_000, *, ignore_orientation: bool = False) -> np.ndarray:
+    """The pixels of :func:`load_image` (same checks, same orientation rule)."""
+    return load_image(path, max_pixels, ignore_orientation=ignore_orientation).pixels
 
 
 def _quiet_opencv() -> None:

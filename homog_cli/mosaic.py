@@ -15,7 +15,7 @@ import numpy as np
 
 from . import __version__
 from .config import Config
-from .errors import EstimationError, InvalidInputError
+from .errors import EstimationError, InvalidInputError, StitchError
 from .features import Keypoints, detect, match, to_grey
 from .pipeline import align_pair
 
@@ -59,6 +59,30 @@ class StitchResult:
             "timings": {k: round(float(v), 3) for k, v in self.timings.items()},
             "version": __version__,
         }
+
+
+def _best_pair(k: int, edges: list, names: list) -> dict | None:
+    """The pair of image ``k`` that came closest to verification: best verdict, then most inliers."""
+    rank = {"ok": 2, "suspect": 1, "failed": 0}
+    mine = [e for e in edges if k in (e["i"], e["j"])]
+    if not mine:
+        return None
+    e = max(mine, key=lambda e: (rank.get(e["verdict"], 0), e["n_inliers"]))
+    best = {"with": names[e["j"] if e["i"] == k else e["i"]], "verdict": e["verdict"], "n_inliers": e["n_inliers"]}
+    if e.get("reasons"):
+        best["reasons"] = list(e["reasons"])
+    if e.get("error"):
+        best["error"] = e["error"]
+    return best
+
+
+def _describe(u: dict) -> str:
+    b = u["best"]
+    if b is None:
+        return f"{u['image']} (no pair tried)"
+    why = "; ".join(b.get("reasons") or []) or b.get("error") or ""
+    return f"{u['image']} (best pair with {b['with']}: {b['verdict']}, {b['n_inliers']} inliers" + \
+        (f": {why})" if why else ")")
 
 
 def _spanning_tree(n: int, weights: dict, root: int):
@@ -173,8 +197,11 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
     t1 = time.perf_counter()
     skipped = tuple(k for k in range(n) if k not in parent)
     if skipped and not partial:
-        raise EstimationError("these images connect to no other: " + ", ".join(names[k] for k in skipped)
-                              + " (use partial to stitch the rest)", n_images=n, n_connected=n - len(skipped))
+        named = [dict(e, a=names[e["i"]], b=names[e["j"]]) for e in edges]
+        unconnected = [{"image": names[k], "best": _best_pair(k, named, names)} for k in skipped]
+        raise StitchError("these images connect to no other: " + "; ".join(_describe(u) for u in unconnected)
+                          + " (partial=True stitches the rest)", unconnected=unconnected, pairs=named,
+                          n_images=n, n_connected=n - len(skipped))
     # Chain homographies along the tree: T[child] = T[parent] @ H(child -> parent).
     T = {reference: np.eye(3)}
     order = [reference]

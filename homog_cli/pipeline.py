@@ -100,8 +100,10 @@ class PairResult:
     def to_dict(self) -> dict:
         """The JSON ``homog estimate --json`` prints."""
         r = self.robust
+        failed = self.quality.verdict == "failed"
         return {
-            "H": r.H.tolist(),
+            # A failed estimate is never dressed as a result: its candidate is only in ``attempts``.
+            "H": None if failed else r.H.tolist(),
             "verdict": self.quality.verdict,
             "reasons": list(self.quality.reasons),
             "quality": self.quality.metrics,
@@ -142,7 +144,8 @@ class _Attempt:
         d = {"detector": self.detector, "n_features_a": len(self.keypoints[0]), "n_features_b": len(self.keypoints[1]),
              "n_matches": len(self.matches), "ms": round(sum(self.timings.values()), 3)}
         if self.robust is not None:
-            d.update(n_inliers=self.robust.n_inliers, verdict=self.quality.verdict)
+            d.update(n_inliers=self.robust.n_inliers, verdict=self.quality.verdict,
+                     reasons=list(self.quality.reasons), H=self.robust.H.tolist())
         else:
             d.update(n_inliers=0, verdict="failed", error=self.error)
         return d
@@ -270,7 +273,10 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
             # photometric evidence for it (under a wrong H, Lucas-Kanade loses most tracks and the
             # rest scatter: 7-39 tracks, 24-67% consistent, on unrelated views), but a few are not:
             # then they refine the H without raising its verdict.
-            q = dataclasses.replace(q, verdict=base.quality.verdict, reasons=tuple(base.quality.reasons) + (
+            # The reasons name the tracked fit's own numbers first (those the result reports),
+            # then the feature matches' that set the verdict, labelled as such.
+            q = dataclasses.replace(q, verdict=base.quality.verdict, reasons=tuple(q.reasons) + tuple(
+                f"feature matches: {why}" for why in base.quality.reasons) + (
                 f"verdict of the feature matches kept: {r.n_inliers} of {len(pa)} tracks agree "
                 f"(raising it takes {_TRACK_VERIFIES[0]} and {_TRACK_VERIFIES[1]:.0%})",))
         att.quality = q

@@ -195,7 +195,9 @@ def test_tracking_raises_a_verdict_only_on_strong_evidence():
     few = Config(pipeline=PipelineConfig(track_points=60))
     weak = _track_attempt(base, ga, gb, (None, None), scene.size, few, 0)
     assert weak.robust.n_inliers < 100
-    assert weak.quality.verdict == "suspect" and "made suspect by the test" in weak.quality.reasons
+    # The base's reasons are carried, labelled as the feature matches' (the numbers the result
+    # reports are the tracked fit's own).
+    assert weak.quality.verdict == "suspect" and "feature matches: made suspect by the test" in weak.quality.reasons
     strong = _track_attempt(base, ga, gb, (None, None), scene.size, Config(), 0)
     assert strong.robust.n_inliers >= 100 and strong.quality.verdict == "ok"
     assert corner_error(strong.robust.H, scene.H, *scene.size) < 0.1

@@ -16,17 +16,22 @@ from ._common import (EXIT_FAILED, _Progress, handle_errors, main,
               help="Folder for results.ndjson (and overlays/).")
 @click.option("--workers", default=1, show_default=True, type=int, help="Worker processes.")
 @click.option("--resume", is_flag=True, help="Skip pairs already recorded with the same inputs and config.")
+@click.option("--retry-failed", is_flag=True, help="Resume, and rerun the pairs recorded as failed.")
+@click.option("--overwrite", is_flag=True, help="Replace the results already in OUTDIR (default: refuse).")
 @click.option("--save-overlays", is_flag=True, help="Write OUTDIR/overlays/<id>.png for each solved pair.")
 @click.option("--scheduler", default=None, help="dask.distributed scheduler address (tcp://host:port).")
 @click.option("--scheduler-file", default=None, type=click.Path(dir_okay=False), help="dask scheduler JSON file.")
 @pipeline_options
 @handle_errors
-def batch(manifest, out_dir, workers, resume, save_overlays, scheduler, scheduler_file, threshold, confidence,
+def batch(manifest, out_dir, workers, resume, retry_failed, overwrite, save_overlays, scheduler, scheduler_file, threshold, confidence,
           max_iters, method, score, seed, config_file, detector, max_features, ratio, escalate, track, max_pixels):
     """Align every pair of MANIFEST (CSV id,a,b[,truth]); one JSON line per pair in OUTDIR/results.ndjson.
 
-    Exit 0 when every pair was solved, 1 when any failed (each is recorded with its error), 130 when
-    interrupted (every line written is complete; --resume goes on).
+    Exit 0 when every pair of MANIFEST has a solved record in the results file, 1 when any is
+    recorded as failed (by this run or an earlier one: the failed ids are named on stderr;
+    --retry-failed reruns them), 2 when OUTDIR already holds results and neither --resume,
+    --retry-failed nor --overwrite is given, 130 when interrupted (every line written is
+    complete; --resume goes on).
     """
     from ..batch import RESULTS_NAME, run_batch
     from ..io import read_manifest
@@ -38,7 +43,7 @@ def batch(manifest, out_dir, workers, resume, save_overlays, scheduler, schedule
     bar = _Progress(len(rows), "batch")
     try:
         summary = run_batch(rows, cfg, out_dir, seed=seed, workers=workers, resume=resume,
-                            save_overlays=save_overlays, scheduler=scheduler or scheduler_file, progress=bar)
+                            retry_failed=retry_failed, overwrite=overwrite, save_overlays=save_overlays, scheduler=scheduler or scheduler_file, progress=bar)
     finally:
         bar.close()
     click.echo(f"{summary.done} pair(s) run, {summary.skipped} already recorded, {summary.failed} failed "
@@ -46,5 +51,9 @@ def batch(manifest, out_dir, workers, resume, save_overlays, scheduler, schedule
     if summary.interrupted:
         click.echo("homog: interrupted; every line written is complete (--resume goes on)", err=True)
         sys.exit(130)
-    if summary.failed:
+    if summary.failed_ids:
+        ids = summary.failed_ids
+        shown = ", ".join(ids[:20]) + (f" and {len(ids) - 20} more" if len(ids) > 20 else "")
+        click.echo(f"homog: error: {len(ids)} of {summary.total} pair(s) failed in {out_dir}/{RESULTS_NAME}: "
+                   f"{shown} (--retry-failed reruns them)", err=True)
         sys.exit(EXIT_FAILED)

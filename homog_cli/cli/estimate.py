@@ -58,7 +58,7 @@ def estimate(image_a, image_b, threshold, confidence, max_iters, method, score, 
     d = pair.to_dict()
     d.update(image_a=image_a, image_b=image_b)
     if pair.verdict == "failed":
-        # The JSON still says what was found; the exit code says it must not be used.
+        # The JSON says why it failed ("H": null; the rejected candidates are under "attempts").
         write_or_print_json(d, output, as_json)
         raise EstimationError("estimation failed: " + "; ".join(pair.quality.reasons),
                               n_features_a=pair.n_features_a, n_features_b=pair.n_features_b,

@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from ._common import (EXIT_FAILED, _check_outputs, _Progress, handle_errors, main,
+from ._common import (EXIT_FAILED, _check_outputs, _Progress, handle_errors, log, main,
                       pipeline_options, resolve_pipeline_config)
 
 
@@ -60,6 +60,11 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
                                progress=bar)
     finally:
         bar.close()
+    if ev.missing:
+        from ..evaluation import some_ids
+
+        log.warning("%d of %d pair(s) have no record in %s and count as failed: %s", len(ev.missing), len(rows),
+                    results_path, some_ids(ev.missing))
     first = ev.scores[names[0]]
     regressions = compare(first, baseline, abs_tol=abs_tol, rel_tol=rel_tol) if baseline is not None else None
     if save_baseline:

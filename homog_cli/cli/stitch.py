@@ -34,7 +34,8 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
     Pairwise homographies from the pipeline, the reference chosen (--ref, default the best
     connected), the others chained to it along a maximum spanning tree of verified inlier counts.
     """
-    from ..errors import InvalidInputError
+    from .. import __version__
+    from ..errors import EstimationError, InvalidInputError, StitchError
     from ..io import check_output_file, read_image, write_image
     from ..mosaic import stitch_images
 
@@ -56,8 +57,24 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
         else:
             raise InvalidInputError(f"--ref: {ref!r} is neither one of the images nor an index below {len(images)}")
     pics = [read_image(p, cfg.pipeline.max_pixels) for p in images]
-    result = stitch_images(pics, cfg, reference=reference, blend=blend, gain=gain, crop=crop, seams=seams,
-                           partial=partial, names=list(images), rng=seed)
+    try:
+        result = stitch_images(pics, cfg, reference=reference, blend=blend, gain=gain, crop=crop, seams=seams,
+                               partial=partial, names=list(images), rng=seed)
+    except StitchError as exc:
+        # The report is what explains a failure: write it (every pair's verdict), no mosaic.
+        d = {"status": "failed", "error": str(exc), "unconnected": exc.unconnected, "pairs": exc.pairs,
+             "config": cfg.to_dict(), "seed": seed, "output": None, "version": __version__}
+        write_or_print_json(d, report, as_json)
+        for u in exc.unconnected:
+            b = u["best"]
+            why = "no pair tried" if b is None else (
+                f"best pair with {b['with']}: {b['verdict']}, {b['n_inliers']} inliers"
+                + (": " + "; ".join(b.get("reasons") or []) if b.get("reasons") else "")
+                + (": " + b["error"] if b.get("error") else ""))
+            click.echo(f"homog: {u['image']} connects to no other image ({why})", err=True)
+        raise EstimationError(f"{len(exc.unconnected)} of {len(images)} images connect to no other: "
+                              + ", ".join(u["image"] for u in exc.unconnected)
+                              + " (--partial stitches the rest)") from exc
     pano = result.pano
     from pathlib import Path
 
@@ -65,7 +82,7 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
         pano = pano[..., :3]
     write_image(output, pano)
     d = result.to_dict(list(images))
-    d.update(config=cfg.to_dict(), seed=seed, output=output)
+    d.update(status="ok", config=cfg.to_dict(), seed=seed, output=output)
     for name in d["skipped"]:
         log.warning("skipped %s: it connects to no other image", name)
     write_or_print_json(d, report, as_json)
