@@ -9,6 +9,10 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
+#: Log level of the lines a user sees by default (between INFO and WARNING): an escalation and its
+#: cost, periodic progress when stderr is not a terminal. ``-q`` hides them, ``-v`` adds INFO.
+NOTICE = 25
+
 _LAZY = {
     "find_homography": "homog_cli.robust",
     "RobustResult": "homog_cli.robust",
@@ -21,7 +25,7 @@ _LAZY = {
     "EstimationError": "homog_cli.errors",
 }
 
-__all__ = ["__version__", *_LAZY]
+__all__ = ["__version__", "NOTICE", *_LAZY]
 
 
 def __getattr__(name: str):

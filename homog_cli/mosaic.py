@@ -101,13 +101,16 @@ def _spanning_tree(n: int, weights: dict, root: int):
 
 def stitch_images(images: list, config: Config | None = None, *, reference: int | None = None,
                   blend: str = "feather", gain: bool = False, crop: bool = False, seams: bool = False,
-                  partial: bool = False, names: list[str] | None = None, rng=0) -> StitchResult:
+                  partial: bool = False, names: list[str] | None = None, rng=0, progress=None) -> StitchResult:
     """Stitch two or more images of a plane into one mosaic.
 
     Estimates every pairwise homography with :func:`align_pair`, keeps the verified ones (verdict
     ``ok``; a ``suspect`` pair would bend the whole chain), picks the reference (``reference``,
     else the image with the most verified inliers), chains the others to it along the maximum
     spanning tree of verified inlier counts, and composites with :func:`homog_cli.stitching.mosaic`.
+
+    ``progress``, when given, is called with each pair's edge record (``i``, ``j``, ``verdict``,
+    ...) as it is verified.
 
     Raises
     ------
@@ -157,6 +160,11 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
         return len(match(small[i], small[j], cfg.matching)) >= 12
 
     def try_pair(i, j, pair_cfg):
+        _verify_pair(i, j, pair_cfg)
+        if progress is not None:
+            progress(edges[(i, j)])
+
+    def _verify_pair(i, j, pair_cfg):
         if pair_cfg is cheap and not overlaps(i, j):
             edges[(i, j)] = {"i": i, "j": j, "verdict": "failed", "n_inliers": 0,
                              "error": "no overlap (fewer than 12 matches among 600 features each)"}

@@ -20,6 +20,7 @@ S. Baker and I. Matthews, "Lucas-Kanade 20 years on: a unifying framework", IJCV
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from dataclasses import dataclass, field
 
@@ -34,7 +35,12 @@ from .robust import RobustResult, find_homography
 
 __all__ = ["PairResult", "align_pair", "match_pair"]
 
+log = logging.getLogger("homog.pipeline")
+
 _RANK = {"ok": 2, "suspect": 1, "failed": 0}
+#: An escalation that takes at least this long (s) says so at the default log level: a user
+#: waiting seconds for a result is told why; a quick one (nothing to detect) stays quiet, at -v.
+NOTICE_ESCALATION_S = 1.0
 #: Tracks that may raise a verdict: at least this many inliers, and this fraction of the tracks.
 _TRACK_VERIFIES = (100, 0.8)
 
@@ -284,6 +290,17 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
     return att
 
 
+def _log_attempt(att: _Attempt) -> None:
+    """With -v: one line per stage, its counts and time."""
+    if not log.isEnabledFor(logging.INFO):
+        return
+    s = att.summary()
+    times = ", ".join(f"{k} {v:.0f} ms" for k, v in att.timings.items())
+    log.info("%s: %d / %d features, %d matches, %d inliers, verdict %s (%s)%s", s["detector"], s["n_features_a"],
+             s["n_features_b"], s["n_matches"], s["n_inliers"], s["verdict"], times,
+             f": {s['error']}" if s.get("error") else "")
+
+
 def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoints=None) -> PairResult:
     """Estimate the homography mapping image a to image b.
 
@@ -323,27 +340,40 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
     seed = rng if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool) else None
 
     attempts = [_attempt(grey_a, grey_b, (mask_a, mask_b), size_a, cfg, cfg.features.detector, rng, keypoints)]
+    _log_attempt(attempts[0])
     escalated = False
     t_esc = time.perf_counter()
     if cfg.pipeline.escalate and attempts[0].rank()[0] < _RANK["ok"]:
         escalated = True
+        log.info("escalating: %s verdict %s; trying %s", attempts[0].detector, attempts[0].summary()["verdict"],
+                 ", ".join(cfg.pipeline.escalation))
         for det in cfg.pipeline.escalation:
             if det == cfg.features.detector:
                 continue
             att = _attempt(grey_a, grey_b, (mask_a, mask_b), size_a, cfg, det, rng)
             attempts.append(att)
+            _log_attempt(att)
             if att.robust is not None and att.quality.verdict != "failed" and len(attempts[0].keypoints[0]):
                 # The escalated detector (ASIFT runs on a smaller copy) found the geometry; the
                 # full-resolution features matched under it are usually more precise.
                 attempts.append(_guided_attempt(attempts[0], att.robust.H, size_a, cfg, rng, f"{det}+guided"))
+                _log_attempt(attempts[-1])
             if max(a.rank()[0] for a in attempts[1:]) == _RANK["ok"]:
                 break
     t_end = time.perf_counter()
+    if escalated:
+        from . import NOTICE
+
+        top = max(attempts[1:], key=lambda a: a.rank()) if len(attempts) > 1 else attempts[0]
+        log.log(NOTICE if t_end - t_esc >= NOTICE_ESCALATION_S else logging.INFO, "escalated (%s verdict %s) to %s: %.1f s, best %s verdict %s", attempts[0].detector,
+                attempts[0].summary()["verdict"], ", ".join(cfg.pipeline.escalation), t_end - t_esc, top.detector,
+                top.summary()["verdict"])
     best = max(attempts, key=lambda a: a.rank())
     t_track = 0.0
     if cfg.pipeline.track and best.robust is not None and best.quality.verdict != "failed":
         tracked = _track_attempt(best, grey_a, grey_b, (mask_a, mask_b), size_a, cfg, rng)
         attempts.append(tracked)
+        _log_attempt(tracked)
         t_track = tracked.timings["track"]
         # Kept when at least as well verified and more certain (the rank's second key).
         best = max(attempts, key=lambda a: a.rank())

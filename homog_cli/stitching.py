@@ -60,6 +60,9 @@ def warp_image(image: np.ndarray, H, size: tuple[int, int], *, interpolation: st
 
     Returns the warped image and its validity mask (uint8, 255 where the output saw the image).
 
+    When the horizon of ``H`` crosses the image, the part behind it (which a projective warp
+    would draw mirrored) is left out of the output and its mask.
+
     Raises
     ------
     InvalidInputError
@@ -80,7 +83,27 @@ def warp_image(image: np.ndarray, H, size: tuple[int, int], *, interpolation: st
     if image.ndim == 3 and image.shape[2] == 4:
         src_mask = image[..., 3].copy()
     mask = cv2.warpPerspective(src_mask, H, (w, h), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+    front = _in_front(H, image.shape[1], image.shape[0], w, h)
+    if front is not None:
+        out[~front] = 0
+        mask[~front] = 0
     return out, mask
+
+
+def _in_front(H: np.ndarray, w_src: int, h_src: int, w: int, h: int) -> np.ndarray | None:
+    """Output pixels whose source lies in front of the horizon, or None when all of the image does.
+
+    ``warpPerspective`` maps each output pixel p back by ``G = H^-1``; with ``G p = lam [q, 1]`` the
+    source q has ``w(q) = (H [q, 1])_3 = 1 / lam``, so q is behind the horizon (``w <= 0``) exactly
+    where ``lam = g_3 . p <= 0``: a half-plane of the output, drawn mirrored unless masked.
+    """
+    pts = outline(w_src, h_src)
+    if (pts @ H[2, :2] + H[2, 2] > 0).all():
+        return None
+    g = np.linalg.inv(H)[2]
+    xs = np.arange(w, dtype=np.float64)
+    ys = np.arange(h, dtype=np.float64)
+    return (g[0] * xs[None, :] + g[1] * ys[:, None] + g[2]) > 0
 
 
 def warp_to_canvas(image: np.ndarray, H, size: tuple[int, int] | None = None, *, interpolation: str = "linear",

@@ -30,7 +30,10 @@ class _Ctx:
 
 
 def _setup_logging(verbose: int, quiet: int) -> None:
-    level = logging.WARNING - 10 * verbose + 10 * quiet
+    from .. import NOTICE
+
+    logging.addLevelName(NOTICE, "NOTICE")
+    level = NOTICE - 10 * verbose + 10 * quiet
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("homog: %(message)s"))
     root = logging.getLogger("homog")
@@ -252,30 +255,47 @@ def resolve_pipeline_config(config_file, *, threshold, confidence, max_iters, me
 
 
 class _Progress:
-    """A one-line progress report on stderr: pairs done, pairs/s, failures so far."""
+    """Progress on stderr: a bar redrawn in place on a terminal, a plain line every ``every`` items
+    or 10 s otherwise (CI logs), at the NOTICE level so that ``-q`` silences it.
 
-    def __init__(self, total: int, label: str):
+    Called with one record per item done (a batch record, a stitch pair): a ``status`` or
+    ``verdict`` other than ok counts as failed.
+    """
+
+    def __init__(self, total: int, label: str, unit: str = "pairs", every: int = 25, count: str = "failed"):
         import time
 
-        self.total, self.label, self.done, self.failed = total, label, 0, 0
-        self.t0 = time.perf_counter()
-        self.tty = sys.stderr.isatty()
+        self.total, self.label, self.unit, self.every, self.count = total, label, unit, every, count
+        self.done = self.failed = 0
+        self.t0 = self.last = time.perf_counter()
+        self.tty = sys.stderr.isatty() and log.isEnabledFor(_notice())
 
     def __call__(self, rec) -> None:
         import time
 
         self.done += 1
-        self.failed += rec.get("status") != "ok"
-        rate = self.done / max(time.perf_counter() - self.t0, 1e-9)
-        line = f"{self.label}: {self.done}/{self.total} pairs, {rate:.2f} pairs/s, {self.failed} failed"
+        self.total = max(self.total, self.done)  # stitching retries some pairs with escalation
+        self.failed += ((rec.get("status") or rec.get("verdict")) == "ok") == (self.count == "verified")
+        now = time.perf_counter()
+        rate = self.done / max(now - self.t0, 1e-9)
+        line = f"{self.label}: {self.done}/{self.total} {self.unit}, {rate:.2f}/s, {self.failed} {self.count}"
         if self.tty:
-            click.echo("\r" + line, err=True, nl=False)
-        elif self.done == self.total or self.done % 25 == 0:
-            log.info(line)
+            width = 24
+            filled = round(width * self.done / max(self.total, 1))
+            click.echo(f"\r[{'#' * filled}{'.' * (width - filled)}] {line}", err=True, nl=False)
+        elif self.done == self.total or self.done % self.every == 0 or now - self.last >= 10:
+            self.last = now
+            log.log(_notice(), line)
 
     def close(self) -> None:
         if self.tty and self.done:
             click.echo("", err=True)
+
+
+def _notice() -> int:
+    from .. import NOTICE
+
+    return NOTICE
 
 
 

@@ -6,8 +6,14 @@ import sys
 
 import click
 
-from ._common import (EXIT_FAILED, _Progress, handle_errors, main,
-                      pipeline_options, resolve_pipeline_config)
+from ._common import (
+    EXIT_FAILED,
+    _Progress,
+    handle_errors,
+    main,
+    pipeline_options,
+    resolve_pipeline_config,
+)
 
 
 @main.command()
@@ -23,8 +29,8 @@ from ._common import (EXIT_FAILED, _Progress, handle_errors, main,
 @click.option("--scheduler-file", default=None, type=click.Path(dir_okay=False), help="dask scheduler JSON file.")
 @pipeline_options
 @handle_errors
-def batch(manifest, out_dir, workers, resume, retry_failed, overwrite, save_overlays, scheduler, scheduler_file, threshold, confidence,
-          max_iters, method, score, seed, config_file, detector, max_features, ratio, escalate, track, max_pixels):
+def batch(manifest, out_dir, workers, resume, retry_failed, overwrite, save_overlays, scheduler, scheduler_file,
+          threshold, confidence, max_iters, method, score, seed, config_file, detector, max_features, ratio, escalate, track, max_pixels):
     """Align every pair of MANIFEST (CSV id,a,b[,truth]); one JSON line per pair in OUTDIR/results.ndjson.
 
     Exit 0 when every pair of MANIFEST has a solved record in the results file, 1 when any is
@@ -43,7 +49,8 @@ def batch(manifest, out_dir, workers, resume, retry_failed, overwrite, save_over
     bar = _Progress(len(rows), "batch")
     try:
         summary = run_batch(rows, cfg, out_dir, seed=seed, workers=workers, resume=resume,
-                            retry_failed=retry_failed, overwrite=overwrite, save_overlays=save_overlays, scheduler=scheduler or scheduler_file, progress=bar)
+                            retry_failed=retry_failed, overwrite=overwrite, save_overlays=save_overlays,
+                            scheduler=scheduler or scheduler_file, progress=bar)
     finally:
         bar.close()
     click.echo(f"{summary.done} pair(s) run, {summary.skipped} already recorded, {summary.failed} failed "

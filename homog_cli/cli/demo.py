@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-
 import click
 
-from ._common import (_correspondences, handle_errors, main)
+from ._common import _correspondences, handle_errors, main
 
 
 def _note_cold_cache() -> None:

@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
-
 import click
 
-from ._common import (_check_outputs, _correspondences, handle_errors, main,
-                      pipeline_options, resolve_pipeline_config, write_or_print_json)
+from ._common import (
+    _check_outputs,
+    _correspondences,
+    handle_errors,
+    main,
+    pipeline_options,
+    resolve_pipeline_config,
+    write_or_print_json,
+)
 
 
 def _summary_pair(pair) -> str:

@@ -6,8 +6,16 @@ import sys
 
 import click
 
-from ._common import (EXIT_FAILED, _check_outputs, _Progress, handle_errors, log, main,
-                      pipeline_options, resolve_pipeline_config)
+from ._common import (
+    EXIT_FAILED,
+    _check_outputs,
+    _Progress,
+    handle_errors,
+    log,
+    main,
+    pipeline_options,
+    resolve_pipeline_config,
+)
 
 
 @main.command("eval")
@@ -35,8 +43,20 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
     import json as _json
 
     from ..batch import load_results
-    from ..evaluation import compare, evaluate_manifest, junit_xml, markdown_table, plot_curves
-    from ..io import atomic_write_text, read_json, read_manifest, write_image, write_json
+    from ..evaluation import (
+        compare,
+        evaluate_manifest,
+        junit_xml,
+        markdown_table,
+        plot_curves,
+    )
+    from ..io import (
+        atomic_write_text,
+        read_json,
+        read_manifest,
+        write_image,
+        write_json,
+    )
 
     cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
                                   method=method, score=score, detector=detector, max_features=max_features,

@@ -6,10 +6,16 @@ import sys
 
 import click
 
-from ._common import (handle_errors, log, main,
-                      resolve_config, resolve_pipeline_config, robust_options,
-                      write_or_print_json)
 from ..config import DETECTORS  # light: dataclasses and constants only
+from ._common import (
+    handle_errors,
+    log,
+    main,
+    resolve_config,
+    resolve_pipeline_config,
+    robust_options,
+    write_or_print_json,
+)
 
 
 def _summary_fit(result) -> str:

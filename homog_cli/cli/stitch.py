@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
-
 import click
 
-from ._common import (handle_errors, log, main,
-                      pipeline_options, resolve_pipeline_config, write_or_print_json)
+from ._common import (
+    _Progress,
+    handle_errors,
+    log,
+    main,
+    pipeline_options,
+    resolve_pipeline_config,
+    write_or_print_json,
+)
 
 
 @main.command()
@@ -57,10 +63,13 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
         else:
             raise InvalidInputError(f"--ref: {ref!r} is neither one of the images nor an index below {len(images)}")
     pics = [read_image(p, cfg.pipeline.max_pixels) for p in images]
+    n = len(pics)
+    bar = _Progress(n * (n - 1) // 2, "stitch", unit="pairs", every=10, count="verified")
     try:
         result = stitch_images(pics, cfg, reference=reference, blend=blend, gain=gain, crop=crop, seams=seams,
-                               partial=partial, names=list(images), rng=seed)
+                               partial=partial, names=list(images), rng=seed, progress=bar)
     except StitchError as exc:
+        bar.close()
         # The report is what explains a failure: write it (every pair's verdict), no mosaic.
         d = {"status": "failed", "error": str(exc), "unconnected": exc.unconnected, "pairs": exc.pairs,
              "config": cfg.to_dict(), "seed": seed, "output": None, "version": __version__}
@@ -75,6 +84,7 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
         raise EstimationError(f"{len(exc.unconnected)} of {len(images)} images connect to no other: "
                               + ", ".join(u["image"] for u in exc.unconnected)
                               + " (--partial stitches the rest)") from exc
+    bar.close()
     pano = result.pano
     from pathlib import Path
 

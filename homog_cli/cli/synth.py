@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from ._common import (handle_errors, log, main)
+from ._common import handle_errors, log, main
 
 
 @main.command()

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-
 import click
 
-from ._common import (handle_errors, log, main)
+from ._common import handle_errors, log, main
 
 
 def _parse_size(text):
