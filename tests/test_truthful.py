@@ -169,6 +169,37 @@ def test_a_tiff_bomb_is_refused_before_decoding(tmp_path):
     assert res.exit_code == 2 and "25000x25000" in res.stderr and "max_pixels" in res.stderr
 
 
+def _bigtiff(pages) -> bytes:
+    """A BigTIFF (64-bit offsets) written by hand: one uncompressed 8-bit grey strip per page
+    ``(width, height)``; the pixel data of a page declared larger than the file is absent."""
+    import struct
+
+    body = bytearray(b"II" + struct.pack("<HHHQ", 43, 8, 0, 16))
+    for k, (w, h) in enumerate(pages):
+        tags = [(256, 4, w), (257, 4, h), (258, 3, 8), (259, 3, 1), (262, 3, 1), (273, 16, 0), (277, 3, 1),
+                (278, 4, h), (279, 16, w * h)]
+        ifd_size = 8 + 20 * len(tags) + 8
+        data_at = len(body) + ifd_size
+        next_at = data_at + (w * h if w * h <= 4096 else 16) if k + 1 < len(pages) else 0
+        body += struct.pack("<Q", len(tags))
+        for tag, typ, val in tags:
+            body += struct.pack("<HHQQ", tag, typ, 1, data_at if tag == 273 else val)
+        body += struct.pack("<Q", next_at)
+        body += bytes(min(w * h, 4096) if w * h <= 4096 else 16)
+    return bytes(body)
+
+
+@pytest.mark.parametrize("pages", [[(25000, 25000)], [(16, 16), (25000, 25000)]], ids=["bigtiff", "second-page"])
+def test_a_bigtiff_or_a_large_later_page_is_refused_before_decoding(tmp_path, pages):
+    small = tmp_path / "small.tif"
+    small.write_bytes(_bigtiff([(16, 16)]))
+    assert cv2.imread(str(small), cv2.IMREAD_UNCHANGED).shape == (16, 16)  # a BigTIFF OpenCV decodes
+    bomb = tmp_path / "bomb.tif"
+    bomb.write_bytes(_bigtiff(pages))
+    res = CliRunner().invoke(main, ["estimate", str(bomb), str(small)])
+    assert res.exit_code == 2 and "25000x25000" in res.stderr, res.stderr
+
+
 def test_a_format_whose_header_cannot_be_checked_is_refused(tmp_path):
     # OpenCV decodes Radiance HDR; Pillow cannot read its header, so homog cannot check it first.
     hdr = tmp_path / "x.hdr"
