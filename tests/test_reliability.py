@@ -111,3 +111,35 @@ def test_same_command_twice_gives_the_same_json_apart_from_timings(tmp_path):
     for k in range(2):
         run_batch([row], FAST, tmp_path / f"b{k}")
     assert _strip(_lines(tmp_path / "b0")) == _strip(_lines(tmp_path / "b1"))
+
+
+def test_cli_batch_with_a_dying_worker_finishes_and_exits_1_naming_it(tmp_path, monkeypatch):
+    rows = read_manifest(SUITE / "manifest.csv")[:4]
+    manifest = tmp_path / "m.csv"
+    manifest.write_text("id,a,b\n" + "".join(f"{r['id']},{r['a']},{r['b']}\n" for r in rows))
+    monkeypatch.setenv("HOMOG_FAULT_CRASH_ID", rows[1]["id"])
+    out = tmp_path / "out"
+    res = CliRunner().invoke(main, ["batch", str(manifest), "-o", str(out), "--workers", "2", "--no-escalate"])
+    assert res.exit_code == 1, res.output
+    assert rows[1]["id"] in res.stderr
+    recs = {r["id"]: r for r in _lines(out)}
+    assert len(recs) == 4 and "died" in recs[rows[1]["id"]]["error"]
+
+
+def test_cli_disk_full_is_exit_1_in_one_line(tmp_path, monkeypatch):
+    calls = {"n": 0}
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        calls["n"] += 1
+        if calls["n"] >= 2:
+            raise OSError(28, "No space left on device")
+        return real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    res = CliRunner().invoke(main, ["batch", str(SUITE / "manifest.csv"), "-o", str(tmp_path / "out"),
+                                    "--no-escalate", "-q"])
+    monkeypatch.undo()
+    assert res.exit_code == 1, res.output
+    assert len(res.stderr.strip().splitlines()) == 1 and "No space left" in res.stderr
+    assert _lines(tmp_path / "out")  # the lines written before are complete
