@@ -281,6 +281,63 @@ def match(a: Keypoints, b: Keypoints, config: MatchConfig | None = None) -> Matc
     return Matches(ia.astype(np.int64), ib.astype(np.int64), score.astype(np.float64))
 
 
+def radius_pairs(query: np.ndarray, points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Every pair ``(i, j)`` with ``|query[i] - points[j]| <= radius``, sorted by ``i`` then ``j``.
+
+    A uniform grid of ``radius``-sized cells over ``points``: each query looks in its own cell and
+    the eight around it, so the cost grows with the number of pairs found, not ``N x M`` (a k-d
+    tree's job, without importing SciPy on the command line's path: 0.18 s a process).
+
+    Parameters
+    ----------
+    query : (N, 2) array
+    points : (M, 2) array
+    radius : float
+        > 0, in the points' units (px).
+
+    Returns
+    -------
+    i, j : (K,) int64 arrays
+    """
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+    if len(query) == 0 or len(points) == 0 or not radius > 0:
+        return empty
+    cb = np.floor(points / radius).astype(np.int64)
+    lo, hi = cb.min(axis=0), cb.max(axis=0)
+    width = int(hi[0] - lo[0]) + 3
+    # Queries whose cell is not next to any cell of the points have no neighbours (and could be
+    # anywhere: a prediction far outside the image).
+    with np.errstate(invalid="ignore"):
+        cq_f = np.floor(query / radius)
+    near = ((cq_f >= lo - 1) & (cq_f <= hi + 1)).all(axis=1)
+    qidx = np.flatnonzero(near)
+    cq = cq_f[near].astype(np.int64)
+    key_b = (cb[:, 1] - lo[1] + 1) * width + (cb[:, 0] - lo[0] + 1)
+    order = np.argsort(key_b, kind="stable")
+    keys = key_b[order]
+    parts_i, parts_j = [], []
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            kq = (cq[:, 1] - lo[1] + 1 + dy) * width + (cq[:, 0] - lo[0] + 1 + dx)
+            first = np.searchsorted(keys, kq, "left")
+            count = np.searchsorted(keys, kq, "right") - first
+            total = int(count.sum())
+            if total == 0:
+                continue
+            owner = np.repeat(np.arange(cq.shape[0]), count)
+            offset = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
+            parts_i.append(qidx[owner])
+            parts_j.append(order[first[owner] + offset])
+    if not parts_i:
+        return empty
+    i, j = np.concatenate(parts_i), np.concatenate(parts_j)
+    d2 = ((query[i] - points[j]) ** 2).sum(axis=1)
+    keep = d2 <= radius * radius
+    i, j = i[keep], j[keep]
+    s = np.lexsort((j, i))
+    return i[s], j[s]
+
+
 def guided_match(a: Keypoints, b: Keypoints, H: np.ndarray, radius: float, ratio: float = 0.9,
                  max_distance: float = np.inf) -> Matches:
     """Re-match under a known ``H`` (a -> b): for each keypoint of a, the best descriptor among the
@@ -290,22 +347,18 @@ def guided_match(a: Keypoints, b: Keypoints, H: np.ndarray, radius: float, ratio
 
     Recovers correct matches that the global ratio test dropped because of repeated texture.
     """
-    from scipy.spatial import cKDTree
-
     from .geometry import apply_homography
 
     if len(a) == 0 or len(b) == 0:
         return Matches(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
-    pred = apply_homography(H, a.points)
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        pred = apply_homography(H, a.points)
     ok = np.isfinite(pred).all(axis=1)
-    tree = cKDTree(b.points)
-    cand = tree.query_ball_point(pred[ok], r=radius)
     src_idx = np.flatnonzero(ok)
-    lens = np.fromiter((len(c) for c in cand), np.int64, len(cand))
-    if lens.sum() == 0:
+    qi, qb = radius_pairs(pred[ok], b.points, radius)
+    if qi.size == 0:
         return Matches(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
-    qa = np.repeat(src_idx, lens)
-    qb = np.fromiter((j for c in cand for j in c), np.int64, int(lens.sum()))
+    qa = src_idx[qi]
     da, db = a.descriptors[qa], b.descriptors[qb]
     if a.binary:
         dist = np.unpackbits(np.bitwise_xor(da, db), axis=1).sum(axis=1).astype(np.float64)

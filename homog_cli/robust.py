@@ -229,6 +229,32 @@ def find_affine(src, dst, *, threshold: float | None = None, confidence: float |
     return _estimate(src, dst, cfg, scores=scores, rng=rng, image_size=None, kind="affine")
 
 
+def preload():
+    """Load the compiled estimator in a background thread; returns the (started) thread.
+
+    A new process pays about 0.7 s to import numba and load the cached kernels on its first
+    estimate, nearly all of it Python holding the GIL, while feature detection (OpenCV) releases
+    it: a command that starts this before reading its images overlaps the two. The warm-up is
+    one tiny, fixed estimate of each kind (same argument types as real calls, so the same compiled
+    versions load); it touches no caller's state and no random stream, so results do not change.
+    """
+    import threading
+
+    def run():
+        pts = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 80.0], [0.0, 80.0], [50.0, 30.0], [20.0, 60.0],
+                        [70.0, 10.0], [90.0, 50.0]])
+        dst = pts * 1.01 + 3.0
+        try:
+            find_homography(pts, dst, rng=0, image_size=(100, 80))
+            find_homography(pts, dst, rng=0, scores=np.arange(8.0), image_size=(100, 80))
+        except Exception:  # noqa: BLE001 - a warm-up must never break the command; the real call reports
+            pass
+
+    thread = threading.Thread(target=run, name="homog-preload", daemon=True)
+    thread.start()
+    return thread
+
+
 def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str) -> RobustResult:
     t0 = time.perf_counter()
     src, dst = check_point_pairs(src, dst)

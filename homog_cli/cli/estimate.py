@@ -58,6 +58,10 @@ def estimate(image_a, image_b, threshold, confidence, max_iters, method, score, 
                                   method=method, score=score, detector=detector, max_features=max_features,
                                   ratio=ratio, escalate=escalate, track=track, max_pixels=max_pixels)
     _check_outputs(output, draw_matches, overlay_path, warped)
+    if cfg.robust.method == "homog":
+        from ..robust import preload
+
+        preload()  # the compiled estimator loads while the images are read and their features detected
     a = read_image(image_a, cfg.pipeline.max_pixels)
     b = read_image(image_b, cfg.pipeline.max_pixels)
     pair = align_pair(a, b, cfg, rng=seed)
