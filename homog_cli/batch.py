@@ -61,7 +61,7 @@ def pair_key(row: dict, config: Config, seed: int) -> str:
 def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, save_overlays: bool = False,
              key: str | None = None) -> dict:
     """Align one manifest row; never raises for a bad pair: the record says ``status: failed``."""
-    from .io import read_image, write_image
+    from .io import load_image, write_image
     from .pipeline import align_pair
 
     t0 = time.perf_counter()
@@ -71,15 +71,18 @@ def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, s
         os._exit(70)
     rec = {"id": row["id"], "a": str(row["a"]), "b": str(row["b"]), "key": key, "seed": seed}
     try:
-        a = read_image(row["a"], config.pipeline.max_pixels)
-        b = read_image(row["b"], config.pipeline.max_pixels)
+        pc = config.pipeline
+        la = load_image(row["a"], pc.max_pixels, ignore_orientation=pc.ignore_orientation)
+        lb = load_image(row["b"], pc.max_pixels, ignore_orientation=pc.ignore_orientation)
+        a, b = la.pixels, lb.pixels
+        rec["images"] = {"a": la.to_dict(), "b": lb.to_dict()}
         pair = align_pair(a, b, config, rng=seed)
         d = pair.to_dict()
         rec.update(status="ok" if pair.verdict != "failed" else "failed", H=d["H"], verdict=d["verdict"],
                    attempts=d["attempts"],
                    reasons=d["reasons"], n_features_a=d["n_features_a"], n_features_b=d["n_features_b"],
                    n_matches=d["n_matches"], n_inliers=d["n_inliers"], corner_uncertainty=d["corner_uncertainty"],
-                   detector=d["detector"], timings=d["timings"], size_a=d["size_a"])
+                   detector=d["detector"], work_scale=d["work_scale"], timings=d["timings"], size_a=d["size_a"])
         if pair.verdict == "failed":
             rec["error"] = "estimation failed: " + "; ".join(pair.quality.reasons)
         if save_overlays and out_dir is not None and pair.verdict != "failed":

@@ -106,8 +106,14 @@ class FeatureConfig:
     detector : {"sift", "rootsift", "orb", "akaze", "brisk", "asift"}
     max_features : int
         Keep at most this many keypoints per image, strongest first.
+    work_megapixels : float
+        Registration resolution: detect and match on a copy scaled down to at most this many
+        megapixels (0 = full size), as cv2.Stitcher's ``registrationResol``; keypoints are mapped
+        back to full resolution, the feature stage's thresholds are scaled to match, and tracking
+        at full resolution restores the precision. The default is chosen by
+        ``benchmarks/bench_end_to_end.py`` (README): it leaves the usual 0.3-2 MP images alone.
     max_size : int
-        Downscale for detection so that the long side is at most this many px (0 = full size);
+        Downscale for detection so that the long side is at most this many px (0 = no limit);
         keypoints are mapped back to full resolution.
     asift_max_size : int
         The same for ASIFT (affine view synthesis), which costs about 40 detections.
@@ -115,12 +121,16 @@ class FeatureConfig:
 
     detector: str = "sift"
     max_features: int = 8000
+    work_megapixels: float = 2.0
     max_size: int = 0
     asift_max_size: int = 640
 
     def __post_init__(self):
         if self.detector not in DETECTORS:
             raise InvalidInputError(f"detector: expected one of {', '.join(DETECTORS)}, got {self.detector!r}")
+        wm = self.work_megapixels
+        if isinstance(wm, bool) or not isinstance(wm, (int, float)) or not 0 <= wm <= 1000:
+            raise InvalidInputError(f"work_megapixels: expected a number from 0 (full size) to 1000, got {wm!r}")
         for name in ("max_features", "max_size", "asift_max_size"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0 or (name == "max_features" and v < 4):
@@ -202,6 +212,10 @@ class PipelineConfig:
         Detectors tried in order, stopping at the first ``ok``.
     max_pixels : int
         Refuse images whose header declares more pixels (checked before decoding).
+    ignore_orientation : bool
+        Keep images in their stored frame; by default an EXIF Orientation tag (JPEG, TIFF, WebP)
+        turns them into the frame a viewer shows, as OpenCV's ``imread`` does, and every H is in
+        those frames.
     track : bool
         Refine a verified H at full resolution: corners inside the overlap are tracked into the
         other image warped by H (Lucas-Kanade), and H is refitted to the tracks; kept when the
@@ -218,6 +232,7 @@ class PipelineConfig:
     escalate: bool = True
     escalation: tuple = ("asift",)
     max_pixels: int = 100_000_000
+    ignore_orientation: bool = False
     track: bool = True
     track_points: int = 2000
     track_threshold: float = 1.0

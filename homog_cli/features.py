@@ -30,6 +30,7 @@ __all__ = ["Keypoints", "Matches", "to_grey", "to_bgr8", "detect", "match", "gui
            "track", "draw_matches", "DETECTORS"]
 
 from .config import DETECTORS  # noqa: E402  (one list, declared in config)
+
 _BINARY = ("orb", "akaze", "brisk")
 
 
@@ -46,12 +47,16 @@ class Keypoints:
     descriptors : (N, D) array
         float32 (SIFT, RootSIFT) or uint8 (binary descriptors, compared by Hamming distance).
     binary : bool
+    scale : float
+        The scale the image was detected at (working px per full-resolution px, <= 1): keypoint
+        noise in full-resolution px is about ``1 / scale`` times that of a full-size detection.
     """
 
     points: np.ndarray
     sizes: np.ndarray
     descriptors: np.ndarray
     binary: bool
+    scale: float = 1.0
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -130,26 +135,44 @@ def _detector(name: str, max_features: int):
     raise InvalidInputError(f"detector: expected one of {', '.join(DETECTORS)}, got {name!r}")
 
 
+def detection_scale(width: int, height: int, config: FeatureConfig | None = None, detector: str | None = None,
+                    max_scale: float = 1.0) -> float:
+    """The scale (<= 1) at which :func:`detect` works on a ``width x height`` image.
+
+    The smallest of ``max_scale``, the one that brings the image down to
+    ``config.work_megapixels`` (registration resolution, as cv2.Stitcher's ``registrationResol``;
+    not for ASIFT, which has its own size) and the one that brings its long side down to
+    ``config.max_size`` (``asift_max_size`` for ASIFT).
+    """
+    cfg = config or FeatureConfig()
+    name = detector or cfg.detector
+    scale = min(1.0, float(max_scale))
+    limit = cfg.asift_max_size if name == "asift" else cfg.max_size
+    if limit and max(width, height) > limit:
+        scale = min(scale, limit / max(width, height))
+    if name != "asift" and cfg.work_megapixels > 0 and width * height > cfg.work_megapixels * 1e6:
+        scale = min(scale, (cfg.work_megapixels * 1e6 / (width * height)) ** 0.5)
+    return scale
+
+
 def detect(grey: np.ndarray, config: FeatureConfig | None = None, mask: np.ndarray | None = None,
-           detector: str | None = None) -> Keypoints:
+           detector: str | None = None, max_scale: float = 1.0) -> Keypoints:
     """Detect and describe features of an 8-bit grey image (see :func:`to_grey`).
 
-    Large images are downscaled for detection when ``config.max_size`` is set (the long side at
-    most that many px; ``asift_max_size`` for ASIFT), with keypoints mapped back to full resolution.
-    At most ``max_features`` are kept, strongest first (2.5 times as many for ASIFT, which pools
-    about 40 simulated views).
+    Large images are detected on a copy scaled by :func:`detection_scale` (``work_megapixels``,
+    ``max_size``, ``max_scale``), with keypoints mapped back to full resolution and the scale
+    recorded in ``Keypoints.scale``. At most ``max_features`` are kept, strongest first (2.5 times
+    as many for ASIFT, which pools about 40 simulated views).
     """
     import cv2
 
     cfg = config or FeatureConfig()
     name = detector or cfg.detector
     det = _detector(name, cfg.max_features)
-    limit = cfg.asift_max_size if name == "asift" else cfg.max_size
     h, w = grey.shape[:2]
-    scale = 1.0
+    scale = detection_scale(w, h, cfg, name, max_scale)
     img, m = grey, mask
-    if limit and max(h, w) > limit:
-        scale = limit / max(h, w)
+    if scale < 1.0:
         size = (max(1, round(w * scale)), max(1, round(h * scale)))
         img = cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
         m = cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST) if mask is not None else None
@@ -163,7 +186,7 @@ def detect(grey: np.ndarray, config: FeatureConfig | None = None, mask: np.ndarr
     if desc is None or not kps:
         d = 61 if name == "akaze" else (32 if name in ("orb",) else (64 if name == "brisk" else 128))
         empty = np.zeros((0, d), np.uint8 if name in _BINARY else np.float32)
-        return Keypoints(np.zeros((0, 2)), np.zeros(0), empty, name in _BINARY)
+        return Keypoints(np.zeros((0, 2)), np.zeros(0), empty, name in _BINARY, 0.5 * (sx + sy))
     # Strongest first, ties broken by position and shape: detectors that run in parallel threads
     # (ASIFT's views) return their keypoints in varying order, and the result must not depend on it.
     attrs = np.array([(k.response, k.pt[0], k.pt[1], k.size, k.angle) for k in kps])
@@ -176,7 +199,7 @@ def detect(grey: np.ndarray, config: FeatureConfig | None = None, mask: np.ndarr
         desc = desc.astype(np.float32)
         desc /= np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)
         desc = np.sqrt(desc)
-    return Keypoints(pts, sizes, np.ascontiguousarray(desc), name in _BINARY)
+    return Keypoints(pts, sizes, np.ascontiguousarray(desc), name in _BINARY, 0.5 * (sx + sy))
 
 
 def _knn_l2(desc_a: np.ndarray, desc_b: np.ndarray, k: int, block: int = 1 << 24):

@@ -137,20 +137,19 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
     # size by default: detection is the dearest step, and tracking at full resolution restores
     # the precision; see align_pair).
     feats = []
-    scale = cfg.pipeline.stitch_detect_scale
+    # Registration resolution: features.work_megapixels, and for stitching a further cap of
+    # stitch_detect_scale, which relies on tracking for full-resolution precision (so it is not
+    # applied without tracking).
+    cap = cfg.pipeline.stitch_detect_scale if cfg.pipeline.track else 1.0
     for img in images:
         grey, mask = to_grey(img)
-        fcfg = cfg.features
-        if scale < 1.0 and cfg.pipeline.track:
-            limit = max(64, round(scale * max(grey.shape[:2])))
-            fcfg = dataclasses.replace(fcfg, max_size=min(limit, fcfg.max_size or limit))
-        feats.append(detect(grey, fcfg, mask))
+        feats.append(detect(grey, cfg.features, mask, max_scale=cap))
 
     def subsample(k: Keypoints, n: int = 600) -> Keypoints:
         if len(k) <= n:
             return k
         idx = np.linspace(0, len(k) - 1, n).astype(np.int64)
-        return Keypoints(k.points[idx], k.sizes[idx], k.descriptors[idx], k.binary)
+        return Keypoints(k.points[idx], k.sizes[idx], k.descriptors[idx], k.binary, k.scale)
 
     small = [subsample(f) for f in feats]
 

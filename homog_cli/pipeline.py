@@ -33,7 +33,7 @@ from .features import Keypoints, Matches, detect, guided_match, match, to_grey, 
 from .quality import Quality, assess
 from .robust import RobustResult, find_homography
 
-__all__ = ["PairResult", "align_pair", "match_pair"]
+__all__ = ["PairResult", "align_pair", "match_pair", "working_config"]
 
 log = logging.getLogger("homog.pipeline")
 
@@ -75,6 +75,9 @@ class PairResult:
         ``total``.
     config : Config
     seed : int or None
+    work_scale : (float, float)
+        Scales of images a and b at which the first attempt's features were detected
+        (``features.work_megapixels``; 1 = full size).
     """
 
     robust: RobustResult
@@ -94,6 +97,7 @@ class PairResult:
     config: Config
     seed: int | None = None
     keypoints: tuple = field(default=(), repr=False)
+    work_scale: tuple = (1.0, 1.0)
 
     @property
     def H(self) -> np.ndarray:
@@ -122,6 +126,7 @@ class PairResult:
             "inlier_ratio": r.inlier_ratio,
             "corner_uncertainty": r.corner_uncertainty,
             "detector": self.detector,
+            "work_scale": [round(float(s), 6) for s in self.work_scale],
             "escalated": self.escalated,
             "attempts": list(self.attempts),
             "estimator": {"iterations": r.iterations, "local_optimisations": r.local_optimisations,
@@ -182,6 +187,23 @@ def _descriptor_distance(ka: Keypoints, kb: Keypoints, ia, ib) -> np.ndarray:
     return np.sqrt(((da.astype(np.float32) - db.astype(np.float32)) ** 2).sum(axis=1)).astype(np.float64)
 
 
+def working_config(config: Config, ka: Keypoints, kb: Keypoints) -> Config:
+    """The config of a feature attempt on keypoints detected at a reduced scale.
+
+    Thresholds are px of full-resolution image b, but keypoints found on a copy scaled by ``s``
+    are localised about ``1 / s`` times worse in those px: the inlier threshold (and with it the
+    guided-matching radius and the RMSE bound) and the corner-uncertainty bound of the verdict are
+    divided by ``s``, so that a working image is judged as a full-size one would be. Tracking then
+    works at full resolution with the configured thresholds.
+    """
+    s = min(ka.scale, kb.scale)
+    if not s < 1.0 or s <= 0:
+        return config
+    return dataclasses.replace(
+        config, robust=dataclasses.replace(config.robust, threshold=config.robust.threshold / s),
+        quality=dataclasses.replace(config.quality, max_uncertainty=config.quality.max_uncertainty / s))
+
+
 def _attempt(grey_a, grey_b, masks, size_a, config: Config, detector: str, rng, keypoints=None) -> _Attempt:
     if keypoints is not None:  # detected once per image by the caller (stitching)
         t0 = time.perf_counter()
@@ -190,6 +212,7 @@ def _attempt(grey_a, grey_b, masks, size_a, config: Config, detector: str, rng, 
         timings = {"features": 0.0, "matching": (time.perf_counter() - t0) * 1e3}
     else:
         ka, kb, m, timings = match_pair(grey_a, grey_b, config, detector, masks)
+    config = working_config(config, ka, kb)
     src, dst, scores = ka.points[m.idx_a], kb.points[m.idx_b], m.score
     att = _Attempt(detector, (ka, kb), m, None, None, src, dst, scores, None, timings)
     t0 = time.perf_counter()
@@ -226,6 +249,7 @@ def _guided_attempt(base: _Attempt, H: np.ndarray, size_a, config: Config, rng, 
     (full-resolution) features with the geometry that a stronger detector found."""
     t0 = time.perf_counter()
     ka, kb = base.keypoints
+    config = working_config(config, ka, kb)
     if len(base.matches):
         d_all = _descriptor_distance(ka, kb, base.matches.idx_a, base.matches.idx_b)
         max_distance = float(np.percentile(d_all, 90)) * 1.25
@@ -259,9 +283,12 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
     pc = config.pipeline
     H = base.robust.H
     n_a = pc.track_points // 2
-    pa, pb = track(grey_a, grey_b, H, max_points=n_a, masks=masks, max_shift=config.robust.threshold)
+    # base's H is as good as its own threshold (scaled up when its features were found on a
+    # reduced copy): the tracks may move that far from its prediction.
+    shift = max(config.robust.threshold, base.robust.config.threshold)
+    pa, pb = track(grey_a, grey_b, H, max_points=n_a, masks=masks, max_shift=shift)
     qb, qa = track(grey_b, grey_a, np.linalg.inv(H), max_points=pc.track_points - n_a, masks=masks[::-1],
-                   max_shift=config.robust.threshold)
+                   max_shift=shift)
     pa, pb = np.vstack([pa, qa]), np.vstack([pb, qb])
     m = Matches(np.arange(len(pa)), np.arange(len(pa)), np.ones(len(pa)))
     att = _Attempt(f"{base.detector}+track", base.keypoints, m, None, None, pa, pb, m.score, None, {})
@@ -392,4 +419,4 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
         size_a=size_a, size_b=size_b, n_features_a=len(best.keypoints[0]), n_features_b=len(best.keypoints[1]),
         n_matches=len(best.matches), detector=best.detector, escalated=escalated,
         attempts=tuple(a.summary() for a in attempts), timings=timings, config=cfg, seed=seed,
-        keypoints=best.keypoints)
+        keypoints=best.keypoints, work_scale=(attempts[0].keypoints[0].scale, attempts[0].keypoints[1].scale))

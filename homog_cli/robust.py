@@ -26,7 +26,12 @@ import numpy as np
 from . import __version__
 from .config import METHODS, RobustConfig
 from .errors import EstimationError, InvalidInputError
-from .geometry import check_point_pairs, hartley_normalization, normalize_homography, transfer_error
+from .geometry import (
+    check_point_pairs,
+    hartley_normalization,
+    normalize_homography,
+    transfer_error,
+)
 
 __all__ = ["RobustResult", "find_homography", "find_affine", "adaptive_iterations"]
 

@@ -28,7 +28,13 @@ import numpy as np
 
 from . import __version__
 from .errors import InvalidInputError
-from .geometry import apply_homography, homography_from_plane, normalize_homography, pixel_scale, rotation_matrix
+from .geometry import (
+    apply_homography,
+    homography_from_plane,
+    normalize_homography,
+    pixel_scale,
+    rotation_matrix,
+)
 
 __all__ = [
     "Nuisances",

@@ -164,11 +164,54 @@ def main() -> None:
 
 
 # ----------------------------------------------------------------------------- shared options
-def robust_options(func):
-    """Options of the robust estimator, shared by every command that runs it (defaults: config.py)."""
+#: Command-line options that set a config key: parameter name -> (section, key).
+CONFIG_FLAGS = {
+    "threshold": ("robust", "threshold"), "confidence": ("robust", "confidence"),
+    "max_iters": ("robust", "max_iters"), "method": ("robust", "method"), "score": ("robust", "score"),
+    "detector": ("features", "detector"), "max_features": ("features", "max_features"),
+    "work_megapixels": ("features", "work_megapixels"), "ratio": ("matching", "ratio"),
+    "escalate": ("pipeline", "escalate"), "track": ("pipeline", "track"), "max_pixels": ("pipeline", "max_pixels"),
+    "ignore_orientation": ("pipeline", "ignore_orientation"), "detect_scale": ("pipeline", "stitch_detect_scale"),
+}
+
+
+def resolve_flags(config_file, **flags):
+    """Defaults, then the TOML file, then the flags given on the command line (None = not given)."""
+    from ..config import Config, config_from_dict
+    from ..io import read_config
+
+    cfg = read_config(config_file) if config_file else Config()
+    given = {}
+    for name, value in flags.items():
+        if value is not None:
+            section, key = CONFIG_FLAGS[name]
+            given.setdefault(section, {})[key] = value
+    return config_from_dict(given, base=cfg, where="command line") if given else cfg
+
+
+def _config_wrapper(func, names):
+    """Wrap a command so that the options in ``names`` (and ``--config``) arrive as one ``cfg``."""
+
+    @functools.wraps(func)
+    @handle_errors
+    def wrapper(*args, **kwargs):
+        flags = {k: kwargs.pop(k) for k in names if k in kwargs}
+        cfg = resolve_flags(kwargs.pop("config_file", None), **flags)
+        return func(*args, cfg=cfg, **kwargs)
+
+    return wrapper
+
+
+def _add(func, opts):
+    for opt in reversed(opts):
+        func = opt(func)
+    return func
+
+
+def _robust_opts():
     from ..config import METHODS, SCORES
 
-    opts = [
+    return [
         click.option("--threshold", type=float, default=None, help="Inlier threshold, px in image b [3.0]."),
         click.option("--confidence", type=float, default=None, help="Stopping confidence in (0, 1) [0.999]."),
         click.option("--max-iters", type=int, default=None, help="Most minimal samples drawn [10000]."),
@@ -178,23 +221,55 @@ def robust_options(func):
         click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
                      help="TOML preset (see configs/); flags given here win over it."),
     ]
-    for opt in reversed(opts):
-        func = opt(func)
-    return func
 
 
-def resolve_config(config_file, **flags):
-    """Defaults, then the TOML file, then the flags given on the command line."""
-    from ..config import Config
-    from ..io import read_config
+def _reading_opts():
+    return [
+        click.option("--max-pixels", type=int, default=None, help="Refuse larger images (header) [1e8]."),
+        click.option("--ignore-orientation", is_flag=True, default=None,
+                     help="Keep images in their stored frame (default: turned by their EXIF orientation, "
+                          "as viewers show them)."),
+    ]
 
-    cfg = read_config(config_file) if config_file else Config()
-    robust = {k: v for k, v in flags.items() if v is not None}
-    if robust:
-        from ..config import config_from_dict
 
-        cfg = config_from_dict({"robust": robust}, base=cfg, where="command line")
-    return cfg
+def _feature_opts():
+    from ..config import DETECTORS
+
+    return [
+        click.option("--detector", type=click.Choice(DETECTORS), default=None, help="Feature detector [sift]."),
+        click.option("--max-features", type=int, default=None, help="Keypoints kept per image [8000]."),
+        click.option("--work-megapixels", type=float, default=None,
+                     help="Detect and match on copies of at most this many megapixels; tracking restores "
+                          "full-resolution precision (0 = full size) [2]."),
+        click.option("--ratio", type=float, default=None, help="Lowe's ratio test [0.8]."),
+    ]
+
+
+def robust_options(func):
+    """Options of the robust estimator; the command receives them resolved as ``cfg``."""
+    names = ("threshold", "confidence", "max_iters", "method", "score")
+    return _add(_config_wrapper(func, names), _robust_opts())
+
+
+def feature_options(func):
+    """Options of detection and matching (``homog match``); the command receives ``cfg``."""
+    names = ("detector", "max_features", "work_megapixels", "ratio", "max_pixels", "ignore_orientation")
+    opts = _feature_opts() + _reading_opts() + [
+        click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
+                     help="TOML preset (see configs/); flags given here win over it.")]
+    return _add(_config_wrapper(func, names), opts)
+
+
+def pipeline_options(func):
+    """Options of the two-image pipeline and its estimator; the command receives ``cfg`` (and
+    ``seed``), resolved from the defaults, ``--config`` and the flags, in that order."""
+    names = tuple(CONFIG_FLAGS)
+    opts = _feature_opts() + [
+        click.option("--escalate/--no-escalate", default=None, help="Retry hard pairs with ASIFT [on]."),
+        click.option("--track/--no-track", default=None,
+                     help="Refine the verified H by tracking corners at full resolution [on]."),
+    ] + _reading_opts() + _robust_opts()
+    return _add(_config_wrapper(func, names), opts)
 
 
 def _check_outputs(*paths) -> None:
@@ -215,43 +290,6 @@ def write_or_print_json(obj, output, as_json: bool) -> None:
         log.info("wrote %s", output)
     if as_json:
         click.echo(to_json_text(obj), nl=False)
-
-
-def pipeline_options(func):
-    """Options of the two-image pipeline on top of the estimator's."""
-    from ..config import DETECTORS
-
-    opts = [
-        click.option("--detector", type=click.Choice(DETECTORS), default=None, help="Feature detector [sift]."),
-        click.option("--max-features", type=int, default=None, help="Keypoints kept per image [8000]."),
-        click.option("--ratio", type=float, default=None, help="Lowe's ratio test [0.8]."),
-        click.option("--escalate/--no-escalate", default=None, help="Retry hard pairs with ASIFT [on]."),
-        click.option("--track/--no-track", default=None,
-                     help="Refine the verified H by tracking corners at full resolution [on]."),
-        click.option("--max-pixels", type=int, default=None, help="Refuse larger images (header) [1e8]."),
-    ]
-    for opt in reversed(opts):
-        func = opt(func)
-    return robust_options(func)
-
-
-def resolve_pipeline_config(config_file, *, threshold, confidence, max_iters, method, score, detector,
-                            max_features, ratio, escalate, max_pixels, track=None, detect_scale=None):
-    """Defaults, then the TOML file, then the command line, for every pipeline section."""
-    from ..config import config_from_dict
-
-    cfg = resolve_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
-                         method=method, score=score)
-    sections = {
-        "features": {"detector": detector, "max_features": max_features},
-        "matching": {"ratio": ratio},
-        "pipeline": {"escalate": escalate, "max_pixels": max_pixels, "track": track,
-                     "stitch_detect_scale": detect_scale},
-    }
-    given = {k: {kk: vv for kk, vv in v.items() if vv is not None} for k, v in sections.items()}
-    given = {k: v for k, v in given.items() if v}
-    return config_from_dict(given, base=cfg, where="command line") if given else cfg
-
 
 
 class _Progress:

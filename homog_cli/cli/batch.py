@@ -12,7 +12,6 @@ from ._common import (
     handle_errors,
     main,
     pipeline_options,
-    resolve_pipeline_config,
 )
 
 
@@ -29,8 +28,8 @@ from ._common import (
 @click.option("--scheduler-file", default=None, type=click.Path(dir_okay=False), help="dask scheduler JSON file.")
 @pipeline_options
 @handle_errors
-def batch(manifest, out_dir, workers, resume, retry_failed, overwrite, save_overlays, scheduler, scheduler_file,
-          threshold, confidence, max_iters, method, score, seed, config_file, detector, max_features, ratio, escalate, track, max_pixels):
+def batch(manifest, out_dir, workers, resume, retry_failed, overwrite, save_overlays, scheduler, scheduler_file, cfg,
+          seed):
     """Align every pair of MANIFEST (CSV id,a,b[,truth]); one JSON line per pair in OUTDIR/results.ndjson.
 
     Exit 0 when every pair of MANIFEST has a solved record in the results file, 1 when any is
@@ -42,9 +41,6 @@ def batch(manifest, out_dir, workers, resume, retry_failed, overwrite, save_over
     from ..batch import RESULTS_NAME, run_batch
     from ..io import read_manifest
 
-    cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
-                                  method=method, score=score, detector=detector, max_features=max_features,
-                                  ratio=ratio, escalate=escalate, track=track, max_pixels=max_pixels)
     rows = read_manifest(manifest)
     bar = _Progress(len(rows), "batch")
     try:

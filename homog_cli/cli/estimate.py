@@ -10,7 +10,6 @@ from ._common import (
     handle_errors,
     main,
     pipeline_options,
-    resolve_pipeline_config,
     write_or_print_json,
 )
 
@@ -42,31 +41,28 @@ def _summary_pair(pair) -> str:
               show_default=True)
 @click.option("--warped", type=click.Path(dir_okay=False), default=None, help="A warped into B's frame.")
 @handle_errors
-def estimate(image_a, image_b, threshold, confidence, max_iters, method, score, seed, config_file, detector,
-             max_features, ratio, escalate, track, max_pixels, as_json, output, draw_matches, overlay_path,
-             overlay_mode, warped):
+def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, overlay_path, overlay_mode, warped):
     """Estimate the homography mapping IMAGE_A to IMAGE_B.
 
     Exit 0 when H was found with verdict ok or suspect, 1 when estimation failed, 2 for
     unreadable input or bad usage.
     """
     from ..errors import EstimationError
-    from ..io import read_image, write_image
+    from ..io import load_image, write_image
     from ..pipeline import align_pair
 
-    cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
-                                  method=method, score=score, detector=detector, max_features=max_features,
-                                  ratio=ratio, escalate=escalate, track=track, max_pixels=max_pixels)
     _check_outputs(output, draw_matches, overlay_path, warped)
     if cfg.robust.method == "homog":
         from ..robust import preload
 
         preload()  # the compiled estimator loads while the images are read and their features detected
-    a = read_image(image_a, cfg.pipeline.max_pixels)
-    b = read_image(image_b, cfg.pipeline.max_pixels)
+    la = load_image(image_a, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
+    lb = load_image(image_b, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
+    a, b = la.pixels, lb.pixels
     pair = align_pair(a, b, cfg, rng=seed)
     d = pair.to_dict()
-    d.update(image_a=image_a, image_b=image_b)
+    # H is in the frames the user sees: say what reading did to each image.
+    d.update(image_a=image_a, image_b=image_b, images={"a": la.to_dict(), "b": lb.to_dict()})
     if pair.verdict == "failed":
         # The JSON says why it failed ("H": null; the rejected candidates are under "attempts").
         write_or_print_json(d, output, as_json)

@@ -14,7 +14,6 @@ from ._common import (
     log,
     main,
     pipeline_options,
-    resolve_pipeline_config,
 )
 
 
@@ -37,8 +36,7 @@ from ._common import (
 @pipeline_options
 @handle_errors
 def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, abs_tol, rel_tol, junit, markdown,
-             plot, as_json, workers, threshold, confidence, max_iters, method, score, seed, config_file, detector,
-             max_features, ratio, escalate, track, max_pixels):
+             plot, as_json, workers, cfg, seed):
     """Score the pipeline against the ground truth of MANIFEST (CSV id,a,b,truth[,points])."""
     import json as _json
 
@@ -58,9 +56,6 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
         write_json,
     )
 
-    cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
-                                  method=method, score=score, detector=detector, max_features=max_features,
-                                  ratio=ratio, escalate=escalate, track=track, max_pixels=max_pixels)
     _check_outputs(save_baseline, junit, markdown, plot)
     rows = read_manifest(manifest)
     names = tuple(e.strip() for e in estimators.split(",") if e.strip())

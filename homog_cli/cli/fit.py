@@ -6,13 +6,11 @@ import sys
 
 import click
 
-from ..config import DETECTORS  # light: dataclasses and constants only
 from ._common import (
+    feature_options,
     handle_errors,
     log,
     main,
-    resolve_config,
-    resolve_pipeline_config,
     robust_options,
     write_or_print_json,
 )
@@ -37,14 +35,12 @@ def _summary_fit(result) -> str:
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")
 @click.option("-o", "--output", type=click.Path(dir_okay=False), default=None, help="Write the JSON result here.")
 @handle_errors
-def fit(matches, threshold, confidence, max_iters, method, score, seed, config_file, as_json, output):
+def fit(matches, cfg, seed, as_json, output):
     """Fit a homography to correspondences: MATCHES is CSV/TSV (header x_a,y_a,x_b,y_b[,score]),
     .npy of shape (N, 4|5), or - for stdin."""
     from ..io import check_output_file, parse_matches, read_matches
     from ..robust import find_homography
 
-    cfg = resolve_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
-                         method=method, score=score)
     if output:
         check_output_file(output)
     if matches == "-":
@@ -59,32 +55,23 @@ def fit(matches, threshold, confidence, max_iters, method, score, seed, config_f
         click.echo(_summary_fit(result))
 
 
-
-
 @main.command("match")
 @click.argument("image_a", type=str)
 @click.argument("image_b", type=str)
 @click.option("-o", "--output", type=click.Path(dir_okay=False), default=None,
               help="Write the matches as CSV (x_a,y_a,x_b,y_b,score) here; default stdout.")
-@click.option("--detector", type=click.Choice(DETECTORS), default=None, help="Feature detector [sift].")
-@click.option("--max-features", type=int, default=None, help="Keypoints kept per image [8000].")
-@click.option("--ratio", type=float, default=None, help="Lowe's ratio test [0.8].")
-@click.option("--max-pixels", type=int, default=None, help="Refuse larger images (header) [1e8].")
-@click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None, help="TOML preset.")
+@feature_options
 @handle_errors
-def match_cmd(image_a, image_b, output, detector, max_features, ratio, max_pixels, config_file):
+def match_cmd(image_a, image_b, output, cfg):
     """Detect and match features; write putative matches as the CSV that `homog fit` reads."""
     from ..features import to_grey
     from ..io import atomic_write_text, check_output_file, format_matches, read_image
     from ..pipeline import match_pair
 
-    cfg = resolve_pipeline_config(config_file, threshold=None, confidence=None, max_iters=None, method=None,
-                                  score=None, detector=detector, max_features=max_features, ratio=ratio,
-                                  escalate=None, max_pixels=max_pixels)
     if output:
         check_output_file(output)
-    a = read_image(image_a, cfg.pipeline.max_pixels)
-    b = read_image(image_b, cfg.pipeline.max_pixels)
+    a = read_image(image_a, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
+    b = read_image(image_b, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
     (ga, ma), (gb, mb) = to_grey(a), to_grey(b)
     ka, kb, m, _ = match_pair(ga, gb, cfg, cfg.features.detector, (ma, mb))
     text = format_matches(ka.points[m.idx_a], kb.points[m.idx_b], m.score)

@@ -10,7 +10,6 @@ from ._common import (
     log,
     main,
     pipeline_options,
-    resolve_pipeline_config,
     write_or_print_json,
 )
 
@@ -32,9 +31,7 @@ from ._common import (
                    "(full size with --no-track) [0.5].")
 @pipeline_options
 @handle_errors
-def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, report, detect_scale, threshold,
-           confidence, max_iters, method, score, seed, config_file, detector, max_features, ratio, escalate, track,
-           max_pixels):
+def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, report, cfg, seed):
     """Stitch two or more IMAGES of a plane into one mosaic.
 
     Pairwise homographies from the pipeline, the reference chosen (--ref, default the best
@@ -42,13 +39,9 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
     """
     from .. import __version__
     from ..errors import EstimationError, InvalidInputError, StitchError
-    from ..io import check_output_file, read_image, write_image
+    from ..io import check_output_file, load_image, write_image
     from ..mosaic import stitch_images
 
-    cfg = resolve_pipeline_config(config_file, threshold=threshold, confidence=confidence, max_iters=max_iters,
-                                  method=method, score=score, detector=detector, max_features=max_features,
-                                  ratio=ratio, escalate=escalate, track=track, max_pixels=max_pixels,
-                                  detect_scale=detect_scale)
     if len(images) < 2:
         raise InvalidInputError(f"stitch: expected at least two images, got {len(images)}")
     check_output_file(output)
@@ -62,7 +55,9 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
             reference = int(ref)
         else:
             raise InvalidInputError(f"--ref: {ref!r} is neither one of the images nor an index below {len(images)}")
-    pics = [read_image(p, cfg.pipeline.max_pixels) for p in images]
+    loaded = [load_image(p, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
+              for p in images]
+    pics = [li.pixels for li in loaded]
     n = len(pics)
     bar = _Progress(n * (n - 1) // 2, "stitch", unit="pairs", every=10, count="verified")
     try:
@@ -92,7 +87,7 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
         pano = pano[..., :3]
     write_image(output, pano)
     d = result.to_dict(list(images))
-    d.update(status="ok", config=cfg.to_dict(), seed=seed, output=output)
+    d.update(status="ok", config=cfg.to_dict(), seed=seed, output=output, images=[li.to_dict() for li in loaded])
     for name in d["skipped"]:
         log.warning("skipped %s: it connects to no other image", name)
     write_or_print_json(d, report, as_json)

@@ -31,8 +31,10 @@ def _parse_size(text):
               default="linear", show_default=True)
 @click.option("--max-pixels", type=int, default=100_000_000, show_default=True,
               help="Refuse inputs and outputs with more pixels.")
+@click.option("--ignore-orientation", is_flag=True,
+              help="Keep the images in their stored frame (default: turned by their EXIF orientation).")
 @handle_errors
-def warp(image, h_path, output, ref, size, inverse, interpolation, max_pixels):
+def warp(image, h_path, output, ref, size, inverse, interpolation, max_pixels, ignore_orientation):
     """Warp IMAGE by a homography into --ref's frame, a --size, or its own bounding canvas.
 
     The output has an alpha channel marking valid pixels when its format has one (PNG, TIFF, WebP).
@@ -49,10 +51,10 @@ def warp(image, h_path, output, ref, size, inverse, interpolation, max_pixels):
     H = read_homography(h_path)
     if inverse:
         H = np.linalg.inv(H)
-    img = read_image(image, max_pixels)
+    img = read_image(image, max_pixels, ignore_orientation=ignore_orientation)
     out_size = _parse_size(size) if size else None
     if ref:
-        r = read_image(ref, max_pixels)
+        r = read_image(ref, max_pixels, ignore_orientation=ignore_orientation)
         out_size = (r.shape[1], r.shape[0])
     rgba, H_out = warp_to_canvas(img, H, out_size, interpolation=interpolation, max_pixels=max_pixels)
     from pathlib import Path
