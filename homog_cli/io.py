@@ -139,13 +139,20 @@ def read_text(path, what: str = "file") -> str:
 
 
 # ----------------------------------------------------------------------------- images
-def encode_image(path, image: np.ndarray) -> bytes:
+#: zlib level of the PNGs homog writes. Lossless at any level; measured on a 4000x3200 RGBA image
+#: (one OpenCV thread): level 1 encodes in 0.75 s to 13.3 MB, 3 in 1.2 s to 12.3 MB, 6 in 3.4 s to
+#: 10.7 MB, 9 in 34 s to 10.1 MB. Level 9 made encoding dominate a stitch (4.3 of 6-7 s on boat's
+#: six); 1 costs a third more bytes. Committed suites (``homog synth``) keep 9: small, written once.
+PNG_COMPRESSION = 1
+SUITE_PNG_COMPRESSION = 9
+
+
+def encode_image(path, image: np.ndarray, png_compression: int = PNG_COMPRESSION) -> bytes:
     """Encode ``image`` (uint8 or uint16, grey, BGR or BGRA) by the extension of ``path``."""
     import cv2
 
     ext = Path(path).suffix.lower() or ".png"
-    # Maximum PNG compression: lossless either way, and committed suites stay small.
-    params = [cv2.IMWRITE_PNG_COMPRESSION, 9] if ext == ".png" else []
+    params = [cv2.IMWRITE_PNG_COMPRESSION, int(png_compression)] if ext == ".png" else []
     try:
         ok, buf = cv2.imencode(ext, np.ascontiguousarray(image), params)
     except cv2.error as exc:
@@ -155,9 +162,9 @@ def encode_image(path, image: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def write_image(path, image: np.ndarray) -> Path:
+def write_image(path, image: np.ndarray, png_compression: int = PNG_COMPRESSION) -> Path:
     """Write an image atomically; the format follows the extension (``.png``, ``.jpg``, ``.tif`` ...)."""
-    return atomic_write_bytes(path, encode_image(path, image))
+    return atomic_write_bytes(path, encode_image(path, image, png_compression))
 
 
 # ----------------------------------------------------------------------------- JSON and homographies
@@ -276,8 +283,8 @@ def write_synthetic_pair(out_dir, pair_id: str, scene) -> dict:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InvalidInputError(f"{folder}: cannot create the folder ({exc.strerror or exc})") from exc
-    write_image(folder / "a.png", scene.image_a)
-    write_image(folder / "b.png", scene.image_b)
+    write_image(folder / "a.png", scene.image_a, SUITE_PNG_COMPRESSION)
+    write_image(folder / "b.png", scene.image_b, SUITE_PNG_COMPRESSION)
     write_json(folder / "truth.json", scene.to_dict())
     return {"id": pair_id, "a": f"{pair_id}/a.png", "b": f"{pair_id}/b.png", "truth": f"{pair_id}/truth.json"}
 
@@ -446,7 +453,7 @@ def apply_orientation(image: np.ndarray, orientation: int) -> np.ndarray:
     if o == 6:
         return np.rot90(image, k=-1)
     if o == 7:
-        return np.rot90(image, k=1)[::-1]
+        return np.swapaxes(image[::-1, ::-1], 0, 1)
     if o == 8:
         return np.rot90(image, k=1)
     return image
@@ -577,7 +584,7 @@ def write_synthetic_strip(out_dir, strip_id: str, strip) -> list[dict]:
     except OSError as exc:
         raise InvalidInputError(f"{folder}: cannot create the folder ({exc.strerror or exc})") from exc
     for k, img in enumerate(strip.images):
-        write_image(folder / f"view{k}.png", img)
+        write_image(folder / f"view{k}.png", img, SUITE_PNG_COMPRESSION)
     write_json(folder / "strip.json", strip.to_dict())
     rows = []
     for k in range(len(strip.images) - 1):
