@@ -504,7 +504,8 @@ def refine_matches(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, points
 
 
 def track(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, max_points: int = 2000,
-          masks=(None, None), window: int = 21, max_shift: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+          masks=(None, None), window: int = 21, max_shift: float = 3.0,
+          corner_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Correspondences by tracking corners of a into b under a known ``H`` (a -> b).
 
     Shi-Tomasi corners (well conditioned for Lucas-Kanade, unlike blob centres, which slide along
@@ -521,6 +522,11 @@ def track(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, max_points: int
         uint8 masks of valid pixels (alpha), or None.
     window, max_shift
         As :func:`refine_matches`.
+    corner_scale : float
+        In (0, 1]: pick the corners on a copy of a scaled by this (a large image's registration
+        scale), then track them at full resolution. A corner only says where the texture is; the
+        track's precision comes from the full-resolution patches, and picking on a 12 MP image
+        costs ~0.25 s against ~0.02 s on its 2 MP copy.
 
     Returns
     -------
@@ -551,12 +557,28 @@ def track(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, max_points: int
     x, y, w, h = cv2.boundingRect(overlap)
     m = 4
     x0, y0, x1, y1 = max(0, x - m), max(0, y - m), min(w_a, x + w + m), min(h_a, y + h + m)
-    corners = cv2.goodFeaturesToTrack(np.ascontiguousarray(grey_a[y0:y1, x0:x1]), maxCorners=int(max_points),
-                                      qualityLevel=0.01, minDistance=spacing,
-                                      mask=np.ascontiguousarray(overlap[y0:y1, x0:x1]), blockSize=7)
-    if corners is None:
-        return empty, empty
-    pts = corners.reshape(-1, 2).astype(np.float64) + [x0, y0]
+    roi, roi_mask = np.ascontiguousarray(grey_a[y0:y1, x0:x1]), np.ascontiguousarray(overlap[y0:y1, x0:x1])
+    s = float(corner_scale)
+    if 0 < s < 1 and min(roi.shape) * s >= 2 * window:
+        size = (max(1, round(roi.shape[1] * s)), max(1, round(roi.shape[0] * s)))
+        sx, sy = size[0] / roi.shape[1], size[1] / roi.shape[0]
+        small = cv2.resize(roi, size, interpolation=cv2.INTER_AREA)
+        small_mask = cv2.resize(roi_mask, size, interpolation=cv2.INTER_NEAREST)
+        corners = cv2.goodFeaturesToTrack(small, maxCorners=int(max_points), qualityLevel=0.01,
+                                          minDistance=max(1.0, spacing * min(sx, sy)), mask=small_mask, blockSize=7)
+        if corners is None:
+            return empty, empty
+        # Pixel centres: x_full = (x_small + 0.5) / s - 0.5.
+        pts = (corners.reshape(-1, 2).astype(np.float64) + 0.5) / [sx, sy] - 0.5 + [x0, y0]
+        inside = overlap[np.clip(np.rint(pts[:, 1]).astype(int), 0, h_a - 1),
+                         np.clip(np.rint(pts[:, 0]).astype(int), 0, w_a - 1)] > 0
+        pts = pts[inside]
+    else:
+        corners = cv2.goodFeaturesToTrack(roi, maxCorners=int(max_points), qualityLevel=0.01, minDistance=spacing,
+                                          mask=roi_mask, blockSize=7)
+        if corners is None:
+            return empty, empty
+        pts = corners.reshape(-1, 2).astype(np.float64) + [x0, y0]
     q, ok = refine_matches(grey_a, grey_b, H, pts, window=window, max_shift=max_shift)
     return pts[ok], q[ok]
 

@@ -174,13 +174,17 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
             edges[(i, j)] = {"i": i, "j": j, "verdict": "failed", "n_inliers": 0, "error": str(exc)}
             return
         edges[(i, j)] = {"i": i, "j": j, "verdict": pair.verdict, "n_inliers": pair.robust.n_inliers,
-                         "reasons": list(pair.quality.reasons), "escalated": pair.escalated}
+                         "reasons": list(pair.quality.reasons), "escalated": pair.escalated,
+                         "tracked": pair.detector.endswith("+track")}
         if pair.verdict == "ok":
             H_pair[(i, j)] = pair.H
             weights[(i, j)] = pair.robust.n_inliers
 
     # Most pairs of a strip do not overlap: try every pair the cheap way first, and escalate only
-    # the pairs of images that would otherwise connect to nothing.
+    # the pairs of images that would otherwise connect to nothing. Every verified pair is tracked:
+    # tracking only the spanning tree's pairs (weights from the feature inliers) made boat's six
+    # 1.5 s faster but chained graf's through worse pairs (views 4-6 off their truth by 2.9-4.5 px
+    # against 1.0-3.5 px).
     cheap = dataclasses.replace(cfg, pipeline=dataclasses.replace(cfg.pipeline, escalate=False))
     for i in range(n):
         for j in range(i + 1, n):

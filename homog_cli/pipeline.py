@@ -29,7 +29,7 @@ import numpy as np
 from . import __version__
 from .config import Config
 from .errors import EstimationError, InvalidInputError
-from .features import Keypoints, Matches, detect, guided_match, match, to_grey, track
+from .features import Keypoints, Matches, detect, detection_scale, guided_match, match, to_grey, track
 from .quality import Quality, assess
 from .robust import RobustResult, find_homography
 
@@ -286,9 +286,13 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
     # base's H is as good as its own threshold (scaled up when its features were found on a
     # reduced copy): the tracks may move that far from its prediction.
     shift = max(config.robust.threshold, base.robust.config.threshold)
-    pa, pb = track(grey_a, grey_b, H, max_points=n_a, masks=masks, max_shift=shift)
+    # Corners are picked at the registration scale (a 12 MP image: on its 2 MP copy) and tracked
+    # at full resolution.
+    s_a = detection_scale(grey_a.shape[1], grey_a.shape[0], config.features, "sift")
+    s_b = detection_scale(grey_b.shape[1], grey_b.shape[0], config.features, "sift")
+    pa, pb = track(grey_a, grey_b, H, max_points=n_a, masks=masks, max_shift=shift, corner_scale=s_a)
     qb, qa = track(grey_b, grey_a, np.linalg.inv(H), max_points=pc.track_points - n_a, masks=masks[::-1],
-                   max_shift=shift)
+                   max_shift=shift, corner_scale=s_b)
     pa, pb = np.vstack([pa, qa]), np.vstack([pb, qb])
     m = Matches(np.arange(len(pa)), np.arange(len(pa)), np.ones(len(pa)))
     att = _Attempt(f"{base.detector}+track", base.keypoints, m, None, None, pa, pb, m.score, None, {})

@@ -339,7 +339,7 @@ def mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, blend: str
     elif blend == "none":
         out = np.zeros((Hc, W, 3), np.uint8)
     else:
-        acc = np.zeros((Hc, W, 3), np.float32)
+        acc = np.zeros((Hc, W, 3), np.float32)  # the running weighted mean of the colours so far
         wsum = np.zeros((Hc, W), np.float32)
     for i, (im, T) in enumerate(zip(images, Tc)):
         roi = _footprint_roi(T, im.shape[1], im.shape[0], W, Hc)
@@ -363,9 +363,12 @@ def mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, blend: str
         # Feather weights: the distance to the image's border, warped, zero outside ``use``.
         wmap = _warp_roi(_border_distance(*bgr.shape[:2]), T, roi, cv2.INTER_LINEAR)
         wmap *= use > 0
-        wmap3 = cv2.merge([wmap, wmap, wmap])
-        cv2.accumulateProduct(warped.astype(np.float32), wmap3, acc[y:y + h, x:x + w])
-        wsum[y:y + h, x:x + w] += wmap
+        # Weighted mean, updated in place: (acc wsum + warped wmap) / (wsum + wmap), with one
+        # weight per pixel for all channels (blendLinear), where a sum of products would need
+        # three-channel weight maps.
+        acc_roi, wsum_roi = acc[y:y + h, x:x + w], wsum[y:y + h, x:x + w]
+        acc_roi[...] = cv2.blendLinear(acc_roi, warped.astype(np.float32), wsum_roi, wmap)
+        wsum_roi += wmap
     # OpenCV's element-wise routines below, not numpy indexing: on a many-megapixel canvas the
     # strided and boolean-indexed copies cost more than all the warps.
     if blend == "multiband":
@@ -374,9 +377,7 @@ def mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, blend: str
     elif blend == "none":
         colour = out
     else:
-        # acc / wsum, rounded and saturated to uint8; acc is 0 wherever wsum is.
-        np.maximum(wsum, 1e-12, out=wsum)
-        colour = cv2.convertScaleAbs(cv2.divide(acc, cv2.merge([wsum, wsum, wsum])))
+        colour = cv2.convertScaleAbs(acc)  # rounded and saturated to uint8; 0 where nothing was drawn
     colour = cv2.bitwise_and(colour, colour, mask=coverage)
     pano = cv2.merge([*cv2.split(colour), coverage])
     if crop:

@@ -55,6 +55,10 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
             reference = int(ref)
         else:
             raise InvalidInputError(f"--ref: {ref!r} is neither one of the images nor an index below {len(images)}")
+    if cfg.robust.method == "homog":
+        from ..robust import preload
+
+        preload()  # the compiled estimator loads while the images are read and their features detected
     loaded = [load_image(p, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
               for p in images]
     pics = [li.pixels for li in loaded]
