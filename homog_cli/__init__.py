@@ -9,6 +9,10 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
+#: Version of the JSON and NDJSON that homog writes (``schema_version`` in each), whose JSON
+#: Schemas ship in ``homog_cli/schemas/``; raised when a key changes meaning or goes away.
+SCHEMA_VERSION = 1
+
 #: Log level of the lines a user sees by default (between INFO and WARNING): an escalation and its
 #: cost, periodic progress when stderr is not a terminal. ``-q`` hides them, ``-v`` adds INFO.
 NOTICE = 25
@@ -25,7 +29,7 @@ _LAZY = {
     "EstimationError": "homog_cli.errors",
 }
 
-__all__ = ["__version__", "NOTICE", *_LAZY]
+__all__ = ["__version__", "SCHEMA_VERSION", "NOTICE", *_LAZY]
 
 
 def __getattr__(name: str):

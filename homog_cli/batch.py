@@ -17,7 +17,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import __version__
+from . import SCHEMA_VERSION, __version__
 from .config import Config
 from .errors import HomogError, InvalidInputError
 
@@ -69,7 +69,8 @@ def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, s
         # Fault injection for the reliability tests: this worker dies the way an out-of-memory
         # kill or a crash in native code would, without cleanup.
         os._exit(70)
-    rec = {"id": row["id"], "a": str(row["a"]), "b": str(row["b"]), "key": key, "seed": seed}
+    rec = {"id": row["id"], "a": str(row["a"]), "b": str(row["b"]), "key": key, "seed": seed,
+           "schema_version": SCHEMA_VERSION, "H": None}
     try:
         pc = config.pipeline
         la = load_image(row["a"], pc.max_pixels, ignore_orientation=pc.ignore_orientation)
@@ -303,7 +304,8 @@ def _isolated(a) -> dict:
         except BrokenProcessPool:
             row, _, seed, _, _, key = a
             return {"id": row["id"], "a": str(row["a"]), "b": str(row["b"]), "key": key, "seed": seed,
-                    "status": "failed", "error": "the worker process died on this pair twice", "seconds": 0.0}
+                    "schema_version": SCHEMA_VERSION, "H": None, "status": "failed",
+                    "error": "the worker process died on this pair twice", "seconds": 0.0}
 
 
 def _run_pool(args: list, workers: int, emit) -> None:

@@ -13,12 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
+from . import SCHEMA_VERSION, __version__
 from .config import Config
 from .errors import InvalidInputError
 
 __all__ = ["PairScore", "Evaluation", "summarise", "auc", "compare", "junit_xml", "markdown_table",
-           "plot_curves", "evaluate_manifest", "some_ids", "SUCCESS_PX", "AUC_PX"]
+           "plot_curves", "per_pair_table", "evaluate_manifest", "some_ids", "PLOT_FORMATS", "SUCCESS_PX", "AUC_PX"]
 
 SUCCESS_PX = (1, 3, 5, 10)
 AUC_PX = (3, 5, 10)
@@ -83,13 +83,13 @@ class Evaluation:
                            "status": s.status, "seconds": s.seconds, "message": s.message,
                            "point_error": s.point_error} for s in v] for k, v in self.scores.items()},
             "missing": list(self.missing),
-            "version": __version__,
+            "schema_version": SCHEMA_VERSION, "version": __version__,
         }
 
     def baseline(self, estimator: str | None = None) -> dict:
         """The per-pair errors of one estimator, as ``--save-baseline`` writes them."""
         estimator = estimator or next(iter(self.scores))
-        return {"estimator": estimator, "version": __version__,
+        return {"estimator": estimator, "schema_version": SCHEMA_VERSION, "version": __version__,
                 "pairs": {s.id: (None if not math.isfinite(s.error) else round(s.error, 6))
                           for s in self.scores[estimator]},
                 "summary": self.summaries[estimator]}
@@ -120,22 +120,33 @@ def compare(scores: list[PairScore], baseline: dict, *, abs_tol: float = 0.1, re
                                 "why": f"failed ({s.message}); baseline {base:.3f} px"})
         elif math.isfinite(s.error) and s.error > limit:
             regressions.append({"id": s.id, "error": s.error, "baseline": None if not math.isfinite(base) else base,
-                                "by": s.error - base,
+                                "by": s.error - base, "limit": limit,
                                 "why": f"{s.error:.3f} px against {base:.3f} px (+{s.error - base:.3f} px)"})
     return regressions
 
 
 def junit_xml(scores: list[PairScore], regressions: list[dict] | None, name: str = "homog eval",
-              success_px: float = 3.0) -> str:
+              success_px: float = 3.0, baseline: dict | None = None, abs_tol: float = 0.1,
+              rel_tol: float = 0.25) -> str:
     """JUnit XML, one testcase per pair: a failure when it regressed (or, without a baseline, when its
-    error is not under ``success_px``)."""
+    error is not under ``success_px``). Each testcase carries its error (``error_px``), the limit
+    it was judged by (``threshold_px``: ``success_px``, or with ``baseline`` its error times
+    ``1 + rel_tol`` plus ``abs_tol``, as :func:`compare`) and the baseline's error, as properties."""
     from xml.sax.saxutils import quoteattr
 
     judge_by_baseline = regressions is not None
     regressed = {r["id"]: r for r in (regressions or [])}
+    baselines = {k: v for k, v in ((baseline or {}).get("pairs") or {}).items() if v is not None}
+    limits = {k: v * (1 + rel_tol) + abs_tol for k, v in baselines.items()}
     cases, failures = [], 0
     for s in scores:
         attrs = f'classname={quoteattr(name)} name={quoteattr(s.id)} time="{s.seconds:.3f}"'
+        err = "failed" if not math.isfinite(s.error) else f"{s.error:.6f}"
+        limit = success_px if not judge_by_baseline else (limits or {}).get(s.id)
+        props = (f'<properties><property name="error_px" value="{err}"/>'
+                 + (f'<property name="threshold_px" value="{limit:.6f}"/>' if limit is not None else "")
+                 + (f'<property name="baseline_px" value="{baselines[s.id]:.6f}"/>' if s.id in baselines else "")
+                 + "</properties>")
         msg = None
         if s.id in regressed:
             msg = "regressed: " + regressed[s.id]["why"]
@@ -143,9 +154,9 @@ def junit_xml(scores: list[PairScore], regressions: list[dict] | None, name: str
             msg = f"error {s.error:.3f} px is not under {success_px} px"
         if msg:
             failures += 1
-            cases.append(f"  <testcase {attrs}><failure message={quoteattr(msg)}/></testcase>")
+            cases.append(f"  <testcase {attrs}>{props}<failure message={quoteattr(msg)}/></testcase>")
         else:
-            cases.append(f"  <testcase {attrs}/>")
+            cases.append(f"  <testcase {attrs}>{props}</testcase>")
     total = sum(s.seconds for s in scores)
     return (f'<?xml version="1.0" encoding="utf-8"?>\n<testsuite name={quoteattr(name)} tests="{len(scores)}" '
             f'failures="{failures}" errors="0" time="{total:.3f}">\n' + "\n".join(cases) + "\n</testsuite>\n")
@@ -165,35 +176,73 @@ def markdown_table(ev: Evaluation) -> str:
     return "\n".join([head, sep, *rows]) + "\n"
 
 
-def plot_curves(ev: Evaluation, max_px: float = 10.0, size=(720, 480)) -> np.ndarray:
-    """Cumulative error curves (fraction of pairs under x px, x from 0 to ``max_px``) drawn with
-    OpenCV as a BGR image; one colour per estimator, legend included."""
-    import cv2
+#: Figure formats of :func:`plot_curves`, by the extension of ``--plot``.
+PLOT_FORMATS = (".png", ".svg", ".pdf")
 
-    w, h = size
-    img = np.full((h, w, 3), 255, np.uint8)
-    x0, y0, x1, y1 = 60, 20, w - 20, h - 50
-    cv2.rectangle(img, (x0, y0), (x1, y1), (0, 0, 0), 1)
-    for t in range(0, int(max_px) + 1):
-        x = int(x0 + (x1 - x0) * t / max_px)
-        cv2.line(img, (x, y1), (x, y1 + 5), (0, 0, 0), 1)
-        cv2.putText(img, str(t), (x - 5, y1 + 20), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    for f in (0, 0.25, 0.5, 0.75, 1.0):
-        y = int(y1 - (y1 - y0) * f)
-        cv2.line(img, (x0 - 5, y), (x0, y), (0, 0, 0), 1)
-        cv2.putText(img, f"{f:.2f}", (x0 - 45, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, "mean corner error (px)", (x0 + 180, h - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1,
-                cv2.LINE_AA)
-    colours = [(200, 60, 0), (0, 140, 0), (0, 0, 220), (160, 0, 160), (0, 140, 200), (90, 90, 90)]
-    xs = np.linspace(0, max_px, 200)
-    for k, (name, scores) in enumerate(ev.scores.items()):
-        e = np.array([s.error for s in scores], float)
-        frac = [(e <= x).mean() if e.size else 0.0 for x in xs]
-        pts = np.array([[x0 + (x1 - x0) * x / max_px, y1 - (y1 - y0) * f] for x, f in zip(xs, frac)], np.int32)
-        colour = colours[k % len(colours)]
-        cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)
-        cv2.putText(img, name, (x1 - 200, y1 - 20 - 18 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1, cv2.LINE_AA)
-    return img
+
+def plot_curves(ev: Evaluation, fmt: str = "png", title: str = "homog eval") -> bytes:
+    """Cumulative error curves (fraction of pairs whose mean corner error is at most x px), one per
+    estimator with its AUC@3/5/10 in the legend, on a log error axis from 0.01 to 100 px (a linear
+    0-10 px axis crushes the sub-pixel curves into its first tick); failures never reach 1.
+
+    Returns the figure encoded as ``fmt`` (``png``, ``svg`` or ``pdf``); needs matplotlib (the
+    ``plot`` extra).
+
+    Raises
+    ------
+    InvalidInputError
+        matplotlib missing, or an unknown format.
+    """
+    if f".{fmt}" not in PLOT_FORMATS:
+        raise InvalidInputError(f"plot: unknown format {fmt!r}; expected one of {', '.join(PLOT_FORMATS)}")
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as exc:
+        raise InvalidInputError("--plot needs matplotlib: pip install 'homog[plot]'") from exc
+    import io
+
+    n = len(next(iter(ev.scores.values()), []))
+    fig, ax = plt.subplots(figsize=(7.2, 4.8), dpi=100)
+    xs = np.logspace(-2, 2, 400)
+    for name, scores in ev.scores.items():
+        e = np.sort(np.array([s.error for s in scores], float))
+        frac = np.searchsorted(e, xs, side="right") / max(e.size, 1)
+        s = ev.summaries[name]
+        auc_txt = ", ".join(f"AUC@{t} {s['auc'][f'{t}px']:.3f}" for t in AUC_PX)
+        ax.step(xs, frac, where="post", label=f"{name} ({auc_txt}; {s['failures']} failed)")
+    ax.set_xscale("log")
+    ax.set_xlim(xs[0], xs[-1])
+    ax.set_ylim(0, 1.02)
+    for t in SUCCESS_PX:
+        ax.axvline(t, color="0.85", lw=0.8, zorder=0)
+    ax.set_xlabel("mean corner error of image a (px, log scale)")
+    ax.set_ylabel("fraction of pairs with error <= x")
+    ax.set_title(f"{title}: cumulative error, {n} pair{'s' if n != 1 else ''}")
+    ax.grid(True, which="major", alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format=fmt, metadata={"Software": None} if fmt == "png" else None)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def per_pair_table(ev: Evaluation, threshold: float = 3.0, all_pairs: bool = False) -> str:
+    """Markdown rows of the pairs whose error is above ``threshold`` px or that failed (all pairs
+    with ``all_pairs``), per estimator; an empty string when none is."""
+    rows = []
+    for name, scores in ev.scores.items():
+        for s in scores:
+            if all_pairs or not s.error <= threshold:
+                err = "failed" if not math.isfinite(s.error) else f"{s.error:.3f}"
+                msg = (s.message or "").replace("|", "/")[:100]
+                rows.append(f"| {name} | {s.id} | {err} | {s.seconds:.2f} | {msg} |")
+    if not rows:
+        return ""
+    return "| estimator | pair | error (px) | s | message |\n|---|---|---|---|---|\n" + "\n".join(rows) + "\n"
 
 
 # ----------------------------------------------------------------------------- evaluation runs
@@ -255,7 +304,8 @@ def evaluate_manifest(rows: list[dict], config: Config, *, estimators=("homog",)
         recorded = {r["id"] for r in results}
         missing = [row["id"] for row in rows if row["id"] not in recorded]
         if len(missing) == len(rows):
-            raise InvalidInputError(f"results: no record matches a pair of the manifest (missing: {some_ids(missing)}); "
+            raise InvalidInputError(f"results: no record matches a pair of the manifest (missing: "
+                                    f"{some_ids(missing)}); "
                                     "are they the results of another manifest?")
     for est in estimators:
         if results is not None and est == estimators[0]:

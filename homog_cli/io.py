@@ -32,6 +32,12 @@ __all__ = [
     "write_json",
     "read_json",
     "read_homography",
+    "write_result",
+    "check_result_path",
+    "format_homography",
+    "read_matches",
+    "write_matches",
+    "read_points",
     "read_image",
     "load_image",
     "LoadedImage",
@@ -194,7 +200,8 @@ def read_json(path):
 
 
 def read_homography(path) -> np.ndarray:
-    """Read a homography: JSON with an ``"H"`` key (as homog writes) or a plain 3x3 text file.
+    """Read a homography: JSON with an ``"H"`` key (as homog writes), a plain 3x3 text file (as
+    ``numpy.savetxt``, OpenCV's samples and the Oxford/HPatches ground truth), or a ``.npy`` 3x3.
 
     Raises
     ------
@@ -204,6 +211,14 @@ def read_homography(path) -> np.ndarray:
     from .geometry import check_homography
 
     path = Path(path)
+    if path.suffix.lower() == ".npy":
+        try:
+            H = np.load(path, allow_pickle=False)
+        except FileNotFoundError as exc:
+            raise InvalidInputError(f"{path}: no such homography file") from exc
+        except (OSError, ValueError) as exc:
+            raise InvalidInputError(f"{path}: not a readable .npy array without pickles ({exc})") from exc
+        return check_homography(H, str(path))
     text = read_text(path, "homography file")
     stripped = text.lstrip()
     if stripped.startswith("{"):
@@ -225,6 +240,58 @@ def read_homography(path) -> np.ndarray:
         raise
     except Exception as exc:  # ragged lists inside JSON
         raise InvalidInputError(f"{path}: expected a 3x3 matrix") from exc
+
+
+#: What ``-o`` writes for a result that holds an H, by extension.
+RESULT_FORMATS = (".json", ".txt", ".npy")
+
+
+def check_result_path(path) -> Path | None:
+    """Before any work: ``path`` (``-`` = standard output) names a format of :data:`RESULT_FORMATS`
+    and can be written.
+
+    Raises
+    ------
+    InvalidInputError
+        Naming the formats, or the folder that cannot be written.
+    """
+    if path is None or str(path) == "-":
+        return None
+    ext = Path(path).suffix.lower()
+    if ext not in RESULT_FORMATS:
+        raise InvalidInputError(f"{path}: unknown output format {ext or '(no extension)'!r}; expected .json (the "
+                                f"whole result), .txt (H as 3x3 text) or .npy (H as a 3x3 array), or - for JSON "
+                                f"on standard output")
+    return check_output_file(path)
+
+
+def format_homography(H: np.ndarray) -> str:
+    """H as three lines of three numbers (full precision), as ``numpy.loadtxt`` and ``homog warp --H`` read."""
+    return "".join(" ".join(f"{v:.17g}" for v in row) + "\n" for row in np.asarray(H, np.float64))
+
+
+def write_result(path, obj: dict) -> Path:
+    """Write a result by the extension of ``path``: ``.json`` the whole object, ``.txt`` or ``.npy``
+    its ``H`` only.
+
+    Raises
+    ------
+    InvalidInputError
+        An unknown extension, or ``.txt``/``.npy`` for a result without an H (a failed one).
+    """
+    ext = Path(path).suffix.lower()
+    if ext == ".json":
+        return write_json(path, obj)
+    if ext not in RESULT_FORMATS:
+        check_result_path(path)
+    if obj.get("H") is None:
+        raise InvalidInputError(f"{path}: the result holds no H (it failed), so there is no matrix to write")
+    H = np.asarray(obj["H"], np.float64)
+    if ext == ".txt":
+        return atomic_write_text(path, format_homography(H))
+    buf = io.BytesIO()
+    np.save(buf, H, allow_pickle=False)
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 # ----------------------------------------------------------------------------- manifests
@@ -300,70 +367,178 @@ def read_config(path):
 MATCH_COLUMNS = ("x_a", "y_a", "x_b", "y_b")
 
 
-def parse_matches(text: str, where: str = "matches") -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Parse correspondences from CSV or TSV text with the header ``x_a,y_a,x_b,y_b[,score]``.
+def _split_line(line: str) -> list[str]:
+    if "," in line:
+        return [f.strip() for f in line.split(",")]
+    if "\t" in line:
+        return [f.strip() for f in line.split("\t")]
+    return line.split()
 
-    Returns ``(src, dst, scores)``; ``scores`` is None without a score column.
+
+def _is_number(field: str) -> bool:
+    try:
+        float(field)
+    except ValueError:
+        return False
+    return True
+
+
+def parse_table(text: str, where: str, columns: tuple[int, ...],
+                names: tuple[str, ...] = ()) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of numbers from CSV, TSV or whitespace-separated text, with or without a header.
+
+    A first line that is not all numbers is a header; when ``names`` are given it must start with
+    them. Blank lines and lines starting with ``#`` are skipped.
+
+    Returns
+    -------
+    rows : (N, C) float64 array
+        With C one of ``columns``.
+    lines : (N,) int array
+        The line number of each row in ``text`` (1-based), to name bad rows.
 
     Raises
     ------
     InvalidInputError
-        On a missing or wrong header, a row with the wrong number of fields or a non-number (the
-        line is named), NaN or inf (the rows are named), or no rows at all.
+        A wrong header, a row with another number of fields than the first or not in ``columns``,
+        a field that is not a number (the line is named), or no rows.
     """
-    lines = text.splitlines()
-    if not lines or not lines[0].strip():
-        raise InvalidInputError(f"{where}: empty; expected a header x_a,y_a,x_b,y_b[,score] and rows")
-    sep = "\t" if "\t" in lines[0] else ","
-    header = [h.strip().lower() for h in lines[0].split(sep)]
-    if tuple(header[:4]) != MATCH_COLUMNS or len(header) > 5 or (len(header) == 5 and header[4] != "score"):
-        raise InvalidInputError(f"{where}: expected the header x_a,y_a,x_b,y_b[,score], got {lines[0].strip()!r}")
-    ncol = len(header)
-    rows = []
-    for lineno, line in enumerate(lines[1:], start=2):
-        if not line.strip():
-            continue
-        fields = line.split(sep)
-        if len(fields) != ncol:
-            raise InvalidInputError(f"{where}:{lineno}: expected {ncol} fields, got {len(fields)}")
+    lines = [(k, line) for k, line in enumerate(text.splitlines(), start=1)
+             if line.strip() and not line.lstrip().startswith("#")]
+    expected = " or ".join(str(c) for c in columns)
+    if not lines:
+        raise InvalidInputError(f"{where}: empty; expected rows of {expected} numbers"
+                                + (f" (header {','.join(names)} optional)" if names else ""))
+    first = _split_line(lines[0][1])
+    if not all(_is_number(f) for f in first):
+        header = [h.lower() for h in first]
+        if names and (tuple(header[:len(names)]) != names or len(header) not in columns
+                      or (len(header) > len(names) and header[len(names):] != ["score"])):
+            raise InvalidInputError(f"{where}: expected the header {','.join(names)}[,score] or none, "
+                                    f"got {lines[0][1].strip()!r}")
+        if len(header) not in columns:
+            raise InvalidInputError(f"{where}: the header has {len(header)} columns, expected {expected}")
+        lines = lines[1:]
+    rows, linenos = [], []
+    ncol = None
+    for lineno, line in lines:
+        fields = _split_line(line)
+        ncol = ncol or len(fields)
+        if len(fields) != ncol or ncol not in columns:
+            raise InvalidInputError(f"{where}:{lineno}: expected {expected if len(fields) not in columns else ncol} "
+                                    f"fields, got {len(fields)}")
         try:
             rows.append([float(f) for f in fields])
         except ValueError as exc:
             raise InvalidInputError(f"{where}:{lineno}: not a number ({line.strip()!r})") from exc
+        linenos.append(lineno)
     if not rows:
-        raise InvalidInputError(f"{where}: no correspondences after the header")
-    arr = np.asarray(rows, dtype=np.float64)
-    return _split_matches(arr, where, first_line=2)
+        raise InvalidInputError(f"{where}: no rows after the header")
+    return np.asarray(rows, dtype=np.float64), np.asarray(linenos)
 
 
-def _split_matches(arr: np.ndarray, where: str, first_line: int | None = None):
+def parse_matches(text: str, where: str = "matches") -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Parse correspondences ``x_a y_a x_b y_b [score]`` from CSV, TSV or whitespace text.
+
+    The header ``x_a,y_a,x_b,y_b[,score]`` is optional. Returns ``(src, dst, scores)``;
+    ``scores`` is None without a fifth column.
+
+    Raises
+    ------
+    InvalidInputError
+        On a wrong header, a row with the wrong number of fields or a non-number (the line is
+        named), NaN or inf (the rows are named), or no rows at all.
+    """
+    arr, lines = parse_table(text, where, (4, 5), MATCH_COLUMNS)
+    return _split_matches(arr, where, lines=lines)
+
+
+def read_points(path) -> np.ndarray:
+    """Points ``x y`` of one image, one per row: CSV/TSV/whitespace text (header optional) or ``.npy``
+    of shape (N, 2); ``-`` is standard input.
+
+    Raises
+    ------
+    InvalidInputError
+        Not two numeric columns, NaN or inf (rows named), or unreadable.
+    """
+    lines = None
+    if str(path) == "-":
+        import sys
+
+        arr, lines = parse_table(sys.stdin.read(), "stdin", (2,))
+    elif Path(path).suffix.lower() == ".npy":
+        arr = _load_npy(path, (2,))
+    else:
+        arr, lines = parse_table(read_text(path, "points file"), str(path), (2,))
+    bad = np.flatnonzero(~np.isfinite(arr).all(axis=1))
+    if bad.size:
+        label, nums = ("lines", lines[bad]) if lines is not None else ("rows", bad + 1)
+        raise InvalidInputError(f"{path}: {bad.size} point(s) hold NaN or inf ({label} "
+                                + ", ".join(str(i) for i in nums[:10]) + (", ..." if bad.size > 10 else "") + ")")
+    return arr
+
+
+def _load_npy(path, columns: tuple[int, ...]) -> np.ndarray:
+    path = Path(path)
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except FileNotFoundError as exc:
+        raise InvalidInputError(f"{path}: no such file") from exc
+    except (OSError, ValueError) as exc:
+        raise InvalidInputError(f"{path}: not a readable .npy array without pickles ({exc})") from exc
+    if arr.ndim != 2 or arr.shape[1] not in columns or not np.issubdtype(arr.dtype, np.number):
+        shape = " or ".join(f"(N, {c})" for c in columns)
+        raise InvalidInputError(f"{path}: expected a numeric array of shape {shape}, got {arr.shape} {arr.dtype}")
+    return arr.astype(np.float64)
+
+
+def _split_matches(arr: np.ndarray, where: str, lines: np.ndarray | None = None):
     bad = ~np.isfinite(arr).all(axis=1)
     if bad.any():
         idx = np.flatnonzero(bad)
-        label = "lines" if first_line is not None else "rows"
-        shown = ", ".join(str(i + (first_line or 0)) for i in idx[:10]) + (", ..." if idx.size > 10 else "")
+        label, nums = ("lines", lines[idx]) if lines is not None else ("rows", idx + 1)
+        shown = ", ".join(str(i) for i in nums[:10]) + (", ..." if idx.size > 10 else "")
         raise InvalidInputError(f"{where}: {idx.size} correspondence(s) hold NaN or inf ({label} {shown})")
     scores = arr[:, 4].copy() if arr.shape[1] == 5 else None
     return arr[:, 0:2].copy(), arr[:, 2:4].copy(), scores
 
 
 def read_matches(path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Read correspondences: CSV/TSV (see :func:`parse_matches`), ``.npy`` of shape (N, 4) or (N, 5).
+    """Read correspondences: text (see :func:`parse_matches`) or ``.npy`` of shape (N, 4) or (N, 5)
+    (loaded with ``allow_pickle=False``); ``-`` is standard input."""
+    if str(path) == "-":
+        import sys
 
-    ``.npy`` files are loaded with ``allow_pickle=False``.
-    """
+        return parse_matches(sys.stdin.read(), "stdin")
     path = Path(path)
     if path.suffix.lower() == ".npy":
-        try:
-            arr = np.load(path, allow_pickle=False)
-        except FileNotFoundError as exc:
-            raise InvalidInputError(f"{path}: no such file") from exc
-        except (OSError, ValueError) as exc:
-            raise InvalidInputError(f"{path}: not a readable .npy array ({exc})") from exc
-        if arr.ndim != 2 or arr.shape[1] not in (4, 5) or not np.issubdtype(arr.dtype, np.number):
-            raise InvalidInputError(f"{path}: expected a numeric array of shape (N, 4) or (N, 5), got {arr.shape}")
-        return _split_matches(arr.astype(np.float64), str(path))
+        return _split_matches(_load_npy(path, (4, 5)), str(path))
     return parse_matches(read_text(path, "matches file"), str(path))
+
+
+#: What ``homog match -o`` writes, by extension.
+MATCH_FORMATS = (".csv", ".tsv", ".npy")
+
+
+def matches_array(src: np.ndarray, dst: np.ndarray, scores: np.ndarray | None = None) -> np.ndarray:
+    """``(N, 4)`` or ``(N, 5)`` float64: ``x_a, y_a, x_b, y_b[, score]``."""
+    cols = [src, dst] + ([np.asarray(scores, np.float64).reshape(-1, 1)] if scores is not None else [])
+    return np.hstack(cols).astype(np.float64) if len(src) else np.zeros((0, 4 + (scores is not None)))
+
+
+def write_matches(path, src: np.ndarray, dst: np.ndarray, scores: np.ndarray | None = None) -> Path:
+    """Write correspondences by the extension: ``.csv``, ``.tsv`` (with header) or ``.npy``."""
+    ext = Path(path).suffix.lower()
+    if ext == ".npy":
+        buf = io.BytesIO()
+        np.save(buf, matches_array(src, dst, scores), allow_pickle=False)
+        return atomic_write_bytes(path, buf.getvalue())
+    if ext in (".csv", ".tsv"):
+        text = format_matches(src, dst, scores)
+        return atomic_write_text(path, text.replace(",", "\t") if ext == ".tsv" else text)
+    raise InvalidInputError(f"{path}: unknown matches format {ext or '(none)'!r}; expected one of "
+                            f"{', '.join(MATCH_FORMATS)}, or - for CSV on standard output")
 
 
 def format_matches(src: np.ndarray, dst: np.ndarray, scores: np.ndarray | None = None) -> str:

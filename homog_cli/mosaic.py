@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import __version__
+from . import SCHEMA_VERSION, __version__
 from .config import Config
 from .errors import EstimationError, InvalidInputError, StitchError
 from .features import Keypoints, detect, match, to_grey
@@ -57,7 +57,7 @@ class StitchResult:
             "skipped": [names[i] for i in self.skipped],
             "pairs": [dict(e, a=names[e["i"]], b=names[e["j"]]) for e in self.edges],
             "timings": {k: round(float(v), 3) for k, v in self.timings.items()},
-            "version": __version__,
+            "schema_version": SCHEMA_VERSION, "version": __version__,
         }
 
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import __version__
+from . import SCHEMA_VERSION, __version__
 from .config import Config
 from .errors import EstimationError, InvalidInputError
 from .features import Keypoints, Matches, detect, detection_scale, guided_match, match, to_grey, track
@@ -41,6 +41,13 @@ _RANK = {"ok": 2, "suspect": 1, "failed": 0}
 #: An escalation that takes at least this long (s) says so at the default log level: a user
 #: waiting seconds for a result is told why; a quick one (nothing to detect) stays quiet, at -v.
 NOTICE_ESCALATION_S = 1.0
+#: Least fraction of the tracks that must agree with their refit (at ``track_threshold``) for it
+#: to replace the feature-based H. Tracks are precise to a few hundredths of a pixel where the
+#: texture is sharp: 70-94% agree on the 20 real pairs. Where they are not (texture smoother than
+#: the pixel grid, as in an upscaled image: 22-52% agree on 12 MP copies of the real pairs), the
+#: consistent ones are a truncated sample whose small residuals make the corner uncertainty, and
+#: so the choice, look better than they are (boat 1-2 at 12 MP: 5.4 px tracked against 1.8 px).
+TRACK_CONSISTENT = 0.5
 #: Tracks that may raise a verdict: at least this many inliers, and this fraction of the tracks.
 _TRACK_VERIFIES = (100, 0.8)
 
@@ -134,7 +141,7 @@ class PairResult:
             "timings": {k: round(float(v), 3) for k, v in self.timings.items()},
             "config": self.config.to_dict(),
             "seed": self.seed,
-            "version": __version__,
+            "schema_version": SCHEMA_VERSION, "version": __version__,
         }
 
 
@@ -290,9 +297,14 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
     # at full resolution.
     s_a = detection_scale(grey_a.shape[1], grey_a.shape[0], config.features, "sift")
     s_b = detection_scale(grey_b.shape[1], grey_b.shape[0], config.features, "sift")
-    pa, pb = track(grey_a, grey_b, H, max_points=n_a, masks=masks, max_shift=shift, corner_scale=s_a)
+    # The tracked patch covers what a 21 px patch covers at the registration scale: images larger
+    # than that have no more texture per patch than their copies (on 12 MP copies of the real
+    # pairs, 21 px patches agreed for 24-34% of the tracks, scaled ones for 24-57%).
+    win = lambda s: min(61, int(round(21 / s)) | 1)
+    pa, pb = track(grey_a, grey_b, H, max_points=n_a, masks=masks, max_shift=shift, corner_scale=s_a,
+                   window=win(s_a))
     qb, qa = track(grey_b, grey_a, np.linalg.inv(H), max_points=pc.track_points - n_a, masks=masks[::-1],
-                   max_shift=shift, corner_scale=s_b)
+                   max_shift=shift, corner_scale=s_b, window=win(s_b))
     pa, pb = np.vstack([pa, qa]), np.vstack([pb, qb])
     m = Matches(np.arange(len(pa)), np.arange(len(pa)), np.ones(len(pa)))
     att = _Attempt(f"{base.detector}+track", base.keypoints, m, None, None, pa, pb, m.score, None, {})
@@ -302,6 +314,11 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
     except (EstimationError, InvalidInputError) as exc:
         att.error = f"{len(pa)} tracks: {exc}"
     else:
+        if r.inlier_ratio < TRACK_CONSISTENT:
+            att.error = (f"{r.n_inliers} of {len(pa)} tracks agree to {pc.track_threshold:g} px (fewer than "
+                         f"{TRACK_CONSISTENT:.0%}): too noisy to refine the feature matches' H")
+            att.timings = {"track": (time.perf_counter() - t0) * 1e3}
+            return att
         att.robust = r
         q = assess(r, pa, size_a, n_matches=len(pa), config=config.quality)
         strong = r.n_inliers >= _TRACK_VERIFIES[0] and r.inlier_ratio >= _TRACK_VERIFIES[1]
@@ -396,7 +413,8 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
         from . import NOTICE
 
         top = max(attempts[1:], key=lambda a: a.rank()) if len(attempts) > 1 else attempts[0]
-        log.log(NOTICE if t_end - t_esc >= NOTICE_ESCALATION_S else logging.INFO, "escalated (%s verdict %s) to %s: %.1f s, best %s verdict %s", attempts[0].detector,
+        log.log(NOTICE if t_end - t_esc >= NOTICE_ESCALATION_S else logging.INFO,
+                "escalated (%s verdict %s) to %s: %.1f s, best %s verdict %s", attempts[0].detector,
                 attempts[0].summary()["verdict"], ", ".join(cfg.pipeline.escalation), t_end - t_esc, top.detector,
                 top.summary()["verdict"])
     best = max(attempts, key=lambda a: a.rank())

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import __version__
+from . import SCHEMA_VERSION, __version__
 from .config import METHODS, RobustConfig
 from .errors import EstimationError, InvalidInputError
 from .geometry import (
@@ -106,7 +106,7 @@ class RobustResult:
             "timings": {k: round(float(v), 3) for k, v in self.timings.items()},
             "config": dataclasses.asdict(self.config),
             "seed": self.seed,
-            "version": __version__,
+            "schema_version": SCHEMA_VERSION, "version": __version__,
         }
         if self.method_detail:
             d["method_detail"] = self.method_detail

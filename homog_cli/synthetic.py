@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from . import __version__
+from . import SCHEMA_VERSION, __version__
 from .errors import InvalidInputError
 from .geometry import (
     apply_homography,
@@ -348,7 +348,7 @@ class SyntheticScene:
             "texture": self.texture,
             "seed": int(self.seed),
             "index": int(self.index),
-            "version": __version__,
+            "schema_version": SCHEMA_VERSION, "version": __version__,
         }
         if self.second_plane is not None:
             d["second_plane"] = {k: (np.asarray(v).tolist() if not isinstance(v, float) else v)
@@ -610,7 +610,8 @@ class SyntheticStrip:
             "reference": self.reference,
             "views": [{"image": f"view{k}.png", "H": H.tolist()} for k, H in enumerate(self.H_to_ref)],
             "convention": "H maps view k to the reference view: x_ref ~ H @ [x_k, y_k, 1]",
-            "texture": self.texture, "preset": self.preset, "seed": int(self.seed), "version": __version__,
+            "texture": self.texture, "preset": self.preset, "seed": int(self.seed), "schema_version": SCHEMA_VERSION,
+            "version": __version__,
         }
 
 

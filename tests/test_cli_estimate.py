@@ -53,7 +53,16 @@ def test_estimate_json_and_artefacts(pair_files, tmp_path):
 def test_estimate_human_summary(pair_files):
     _, a, b = pair_files
     res = CliRunner().invoke(main, ["estimate", str(a), str(b), "--no-escalate"])
-    assert res.exit_code == 0 and "verdict: ok" in res.stdout and "H (maps a to b)" in res.stdout
+    assert res.exit_code == 0 and "verdict: ok" in res.stdout and "# maps a to b" in res.stdout
+    # The H block is aligned and pasteable: valid JSON (and Python) after "H = ", the same numbers
+    # as --json to the 10 significant digits printed.
+    block = res.stdout.split("# maps a to b")[0].split("H = ", 1)[1]
+    rows = res.stdout.splitlines()[:3]
+    assert rows[0].startswith("H = [[") and len({row.index(",") for row in rows}) == 1  # columns line up
+    H_text = np.array(json.loads(block))
+    H_json = np.array(json.loads(CliRunner().invoke(main, ["estimate", str(a), str(b), "--no-escalate",
+                                                           "--json"]).stdout)["H"])
+    assert np.allclose(H_text, H_json, rtol=1e-9, atol=1e-12)
 
 
 def _png_with_header(width, height):

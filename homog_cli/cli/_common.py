@@ -273,23 +273,52 @@ def pipeline_options(func):
 
 
 def _check_outputs(*paths) -> None:
-    """Before any work: every output that was asked for can be written."""
+    """Before any work: every output file that was asked for can be written (``-`` is stdout)."""
     from ..io import check_output_file
 
     for path in paths:
-        if path:
+        if path and path != "-":
             check_output_file(path)
 
 
-def write_or_print_json(obj, output, as_json: bool) -> None:
-    """JSON to ``-o FILE`` (atomically) and/or stdout; logs never go to stdout."""
-    from ..io import to_json_text, write_json
+def check_result_output(path) -> None:
+    """Before any work: ``-o`` names a result format (.json, .txt, .npy) or ``-``, and can be written."""
+    from ..io import check_result_path
 
-    if output:
-        write_json(output, obj)
+    check_result_path(path)
+
+
+def write_or_print_json(obj, output, as_json: bool, *, json_only: bool = False) -> bool:
+    """A result to ``-o FILE`` (by its extension: .json, .txt, .npy; ``json_only`` always writes
+    JSON) and/or, with ``--json`` or ``-o -``, as JSON on stdout. Returns whether stdout got the
+    JSON (then nothing else may go there)."""
+    from ..io import to_json_text, write_json, write_result
+
+    if output and output != "-":
+        (write_json if json_only else write_result)(output, obj)
         log.info("wrote %s", output)
-    if as_json:
+    to_stdout = as_json or output == "-"
+    if to_stdout:
         click.echo(to_json_text(obj), nl=False)
+    return to_stdout
+
+
+def write_image_output(path, image) -> None:
+    """An image to ``path`` (format by extension), or as PNG bytes to stdout for ``-``."""
+    from ..io import encode_image, write_image
+
+    if path == "-":
+        stream = click.get_binary_stream("stdout")
+        stream.write(encode_image("stdout.png", image))
+        stream.flush()
+    else:
+        write_image(path, image)
+
+
+def format_H(H) -> str:
+    """H as an aligned, pasteable nested list (valid Python and JSON), one notation for every entry."""
+    rows = ["[" + ", ".join(f"{v: .9e}" for v in row) + "]" for row in H]
+    return "H = [" + (",\n     ".join(rows)) + "]"
 
 
 class _Progress:

@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import click
 
+from .. import NOTICE
 from ._common import (
     _check_outputs,
     _correspondences,
+    check_result_output,
+    format_H,
     handle_errors,
+    log,
     main,
     pipeline_options,
     write_or_print_json,
@@ -16,10 +20,9 @@ from ._common import (
 
 def _summary_pair(pair) -> str:
     r = pair.robust
-    rows = "\n".join("  [" + "  ".join(f"{v: .8g}" for v in row) + "]" for row in r.H)
     unc = r.corner_uncertainty
     reasons = "" if not pair.quality.reasons else "\n  - " + "\n  - ".join(pair.quality.reasons)
-    return (f"H (maps a to b):\n{rows}\n"
+    return (f"{format_H(r.H)}  # maps a to b\n"
             f"verdict: {pair.verdict}{reasons}\n"
             f"features: {pair.n_features_a} / {pair.n_features_b} ({pair.detector}), "
             f"{_correspondences(pair)}: {pair.n_matches}, "
@@ -33,15 +36,19 @@ def _summary_pair(pair) -> str:
 @click.argument("image_b", type=str)
 @pipeline_options
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")
-@click.option("-o", "--output", type=click.Path(dir_okay=False), default=None, help="Write the JSON result here.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False), default=None,
+              help="Write the result here: .json (all of it), .txt (H as 3x3 text), .npy (H), - (JSON on stdout).")
 @click.option("--draw-matches", type=click.Path(dir_okay=False), default=None, help="PNG of inliers and outliers.")
+@click.option("--max-draw", type=click.IntRange(1), default=300, show_default=True,
+              help="Correspondences drawn at most by --draw-matches (chosen evenly).")
 @click.option("--overlay", "overlay_path", type=click.Path(dir_okay=False), default=None,
               help="PNG of B with A warped into it.")
 @click.option("--overlay-mode", type=click.Choice(["checkerboard", "blend"]), default="checkerboard",
               show_default=True)
 @click.option("--warped", type=click.Path(dir_okay=False), default=None, help="A warped into B's frame.")
 @handle_errors
-def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, overlay_path, overlay_mode, warped):
+def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_draw, overlay_path, overlay_mode,
+             warped):
     """Estimate the homography mapping IMAGE_A to IMAGE_B.
 
     Exit 0 when H was found with verdict ok or suspect, 1 when estimation failed, 2 for
@@ -51,7 +58,8 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, overlay
     from ..io import load_image, write_image
     from ..pipeline import align_pair
 
-    _check_outputs(output, draw_matches, overlay_path, warped)
+    check_result_output(output)
+    _check_outputs(draw_matches, overlay_path, warped)
     if cfg.robust.method == "homog":
         from ..robust import preload
 
@@ -64,23 +72,32 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, overlay
     # H is in the frames the user sees: say what reading did to each image.
     d.update(image_a=image_a, image_b=image_b, images={"a": la.to_dict(), "b": lb.to_dict()})
     if pair.verdict == "failed":
-        # The JSON says why it failed ("H": null; the rejected candidates are under "attempts").
-        write_or_print_json(d, output, as_json)
+        # The JSON says why it failed ("H": null; the rejected candidates are under "attempts");
+        # a .txt or .npy output would be a matrix, so none is written.
+        json_out = output if output == "-" or (output or "").lower().endswith(".json") else None
+        write_or_print_json(d, json_out, as_json)
         raise EstimationError("estimation failed: " + "; ".join(pair.quality.reasons),
                               n_features_a=pair.n_features_a, n_features_b=pair.n_features_b,
                               n_matches=pair.n_matches, n_inliers=pair.robust.n_inliers)
     if draw_matches:
         from ..features import draw_matches as draw
 
-        write_image(draw_matches, draw(a, b, pair.points_a, pair.points_b, pair.robust.inliers))
+        picture, drawn = draw(a, b, pair.points_a, pair.points_b, pair.robust.inliers, max_lines=max_draw)
+        write_image(draw_matches, picture)
+        log.log(NOTICE, "drew %d of %d correspondences into %s (--max-draw)", drawn, len(pair.points_a),
+                draw_matches)
     if overlay_path or warped:
-        from ..stitching import overlay, warp_image
+        from ..stitching import overlay
 
         if overlay_path:
             write_image(overlay_path, overlay(a, b, pair.H, mode=overlay_mode))
         if warped:
-            img, mask = warp_image(a, pair.H, (b.shape[1], b.shape[0]), max_pixels=cfg.pipeline.max_pixels)
-            write_image(warped, img)
-    write_or_print_json(d, output, as_json)
-    if not as_json:
+            # RGBA like ``homog warp``: alpha marks the pixels that A covers.
+            from ..stitching import warp_to_canvas
+
+            rgba, _ = warp_to_canvas(a, pair.H, (b.shape[1], b.shape[0]), max_pixels=cfg.pipeline.max_pixels)
+            if warped.lower().endswith((".jpg", ".jpeg", ".bmp", ".ppm", ".pgm")):
+                rgba = rgba[..., :3]  # no alpha in these formats
+            write_image(warped, rgba)
+    if not write_or_print_json(d, output, as_json):
         click.echo(_summary_pair(pair))

@@ -30,33 +30,35 @@ from ._common import (
 @click.option("--rel-tol", default=0.25, show_default=True, type=float, help="Regression tolerance, relative.")
 @click.option("--junit", default=None, type=click.Path(dir_okay=False), help="JUnit XML, one testcase per pair.")
 @click.option("--markdown", default=None, type=click.Path(dir_okay=False), help="Markdown table of the summary.")
-@click.option("--plot", default=None, type=click.Path(dir_okay=False), help="PNG of the cumulative error curves.")
+@click.option("--plot", default=None, type=click.Path(dir_okay=False),
+              help="Cumulative error curves, .png, .svg or .pdf (needs the plot extra: matplotlib).")
+@click.option("--per-pair", is_flag=True, help="List every pair (default: those off by more than 3 px or failed).")
 @click.option("--json", "as_json", is_flag=True, help="Print the full evaluation as JSON on stdout.")
 @click.option("--workers", default=1, show_default=True, type=int)
 @pipeline_options
 @handle_errors
 def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, abs_tol, rel_tol, junit, markdown,
-             plot, as_json, workers, cfg, seed):
+             plot, per_pair, as_json, workers, cfg, seed):
     """Score the pipeline against the ground truth of MANIFEST (CSV id,a,b,truth[,points])."""
     import json as _json
 
     from ..batch import load_results
-    from ..evaluation import (
-        compare,
-        evaluate_manifest,
-        junit_xml,
-        markdown_table,
-        plot_curves,
-    )
-    from ..io import (
-        atomic_write_text,
-        read_json,
-        read_manifest,
-        write_image,
-        write_json,
-    )
+    from ..evaluation import (PLOT_FORMATS, compare, evaluate_manifest, junit_xml, markdown_table, per_pair_table,
+                              plot_curves)
+    from ..io import atomic_write_bytes, atomic_write_text, read_json, read_manifest, write_json
 
     _check_outputs(save_baseline, junit, markdown, plot)
+    if plot:
+        from pathlib import Path
+
+        from ..errors import InvalidInputError
+
+        if Path(plot).suffix.lower() not in PLOT_FORMATS:
+            raise InvalidInputError(f"--plot {plot}: expected one of {', '.join(PLOT_FORMATS)}")
+        try:
+            import matplotlib  # noqa: F401 - checked before the evaluation runs
+        except ImportError as exc:
+            raise InvalidInputError("--plot needs matplotlib: pip install 'homog[plot]'") from exc
     rows = read_manifest(manifest)
     names = tuple(e.strip() for e in estimators.split(",") if e.strip())
     results = None
@@ -85,17 +87,22 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
     if save_baseline:
         write_json(save_baseline, ev.baseline(names[0]))
     if junit:
-        atomic_write_text(junit, junit_xml(first, regressions))
+        atomic_write_text(junit, junit_xml(first, regressions, baseline=baseline, abs_tol=abs_tol, rel_tol=rel_tol))
     if markdown:
         atomic_write_text(markdown, markdown_table(ev))
     if plot:
-        write_image(plot, plot_curves(ev))
+        atomic_write_bytes(plot, plot_curves(ev, Path(plot).suffix.lower().lstrip("."),
+                                             title=f"homog eval {Path(manifest).name}"))
     d = ev.to_dict()
     d.update(config=cfg.to_dict(), seed=seed, regressions=regressions)
     if as_json:
         click.echo(_json.dumps(d, indent=2, sort_keys=True, default=str))
     else:
         click.echo(markdown_table(ev), nl=False)
+        table = per_pair_table(ev, threshold=3.0, all_pairs=per_pair)
+        if table:
+            click.echo("\n" + ("every pair:" if per_pair else "pairs off by more than 3 px or failed:") + "\n" + table,
+                       nl=False)
     if regressions:
         for r in regressions:
             click.echo(f"homog: regression: {r['id']}: {r['why']}", err=True)

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import sys
-
 import click
 
 from ._common import (
+    check_result_output,
     feature_options,
+    format_H,
     handle_errors,
     log,
     main,
@@ -17,11 +17,9 @@ from ._common import (
 
 
 def _summary_fit(result) -> str:
-    H = result.H
-    rows = "\n".join("  [" + "  ".join(f"{v: .8g}" for v in row) + "]" for row in H)
     rmse = result.to_dict(include_inliers=False)["rmse"]
     unc = result.corner_uncertainty
-    return (f"H (maps a to b):\n{rows}\n"
+    return (f"{format_H(result.H)}  # maps a to b\n"
             f"inliers: {result.n_inliers} / {result.inliers.size} ({100 * result.inlier_ratio:.1f}%)"
             f" at {result.config.threshold:g} px, rmse {rmse:.3f} px\n"
             f"corner uncertainty: {'n/a' if unc is None else f'{unc:.3f} px'}\n"
@@ -30,28 +28,39 @@ def _summary_fit(result) -> str:
 
 
 @main.command()
-@click.argument("matches", type=str)
+@click.argument("matches", nargs=-1, required=True, type=str)
 @robust_options
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")
-@click.option("-o", "--output", type=click.Path(dir_okay=False), default=None, help="Write the JSON result here.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False), default=None,
+              help="Write the result here: .json (all of it), .txt (H as 3x3 text), .npy (H), - (JSON on stdout).")
 @handle_errors
 def fit(matches, cfg, seed, as_json, output):
-    """Fit a homography to correspondences: MATCHES is CSV/TSV (header x_a,y_a,x_b,y_b[,score]),
-    .npy of shape (N, 4|5), or - for stdin."""
-    from ..io import check_output_file, parse_matches, read_matches
+    """Fit a homography to correspondences.
+
+    MATCHES is one file of rows x_a y_a x_b y_b [score] (CSV, TSV or whitespace-separated, header
+    x_a,y_a,x_b,y_b[,score] optional; or .npy of shape (N, 4|5); - for stdin), or two files of
+    points x y, one per image, row k of the first matching row k of the second.
+    """
+    import numpy as np
+
+    from ..errors import InvalidInputError
+    from ..io import read_matches, read_points
     from ..robust import find_homography
 
-    if output:
-        check_output_file(output)
-    if matches == "-":
-        src, dst, scores = parse_matches(sys.stdin.read(), "stdin")
+    check_result_output(output)
+    if len(matches) == 1:
+        src, dst, scores = read_matches(matches[0])
+    elif len(matches) == 2:
+        src, dst, scores = read_points(matches[0]), read_points(matches[1]), None
+        if len(src) != len(dst):
+            raise InvalidInputError(f"{matches[0]} holds {len(src)} points and {matches[1]} {len(dst)}: "
+                                    "expected the same number (row k of one matches row k of the other)")
     else:
-        src, dst, scores = read_matches(matches)
-    result = find_homography(src, dst, scores=scores, rng=seed, config=cfg.robust)
+        raise InvalidInputError(f"fit: expected one matches file or two point files, got {len(matches)} files")
+    result = find_homography(np.asarray(src), np.asarray(dst), scores=scores, rng=seed, config=cfg.robust)
     d = result.to_dict()
     d["config"] = cfg.to_dict()
-    write_or_print_json(d, output, as_json)
-    if not as_json:
+    if not write_or_print_json(d, output, as_json):
         click.echo(_summary_fit(result))
 
 
@@ -59,24 +68,31 @@ def fit(matches, cfg, seed, as_json, output):
 @click.argument("image_a", type=str)
 @click.argument("image_b", type=str)
 @click.option("-o", "--output", type=click.Path(dir_okay=False), default=None,
-              help="Write the matches as CSV (x_a,y_a,x_b,y_b,score) here; default stdout.")
+              help="Write the matches here: .csv or .tsv (header x_a,y_a,x_b,y_b,score) or .npy (an (N, 5) "
+                   "array); default or - : CSV on stdout.")
 @feature_options
 @handle_errors
 def match_cmd(image_a, image_b, output, cfg):
     """Detect and match features; write putative matches as the CSV that `homog fit` reads."""
     from ..features import to_grey
-    from ..io import atomic_write_text, check_output_file, format_matches, read_image
+    from ..errors import InvalidInputError
+    from ..io import MATCH_FORMATS, check_output_file, format_matches, read_image, write_matches
     from ..pipeline import match_pair
 
-    if output:
+    if output and output != "-":
+        from pathlib import Path
+
+        if Path(output).suffix.lower() not in MATCH_FORMATS:
+            raise InvalidInputError(f"{output}: unknown matches format; expected one of {', '.join(MATCH_FORMATS)}, "
+                                    "or - for CSV on standard output")
         check_output_file(output)
     a = read_image(image_a, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
     b = read_image(image_b, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
     (ga, ma), (gb, mb) = to_grey(a), to_grey(b)
     ka, kb, m, _ = match_pair(ga, gb, cfg, cfg.features.detector, (ma, mb))
-    text = format_matches(ka.points[m.idx_a], kb.points[m.idx_b], m.score)
+    src, dst = ka.points[m.idx_a], kb.points[m.idx_b]
     log.info("%d and %d features, %d matches", len(ka), len(kb), len(m))
-    if output:
-        atomic_write_text(output, text)
+    if output and output != "-":
+        write_matches(output, src, dst, m.score)
     else:
-        click.echo(text, nl=False)
+        click.echo(format_matches(src, dst, m.score), nl=False)

@@ -10,6 +10,8 @@ from ._common import (
     log,
     main,
     pipeline_options,
+    _check_outputs,
+    write_image_output,
     write_or_print_json,
 )
 
@@ -37,16 +39,17 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
     Pairwise homographies from the pipeline, the reference chosen (--ref, default the best
     connected), the others chained to it along a maximum spanning tree of verified inlier counts.
     """
-    from .. import __version__
+    from .. import SCHEMA_VERSION, __version__
     from ..errors import EstimationError, InvalidInputError, StitchError
-    from ..io import check_output_file, load_image, write_image
+    from ..io import load_image
     from ..mosaic import stitch_images
 
     if len(images) < 2:
         raise InvalidInputError(f"stitch: expected at least two images, got {len(images)}")
-    check_output_file(output)
-    if report:
-        check_output_file(report)
+    if output == "-" and (as_json or report == "-"):
+        raise InvalidInputError("-o - writes the mosaic to stdout: the report then needs --report FILE, not "
+                                "--json or --report -")
+    _check_outputs(output, report)
     reference = None
     if ref is not None:
         if ref in images:
@@ -71,8 +74,9 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
         bar.close()
         # The report is what explains a failure: write it (every pair's verdict), no mosaic.
         d = {"status": "failed", "error": str(exc), "unconnected": exc.unconnected, "pairs": exc.pairs,
-             "config": cfg.to_dict(), "seed": seed, "output": None, "version": __version__}
-        write_or_print_json(d, report, as_json)
+             "config": cfg.to_dict(), "seed": seed, "output": None, "schema_version": SCHEMA_VERSION,
+             "version": __version__}
+        write_or_print_json(d, report, as_json, json_only=True)
         for u in exc.unconnected:
             b = u["best"]
             why = "no pair tried" if b is None else (
@@ -89,13 +93,12 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
 
     if Path(output).suffix.lower() in (".jpg", ".jpeg", ".bmp", ".ppm", ".pgm"):
         pano = pano[..., :3]
-    write_image(output, pano)
+    write_image_output(output, pano)
     d = result.to_dict(list(images))
     d.update(status="ok", config=cfg.to_dict(), seed=seed, output=output, images=[li.to_dict() for li in loaded])
     for name in d["skipped"]:
         log.warning("skipped %s: it connects to no other image", name)
-    write_or_print_json(d, report, as_json)
-    if not as_json:
+    if not write_or_print_json(d, report, as_json, json_only=True) and output != "-":
         click.echo(f"stitched {len(result.used)} of {len(images)} images into {output} "
                    f"({pano.shape[1]}x{pano.shape[0]}), reference {images[result.reference]}"
                    + (f"; skipped {', '.join(d['skipped'])}" if d["skipped"] else ""))

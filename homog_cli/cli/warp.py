@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from ._common import handle_errors, log, main
+from ._common import _check_outputs, handle_errors, log, main, write_image_output
 
 
 def _parse_size(text):
@@ -22,7 +22,7 @@ def _parse_size(text):
 @main.command()
 @click.argument("image", type=str)
 @click.option("--H", "h_path", required=True, type=str,
-              help="Homography: JSON with an 'H' key (as homog estimate writes) or a 3x3 text file.")
+              help="Homography: JSON with an 'H' key (as homog estimate writes), a 3x3 text file or a .npy.")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Output image.")
 @click.option("--ref", type=str, default=None, help="Warp into this image's frame (its size).")
 @click.option("--size", type=str, default=None, help="Output size WIDTHxHEIGHT.")
@@ -42,12 +42,12 @@ def warp(image, h_path, output, ref, size, inverse, interpolation, max_pixels, i
     import numpy as np
 
     from ..errors import InvalidInputError
-    from ..io import check_output_file, read_homography, read_image, write_image
+    from ..io import read_homography, read_image
     from ..stitching import warp_to_canvas
 
     if ref and size:
         raise InvalidInputError("--ref and --size: give one of them, not both")
-    check_output_file(output)
+    _check_outputs(output)
     H = read_homography(h_path)
     if inverse:
         H = np.linalg.inv(H)
@@ -61,6 +61,7 @@ def warp(image, h_path, output, ref, size, inverse, interpolation, max_pixels, i
 
     if Path(output).suffix.lower() in (".jpg", ".jpeg", ".bmp", ".ppm", ".pgm"):
         rgba = rgba[..., :3]  # no alpha in these formats
-    write_image(output, rgba)
+    write_image_output(output, rgba)
     log.info("wrote %s (%dx%d); H into the output: %s", output, rgba.shape[1], rgba.shape[0], H_out.tolist())
-    click.echo(f"wrote {output} ({rgba.shape[1]}x{rgba.shape[0]})")
+    if output != "-":  # stdout holds the image
+        click.echo(f"wrote {output} ({rgba.shape[1]}x{rgba.shape[0]})")
