@@ -308,7 +308,7 @@ def write_image_output(path, image) -> None:
     from ..io import encode_image, write_image
 
     if path == "-":
-        stream = click.get_binary_stream("stdout")
+        stream = sys.stdout.buffer
         stream.write(encode_image("stdout.png", image))
         stream.flush()
     else:
