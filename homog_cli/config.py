@@ -154,6 +154,13 @@ class MatchConfig:
         dropped).
     guided_radius : float
         Search radius of guided matching in thresholds (px = guided_radius x threshold).
+    guided_ratio : float
+        Ratio test of guided matching among the candidates inside the radius (looser than
+        ``ratio``: the geometry has already removed most of the confusers).
+    guided_max_distance : float
+        Bound on a guided match's descriptor distance, as a multiple of the 95th percentile of the
+        first estimate's inliers (90th of all putative matches when re-matching under an escalated
+        detector's H): it guards keypoints that have a single candidate, where no ratio applies.
     """
 
     matcher: str = "auto"
@@ -161,6 +168,8 @@ class MatchConfig:
     mutual: bool = False
     guided: bool = True
     guided_radius: float = 2.0
+    guided_ratio: float = 0.9
+    guided_max_distance: float = 1.25
 
     def __post_init__(self):
         if self.matcher not in MATCHERS:
@@ -169,6 +178,10 @@ class MatchConfig:
             raise InvalidInputError(f"ratio: expected a number in (0, 1], got {self.ratio!r}")
         if not isinstance(self.guided_radius, (int, float)) or not self.guided_radius > 0:
             raise InvalidInputError(f"guided_radius: expected a number > 0, got {self.guided_radius!r}")
+        if not isinstance(self.guided_ratio, (int, float)) or not 0 < self.guided_ratio <= 1:
+            raise InvalidInputError(f"guided_ratio: expected a number in (0, 1], got {self.guided_ratio!r}")
+        if not isinstance(self.guided_max_distance, (int, float)) or not self.guided_max_distance > 0:
+            raise InvalidInputError(f"guided_max_distance: expected a number > 0, got {self.guided_max_distance!r}")
 
 
 @dataclass(frozen=True)
@@ -189,6 +202,10 @@ class QualityConfig:
         Larger ratio of the local scales of H across image a (or of its scale to 1): ``suspect``.
     max_uncertainty : float
         Larger corner uncertainty (px, 1 sigma): ``suspect``.
+    max_rmse : float
+        Larger RMS transfer error of the inliers, in thresholds: ``suspect``. Inliers of a correct
+        H spread over the threshold's disc have an RMS near half of it; 0.7 means the inliers are
+        mostly near the threshold, the mark of a model that fits the outliers' edge.
     """
 
     min_inliers: int = 12
@@ -197,6 +214,7 @@ class QualityConfig:
     min_coverage: float = 0.1
     max_scale_change: float = 8.0
     max_uncertainty: float = 5.0
+    max_rmse: float = 0.7
 
 
 @dataclass(frozen=True)
@@ -227,6 +245,13 @@ class PipelineConfig:
     stitch_detect_scale : float
         Stitching detects features on copies scaled by this (in (0, 1]) and relies on tracking
         for full-resolution precision; 1 = full size. Ignored (full size) when ``track`` is off.
+    stitch_prescreen_features : int
+        Stitching first matches this many features of each image (evenly chosen) to skip pairs
+        that share nothing: full matching is the dearest step, and most pairs of a strip or grid
+        do not overlap.
+    stitch_prescreen_matches : int
+        A pair goes on to full verification with at least this many pre-screen matches (a real
+        overlap keeps 12 or more of 600 on the synthetic strips).
     """
 
     escalate: bool = True
@@ -237,6 +262,8 @@ class PipelineConfig:
     track_points: int = 2000
     track_threshold: float = 1.0
     stitch_detect_scale: float = 0.5
+    stitch_prescreen_features: int = 600
+    stitch_prescreen_matches: int = 12
 
     def __post_init__(self):
         esc = tuple(self.escalation)
@@ -248,6 +275,10 @@ class PipelineConfig:
             raise InvalidInputError(f"max_pixels: expected a positive integer, got {self.max_pixels!r}")
         if isinstance(self.track_points, bool) or not isinstance(self.track_points, int) or self.track_points < 8:
             raise InvalidInputError(f"track_points: expected an integer >= 8, got {self.track_points!r}")
+        for name in ("stitch_prescreen_features", "stitch_prescreen_matches"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 4:
+                raise InvalidInputError(f"{name}: expected an integer >= 4, got {v!r}")
         for name, lo, hi in (("track_threshold", 0.0, 100.0), ("stitch_detect_scale", 0.0, 1.0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo < v <= hi:

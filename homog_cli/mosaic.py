@@ -145,7 +145,7 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
         grey, mask = to_grey(img)
         feats.append(detect(grey, cfg.features, mask, max_scale=cap))
 
-    def subsample(k: Keypoints, n: int = 600) -> Keypoints:
+    def subsample(k: Keypoints, n: int = cfg.pipeline.stitch_prescreen_features) -> Keypoints:
         if len(k) <= n:
             return k
         idx = np.linspace(0, len(k) - 1, n).astype(np.int64)
@@ -154,9 +154,8 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
     small = [subsample(f) for f in feats]
 
     def overlaps(i, j) -> bool:
-        # Pre-screen on ~600 features of each image: pairs that share nothing are common in a
-        # strip, and full matching is the dearest step. A real overlap keeps >= 12 of them.
-        return len(match(small[i], small[j], cfg.matching)) >= 12
+        # Pre-screen (PipelineConfig.stitch_prescreen_*): pairs that share nothing are common.
+        return len(match(small[i], small[j], cfg.matching)) >= cfg.pipeline.stitch_prescreen_matches
 
     def try_pair(i, j, pair_cfg):
         _verify_pair(i, j, pair_cfg)
@@ -166,7 +165,8 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
     def _verify_pair(i, j, pair_cfg):
         if pair_cfg is cheap and not overlaps(i, j):
             edges[(i, j)] = {"i": i, "j": j, "verdict": "failed", "n_inliers": 0,
-                             "error": "no overlap (fewer than 12 matches among 600 features each)"}
+                             "error": f"no overlap (fewer than {cfg.pipeline.stitch_prescreen_matches} matches among "
+                                      f"{cfg.pipeline.stitch_prescreen_features} features each)"}
             return
         try:
             pair = align_pair(images[i], images[j], pair_cfg, rng=rng, keypoints=(feats[i], feats[j]))

@@ -236,7 +236,8 @@ def _attempt(grey_a, grey_b, masks, size_a, config: Config, detector: str, rng, 
         # distance bound taken from the accepted inliers so lone candidates are still checked.
         d_in = _descriptor_distance(ka, kb, m.idx_a[r.inliers], m.idx_b[r.inliers])
         g = guided_match(ka, kb, r.H, radius=config.matching.guided_radius * config.robust.threshold,
-                         ratio=0.9, max_distance=float(np.percentile(d_in, 95)) * 1.25)
+                         ratio=config.matching.guided_ratio,
+                         max_distance=float(np.percentile(d_in, 95)) * config.matching.guided_max_distance)
         if len(g) > r.n_inliers:
             gsrc, gdst = ka.points[g.idx_a], kb.points[g.idx_b]
             try:
@@ -259,10 +260,11 @@ def _guided_attempt(base: _Attempt, H: np.ndarray, size_a, config: Config, rng, 
     config = working_config(config, ka, kb)
     if len(base.matches):
         d_all = _descriptor_distance(ka, kb, base.matches.idx_a, base.matches.idx_b)
-        max_distance = float(np.percentile(d_all, 90)) * 1.25
+        max_distance = float(np.percentile(d_all, 90)) * config.matching.guided_max_distance
     else:
         max_distance = np.inf
-    g = guided_match(ka, kb, H, radius=config.matching.guided_radius * config.robust.threshold, ratio=0.9,
+    g = guided_match(ka, kb, H, radius=config.matching.guided_radius * config.robust.threshold,
+                     ratio=config.matching.guided_ratio,
                      max_distance=max_distance)
     src, dst = ka.points[g.idx_a], kb.points[g.idx_b]
     att = _Attempt(label, base.keypoints, g, None, None, src, dst, g.score, None, {})

@@ -115,7 +115,7 @@ def assess(result, points_a: np.ndarray, size_a: tuple[int, int], n_matches: int
         if change > cfg.max_scale_change:
             suspect.append(f"implausible scale change across image a: {change:.1f}x (> {cfg.max_scale_change:g}x)")
     rmse = float(np.sqrt(np.mean(result.residuals[result.inliers] ** 2))) if n_in else None
-    if rmse is not None and rmse > 0.7 * result.config.threshold:
+    if rmse is not None and rmse > cfg.max_rmse * result.config.threshold:
         suspect.append(f"high reprojection RMSE: {rmse:.2f} px")
     unc = result.corner_uncertainty
     if unc is not None and unc > cfg.max_uncertainty:

@@ -332,6 +332,12 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
                         timings=timings, config=cfg, seed=seed_int, method_detail=detail, **stats)
 
 
+#: The noise-adaptive final fit is kept while it keeps this fraction of the best consensus, or
+#: loses at most _WIDE_SLACK points (see :func:`_polish`).
+_WIDE_KEEPS = 0.85
+_WIDE_SLACK = 10
+
+
 def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: RobustConfig, kind: str) -> np.ndarray:
     """Final refinement in normalised coordinates (see :func:`homog_cli._kernels.polish`)."""
     if not cfg.refine or kind != "homography":
@@ -351,7 +357,7 @@ def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: R
     # (A loss of 10 points or fewer is noise on small sets, not a pull.)
     s_loop, s_tight, s_wide = support(Mn), support(tight), support(wide)
     best = max(s_loop, s_tight)
-    if s_wide >= 0.85 * best or best - s_wide <= 10:
+    if s_wide >= _WIDE_KEEPS * best or best - s_wide <= _WIDE_SLACK:
         return wide
     return tight if s_tight >= s_loop else Mn
 

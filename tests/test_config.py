@@ -18,6 +18,18 @@ def test_default_preset_equals_the_dataclass_defaults():
     assert load_config((CONFIGS / "default.toml").read_text()) == Config()
 
 
+def test_default_preset_lists_every_key():
+    # "configs/default.toml lists every option": a key added to config.py must be written there.
+    import dataclasses
+    import tomllib
+
+    data = tomllib.loads((CONFIGS / "default.toml").read_text())
+    for f in dataclasses.fields(Config):
+        section = getattr(Config(), f.name)
+        missing = {g.name for g in dataclasses.fields(section)} - set(data.get(f.name, {}))
+        assert not missing, (f.name, missing)
+
+
 def test_unknown_keys_and_sections_are_rejected():
     with pytest.raises(InvalidInputError, match="unknown key 'threshhold'.*valid keys"):
         load_config("[robust]\nthreshhold = 3\n")
