@@ -41,13 +41,6 @@ _RANK = {"ok": 2, "suspect": 1, "failed": 0}
 #: An escalation that takes at least this long (s) says so at the default log level: a user
 #: waiting seconds for a result is told why; a quick one (nothing to detect) stays quiet, at -v.
 NOTICE_ESCALATION_S = 1.0
-#: Least fraction of the tracks that must agree with their refit (at ``track_threshold``) for it
-#: to replace the feature-based H. Tracks are precise to a few hundredths of a pixel where the
-#: texture is sharp: 70-94% agree on the 20 real pairs. Where they are not (texture smoother than
-#: the pixel grid, as in an upscaled image: 22-52% agree on 12 MP copies of the real pairs), the
-#: consistent ones are a truncated sample whose small residuals make the corner uncertainty, and
-#: so the choice, look better than they are (boat 1-2 at 12 MP: 5.4 px tracked against 1.8 px).
-TRACK_CONSISTENT = 0.5
 #: Tracks that may raise a verdict: at least this many inliers, and this fraction of the tracks.
 _TRACK_VERIFIES = (100, 0.8)
 
@@ -299,9 +292,11 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
     # at full resolution.
     s_a = detection_scale(grey_a.shape[1], grey_a.shape[0], config.features, "sift")
     s_b = detection_scale(grey_b.shape[1], grey_b.shape[0], config.features, "sift")
-    # The tracked patch covers what a 21 px patch covers at the registration scale: images larger
-    # than that have no more texture per patch than their copies (on 12 MP copies of the real
-    # pairs, 21 px patches agreed for 24-34% of the tracks, scaled ones for 24-57%).
+    # The tracked patch covers what a 21 px patch covers at the registration scale: an image larger
+    # than that need not have more texture per patch than its copy (on 12 MP copies of the real
+    # pairs, 21 px patches left boat 1-2 5.4 px off, scaled ones 2.9 px; graf 1-2 3.3 -> 2.5 px).
+    # Rejecting refits where fewer than half the tracks agree, or widening the refit's threshold
+    # likewise, helped some of those pairs and broke graf 1-3 (3.3 -> 20 px): not done.
     win = lambda s: min(61, int(round(21 / s)) | 1)
     pa, pb = track(grey_a, grey_b, H, max_points=n_a, masks=masks, max_shift=shift, corner_scale=s_a,
                    window=win(s_a))
@@ -316,11 +311,6 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
     except (EstimationError, InvalidInputError) as exc:
         att.error = f"{len(pa)} tracks: {exc}"
     else:
-        if r.inlier_ratio < TRACK_CONSISTENT:
-            att.error = (f"{r.n_inliers} of {len(pa)} tracks agree to {pc.track_threshold:g} px (fewer than "
-                         f"{TRACK_CONSISTENT:.0%}): too noisy to refine the feature matches' H")
-            att.timings = {"track": (time.perf_counter() - t0) * 1e3}
-            return att
         att.robust = r
         q = assess(r, pa, size_a, n_matches=len(pa), config=config.quality)
         strong = r.n_inliers >= _TRACK_VERIFIES[0] and r.inlier_ratio >= _TRACK_VERIFIES[1]

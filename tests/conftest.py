@@ -32,10 +32,14 @@ def rng():
 
 @pytest.fixture(scope="session")
 def opencv_fixtures():
-    if not OPENCV_FIXTURES.exists():
-        pytest.skip(f"OpenCV fixtures not found at {OPENCV_FIXTURES} (the shared data folder is absent)")
-    with np.load(OPENCV_FIXTURES, allow_pickle=False) as d:
-        return {k: d[k] for k in d.files}
+    """OpenCV's own homography test cases, committed in ``tests/opencv_cases.py`` (copied from
+    ``../shared/data/opencv_fixtures.npz``, checked equal to it when that file is present)."""
+    from opencv_cases import CASES
+
+    if OPENCV_FIXTURES.exists():
+        with np.load(OPENCV_FIXTURES, allow_pickle=False) as d:
+            assert set(d.files) == set(CASES) and all(np.array_equal(d[k], CASES[k]) for k in d.files)
+    return CASES
 
 
 def plain_opencv_pipeline(a, b, threshold: float = 3.0, confidence: float = 0.999):
