@@ -22,7 +22,7 @@ def medium_scene():
 def test_align_pair_recovers_synthetic_truth(medium_scene):
     pair = align_pair(medium_scene.image_a, medium_scene.image_b, rng=0)
     assert pair.verdict == "ok", pair.quality.reasons
-    assert corner_error(pair.H, medium_scene.H, *medium_scene.size) < 0.5  # px
+    assert corner_error(pair.H, medium_scene.H, *medium_scene.size) < 0.16  # px; measured 0.053
     d = pair.to_dict()
     assert {"H", "verdict", "reasons", "timings", "config", "seed", "version", "n_inliers"} <= set(d)
 
@@ -75,7 +75,7 @@ def test_input_kinds(medium_scene):
     }
     for name, (x, y) in kinds.items():
         pair = align_pair(x, y, Config(pipeline=PipelineConfig(escalate=False)))
-        assert corner_error(pair.H, medium_scene.H, *medium_scene.size) < 0.5, name
+        assert corner_error(pair.H, medium_scene.H, *medium_scene.size) < 0.16, name  # measured 0.053 for each
     with pytest.raises(InvalidInputError, match="shape"):
         to_grey(np.zeros((4, 4, 2), np.uint8))
     with pytest.raises(InvalidInputError, match="alpha"):
@@ -102,11 +102,22 @@ def test_textureless_pair_raises_with_counts():
     assert e.value.counts["n_features_a"] == 0 and "n_matches" in e.value.counts
 
 
+# The detector's own precision (tracking off), px: about 3x what each measures on this scene.
+DETECTOR_TOLERANCE = {"sift": 0.6, "rootsift": 0.55, "orb": 0.75, "akaze": 2.3, "brisk": 1.45}
+# measured:               0.19,        0.18,        0.25,        0.75,          0.48
+
+
 @pytest.mark.parametrize("detector", ["sift", "rootsift", "orb", "akaze", "brisk"])
 def test_detectors(medium_scene, detector):
-    cfg = Config(features=FeatureConfig(detector=detector), pipeline=PipelineConfig(escalate=False))
+    cfg = Config(features=FeatureConfig(detector=detector), pipeline=PipelineConfig(escalate=False, track=False))
     pair = align_pair(medium_scene.image_a, medium_scene.image_b, cfg)
-    assert corner_error(pair.H, medium_scene.H, *medium_scene.size) < 2.0, detector
+    assert pair.detector == detector
+    assert corner_error(pair.H, medium_scene.H, *medium_scene.size) < DETECTOR_TOLERANCE[detector], detector
+    # With tracking, every detector's H is refined to the tracks' precision (measured 0.04-0.07 px).
+    tracked = align_pair(medium_scene.image_a, medium_scene.image_b,
+                         Config(features=FeatureConfig(detector=detector), pipeline=PipelineConfig(escalate=False)))
+    assert tracked.detector == f"{detector}+track"
+    assert corner_error(tracked.H, medium_scene.H, *medium_scene.size) < 0.2, detector
 
 
 def test_mutual_check_keeps_a_subset(medium_scene):

@@ -65,7 +65,7 @@ def test_estimator_on_arbitrary_finite_input(src, data):
     threshold = data.draw(st.floats(1e-3, 1e3))
     try:
         r = find_homography(src, dst, threshold=threshold, max_iters=200)
-    except (HomogError, ValueError):
+    except HomogError:  # InvalidInputError or EstimationError; numpy's LinAlgError would be a bug
         return
     assert np.isfinite(r.H).all()
     assert r.inliers.shape == (src.shape[0],)

@@ -42,7 +42,8 @@ def test_mosaic_matches_ground_truth(strip, blend):
     T0 = result.transforms[0]
     for k, H_true in enumerate(strip.H_to_ref):
         H_est = np.linalg.inv(T0) @ result.transforms[k]
-        assert corner_error(H_est, H_true, 640, 480) < 1.0, (k, blend)  # registration, px
+        # registration, px: the worst view measures 0.075 (2 views) and 0.23 (3 views)
+        assert corner_error(H_est, H_true, 640, 480) < {2: 0.25, 3: 0.7}[len(strip.images)], (k, blend)
     pano = result.pano
     gt = strip.render_mosaic(T0, pano.shape[1], pano.shape[0])
     valid = pano[..., 3] == 255
