@@ -739,6 +739,17 @@ def corner_covariance(xs, xd, w, M, corners):
     the result does not depend on which), sigma from the residuals, ``sqrt(RSS / (2n - 8))``.
     All in normalised units. Entries are NaN when the normal matrix is singular.
     """
+    return _corner_covariance(xs, xd, w, M, corners, -1.0)
+
+
+@njit(cache=True, nogil=True)
+def corner_covariance_sigma(xs, xd, w, M, corners, sigma2):
+    """:func:`corner_covariance` with the noise variance ``sigma2`` (normalised units) given."""
+    return _corner_covariance(xs, xd, w, M, corners, sigma2)
+
+
+@njit
+def _corner_covariance(xs, xd, w, M, corners, sigma2_given):
     h, fix = _fixed_entry(M)
     JtJ = np.zeros((8, 8))
     Jtr = np.zeros(8)
@@ -748,9 +759,14 @@ def corner_covariance(xs, xd, w, M, corners):
         if w[i] > 0:
             n += 1
     out = np.full((corners.shape[0], 2, 2), np.nan)
-    if n < 5 or not np.isfinite(cost):
-        return out
-    sigma2 = cost / (2 * n - 8)
+    if sigma2_given >= 0:
+        if n < 4 or not np.isfinite(cost):
+            return out
+        sigma2 = sigma2_given
+    else:
+        if n < 5 or not np.isfinite(cost):
+            return out
+        sigma2 = cost / (2 * n - 8)
     inv = np.zeros((8, 8))
     for c in range(8):
         A = JtJ.copy()
@@ -772,3 +788,46 @@ def corner_covariance(xs, xd, w, M, corners):
         out[k, 1, 0] = sigma2 * (b @ ju)
         out[k, 1, 1] = sigma2 * (b @ jv)
     return out
+
+
+# ----------------------------------------------------------------------------- public solver entry points
+# Cached entry points behind homog_cli.solvers: the same code the estimator's loop runs.
+@njit(cache=True, nogil=True)
+def solve_4pt_batch(xs, xd, screen, M, ok):
+    """The minimal solver on B samples ``xs[s], xd[s]`` of shape (4, 2): screened (when
+    ``screen``) by :func:`sample_ok`, solved by :func:`solve_minimal`, into ``M`` (B, 3, 3) and
+    ``ok`` (B,)."""
+    A = np.zeros((8, 8))
+    b = np.zeros(8)
+    idx = np.arange(4)
+    for s in range(xs.shape[0]):
+        good = True
+        for k in range(4):
+            for c in range(2):
+                if not (np.isfinite(xs[s, k, c]) and np.isfinite(xd[s, k, c])):
+                    good = False
+        if good and screen:
+            good = sample_ok(MODEL_HOMOGRAPHY, xs[s], xd[s], idx)
+        if good:
+            good = solve_minimal(MODEL_HOMOGRAPHY, xs[s], xd[s], idx, M[s], A, b)
+        ok[s] = good
+
+
+@njit(cache=True, nogil=True)
+def dlt_fit(xs, xd, w, M):
+    """The weighted DLT of :func:`weighted_fit` (normalised points) into ``M``; False if degenerate."""
+    return weighted_fit(MODEL_HOMOGRAPHY, xs, xd, w, M)
+
+
+@njit(cache=True, nogil=True)
+def refine_transfer(xs, xd, w, M, iters):
+    """:func:`refine_lm` (one-way transfer error, normalised points) in place on ``M``; the final cost."""
+    return refine_lm(xs, xd, w, M, iters)
+
+
+@njit(cache=True, nogil=True)
+def screen_4pt_batch(xs, xd, ok):
+    """:func:`sample_ok` on B samples of shape (4, 2) into ``ok`` (B,)."""
+    idx = np.arange(4)
+    for s in range(xs.shape[0]):
+        ok[s] = sample_ok(MODEL_HOMOGRAPHY, xs[s], xd[s], idx)

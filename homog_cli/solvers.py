@@ -1,6 +1,10 @@
 """Homography solvers: the minimal 4-point solver, the normalised weighted DLT, non-linear
 refinement and the covariance of the estimate.
 
+These are the documented entry points over the compiled code the estimator runs
+(:mod:`homog_cli._kernels`): one implementation. Here the inputs are checked and normalised, and
+the results brought back to pixels; the kernels do the arithmetic. The one exception is
+``refine_homography(loss="symmetric")``, a cost the estimator never uses, written here in numpy.
 All arithmetic is float64. Conventions (direction of ``H``, pixel centres, scale of ``H``) are
 those of :mod:`homog_cli.geometry`. Nothing here knows about images, files or the command line.
 
@@ -33,26 +37,6 @@ __all__ = [
     "corner_uncertainty",
 ]
 
-# |sin| of the angle below which three points of a minimal sample count as collinear.
-_COLLINEAR_SIN = 1e-6
-# Triples of a 4-point sample whose orientations must agree between src and dst.
-_TRIPLES = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
-
-
-def _triple_orientation(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Signed doubled areas of the four triples of ``(B, 4, 2)`` samples and a collinearity flag."""
-    a = p[:, _TRIPLES[:, 0]]
-    b = p[:, _TRIPLES[:, 1]]
-    c = p[:, _TRIPLES[:, 2]]
-    e1 = b - a
-    e2 = c - a
-    cross = e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]
-    scale = np.sqrt((e1**2).sum(-1) * (e2**2).sum(-1))
-    # A repeated point gives scale 0 and counts as collinear as well.
-    collinear = np.abs(cross) <= _COLLINEAR_SIN * scale
-    return cross, collinear.any(axis=1)
-
-
 def sample_is_valid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """Screen minimal samples before solving: ``(B, 4, 2), (B, 4, 2) -> (B,)`` bool.
 
@@ -61,11 +45,18 @@ def sample_is_valid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     two views of the same side of a plane keeps the orientation of every triple (the points are
     all in front of the camera and the map does not mirror), so a flip means the sample holds an
     outlier or straddles the horizon (Chum and Matas; the same test as OpenCV's USAC sample check).
+    Three points are collinear when the sine of their angle is at most 1e-6.
     """
-    cs, col_s = _triple_orientation(src)
-    cd, col_d = _triple_orientation(dst)
-    consistent = (np.sign(cs) == np.sign(cd)).all(axis=1)
-    return ~col_s & ~col_d & consistent
+    from . import _kernels as K
+
+    src = np.ascontiguousarray(src, dtype=np.float64)
+    dst = np.ascontiguousarray(dst, dtype=np.float64)
+    if src.shape != dst.shape or src.ndim != 3 or src.shape[1:] != (4, 2):
+        raise InvalidInputError(f"sample_is_valid: expected src and dst of shape (B, 4, 2), got {src.shape} and "
+                                f"{dst.shape}")
+    ok = np.zeros(src.shape[0], bool)
+    K.screen_4pt_batch(src, dst, ok)
+    return ok
 
 
 def _similarity_normalise(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -111,80 +102,40 @@ def solve_4pt(src, dst, *, check: bool = True) -> tuple[np.ndarray, np.ndarray]:
         src, dst = src[None], dst[None]
     if src.shape != dst.shape or src.ndim != 3 or src.shape[1:] != (4, 2):
         raise InvalidInputError(f"solve_4pt: expected src and dst of shape (B, 4, 2), got {src.shape} and {dst.shape}")
+    from . import _kernels as K
+
     B = src.shape[0]
-    valid = sample_is_valid(src, dst) if check else np.isfinite(src).all((1, 2)) & np.isfinite(dst).all((1, 2))
+    finite = np.isfinite(src).all((1, 2)) & np.isfinite(dst).all((1, 2))
+    # Each sample is brought to its own similarity frame (centroid at 0, mean distance sqrt(2))
+    # so that the system is well conditioned for pixel coordinates too; a similarity keeps
+    # collinearity and orientation, so the screen gives the same answer there.
+    with np.errstate(all="ignore"):
+        s, Ts = _similarity_normalise(np.where(finite[:, None, None], src, 0.0))
+        d, Td = _similarity_normalise(np.where(finite[:, None, None], dst, 0.0))
+    usable = finite & np.isfinite(s).all((1, 2)) & np.isfinite(d).all((1, 2))
+    s[~usable] = 0.0
+    d[~usable] = 0.0
+    M = np.zeros((B, 3, 3))
+    ok = np.zeros(B, bool)
+    K.solve_4pt_batch(np.ascontiguousarray(s), np.ascontiguousarray(d), bool(check), M, ok)
+    valid = ok & usable
     H = np.full((B, 3, 3), np.nan)
     idx = np.flatnonzero(valid)
     if idx.size:
-        # Each sample is brought to its own similarity frame (centroid at 0, mean distance
-        # sqrt(2)) so that the system is well conditioned for pixel coordinates too.
-        s, Ts = _similarity_normalise(src[idx])
-        d, Td = _similarity_normalise(dst[idx])
-        u1, v1 = s[..., 0], s[..., 1]
-        u2, v2 = d[..., 0], d[..., 1]
-        n = idx.size
-        A = np.zeros((n, 8, 8))
-        one = np.ones_like(u1)
-        A[:, 0::2, 0] = u1
-        A[:, 0::2, 1] = v1
-        A[:, 0::2, 2] = one
-        A[:, 0::2, 6] = -u1 * u2
-        A[:, 0::2, 7] = -v1 * u2
-        A[:, 1::2, 3] = u1
-        A[:, 1::2, 4] = v1
-        A[:, 1::2, 5] = one
-        A[:, 1::2, 6] = -u1 * v2
-        A[:, 1::2, 7] = -v1 * v2
-        rhs = np.empty((n, 8))
-        rhs[:, 0::2] = u2
-        rhs[:, 1::2] = v2
-        # A singular system (true h33 = 0 at the origin) is flagged by its determinant against
-        # Hadamard's bound, so that one bad sample cannot make the batched solve raise.
-        sign, logdet = np.linalg.slogdet(A)
-        hadamard = 0.5 * np.log((A**2).sum(axis=2)).sum(axis=1)
-        ok = (sign != 0) & (logdet - hadamard > np.log(1e-13))
-        h = np.full((n, 8), np.nan)
-        if ok.any():
-            h[ok] = np.linalg.solve(A[ok], rhs[ok][..., None])[..., 0]
-        Hn = np.concatenate([h, np.ones((n, 1))], axis=1).reshape(n, 3, 3)
-        Hn = normalize_homography(np.linalg.inv(Td) @ Hn @ Ts)
-        good = ok & np.isfinite(Hn).all(axis=(1, 2))
+        with np.errstate(all="ignore"):
+            Hn = normalize_homography(np.linalg.inv(Td[idx]) @ M[idx] @ Ts[idx])
+        good = np.isfinite(Hn).all(axis=(1, 2))
         H[idx[good]] = Hn[good]
         valid[idx[~good]] = False
     return (H[0], bool(valid[0])) if single else (H, valid)
 
 
-def _dlt_normalised(xs: np.ndarray, xd: np.ndarray, sqrt_w: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """DLT on already-normalised points; returns the 9-vector and the singular values."""
-    n = xs.shape[0]
-    A = np.zeros((2 * n, 9))
-    x, y = xs[:, 0], xs[:, 1]
-    u, v = xd[:, 0], xd[:, 1]
-    A[0::2, 0] = -x
-    A[0::2, 1] = -y
-    A[0::2, 2] = -1
-    A[0::2, 6] = u * x
-    A[0::2, 7] = u * y
-    A[0::2, 8] = u
-    A[1::2, 3] = -x
-    A[1::2, 4] = -y
-    A[1::2, 5] = -1
-    A[1::2, 6] = v * x
-    A[1::2, 7] = v * y
-    A[1::2, 8] = v
-    if sqrt_w is not None:
-        A *= np.repeat(sqrt_w, 2)[:, None]
-    if A.shape[0] < 9:  # N = 4: pad so the SVD returns the whole 9-dimensional right basis
-        A = np.vstack([A, np.zeros((9 - A.shape[0], 9))])
-    _, s, vt = np.linalg.svd(A, full_matrices=False)
-    return vt[-1], s
-
-
 def dlt(src, dst, weights=None) -> np.ndarray:
     """Normalised (weighted) direct linear transform for N >= 4 correspondences.
 
-    Minimises the algebraic error ``sum_i w_i ||x'_i x (H x_i)||^2`` over ``||h|| = 1`` by SVD,
-    in Hartley-normalised coordinates, so a true ``H`` with ``h33 = 0`` is found as well.
+    Minimises the algebraic error ``sum_i w_i ||x'_i x (H x_i)||^2`` over ``||h|| = 1`` (the
+    smallest eigenvector of the 9x9 normal matrix, the estimator's local optimisation), in
+    Hartley-normalised coordinates, so a true ``H`` with ``h33 = 0`` is found as well.
 
     Parameters
     ----------
@@ -210,8 +161,10 @@ def dlt(src, dst, weights=None) -> np.ndarray:
     ----------
     Hartley & Zisserman, 2nd ed., Alg. 4.2.
     """
+    from . import _kernels as K
+
     src, dst = check_point_pairs(src, dst, min_count=4)
-    sqrt_w = None
+    w = np.ones(src.shape[0])
     if weights is not None:
         w = np.asarray(weights, dtype=np.float64)
         if w.shape != (src.shape[0],) or not np.isfinite(w).all() or (w < 0).any():
@@ -219,17 +172,15 @@ def dlt(src, dst, weights=None) -> np.ndarray:
         keep = w > 0
         if keep.sum() < 4:
             raise EstimationError("fewer than 4 points carry weight", n_points=src.shape[0], n_weighted=int(keep.sum()))
-        src, dst, w = src[keep], dst[keep], w[keep]
-        sqrt_w = np.sqrt(w / w.max())
+        src, dst, w = src[keep], dst[keep], w[keep] / w.max()
     Ta, xs = hartley_normalization(src)
     Tb, xd = hartley_normalization(dst)
-    h, s = _dlt_normalised(xs, xd, sqrt_w)
-    # With a unique solution the null space is one-dimensional: the second-smallest singular
-    # value stays well above zero. Collinear or coincident data leave it near zero.
-    if s[-2] <= 1e-9 * s[0]:
+    Hn = np.zeros((3, 3))
+    # With a unique solution the null space is one-dimensional: the second-smallest eigenvalue of
+    # the normal matrix stays well above zero. Collinear or coincident data leave it near zero.
+    if not K.dlt_fit(np.ascontiguousarray(xs), np.ascontiguousarray(xd), np.ascontiguousarray(w), Hn):
         raise EstimationError("degenerate points: the homography is not unique (collinear or coincident)",
                               n_points=src.shape[0])
-    Hn = h.reshape(3, 3)
     H = np.linalg.inv(Tb) @ Hn @ Ta
     return normalize_homography(H)
 
@@ -346,9 +297,19 @@ def refine_homography(H, src, dst, *, weights=None, loss: str = "transfer", max_
         sw = np.sqrt(w)
     Ta, xs = hartley_normalization(src)
     Tb, xd = hartley_normalization(dst)
+    if loss == "transfer":
+        from . import _kernels as K
+
+        M = Tb @ H @ np.linalg.inv(Ta)
+        M /= np.linalg.norm(M)
+        w = np.ones(src.shape[0]) if sw is None else sw**2
+        K.refine_transfer(np.ascontiguousarray(xs), np.ascontiguousarray(xd), np.ascontiguousarray(w), M,
+                          int(max_iters))
+        return normalize_homography(np.linalg.inv(Tb) @ M @ Ta)
+    # The symmetric cost, in numpy: the estimator never uses it, so there is no compiled twin.
     h = (Tb @ H @ np.linalg.inv(Ta)).ravel()
     h /= np.linalg.norm(h)
-    reps = 2 if loss == "symmetric" else 1
+    reps = 2
     wv = None if sw is None else np.tile(np.repeat(sw, 2), reps)
 
     def cost_and_jac(hv, need_jac):
@@ -431,27 +392,23 @@ def corner_covariance(H, src, dst, width: float, height: float, *, sigma: float 
     n = src.shape[0]
     if sigma is None and n < 5:
         raise EstimationError("covariance needs at least 5 points to estimate the noise", n_points=n)
+    from . import _kernels as K
+
     Ta, xs = hartley_normalization(src)
     Tb, xd = hartley_normalization(dst)
-    h = (Tb @ H @ np.linalg.inv(Ta)).ravel()
-    h /= np.linalg.norm(h)
-    Bt = _tangent_basis(h)
-    r, J = _forward(h, xs, xd, True)
-    Jt = J @ Bt
+    M = Tb @ H @ np.linalg.inv(Ta)
+    corners = image_corners(width, height)
+    cn = np.ascontiguousarray(corners @ Ta[:2, :2].T + Ta[:2, 2])
+    xs, xd, w = np.ascontiguousarray(xs), np.ascontiguousarray(xd), np.ones(n)
     s_b = Tb[0, 0]
     if sigma is None:
-        sigma = float(np.sqrt((r @ r) / (2 * n - 8))) / s_b
-    JtJ = Jt.T @ Jt
-    try:
-        JtJ_inv = np.linalg.inv(JtJ)
-    except np.linalg.LinAlgError as exc:
-        raise EstimationError("degenerate points: the covariance is singular", n_points=n) from exc
-    corners = image_corners(width, height)
-    cn = corners @ Ta[:2, :2].T + Ta[:2, 2]
-    _, Jc = _forward(h, cn, np.zeros_like(cn), True)
-    Jc = (Jc @ Bt).reshape(4, 2, 8)
-    # Residuals and corner positions are both in b's normalised units, so s_b cancels.
-    return sigma**2 * np.einsum("cij,jk,clk->cil", Jc, JtJ_inv, Jc)
+        cov = K.corner_covariance(xs, xd, w, M, cn)
+    else:
+        cov = K.corner_covariance_sigma(xs, xd, w, M, cn, float(sigma * s_b) ** 2)
+    if not np.isfinite(cov).all():
+        raise EstimationError("degenerate points: the covariance is singular", n_points=n)
+    # Residuals and corner positions are both in b's normalised units.
+    return cov / s_b**2
 
 
 def corner_uncertainty(cov: np.ndarray) -> float:

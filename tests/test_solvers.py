@@ -157,32 +157,32 @@ def test_covariance_needs_redundancy(rng):
         corner_covariance(H, src, apply_homography(H, src), 640, 480)
 
 
-def test_compiled_twins_agree_with_the_numpy_solvers(rng):
-    # The estimator uses compiled copies of the refinement and the covariance; the Monte-Carlo and
-    # h33 = 0 tests above check the numpy versions, so the two must agree.
-    from homog_cli import _kernels as K
-    from homog_cli.geometry import hartley_normalization
+def test_the_public_solvers_agree_with_independent_numpy_references(rng):
+    # homog_cli.solvers runs the estimator's compiled code; tests/reference_solvers.py is a numpy
+    # implementation written separately (SVD for the DLT, an explicit tangent-space LM).
+    import reference_solvers as ref
 
     H = random_homography(rng)
     src = rng.uniform(0, 640, (80, 2))
     dst = apply_homography(H, src) + rng.normal(0, 0.7, (80, 2))
+    assert corner_error(dlt(src, dst), ref.dlt(src, dst), 640, 480) < 1e-6
+    w = rng.uniform(0, 1, 80)
+    assert corner_error(dlt(src, dst, w), ref.dlt(src, dst, w), 640, 480) < 1e-6
     H0 = H.copy()
     H0[0, 2] += 3.0
-    Ta, xs = hartley_normalization(src)
-    Tb, xd = hartley_normalization(dst)
-    M = Tb @ H0 @ np.linalg.inv(Ta)
-    K.refine_lm(xs, xd, np.ones(80), M, 50)
-    H_jit = normalize_homography(np.linalg.inv(Tb) @ M @ Ta)
-    H_np = refine_homography(H0, src, dst, max_iters=50)
-    assert corner_error(H_jit, H_np, 640, 480) < 1e-6
-    cov_np = corner_covariance(H_np, src, dst, 640, 480)
-    corners = image_corners(640, 480) @ Ta[:2, :2].T + Ta[:2, 2]
-    cov_jit = K.corner_covariance(xs, xd, np.ones(80), Tb @ H_np @ np.linalg.inv(Ta), corners) / Tb[0, 0] ** 2
-    assert np.allclose(cov_jit, cov_np, rtol=1e-4)
-    # The compiled minimal solver against the numpy one, on the same samples.
-    s = rng.uniform(-1, 1, (4, 2))
-    d = apply_homography(H / np.linalg.norm(H), s)
-    Hn, ok = solve_4pt(s, d)
-    Mk, A, b = np.zeros((3, 3)), np.zeros((8, 8)), np.zeros(8)
-    assert ok and K.solve_minimal(0, s, d, np.arange(4), Mk, A, b)
-    assert np.allclose(normalize_homography(Mk), Hn, atol=1e-9)
+    H_c = refine_homography(H0, src, dst, max_iters=50)
+    H_r = ref.refine_homography(H0, src, dst, max_iters=50)
+    assert corner_error(H_c, H_r, 640, 480) < 1e-6
+    assert np.allclose(corner_covariance(H_c, src, dst, 640, 480), ref.corner_covariance(H_r, src, dst, 640, 480),
+                       rtol=1e-4)
+    assert np.allclose(corner_covariance(H_c, src, dst, 640, 480, sigma=0.5),
+                       ref.corner_covariance(H_r, src, dst, 640, 480, sigma=0.5), rtol=1e-4)
+    s = rng.uniform(0, 640, (50, 4, 2))
+    d = apply_homography(H, s.reshape(-1, 2)).reshape(50, 4, 2)
+    d[::7] = rng.uniform(0, 640, d[::7].shape)  # some samples that flip or fail
+    Hc, okc = solve_4pt(s, d)
+    Hr, okr = ref.solve_4pt(s, d)
+    assert np.array_equal(okc, okr) and okc.sum() >= 40
+    assert np.array_equal(sample_is_valid(s, d), ref.sample_is_valid(s, d))
+    for k in np.flatnonzero(okc):
+        assert corner_error(Hc[k], Hr[k], 640, 480) < 1e-6
