@@ -212,13 +212,7 @@ def read_homography(path) -> np.ndarray:
 
     path = Path(path)
     if path.suffix.lower() == ".npy":
-        try:
-            H = np.load(path, allow_pickle=False)
-        except FileNotFoundError as exc:
-            raise InvalidInputError(f"{path}: no such homography file") from exc
-        except (OSError, ValueError) as exc:
-            raise InvalidInputError(f"{path}: not a readable .npy array without pickles ({exc})") from exc
-        return check_homography(H, str(path))
+        return check_homography(_np_load(path, "homography file"), str(path))
     text = read_text(path, "homography file")
     stripped = text.lstrip()
     if stripped.startswith("{"):
@@ -479,14 +473,19 @@ def read_points(path) -> np.ndarray:
     return arr
 
 
-def _load_npy(path, columns: tuple[int, ...]) -> np.ndarray:
-    path = Path(path)
+def _np_load(path, what: str = "file") -> np.ndarray:
+    """``numpy.load`` without pickles, its failures as InvalidInputError naming the file."""
     try:
-        arr = np.load(path, allow_pickle=False)
+        return np.load(path, allow_pickle=False)
     except FileNotFoundError as exc:
-        raise InvalidInputError(f"{path}: no such file") from exc
+        raise InvalidInputError(f"{path}: no such {what}") from exc
     except (OSError, ValueError) as exc:
         raise InvalidInputError(f"{path}: not a readable .npy array without pickles ({exc})") from exc
+
+
+def _load_npy(path, columns: tuple[int, ...]) -> np.ndarray:
+    path = Path(path)
+    arr = _np_load(path)
     if arr.ndim != 2 or arr.shape[1] not in columns or not np.issubdtype(arr.dtype, np.number):
         shape = " or ".join(f"(N, {c})" for c in columns)
         raise InvalidInputError(f"{path}: expected a numeric array of shape {shape}, got {arr.shape} {arr.dtype}")

@@ -307,9 +307,15 @@ def refine_homography(H, src, dst, *, weights=None, loss: str = "transfer", max_
                           int(max_iters))
         return normalize_homography(np.linalg.inv(Tb) @ M @ Ta)
     # The symmetric cost, in numpy: the estimator never uses it, so there is no compiled twin.
+    return _refine_numpy(H, xs, xd, Ta, Tb, sw, loss, int(max_iters))
+
+
+def _refine_numpy(H, xs, xd, Ta, Tb, sw, loss: str, max_iters: int) -> np.ndarray:
+    """Levenberg-Marquardt on the tangent plane of ``||h|| = 1``, in numpy, on Hartley-normalised
+    points (``sw``: square roots of the weights, or None); the result in pixels."""
     h = (Tb @ H @ np.linalg.inv(Ta)).ravel()
     h /= np.linalg.norm(h)
-    reps = 2
+    reps = 2 if loss == "symmetric" else 1
     wv = None if sw is None else np.tile(np.repeat(sw, 2), reps)
 
     def cost_and_jac(hv, need_jac):
@@ -324,7 +330,7 @@ def refine_homography(H, src, dst, *, weights=None, loss: str = "transfer", max_
 
     cost, r, J = cost_and_jac(h, True)
     lam = None
-    for _ in range(int(max_iters)):
+    for _ in range(max_iters):
         Bt = _tangent_basis(h)
         Jt = J @ Bt
         JtJ = Jt.T @ Jt

@@ -42,6 +42,22 @@ def opencv_fixtures():
     return CASES
 
 
+def two_views_and_a_stranger(folder) -> list[str]:
+    """PNG files of two overlapping views of one plane and a view of another: the third connects
+    to nothing."""
+    import cv2
+
+    from homog_cli.synthetic import render_strip
+
+    strip = render_strip(2, "easy", rng=6, texture="astronaut")
+    lonely = render_strip(1, "easy", rng=7, texture="coins").images[0]
+    paths = []
+    for k, img in enumerate([*strip.images, lonely]):
+        paths.append(str(folder / f"v{k}.png"))
+        cv2.imwrite(paths[-1], img)
+    return paths
+
+
 def plain_opencv_pipeline(a, b, threshold: float = 3.0, confidence: float = 0.999):
     """The peer pipeline: SIFT, ratio 0.8, USAC_MAGSAC; H (a -> b) or None."""
     import cv2

@@ -24,6 +24,12 @@ from homog_cli.geometry import (
     image_corners,
     normalize_homography,
 )
+from homog_cli.solvers import (
+    _forward,
+    _refine_numpy,
+    _similarity_normalise,
+    _tangent_basis,
+)
 
 __all__ = [
     "sample_is_valid",
@@ -55,56 +61,15 @@ def _triple_orientation(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def sample_is_valid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Screen minimal samples before solving: ``(B, 4, 2), (B, 4, 2) -> (B,)`` bool.
-
-    A sample is rejected when any three of its points are collinear (or repeated) in either
-    image, or when the orientation of a triple differs between the images. A homography between
-    two views of the same side of a plane keeps the orientation of every triple (the points are
-    all in front of the camera and the map does not mirror), so a flip means the sample holds an
-    outlier or straddles the horizon (Chum and Matas; the same test as OpenCV's USAC sample check).
-    """
+    """The minimal-sample screen in numpy (collinear triples, orientation flips)."""
     cs, col_s = _triple_orientation(src)
     cd, col_d = _triple_orientation(dst)
     consistent = (np.sign(cs) == np.sign(cd)).all(axis=1)
     return ~col_s & ~col_d & consistent
 
 
-def _similarity_normalise(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-sample Hartley normalisation of ``(B, 4, 2)`` points: the points and ``(B, 3, 3)`` T."""
-    c = p.mean(axis=1, keepdims=True)
-    q = p - c
-    scale = np.sqrt(2.0) / np.sqrt((q**2).sum(-1)).mean(axis=1)
-    T = np.zeros((p.shape[0], 3, 3))
-    T[:, 0, 0] = T[:, 1, 1] = scale
-    T[:, :2, 2] = -scale[:, None] * c[:, 0, :]
-    T[:, 2, 2] = 1.0
-    return q * scale[:, None, None], T
-
-
 def solve_4pt(src, dst, *, check: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """Minimal 4-point homography, vectorised over a batch of samples.
-
-    Solves the 8x8 linear system with ``h33 = 1``: each correspondence ``(u1, v1) -> (u2, v2)``
-    gives the rows ``[u1 v1 1 0 0 0 -u1 u2 -v1 u2 | u2]`` and ``[0 0 0 u1 v1 1 -u1 v2 -v1 v2 | v2]``.
-
-    Parameters
-    ----------
-    src, dst : (B, 4, 2) or (4, 2) array
-        Sample points in a and b. For good conditioning pass Hartley-normalised coordinates
-        (the robust loop does); ``h33 = 1`` fails for a true homography that sends the origin
-        to infinity, which normalised coordinates make vanishingly rare.
-    check : bool
-        Screen samples with :func:`sample_is_valid` first (collinear triples, repeated points,
-        inconsistent orientation).
-
-    Returns
-    -------
-    H : (B, 3, 3) or (3, 3) array
-        ``H[i]`` maps ``src[i]`` to ``dst[i]``; entries of invalid samples are NaN.
-    valid : (B,) bool array or bool
-        False for a screened-out sample or a singular system. Degenerate samples are flagged,
-        never raised.
-    """
+    """The 4-point solver in numpy (batched 8x8 solve, per-sample similarity normalisation)."""
     src = np.asarray(src, dtype=np.float64)
     dst = np.asarray(dst, dtype=np.float64)
     single = src.ndim == 2
@@ -182,35 +147,7 @@ def _dlt_normalised(xs: np.ndarray, xd: np.ndarray, sqrt_w: np.ndarray | None) -
 
 
 def dlt(src, dst, weights=None) -> np.ndarray:
-    """Normalised (weighted) direct linear transform for N >= 4 correspondences.
-
-    Minimises the algebraic error ``sum_i w_i ||x'_i x (H x_i)||^2`` over ``||h|| = 1`` by SVD,
-    in Hartley-normalised coordinates, so a true ``H`` with ``h33 = 0`` is found as well.
-
-    Parameters
-    ----------
-    src, dst : (N, 2) array
-        Corresponding points in a and b.
-    weights : (N,) array, optional
-        Non-negative weights (IRLS, MAGSAC++ weights); zero drops a point.
-
-    Returns
-    -------
-    H : (3, 3) array
-        Maps src to dst, scaled by :func:`~homog_cli.geometry.normalize_homography`.
-
-    Raises
-    ------
-    InvalidInputError
-        On bad shapes, non-finite values or negative weights.
-    EstimationError
-        If fewer than 4 points carry weight, or the points are degenerate (coincident or
-        collinear, so that the solution is not unique).
-
-    References
-    ----------
-    Hartley & Zisserman, 2nd ed., Alg. 4.2.
-    """
+    """The normalised weighted DLT in numpy, by SVD of the design matrix (H&Z Alg. 4.2)."""
     src, dst = check_point_pairs(src, dst, min_count=4)
     sqrt_w = None
     if weights is not None:
@@ -236,197 +173,25 @@ def dlt(src, dst, weights=None) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- refinement
-def _tangent_basis(h: np.ndarray) -> np.ndarray:
-    """(9, 8) orthonormal basis of the plane orthogonal to the unit 9-vector ``h``."""
-    _, _, vt = np.linalg.svd(h[None, :])
-    return vt[1:].T
-
-
-def _forward(h9: np.ndarray, xs: np.ndarray, xd: np.ndarray, need_jac: bool):
-    """One-way residuals in b (2N,) and their Jacobian w.r.t. the 9 entries of H (2N, 9)."""
-    H = h9.reshape(3, 3)
-    n = xs.shape[0]
-    xh = np.concatenate([xs, np.ones((n, 1))], axis=1)
-    p = xh @ H.T
-    w = p[:, 2]
-    u = p[:, 0] / w
-    v = p[:, 1] / w
-    r = np.empty(2 * n)
-    r[0::2] = u - xd[:, 0]
-    r[1::2] = v - xd[:, 1]
-    if not need_jac:
-        return r, None
-    J = np.zeros((2 * n, 9))
-    xw = xh / w[:, None]
-    J[0::2, 0:3] = xw
-    J[0::2, 6:9] = -u[:, None] * xw
-    J[1::2, 3:6] = xw
-    J[1::2, 6:9] = -v[:, None] * xw
-    return r, J
-
-
-def _backward(h9: np.ndarray, xs: np.ndarray, xd: np.ndarray, need_jac: bool):
-    """Residuals of ``H^-1`` mapping dst back to src (2N,) and the Jacobian w.r.t. H (2N, 9)."""
-    H = h9.reshape(3, 3)
-    G = np.linalg.inv(H)
-    n = xd.shape[0]
-    xh = np.concatenate([xd, np.ones((n, 1))], axis=1)
-    q = xh @ G.T
-    w = q[:, 2]
-    y = q[:, :2] / w[:, None]
-    r = (y - xs).reshape(-1)
-    if not need_jac:
-        return r, None
-    # d(H^-1) = -H^-1 dH H^-1, so dq/dH_ij = -G[:, i] q_j.
-    dq = -np.einsum("ai,nj->naij", G, q).reshape(n, 3, 9)
-    dy = (dq[:, :2, :] - y[:, :, None] * dq[:, 2:3, :]) / w[:, None, None]
-    return r, dy.reshape(2 * n, 9)
-
-
-def _residuals(h9, xs, xd, loss, need_jac):
-    r, J = _forward(h9, xs, xd, need_jac)
-    if loss == "symmetric":
-        rb, Jb = _backward(h9, xs, xd, need_jac)
-        r = np.concatenate([r, rb])
-        J = np.concatenate([J, Jb]) if need_jac else None
-    return r, J
-
-
 def refine_homography(H, src, dst, *, weights=None, loss: str = "transfer", max_iters: int = 30) -> np.ndarray:
-    """Levenberg-Marquardt refinement of ``H`` on (inlier) correspondences.
-
-    Minimises ``sum_i w_i ||pi(H x_i) - x'_i||^2`` (``loss="transfer"``, the one-way reprojection
-    error in b) or that plus the backward term ``||pi(H^-1 x'_i) - x_i||^2``
-    (``loss="symmetric"``). The 9 entries of ``H`` (in Hartley-normalised coordinates) are updated
-    on the tangent plane of the unit sphere, so the minimal 8-parameter update also works for a
-    true ``h33 = 0``.
-
-    Parameters
-    ----------
-    H : (3, 3) array
-        Initial estimate, mapping src to dst.
-    src, dst : (N, 2) array, N >= 4
-    weights : (N,) array, optional
-        Non-negative per-point weights.
-    loss : {"transfer", "symmetric"}
-    max_iters : int
-        Levenberg-Marquardt iterations at most.
-
-    Returns
-    -------
-    H : (3, 3) array
-        The refined homography; never worse in the cost than the input (a step that does not
-        lower the cost is rejected).
-
-    Raises
-    ------
-    InvalidInputError
-        On bad shapes, values or options.
-    EstimationError
-        On degenerate points (see :func:`~homog_cli.geometry.hartley_normalization`).
-
-    References
-    ----------
-    Hartley & Zisserman, 2nd ed., Sec. 4.2.5 and Appendix 6.
-    """
+    """Levenberg-Marquardt in numpy (homog_cli.solvers' symmetric-cost code, here for the one-way
+    cost too), against which the compiled one-way refinement is compared."""
     H = check_homography(H)
     src, dst = check_point_pairs(src, dst, min_count=4)
-    if loss not in ("transfer", "symmetric"):
-        raise InvalidInputError(f"loss: expected 'transfer' or 'symmetric', got {loss!r}")
-    if int(max_iters) < 1:
-        raise InvalidInputError(f"max_iters: expected >= 1, got {max_iters}")
     sw = None
     if weights is not None:
         w = np.asarray(weights, dtype=np.float64)
-        if w.shape != (src.shape[0],) or not np.isfinite(w).all() or (w < 0).any():
-            raise InvalidInputError(f"weights: expected {src.shape[0]} finite non-negative values")
         keep = w > 0
-        src, dst, w = src[keep], dst[keep], w[keep]
-        if src.shape[0] < 4:
-            raise EstimationError("fewer than 4 points carry weight", n_weighted=int(src.shape[0]))
-        sw = np.sqrt(w)
+        src, dst, sw = src[keep], dst[keep], np.sqrt(w[keep])
     Ta, xs = hartley_normalization(src)
     Tb, xd = hartley_normalization(dst)
-    h = (Tb @ H @ np.linalg.inv(Ta)).ravel()
-    h /= np.linalg.norm(h)
-    reps = 2 if loss == "symmetric" else 1
-    wv = None if sw is None else np.tile(np.repeat(sw, 2), reps)
-
-    def cost_and_jac(hv, need_jac):
-        with np.errstate(all="ignore"):
-            r, J = _residuals(hv, xs, xd, loss, need_jac)
-        if wv is not None:
-            r = r * wv
-            if J is not None:
-                J = J * wv[:, None]
-        c = float(r @ r)
-        return (c if np.isfinite(c) else np.inf), r, J
-
-    cost, r, J = cost_and_jac(h, True)
-    lam = None
-    for _ in range(int(max_iters)):
-        Bt = _tangent_basis(h)
-        Jt = J @ Bt
-        JtJ = Jt.T @ Jt
-        g = Jt.T @ r
-        if lam is None:
-            lam = 1e-3 * max(float(np.diag(JtJ).max()), 1e-12)
-        improved = False
-        for _ in range(10):
-            A = JtJ + lam * np.diag(np.maximum(np.diag(JtJ), 1e-12))
-            try:
-                delta = -np.linalg.solve(A, g)
-            except np.linalg.LinAlgError:
-                lam *= 10
-                continue
-            h_new = h + Bt @ delta
-            h_new /= np.linalg.norm(h_new)
-            new_cost, r_new, J_new = cost_and_jac(h_new, True)
-            if new_cost < cost:
-                rel = (cost - new_cost) / max(cost, 1e-300)
-                h, cost, r, J = h_new, new_cost, r_new, J_new
-                lam = max(lam / 10, 1e-15)
-                improved = True
-                break
-            lam *= 10
-        if not improved or rel < 1e-12:
-            break
-    Hn = h.reshape(3, 3)
-    return normalize_homography(np.linalg.inv(Tb) @ Hn @ Ta)
+    return _refine_numpy(H, xs, xd, Ta, Tb, sw, loss, int(max_iters))
 
 
 # ----------------------------------------------------------------------------- covariance
 def corner_covariance(H, src, dst, width: float, height: float, *, sigma: float | None = None) -> np.ndarray:
-    """Covariance of the image-a corners mapped by ``H`` into b, from first-order propagation.
-
-    Models isotropic Gaussian noise of standard deviation ``sigma`` (px) on the dst points, with
-    ``H`` the least-squares (transfer-error) estimate on these correspondences:
-    ``Sigma_h = sigma^2 (J^T J)^-1`` on the 8-dimensional tangent space of ``h``, then
-    ``Sigma_corner = J_c Sigma_h J_c^T`` (Hartley & Zisserman, 2nd ed., Sec. 5.2).
-
-    Parameters
-    ----------
-    H : (3, 3) array
-    src, dst : (N, 2) array, N >= 5
-        The inlier correspondences ``H`` was fitted on.
-    width, height : float
-        Size of image a; the corners are those of :func:`~homog_cli.geometry.image_corners`.
-    sigma : float, optional
-        Noise level in px. By default it is estimated from the residuals,
-        ``sqrt(RSS / (2N - 8))``.
-
-    Returns
-    -------
-    cov : (4, 2, 2) array
-        Per-corner covariance in px^2.
-
-    Raises
-    ------
-    InvalidInputError
-        On bad shapes or values.
-    EstimationError
-        If ``N < 5`` (no redundancy to estimate the noise) or the points are degenerate.
-    """
+    """First-order corner covariance in numpy (tangent-space Jacobians, H&Z Sec. 5.2), against
+    which the compiled one is compared."""
     H = check_homography(H)
     src, dst = check_point_pairs(src, dst, min_count=4)
     n = src.shape[0]

@@ -62,8 +62,8 @@ def test_ctrl_c_leaves_complete_lines_and_resume_finishes(tmp_path):
     assert len(ids) == 24 and len(set(ids)) == 24
 
 
-def test_disk_full_is_a_clear_error_and_corrupts_nothing(tmp_path, monkeypatch):
-    rows = read_manifest(SUITE / "manifest.csv")[:3]
+def _disk_fills_after_one_line(monkeypatch):
+    """The second fsync fails as a full disk would (ENOSPC)."""
     calls = {"n": 0}
     real_fsync = os.fsync
 
@@ -74,6 +74,11 @@ def test_disk_full_is_a_clear_error_and_corrupts_nothing(tmp_path, monkeypatch):
         return real_fsync(fd)
 
     monkeypatch.setattr(os, "fsync", fsync)
+
+
+def test_disk_full_is_a_clear_error_and_corrupts_nothing(tmp_path, monkeypatch):
+    rows = read_manifest(SUITE / "manifest.csv")[:3]
+    _disk_fills_after_one_line(monkeypatch)
     with pytest.raises(HomogError, match="No space left"):
         run_batch(rows, FAST, tmp_path / "out")
     monkeypatch.undo()
@@ -127,16 +132,7 @@ def test_cli_batch_with_a_dying_worker_finishes_and_exits_1_naming_it(tmp_path, 
 
 
 def test_cli_disk_full_is_exit_1_in_one_line(tmp_path, monkeypatch):
-    calls = {"n": 0}
-    real_fsync = os.fsync
-
-    def fsync(fd):
-        calls["n"] += 1
-        if calls["n"] >= 2:
-            raise OSError(28, "No space left on device")
-        return real_fsync(fd)
-
-    monkeypatch.setattr(os, "fsync", fsync)
+    _disk_fills_after_one_line(monkeypatch)
     res = CliRunner().invoke(main, ["batch", str(SUITE / "manifest.csv"), "-o", str(tmp_path / "out"),
                                     "--no-escalate", "-q"])
     monkeypatch.undo()

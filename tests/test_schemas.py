@@ -14,7 +14,7 @@ from homog_cli.batch import RESULTS_NAME  # noqa: E402
 from homog_cli.cli import main  # noqa: E402
 from homog_cli.synthetic import render_strip  # noqa: E402
 
-from conftest import SUITE  # noqa: E402
+from conftest import SUITE, two_views_and_a_stranger  # noqa: E402
 
 
 def _validate(obj, name):
@@ -65,12 +65,7 @@ def test_fit_json(pair, tmp_path):
 
 
 def test_stitch_reports_ok_and_failed(tmp_path):
-    strip = render_strip(2, "easy", rng=6, texture="astronaut")
-    lonely = render_strip(1, "easy", rng=7, texture="coins").images[0]
-    paths = []
-    for k, img in enumerate([*strip.images, lonely]):
-        paths.append(str(tmp_path / f"v{k}.png"))
-        cv2.imwrite(paths[-1], img)
+    paths = two_views_and_a_stranger(tmp_path)
     res = CliRunner().invoke(main, ["stitch", *paths[:2], "-o", str(tmp_path / "p.png"), "--json", "--no-escalate"])
     assert res.exit_code == 0
     _validate(json.loads(res.stdout), "stitch.schema.json")

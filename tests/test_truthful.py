@@ -272,14 +272,9 @@ def test_batch_progress_lines_when_stderr_is_not_a_terminal(tmp_path):
 
 
 def test_failed_stitch_explains_itself_and_still_writes_its_report(tmp_path):
-    from homog_cli.synthetic import render_strip
+    from conftest import two_views_and_a_stranger
 
-    strip = render_strip(2, "easy", rng=6, texture="astronaut")
-    lonely = render_strip(1, "easy", rng=7, texture="coins").images[0]
-    paths = []
-    for k, img in enumerate([*strip.images, lonely]):
-        paths.append(str(tmp_path / f"v{k}.png"))
-        cv2.imwrite(paths[-1], img)
+    paths = two_views_and_a_stranger(tmp_path)
     report, pano = tmp_path / "report.json", tmp_path / "pano.png"
     res = CliRunner().invoke(main, ["stitch", *paths, "-o", str(pano), "--report", str(report), "--no-escalate"])
     assert res.exit_code == 1, res.output
