@@ -571,14 +571,15 @@ def image_header(path) -> tuple[str, tuple[int, int], int, list[str]]:
 
     from PIL import Image, UnidentifiedImageError
 
-    path = Path(path)
+    source = io.BytesIO(path) if isinstance(path, (bytes, bytearray)) else Path(path)
+    path = "stdin" if isinstance(path, (bytes, bytearray)) else Path(path)
     # The pixel limit is ours (max_pixels): Pillow's own bomb guard would refuse on its limit.
     Image.MAX_IMAGE_PIXELS = None
     notes = []
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            with Image.open(path) as im:
+            with Image.open(source) as im:
                 fmt = im.format or "unknown"
                 w, h = im.size
                 n_frames = getattr(im, "n_frames", 1) if fmt in _MULTI_PAGE else 1
@@ -675,7 +676,8 @@ class LoadedImage:
 
 
 def load_image(path, max_pixels: int = 100_000_000, *, ignore_orientation: bool = False) -> LoadedImage:
-    """Read an image file, checked first, in the orientation a viewer shows it.
+    """Read an image file (``-``: standard input), checked first, in the orientation a viewer
+    shows it.
 
     The header (read by Pillow, no pixel decoded) is checked against ``max_pixels`` for every
     format, every page of a multi-page file included; then OpenCV decodes the first page
@@ -691,29 +693,42 @@ def load_image(path, max_pixels: int = 100_000_000, *, ignore_orientation: bool 
     """
     import cv2
 
-    path = Path(path)
-    if not path.exists():
-        raise InvalidInputError(f"{path}: no such file")
-    if path.is_dir():
-        raise InvalidInputError(f"{path}: is a folder, expected an image file")
-    try:
-        size = path.stat().st_size
-        if size == 0:
-            raise InvalidInputError(f"{path}: empty file (0 bytes), expected an image")
-        if size > MAX_FILE_BYTES:
-            raise InvalidInputError(f"{path}: {size} bytes is more than the {MAX_FILE_BYTES} bytes read at most")
-    except OSError as exc:
-        raise InvalidInputError(f"{path}: cannot read ({exc.strerror or exc})") from exc
-    fmt, dims, orientation, notes = image_header(path)
+    data = None
+    if str(path) == "-":  # standard input: read (at most the limit) first, then check as a file
+        import sys
+
+        data = sys.stdin.buffer.read(MAX_FILE_BYTES + 1)
+        if len(data) > MAX_FILE_BYTES:
+            raise InvalidInputError(f"stdin: more than the {MAX_FILE_BYTES} bytes read at most")
+        if not data:
+            raise InvalidInputError("stdin: empty, expected an image")
+        fmt, dims, orientation, notes = image_header(data)
+        path = "stdin"
+    else:
+        path = Path(path)
+        if not path.exists():
+            raise InvalidInputError(f"{path}: no such file")
+        if path.is_dir():
+            raise InvalidInputError(f"{path}: is a folder, expected an image file")
+        try:
+            size = path.stat().st_size
+            if size == 0:
+                raise InvalidInputError(f"{path}: empty file (0 bytes), expected an image")
+            if size > MAX_FILE_BYTES:
+                raise InvalidInputError(f"{path}: {size} bytes is more than the {MAX_FILE_BYTES} bytes read at most")
+        except OSError as exc:
+            raise InvalidInputError(f"{path}: cannot read ({exc.strerror or exc})") from exc
+        fmt, dims, orientation, notes = image_header(path)
     if dims[0] * dims[1] > max_pixels:
         raise InvalidInputError(f"{path}: the header declares {dims[0]}x{dims[1]} = {dims[0] * dims[1]} pixels, "
                                 f"more than the limit of {max_pixels} (max_pixels)")
     if dims[0] == 0 or dims[1] == 0:
         raise InvalidInputError(f"{path}: the header declares an empty image ({dims[0]}x{dims[1]})")
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise InvalidInputError(f"{path}: cannot read ({exc.strerror or exc})") from exc
+    if data is None:
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            raise InvalidInputError(f"{path}: cannot read ({exc.strerror or exc})") from exc
     if _looks_truncated(data):
         raise InvalidInputError(f"{path}: the file is cut short (truncated image)")
     for note in notes:  # only for a file that is read: a refusal is its one line

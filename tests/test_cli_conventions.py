@@ -180,3 +180,31 @@ def test_eval_plots_by_extension(tmp_path, ext, magic):
     bad = CliRunner().invoke(main, ["eval", str(path), "--results", str(out / "results.ndjson"), "--plot",
                                     str(tmp_path / "c.gif")])
     assert bad.exit_code == 2 and ".svg" in bad.stderr
+
+
+def test_help_writes_defaults_one_way():
+    # Either click's show_default or "[default: X]" taken from config.py: never a bare "[3.0]".
+    import re
+
+    bare = re.compile(r"\[(?!default: )[^\]]*\]")
+    for name, cmd in main.commands.items():
+        for p in cmd.params:
+            if getattr(p, "help", None):
+                assert not bare.search(p.help), (name, p.name, p.help)
+    from homog_cli.config import Config
+
+    threshold = next(p for p in main.commands["estimate"].params if p.name == "threshold")
+    assert f"[default: {Config().robust.threshold}]" in threshold.help
+
+
+def test_warp_reads_the_image_from_stdin(pair, tmp_path):
+    a, b, _ = pair
+    h = tmp_path / "H.txt"
+    CliRunner().invoke(main, ["estimate", a, b, "--no-escalate", "-o", str(h)])
+    with open(a, "rb") as fh:
+        res = CliRunner().invoke(main, ["warp", "-", "--H", str(h), "-o", str(tmp_path / "w.png"), "--ref", b],
+                                 input=fh.read())
+    assert res.exit_code == 0, res.output
+    assert cv2.imread(str(tmp_path / "w.png"), cv2.IMREAD_UNCHANGED).shape == (480, 640, 4)
+    res = CliRunner().invoke(main, ["warp", "-", "--H", str(h), "-o", str(tmp_path / "x.png")], input=b"")
+    assert res.exit_code == 2 and "stdin" in res.stderr

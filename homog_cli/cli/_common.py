@@ -202,6 +202,19 @@ def _config_wrapper(func, names):
     return wrapper
 
 
+def _default(section: str, key: str) -> str:
+    """``[default: X]`` from the config dataclasses (the one place defaults live), in the form
+    click's ``show_default`` writes, so that every option's help reads the same."""
+    from ..config import Config
+
+    value = getattr(getattr(Config(), section), key)
+    if isinstance(value, bool):
+        value = "on" if value else "off"
+    elif isinstance(value, int) and value >= 10**6:
+        value = f"{value:.0e}".replace("e+0", "e")
+    return f"[default: {value}]"
+
+
 def _add(func, opts):
     for opt in reversed(opts):
         func = opt(func)
@@ -212,11 +225,16 @@ def _robust_opts():
     from ..config import METHODS, SCORES
 
     return [
-        click.option("--threshold", type=float, default=None, help="Inlier threshold, px in image b [3.0]."),
-        click.option("--confidence", type=float, default=None, help="Stopping confidence in (0, 1) [0.999]."),
-        click.option("--max-iters", type=int, default=None, help="Most minimal samples drawn [10000]."),
-        click.option("--method", type=click.Choice(METHODS), default=None, help="Estimator [homog]."),
-        click.option("--score", type=click.Choice(SCORES), default=None, help="Hypothesis score [msac]."),
+        click.option("--threshold", type=float, default=None,
+                     help=f"Inlier threshold, px in image b. {_default('robust', 'threshold')}"),
+        click.option("--confidence", type=float, default=None,
+                     help=f"Stopping confidence in (0, 1). {_default('robust', 'confidence')}"),
+        click.option("--max-iters", type=int, default=None,
+                     help=f"Most hypotheses drawn. {_default('robust', 'max_iters')}"),
+        click.option("--method", type=click.Choice(METHODS), default=None,
+                     help=f"Estimator. {_default('robust', 'method')}"),
+        click.option("--score", type=click.Choice(SCORES), default=None,
+                     help=f"Hypothesis score. {_default('robust', 'score')}"),
         click.option("--seed", type=int, default=0, show_default=True, help="Seed: same inputs, same output."),
         click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
                      help="TOML preset (see configs/); flags given here win over it."),
@@ -225,7 +243,8 @@ def _robust_opts():
 
 def _reading_opts():
     return [
-        click.option("--max-pixels", type=int, default=None, help="Refuse larger images (header) [1e8]."),
+        click.option("--max-pixels", type=int, default=None,
+                     help=f"Refuse larger images (header). {_default('pipeline', 'max_pixels')}"),
         click.option("--ignore-orientation", is_flag=True, default=None,
                      help="Keep images in their stored frame (default: turned by their EXIF orientation, "
                           "as viewers show them)."),
@@ -236,12 +255,14 @@ def _feature_opts():
     from ..config import DETECTORS
 
     return [
-        click.option("--detector", type=click.Choice(DETECTORS), default=None, help="Feature detector [sift]."),
-        click.option("--max-features", type=int, default=None, help="Keypoints kept per image [8000]."),
+        click.option("--detector", type=click.Choice(DETECTORS), default=None,
+                     help=f"Feature detector. {_default('features', 'detector')}"),
+        click.option("--max-features", type=int, default=None,
+                     help=f"Keypoints kept per image. {_default('features', 'max_features')}"),
         click.option("--work-megapixels", type=float, default=None,
                      help="Detect and match on copies of at most this many megapixels; tracking restores "
-                          "full-resolution precision (0 = full size) [2]."),
-        click.option("--ratio", type=float, default=None, help="Lowe's ratio test [0.8]."),
+                          f"full-resolution precision (0 = full size). {_default('features', 'work_megapixels')}"),
+        click.option("--ratio", type=float, default=None, help=f"Lowe's ratio test. {_default('matching', 'ratio')}"),
     ]
 
 
@@ -265,9 +286,11 @@ def pipeline_options(func):
     ``seed``), resolved from the defaults, ``--config`` and the flags, in that order."""
     names = tuple(CONFIG_FLAGS)
     opts = _feature_opts() + [
-        click.option("--escalate/--no-escalate", default=None, help="Retry hard pairs with ASIFT [on]."),
+        click.option("--escalate/--no-escalate", default=None,
+                     help=f"Retry hard pairs with ASIFT. {_default('pipeline', 'escalate')}"),
         click.option("--track/--no-track", default=None,
-                     help="Refine the verified H by tracking corners at full resolution [on]."),
+                     help="Refine the verified H by tracking corners at full resolution. "
+                          f"{_default('pipeline', 'track')}"),
     ] + _reading_opts() + _robust_opts()
     return _add(_config_wrapper(func, names), opts)
 

@@ -29,8 +29,8 @@ from ._common import (
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON on stdout.")
 @click.option("--report", type=click.Path(dir_okay=False), default=None, help="Write the JSON report here.")
 @click.option("--detect-scale", type=float, default=None,
-              help="Detect features on copies scaled by this; tracking restores full precision "
-                   "(full size with --no-track) [0.5].")
+              help="Detect features on copies scaled by at most this; tracking restores full precision "
+                   "(full size with --no-track). [default: 0.5]")
 @pipeline_options
 @handle_errors
 def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, report, cfg, seed):
