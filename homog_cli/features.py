@@ -48,8 +48,10 @@ class Keypoints:
         float32 (SIFT, RootSIFT) or uint8 (binary descriptors, compared by Hamming distance).
     binary : bool
     scale : float
-        The scale the image was detected at (working px per full-resolution px, <= 1): keypoint
-        noise in full-resolution px is about ``1 / scale`` times that of a full-size detection.
+        The scale the image was detected at (working px per full-resolution px, <= 1), which the
+        feature stage's thresholds are scaled by (:func:`homog_cli.pipeline.working_config`):
+        keypoint noise in full-resolution px is about ``1 / scale`` times that of a full-size
+        detection. Stitching keeps its extra detection cap out of it (see ``mosaic``).
     """
 
     points: np.ndarray
