@@ -4,8 +4,9 @@ Everything here works in Hartley-normalised coordinates and knows nothing of fil
 the command line. :mod:`homog_cli.robust` validates the input, normalises it, calls
 :func:`ransac_loop` once, and polishes the result.
 
-The loop is generic over the model through ``model_kind`` (the sample size, minimal solver,
-residual and weighted fit are chosen by it); the homography is kind 0, the affine map kind 1.
+The loop is generic over the model through ``kind`` (the homography is kind 0, the affine map
+kind 1): each model brings five functions (see "the models" below), and only their dispatchers
+name the models.
 Numba compiles one specialisation and caches it (``cache=True``), so a second process loads
 machine code instead of compiling again.
 
@@ -93,12 +94,69 @@ def weights(r2, thr2, kind, sigma_max):
 
 
 # ----------------------------------------------------------------------------- models
-@njit
+# ----------------------------------------------------------------------------- the models
+# A model is five functions: its sample size, its sample screen, its minimal solver, its residual
+# and its weighted fit. The dispatchers below (sample_size, sample_ok, solve_minimal, residual2,
+# weighted_fit) are the only places that name the models: the loop, the scores and the local
+# optimisation are generic, so adding a model adds its five functions and one line to each
+# dispatcher. All of them are inlined (inline="always"): as separate compiled functions, the call
+# per point made an estimate 40% slower (1.2 -> 1.7 ms on 500 points); inlined, it is as before.
+# (Numba's first-class functions would remove the dispatchers, but do not mix with its on-disk
+# cache, which saves every process 20-60 s of compilation.)
+@njit(inline="always")
+def sample_size(kind):
+    if kind == MODEL_AFFINE:
+        return 3
+    return 4
+
+
+@njit(inline="always")
 def residual2(kind, M, x, y, u, v):
     """Squared one-way transfer error of (x, y) -> (u, v) under the model ``M`` (3x3)."""
+    if kind == MODEL_AFFINE:
+        return _affine_residual2(M, x, y, u, v)
+    return _homography_residual2(M, x, y, u, v)
+
+
+@njit(inline="always")
+def sample_ok(kind, xs, xd, idx):
+    """Screen a minimal sample: no collinear/repeated triple, the same orientation in both images."""
+    if kind == MODEL_AFFINE:
+        return _affine_sample_ok(xs, xd, idx)
+    return _homography_sample_ok(xs, xd, idx)
+
+
+@njit(inline="always")
+def solve_minimal(kind, xs, xd, idx, M, A, b):
+    """Minimal solver into ``M`` (3x3); False if the sample is singular."""
+    if kind == MODEL_AFFINE:
+        return _affine_solve(xs, xd, idx, M, A, b)
+    return _homography_solve(xs, xd, idx, M, A, b)
+
+
+@njit(inline="always")
+def weighted_fit(kind, xs, xd, w, M):
+    """Weighted least squares on all points with w > 0, into ``M``; False if degenerate."""
+    if kind == MODEL_AFFINE:
+        return _affine_fit(xs, xd, w, M)
+    return _homography_fit(xs, xd, w, M)
+
+
+@njit(inline="always")
+def _homography_residual2(M, x, y, u, v):
     w = M[2, 0] * x + M[2, 1] * y + M[2, 2]
-    if kind == MODEL_HOMOGRAPHY and not (abs(w) > 1e-300):
+    if not (abs(w) > 1e-300):
         return np.inf
+    px = (M[0, 0] * x + M[0, 1] * y + M[0, 2]) / w
+    py = (M[1, 0] * x + M[1, 1] * y + M[1, 2]) / w
+    dx = px - u
+    dy = py - v
+    return dx * dx + dy * dy
+
+
+@njit(inline="always")
+def _affine_residual2(M, x, y, u, v):
+    w = M[2, 0] * x + M[2, 1] * y + M[2, 2]
     px = (M[0, 0] * x + M[0, 1] * y + M[0, 2]) / w
     py = (M[1, 0] * x + M[1, 1] * y + M[1, 2]) / w
     dx = px - u
@@ -117,13 +175,15 @@ def _collinear(ax, ay, bx, by, cx, cy):
     return abs(cross) <= 1e-6 * scale, cross
 
 
-@njit
-def sample_ok(kind, xs, xd, idx):
-    """Screen a minimal sample: no collinear/repeated triple, the same orientation in both images."""
-    if kind == MODEL_AFFINE:
-        c1, s1 = _collinear(xs[idx[0], 0], xs[idx[0], 1], xs[idx[1], 0], xs[idx[1], 1], xs[idx[2], 0], xs[idx[2], 1])
-        c2, s2 = _collinear(xd[idx[0], 0], xd[idx[0], 1], xd[idx[1], 0], xd[idx[1], 1], xd[idx[2], 0], xd[idx[2], 1])
-        return not c1 and not c2 and (s1 > 0) == (s2 > 0)
+@njit(inline="always")
+def _affine_sample_ok(xs, xd, idx):
+    c1, s1 = _collinear(xs[idx[0], 0], xs[idx[0], 1], xs[idx[1], 0], xs[idx[1], 1], xs[idx[2], 0], xs[idx[2], 1])
+    c2, s2 = _collinear(xd[idx[0], 0], xd[idx[0], 1], xd[idx[1], 0], xd[idx[1], 1], xd[idx[2], 0], xd[idx[2], 1])
+    return not c1 and not c2 and (s1 > 0) == (s2 > 0)
+
+
+@njit(inline="always")
+def _homography_sample_ok(xs, xd, idx):
     for t in range(4):
         # triples (0,1,2), (0,1,3), (0,2,3), (1,2,3)
         a = 0 if t < 3 else 1
@@ -178,30 +238,34 @@ def _solve_linear(A, b, n):
     return True
 
 
-@njit
-def solve_minimal(kind, xs, xd, idx, M, A, b):
-    """Minimal solver into ``M`` (3x3). Homography: the 8x8 system with h33 = 1. False if singular."""
-    if kind == MODEL_AFFINE:
-        for i in range(6):
-            b[i] = 0.0
-            for j in range(6):
-                A[i, j] = 0.0
-        for k in range(3):
-            x, y = xs[idx[k], 0], xs[idx[k], 1]
-            A[2 * k, 0] = x
-            A[2 * k, 1] = y
-            A[2 * k, 2] = 1.0
-            A[2 * k + 1, 3] = x
-            A[2 * k + 1, 4] = y
-            A[2 * k + 1, 5] = 1.0
-            b[2 * k] = xd[idx[k], 0]
-            b[2 * k + 1] = xd[idx[k], 1]
-        if not _solve_linear(A, b, 6):
-            return False
-        M[0, 0], M[0, 1], M[0, 2] = b[0], b[1], b[2]
-        M[1, 0], M[1, 1], M[1, 2] = b[3], b[4], b[5]
-        M[2, 0], M[2, 1], M[2, 2] = 0.0, 0.0, 1.0
-        return True
+@njit(inline="always")
+def _affine_solve(xs, xd, idx, M, A, b):
+    """The 6x6 system of three correspondences."""
+    for i in range(6):
+        b[i] = 0.0
+        for j in range(6):
+            A[i, j] = 0.0
+    for k in range(3):
+        x, y = xs[idx[k], 0], xs[idx[k], 1]
+        A[2 * k, 0] = x
+        A[2 * k, 1] = y
+        A[2 * k, 2] = 1.0
+        A[2 * k + 1, 3] = x
+        A[2 * k + 1, 4] = y
+        A[2 * k + 1, 5] = 1.0
+        b[2 * k] = xd[idx[k], 0]
+        b[2 * k + 1] = xd[idx[k], 1]
+    if not _solve_linear(A, b, 6):
+        return False
+    M[0, 0], M[0, 1], M[0, 2] = b[0], b[1], b[2]
+    M[1, 0], M[1, 1], M[1, 2] = b[3], b[4], b[5]
+    M[2, 0], M[2, 1], M[2, 2] = 0.0, 0.0, 1.0
+    return True
+
+
+@njit(inline="always")
+def _homography_solve(xs, xd, idx, M, A, b):
+    """The 8x8 system of four correspondences with h33 = 1."""
     for i in range(8):
         b[i] = 0.0
         for j in range(8):
@@ -233,40 +297,47 @@ def solve_minimal(kind, xs, xd, idx, M, A, b):
 
 
 @njit
-def weighted_fit(kind, xs, xd, w, M):
-    """Weighted least squares on all points with w > 0, into ``M``. False if degenerate.
-
-    Homography: weighted DLT (smallest eigenvector of the 9x9 normal matrix; the points are
-    already normalised). Affine: weighted linear least squares.
-    """
-    n = xs.shape[0]
+def _weighted_count(w):
     cnt = 0
-    for i in range(n):
+    for i in range(w.shape[0]):
         if w[i] > 0:
             cnt += 1
-    if kind == MODEL_AFFINE:
-        if cnt < 3:
-            return False
-        N = np.zeros((3, 3))
-        rx = np.zeros(3)
-        ry = np.zeros(3)
-        for i in range(n):
-            if w[i] <= 0:
-                continue
-            a = (xs[i, 0], xs[i, 1], 1.0)
-            for p in range(3):
-                rx[p] += w[i] * a[p] * xd[i, 0]
-                ry[p] += w[i] * a[p] * xd[i, 1]
-                for q in range(3):
-                    N[p, q] += w[i] * a[p] * a[q]
-        N2 = N.copy()
-        if not _solve_linear(N, rx, 3) or not _solve_linear(N2, ry, 3):
-            return False
-        M[0, 0], M[0, 1], M[0, 2] = rx[0], rx[1], rx[2]
-        M[1, 0], M[1, 1], M[1, 2] = ry[0], ry[1], ry[2]
-        M[2, 0], M[2, 1], M[2, 2] = 0.0, 0.0, 1.0
-        return True
-    if cnt < 4:
+    return cnt
+
+
+@njit(inline="always")
+def _affine_fit(xs, xd, w, M):
+    """Weighted linear least squares."""
+    n = xs.shape[0]
+    cnt = _weighted_count(w)
+    if cnt < 3:
+        return False
+    N = np.zeros((3, 3))
+    rx = np.zeros(3)
+    ry = np.zeros(3)
+    for i in range(n):
+        if w[i] <= 0:
+            continue
+        a = (xs[i, 0], xs[i, 1], 1.0)
+        for p in range(3):
+            rx[p] += w[i] * a[p] * xd[i, 0]
+            ry[p] += w[i] * a[p] * xd[i, 1]
+            for q in range(3):
+                N[p, q] += w[i] * a[p] * a[q]
+    N2 = N.copy()
+    if not _solve_linear(N, rx, 3) or not _solve_linear(N2, ry, 3):
+        return False
+    M[0, 0], M[0, 1], M[0, 2] = rx[0], rx[1], rx[2]
+    M[1, 0], M[1, 1], M[1, 2] = ry[0], ry[1], ry[2]
+    M[2, 0], M[2, 1], M[2, 2] = 0.0, 0.0, 1.0
+    return True
+
+
+@njit(inline="always")
+def _homography_fit(xs, xd, w, M):
+    """Weighted DLT: the smallest eigenvector of the 9x9 normal matrix (points already normalised)."""
+    n = xs.shape[0]
+    if _weighted_count(w) < 4:
         return False
     N = np.zeros((9, 9))
     r1 = np.zeros(9)
@@ -415,7 +486,7 @@ def ransac_loop(kind, xs, xd, thr, score_thr, score_kind, confidence, max_iters,
     valid model was found.
     """
     n = xs.shape[0]
-    m = 4 if kind == MODEL_HOMOGRAPHY else 3
+    m = sample_size(kind)
     np.random.seed(seed)
     thr2 = thr * thr
     score2 = score_thr * score_thr
