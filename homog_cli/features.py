@@ -48,10 +48,12 @@ class Keypoints:
         float32 (SIFT, RootSIFT) or uint8 (binary descriptors, compared by Hamming distance).
     binary : bool
     scale : float
-        The scale the image was detected at (working px per full-resolution px, <= 1), which the
-        feature stage's thresholds are scaled by (:func:`homog_cli.pipeline.working_config`):
-        keypoint noise in full-resolution px is about ``1 / scale`` times that of a full-size
-        detection. Stitching keeps its extra detection cap out of it (see ``mosaic``).
+        The registration scale of the image (``work_megapixels``; working px per full-resolution
+        px, <= 1), which the feature stage's thresholds are scaled by
+        (:func:`homog_cli.pipeline.working_config`). The other caps on the detection size
+        (``max_size``, ASIFT's own size, stitching's ``stitch_detect_scale``) keep the full-size
+        thresholds, as before there was a registration scale: scaling them too made graf 1-6 (ASIFT
+        at 0.8) 1.31 px off against 0.82, and the 5-view strips' worst view 0.55 px against 0.32.
     """
 
     points: np.ndarray
@@ -137,6 +139,15 @@ def _detector(name: str, max_features: int):
     raise InvalidInputError(f"detector: expected one of {', '.join(DETECTORS)}, got {name!r}")
 
 
+def registration_scale(width: int, height: int, config: FeatureConfig | None = None) -> float:
+    """The scale (<= 1) that brings a ``width x height`` image down to ``config.work_megapixels``
+    (1 when it is no larger, or with ``work_megapixels = 0``)."""
+    cfg = config or FeatureConfig()
+    if cfg.work_megapixels > 0 and width * height > cfg.work_megapixels * 1e6:
+        return (cfg.work_megapixels * 1e6 / (width * height)) ** 0.5
+    return 1.0
+
+
 def detection_scale(width: int, height: int, config: FeatureConfig | None = None, detector: str | None = None,
                     max_scale: float = 1.0) -> float:
     """The scale (<= 1) at which :func:`detect` works on a ``width x height`` image.
@@ -152,8 +163,8 @@ def detection_scale(width: int, height: int, config: FeatureConfig | None = None
     limit = cfg.asift_max_size if name == "asift" else cfg.max_size
     if limit and max(width, height) > limit:
         scale = min(scale, limit / max(width, height))
-    if name != "asift" and cfg.work_megapixels > 0 and width * height > cfg.work_megapixels * 1e6:
-        scale = min(scale, (cfg.work_megapixels * 1e6 / (width * height)) ** 0.5)
+    if name != "asift":
+        scale = min(scale, registration_scale(width, height, cfg))
     return scale
 
 
@@ -163,7 +174,7 @@ def detect(grey: np.ndarray, config: FeatureConfig | None = None, mask: np.ndarr
 
     Large images are detected on a copy scaled by :func:`detection_scale` (``work_megapixels``,
     ``max_size``, ``max_scale``), with keypoints mapped back to full resolution and the scale
-    recorded in ``Keypoints.scale``. At most ``max_features`` are kept, strongest first (2.5 times
+    the registration scale recorded in ``Keypoints.scale``. At most ``max_features`` are kept, strongest first (2.5 times
     as many for ASIFT, which pools about 40 simulated views).
     """
     import cv2
@@ -188,7 +199,7 @@ def detect(grey: np.ndarray, config: FeatureConfig | None = None, mask: np.ndarr
     if desc is None or not kps:
         d = 61 if name == "akaze" else (32 if name in ("orb",) else (64 if name == "brisk" else 128))
         empty = np.zeros((0, d), np.uint8 if name in _BINARY else np.float32)
-        return Keypoints(np.zeros((0, 2)), np.zeros(0), empty, name in _BINARY, 0.5 * (sx + sy))
+        return Keypoints(np.zeros((0, 2)), np.zeros(0), empty, name in _BINARY, registration_scale(w, h, cfg))
     # Strongest first, ties broken by position and shape: detectors that run in parallel threads
     # (ASIFT's views) return their keypoints in varying order, and the result must not depend on it.
     attrs = np.array([(k.response, k.pt[0], k.pt[1], k.size, k.angle) for k in kps])
@@ -201,7 +212,7 @@ def detect(grey: np.ndarray, config: FeatureConfig | None = None, mask: np.ndarr
         desc = desc.astype(np.float32)
         desc /= np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)
         desc = np.sqrt(desc)
-    return Keypoints(pts, sizes, np.ascontiguousarray(desc), name in _BINARY, 0.5 * (sx + sy))
+    return Keypoints(pts, sizes, np.ascontiguousarray(desc), name in _BINARY, registration_scale(w, h, cfg))
 
 
 def _knn_l2(desc_a: np.ndarray, desc_b: np.ndarray, k: int, block: int = 1 << 24):

@@ -16,7 +16,7 @@ import numpy as np
 from . import SCHEMA_VERSION, __version__
 from .config import Config
 from .errors import EstimationError, InvalidInputError, StitchError
-from .features import Keypoints, detect, detection_scale, match, to_grey
+from .features import Keypoints, detect, match, to_grey
 from .pipeline import align_pair
 
 __all__ = ["StitchResult", "stitch_images"]
@@ -143,12 +143,7 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
     cap = cfg.pipeline.stitch_detect_scale if cfg.pipeline.track else 1.0
     for img in images:
         grey, mask = to_grey(img)
-        k = detect(grey, cfg.features, mask, max_scale=cap)
-        # The feature stage's thresholds are scaled for work_megapixels only, not for the extra
-        # stitch cap: on the 5-view synthetic strips, scaling them for the cap too left the worst
-        # view 0.19-0.55 px off its truth against 0.06-0.32 px (tracking restores the precision).
-        work = detection_scale(grey.shape[1], grey.shape[0], cfg.features)
-        feats.append(dataclasses.replace(k, scale=max(k.scale, work)))
+        feats.append(detect(grey, cfg.features, mask, max_scale=cap))
 
     def subsample(k: Keypoints, n: int = cfg.pipeline.stitch_prescreen_features) -> Keypoints:
         if len(k) <= n:

@@ -29,7 +29,7 @@ import numpy as np
 from . import SCHEMA_VERSION, __version__
 from .config import Config
 from .errors import EstimationError, InvalidInputError
-from .features import Keypoints, Matches, detect, detection_scale, guided_match, match, to_grey, track
+from .features import Keypoints, Matches, detect, guided_match, match, registration_scale, to_grey, track
 from .quality import Quality, assess
 from .robust import RobustResult, find_homography
 
@@ -290,8 +290,8 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
     shift = max(config.robust.threshold, base.robust.config.threshold)
     # Corners are picked at the registration scale (a 12 MP image: on its 2 MP copy) and tracked
     # at full resolution.
-    s_a = detection_scale(grey_a.shape[1], grey_a.shape[0], config.features, "sift")
-    s_b = detection_scale(grey_b.shape[1], grey_b.shape[0], config.features, "sift")
+    s_a = registration_scale(grey_a.shape[1], grey_a.shape[0], config.features)
+    s_b = registration_scale(grey_b.shape[1], grey_b.shape[0], config.features)
     # The tracked patch covers what a 21 px patch covers at the registration scale: an image larger
     # than that need not have more texture per patch than its copy (on 12 MP copies of the real
     # pairs, 21 px patches left boat 1-2 5.4 px off, scaled ones 2.9 px; graf 1-2 3.3 -> 2.5 px).
