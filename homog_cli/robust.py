@@ -348,6 +348,13 @@ def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: R
         return int(K.support(xs, xd, M, float(thr_n)))
 
     wide = K.polish(xs, xd, Mn.copy(), float(thr_n), float(thr_n * cfg.score_radius), 4, 15)
+    s_wide = support(wide)
+    n = xs.shape[0]
+    if s_wide >= _WIDE_KEEPS * n or n - s_wide <= _WIDE_SLACK:
+        # No consensus can exceed n: the rule below would keep the wide fit whatever the tight
+        # one reaches, so it is not computed (the same result; at low outlier ratios it halves
+        # the final refinement).
+        return wide
     tight = K.polish(xs, xd, Mn.copy(), float(thr_n), float(thr_n), 4, 15)
     # Two fits from the loop's model: out to a noise-adaptive radius (the accurate one when the
     # noise is large: it trades a few points at the threshold for the many beyond it, keeping
@@ -355,7 +362,7 @@ def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: R
     # threshold, which climbs to the largest consensus. When the wide fit keeps less than 85% of
     # the best consensus, near-model outliers have pulled it off (a foreshortened real pair: 80%).
     # (A loss of 10 points or fewer is noise on small sets, not a pull.)
-    s_loop, s_tight, s_wide = support(Mn), support(tight), support(wide)
+    s_loop, s_tight = support(Mn), support(tight)
     best = max(s_loop, s_tight)
     if s_wide >= _WIDE_KEEPS * best or best - s_wide <= _WIDE_SLACK:
         return wide
