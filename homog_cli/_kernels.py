@@ -112,10 +112,10 @@ def sample_size(kind):
 
 @njit(inline="always")
 def residual2(kind, M, x, y, u, v):
-    """Squared one-way transfer error of (x, y) -> (u, v) under the model ``M`` (3x3)."""
-    if kind == MODEL_AFFINE:
-        return _affine_residual2(M, x, y, u, v)
-    return _homography_residual2(M, x, y, u, v)
+    """Squared one-way transfer error of (x, y) -> (u, v) under the model ``M`` (3x3).
+
+    Both models are 3x3 maps, so they share one residual (an affine ``M`` has ``w = 1``)."""
+    return _transfer_residual2(M, x, y, u, v)
 
 
 @njit(inline="always")
@@ -143,20 +143,10 @@ def weighted_fit(kind, xs, xd, w, M):
 
 
 @njit(inline="always")
-def _homography_residual2(M, x, y, u, v):
+def _transfer_residual2(M, x, y, u, v):
     w = M[2, 0] * x + M[2, 1] * y + M[2, 2]
     if not (abs(w) > 1e-300):
         return np.inf
-    px = (M[0, 0] * x + M[0, 1] * y + M[0, 2]) / w
-    py = (M[1, 0] * x + M[1, 1] * y + M[1, 2]) / w
-    dx = px - u
-    dy = py - v
-    return dx * dx + dy * dy
-
-
-@njit(inline="always")
-def _affine_residual2(M, x, y, u, v):
-    w = M[2, 0] * x + M[2, 1] * y + M[2, 2]
     px = (M[0, 0] * x + M[0, 1] * y + M[0, 2]) / w
     py = (M[1, 0] * x + M[1, 1] * y + M[1, 2]) / w
     dx = px - u
@@ -239,12 +229,18 @@ def _solve_linear(A, b, n):
 
 
 @njit(inline="always")
+def _clear_system(A, b, n):
+    """Zero the leading n x n block of ``A`` and n entries of ``b`` (buffers reused per sample)."""
+    for i in range(n):
+        b[i] = 0.0
+        for j in range(n):
+            A[i, j] = 0.0
+
+
+@njit(inline="always")
 def _affine_solve(xs, xd, idx, M, A, b):
     """The 6x6 system of three correspondences."""
-    for i in range(6):
-        b[i] = 0.0
-        for j in range(6):
-            A[i, j] = 0.0
+    _clear_system(A, b, 6)
     for k in range(3):
         x, y = xs[idx[k], 0], xs[idx[k], 1]
         A[2 * k, 0] = x
@@ -266,10 +262,7 @@ def _affine_solve(xs, xd, idx, M, A, b):
 @njit(inline="always")
 def _homography_solve(xs, xd, idx, M, A, b):
     """The 8x8 system of four correspondences with h33 = 1."""
-    for i in range(8):
-        b[i] = 0.0
-        for j in range(8):
-            A[i, j] = 0.0
+    _clear_system(A, b, 8)
     for k in range(4):
         x, y = xs[idx[k], 0], xs[idx[k], 1]
         u, v = xd[idx[k], 0], xd[idx[k], 1]
@@ -803,32 +796,19 @@ def polish(xs, xd, M, thr, max_radius, rounds, iters):
 
 
 @njit(cache=True, nogil=True)
-def corner_covariance(xs, xd, w, M, corners):
+def corner_covariance(xs, xd, w, M, corners, sigma2_given):
     """First-order covariance (4, 2, 2) of ``corners`` mapped by ``M``, from the points with w > 0.
 
     ``sigma^2 (J^T J)^-1`` with the entry of largest magnitude held (a minimal parameterisation;
-    the result does not depend on which), sigma from the residuals, ``sqrt(RSS / (2n - 8))``.
-    All in normalised units. Entries are NaN when the normal matrix is singular.
+    the result does not depend on which); sigma^2 is ``sigma2_given`` when it is >= 0, else
+    estimated from the residuals, ``RSS / (2n - 8)``. All in normalised units. Entries are NaN
+    when the normal matrix is singular.
     """
-    return _corner_covariance(xs, xd, w, M, corners, -1.0)
-
-
-@njit(cache=True, nogil=True)
-def corner_covariance_sigma(xs, xd, w, M, corners, sigma2):
-    """:func:`corner_covariance` with the noise variance ``sigma2`` (normalised units) given."""
-    return _corner_covariance(xs, xd, w, M, corners, sigma2)
-
-
-@njit
-def _corner_covariance(xs, xd, w, M, corners, sigma2_given):
     h, fix = _fixed_entry(M)
     JtJ = np.zeros((8, 8))
     Jtr = np.zeros(8)
     cost = _lm_accumulate(xs, xd, w, h, fix, JtJ, Jtr)
-    n = 0
-    for i in range(w.shape[0]):
-        if w[i] > 0:
-            n += 1
+    n = _weighted_count(w)
     out = np.full((corners.shape[0], 2, 2), np.nan)
     if sigma2_given >= 0:
         if n < 4 or not np.isfinite(cost):

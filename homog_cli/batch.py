@@ -232,14 +232,17 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
     keep = [rec for rec in existing if keys.get(rec["id"]) == rec.get("key")
             and not (retry_failed and rec.get("status") != "ok")]
     done_ids = {rec["id"] for rec in keep}
+    # The status of each id as the results file holds it (what the exit code reports, not this
+    # run): the lines kept, then every line appended.
+    status = {}
     if resume:
         # Rewrite without stale or duplicate lines before appending.
         from .io import atomic_write_text
 
-        seen, lines = set(), []
+        lines = []
         for rec in keep:
-            if rec["id"] not in seen:
-                seen.add(rec["id"])
+            if rec["id"] not in status:
+                status[rec["id"]] = rec.get("status")
                 lines.append(json.dumps(rec, sort_keys=True))
         atomic_write_text(results, "".join(line + "\n" for line in lines))
     elif results.is_file():
@@ -261,6 +264,7 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
         except OSError as exc:
             raise HomogError(f"{results}: cannot write ({exc.strerror or exc}); every line before this pair is "
                              f"complete, and --resume goes on from there") from exc
+        status[rec["id"]] = rec["status"]
         summary.done += 1
         summary.failed += rec["status"] != "ok"
         if progress:
@@ -280,10 +284,8 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
     finally:
         fh.close()
     summary.seconds = time.perf_counter() - t0
-    # The exit code reports the results, not this run: read back what the file now holds.
-    state = {rec["id"]: rec for rec in load_results(results)}
-    summary.failed_ids = [r["id"] for r in rows if r["id"] in state and state[r["id"]].get("status") != "ok"]
-    summary.missing_ids = [r["id"] for r in rows if r["id"] not in state]
+    summary.failed_ids = [r["id"] for r in rows if r["id"] in status and status[r["id"]] != "ok"]
+    summary.missing_ids = [r["id"] for r in rows if r["id"] not in status]
     return summary
 
 

@@ -203,9 +203,10 @@ class QualityConfig:
     max_uncertainty : float
         Larger corner uncertainty (px, 1 sigma): ``suspect``.
     max_rmse : float
-        Larger RMS transfer error of the inliers, in thresholds: ``suspect``. Inliers of a correct
-        H spread over the threshold's disc have an RMS near half of it; 0.7 means the inliers are
-        mostly near the threshold, the mark of a model that fits the outliers' edge.
+        Larger RMS transfer error of the inliers, in thresholds: ``suspect``. With Gaussian noise
+        and the threshold at 3 sigma, a correct H's inliers have an RMS near 0.47 thresholds
+        (sqrt(2) sigma); points spread evenly over the threshold's disc have 1/sqrt(2) = 0.71, so
+        an RMS above 0.7 means no concentration at the model.
     """
 
     min_inliers: int = 12

@@ -142,7 +142,7 @@ def junit_xml(scores: list[PairScore], regressions: list[dict] | None, name: str
     for s in scores:
         attrs = f'classname={quoteattr(name)} name={quoteattr(s.id)} time="{s.seconds:.3f}"'
         err = "failed" if not math.isfinite(s.error) else f"{s.error:.6f}"
-        limit = success_px if not judge_by_baseline else (limits or {}).get(s.id)
+        limit = success_px if not judge_by_baseline else limits.get(s.id)
         props = (f'<properties><property name="error_px" value="{err}"/>'
                  + (f'<property name="threshold_px" value="{limit:.6f}"/>' if limit is not None else "")
                  + (f'<property name="baseline_px" value="{baselines[s.id]:.6f}"/>' if s.id in baselines else "")

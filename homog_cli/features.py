@@ -173,9 +173,9 @@ def detect(grey: np.ndarray, config: FeatureConfig | None = None, mask: np.ndarr
     """Detect and describe features of an 8-bit grey image (see :func:`to_grey`).
 
     Large images are detected on a copy scaled by :func:`detection_scale` (``work_megapixels``,
-    ``max_size``, ``max_scale``), with keypoints mapped back to full resolution and the scale
-    the registration scale recorded in ``Keypoints.scale``. At most ``max_features`` are kept, strongest first (2.5 times
-    as many for ASIFT, which pools about 40 simulated views).
+    ``max_size``, ``max_scale``), with keypoints mapped back to full resolution and the
+    registration scale recorded in ``Keypoints.scale``. At most ``max_features`` are kept,
+    strongest first (2.5 times as many for ASIFT, which pools about 40 simulated views).
     """
     import cv2
 
@@ -322,7 +322,7 @@ def radius_pairs(query: np.ndarray, points: np.ndarray, radius: float) -> tuple[
 
     A uniform grid of ``radius``-sized cells over ``points``: each query looks in its own cell and
     the eight around it, so the cost grows with the number of pairs found, not ``N x M`` (a k-d
-    tree's job, without importing SciPy on the command line's path: 0.18 s a process).
+    tree's job, without importing ``scipy.spatial``: 0.18 s of a ``homog estimate`` process).
 
     Parameters
     ----------
@@ -572,26 +572,22 @@ def track(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, max_points: int
     x0, y0, x1, y1 = max(0, x - m), max(0, y - m), min(w_a, x + w + m), min(h_a, y + h + m)
     roi, roi_mask = np.ascontiguousarray(grey_a[y0:y1, x0:x1]), np.ascontiguousarray(overlap[y0:y1, x0:x1])
     s = float(corner_scale)
-    if 0 < s < 1 and min(roi.shape) * s >= 2 * window:
+    scaled = 0 < s < 1 and min(roi.shape) * s >= 2 * window
+    sx = sy = 1.0
+    if scaled:
         size = (max(1, round(roi.shape[1] * s)), max(1, round(roi.shape[0] * s)))
         sx, sy = size[0] / roi.shape[1], size[1] / roi.shape[0]
-        small = cv2.resize(roi, size, interpolation=cv2.INTER_AREA)
-        small_mask = cv2.resize(roi_mask, size, interpolation=cv2.INTER_NEAREST)
-        corners = cv2.goodFeaturesToTrack(small, maxCorners=int(max_points), qualityLevel=0.01,
-                                          minDistance=max(1.0, spacing * min(sx, sy)), mask=small_mask, blockSize=7)
-        if corners is None:
-            return empty, empty
-        # Pixel centres: x_full = (x_small + 0.5) / s - 0.5.
-        pts = (corners.reshape(-1, 2).astype(np.float64) + 0.5) / [sx, sy] - 0.5 + [x0, y0]
-        inside = overlap[np.clip(np.rint(pts[:, 1]).astype(int), 0, h_a - 1),
-                         np.clip(np.rint(pts[:, 0]).astype(int), 0, w_a - 1)] > 0
-        pts = pts[inside]
-    else:
-        corners = cv2.goodFeaturesToTrack(roi, maxCorners=int(max_points), qualityLevel=0.01, minDistance=spacing,
-                                          mask=roi_mask, blockSize=7)
-        if corners is None:
-            return empty, empty
-        pts = corners.reshape(-1, 2).astype(np.float64) + [x0, y0]
+        roi = cv2.resize(roi, size, interpolation=cv2.INTER_AREA)
+        roi_mask = cv2.resize(roi_mask, size, interpolation=cv2.INTER_NEAREST)
+    corners = cv2.goodFeaturesToTrack(roi, maxCorners=int(max_points), qualityLevel=0.01,
+                                      minDistance=max(1.0, spacing * min(sx, sy)), mask=roi_mask, blockSize=7)
+    if corners is None:
+        return empty, empty
+    # Pixel centres: x_full = (x_small + 0.5) / s - 0.5 (exactly x_small at full size).
+    pts = (corners.reshape(-1, 2).astype(np.float64) + 0.5) / [sx, sy] - 0.5 + [x0, y0]
+    if scaled:  # a corner of the reduced mask can round to a full-size pixel just outside it
+        pts = pts[overlap[np.clip(np.rint(pts[:, 1]).astype(int), 0, h_a - 1),
+                          np.clip(np.rint(pts[:, 0]).astype(int), 0, w_a - 1)] > 0]
     q, ok = refine_matches(grey_a, grey_b, H, pts, window=window, max_shift=max_shift)
     return pts[ok], q[ok]
 

@@ -153,11 +153,18 @@ PNG_COMPRESSION = 1
 SUITE_PNG_COMPRESSION = 9
 
 
+#: Formats without an alpha channel: a BGRA image loses its alpha when written to one.
+_NO_ALPHA = (".jpg", ".jpeg", ".bmp", ".ppm", ".pgm")
+
+
 def encode_image(path, image: np.ndarray, png_compression: int = PNG_COMPRESSION) -> bytes:
-    """Encode ``image`` (uint8 or uint16, grey, BGR or BGRA) by the extension of ``path``."""
+    """Encode ``image`` (uint8 or uint16, grey, BGR or BGRA) by the extension of ``path``; the
+    alpha channel is dropped for formats that have none (JPEG, BMP, PNM)."""
     import cv2
 
     ext = Path(path).suffix.lower() or ".png"
+    if ext in _NO_ALPHA and image.ndim == 3 and image.shape[2] == 4:
+        image = image[..., :3]
     params = [cv2.IMWRITE_PNG_COMPRESSION, int(png_compression)] if ext == ".png" else []
     try:
         ok, buf = cv2.imencode(ext, np.ascontiguousarray(image), params)
@@ -251,12 +258,18 @@ def check_result_path(path) -> Path | None:
     """
     if path is None or str(path) == "-":
         return None
+    _result_format(path)
+    return check_output_file(path)
+
+
+def _result_format(path) -> str:
+    """The extension of a result path, one of :data:`RESULT_FORMATS`, or InvalidInputError."""
     ext = Path(path).suffix.lower()
     if ext not in RESULT_FORMATS:
         raise InvalidInputError(f"{path}: unknown output format {ext or '(no extension)'!r}; expected .json (the "
                                 f"whole result), .txt (H as 3x3 text) or .npy (H as a 3x3 array), or - for JSON "
                                 f"on standard output")
-    return check_output_file(path)
+    return ext
 
 
 def format_homography(H: np.ndarray) -> str:
@@ -273,19 +286,21 @@ def write_result(path, obj: dict) -> Path:
     InvalidInputError
         An unknown extension, or ``.txt``/``.npy`` for a result without an H (a failed one).
     """
-    ext = Path(path).suffix.lower()
+    ext = _result_format(path)
     if ext == ".json":
         return write_json(path, obj)
-    if ext not in RESULT_FORMATS:
-        check_result_path(path)
     if obj.get("H") is None:
         raise InvalidInputError(f"{path}: the result holds no H (it failed), so there is no matrix to write")
     H = np.asarray(obj["H"], np.float64)
     if ext == ".txt":
         return atomic_write_text(path, format_homography(H))
+    return atomic_write_bytes(path, _npy_bytes(H))
+
+
+def _npy_bytes(arr: np.ndarray) -> bytes:
     buf = io.BytesIO()
-    np.save(buf, H, allow_pickle=False)
-    return atomic_write_bytes(path, buf.getvalue())
+    np.save(buf, arr, allow_pickle=False)
+    return buf.getvalue()
 
 
 # ----------------------------------------------------------------------------- manifests
@@ -530,9 +545,7 @@ def write_matches(path, src: np.ndarray, dst: np.ndarray, scores: np.ndarray | N
     """Write correspondences by the extension: ``.csv``, ``.tsv`` (with header) or ``.npy``."""
     ext = Path(path).suffix.lower()
     if ext == ".npy":
-        buf = io.BytesIO()
-        np.save(buf, matches_array(src, dst, scores), allow_pickle=False)
-        return atomic_write_bytes(path, buf.getvalue())
+        return atomic_write_bytes(path, _npy_bytes(matches_array(src, dst, scores)))
     if ext in (".csv", ".tsv"):
         text = format_matches(src, dst, scores)
         return atomic_write_text(path, text.replace(",", "\t") if ext == ".tsv" else text)

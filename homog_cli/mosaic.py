@@ -133,13 +133,11 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
     t0 = time.perf_counter()
     H_pair, weights, edges = {}, {}, {}
 
-    # Features once per image, not once per pair, on copies scaled by stitch_detect_scale (half
-    # size by default: detection is the dearest step, and tracking at full resolution restores
-    # the precision; see align_pair).
+    # Features once per image, not once per pair, at the registration scale (work_megapixels)
+    # capped further by stitch_detect_scale (half size by default: detection is the dearest
+    # step), which relies on tracking at full resolution for the precision, so it applies only
+    # with tracking.
     feats = []
-    # Registration resolution: features.work_megapixels, and for stitching a further cap of
-    # stitch_detect_scale, which relies on tracking for full-resolution precision (so it is not
-    # applied without tracking).
     cap = cfg.pipeline.stitch_detect_scale if cfg.pipeline.track else 1.0
     for img in images:
         grey, mask = to_grey(img)

@@ -29,7 +29,7 @@ import numpy as np
 from . import SCHEMA_VERSION, __version__
 from .config import Config
 from .errors import EstimationError, InvalidInputError
-from .features import Keypoints, Matches, detect, guided_match, match, registration_scale, to_grey, track
+from .features import Keypoints, Matches, detect, guided_match, match, to_grey, track
 from .quality import Quality, assess
 from .robust import RobustResult, find_homography
 
@@ -76,8 +76,8 @@ class PairResult:
     config : Config
     seed : int or None
     work_scale : (float, float)
-        Scales of images a and b at which the first attempt's features were detected
-        (``features.work_megapixels``; 1 = full size).
+        Registration scales of images a and b (``features.work_megapixels``; 1 = full size), that
+        of :attr:`homog_cli.features.Keypoints.scale`.
     """
 
     robust: RobustResult
@@ -197,7 +197,7 @@ def working_config(config: Config, ka: Keypoints, kb: Keypoints) -> Config:
     works at full resolution with the configured thresholds.
     """
     s = min(ka.scale, kb.scale)
-    if not s < 1.0 or s <= 0:
+    if not 0 < s < 1:
         return config
     return dataclasses.replace(
         config, robust=dataclasses.replace(config.robust, threshold=config.robust.threshold / s),
@@ -290,8 +290,7 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
     shift = max(config.robust.threshold, base.robust.config.threshold)
     # Corners are picked at the registration scale (a 12 MP image: on its 2 MP copy) and tracked
     # at full resolution.
-    s_a = registration_scale(grey_a.shape[1], grey_a.shape[0], config.features)
-    s_b = registration_scale(grey_b.shape[1], grey_b.shape[0], config.features)
+    s_a, s_b = base.keypoints[0].scale, base.keypoints[1].scale
     # The tracked patch covers what a 21 px patch covers at the registration scale: an image larger
     # than that need not have more texture per patch than its copy (on 12 MP copies of the real
     # pairs, 21 px patches left boat 1-2 5.4 px off, scaled ones 2.9 px; graf 1-2 3.3 -> 2.5 px).

@@ -383,8 +383,7 @@ def _uncertainty(H, src, dst, inliers, image_size, kind, normalised=None):
         region = (1.0, 1.0)
     if kind != "homography" or inliers.sum() < 5:
         return None, region
-    from . import _kernels as K
-    from .geometry import image_corners
+    from .solvers import normalised_corner_covariance
 
     if normalised is not None:
         Ta, xs, Tb, xd = normalised
@@ -395,9 +394,7 @@ def _uncertainty(H, src, dst, inliers, image_size, kind, normalised=None):
             Tb, xd = hartley_normalization(dst[inliers])
         except EstimationError:
             return None, region
-    Mn = Tb @ H @ np.linalg.inv(Ta)
-    corners = image_corners(*region) @ Ta[:2, :2].T + Ta[:2, 2]
-    cov = K.corner_covariance(xs, xd, np.ones(xs.shape[0]), Mn, corners) / Tb[0, 0] ** 2
+    cov = normalised_corner_covariance(H, Ta, xs, Tb, xd, *region)
     if not np.isfinite(cov).all():
         return None, region
     value = float(np.sqrt(np.linalg.eigvalsh(cov).max()))

@@ -398,21 +398,27 @@ def corner_covariance(H, src, dst, width: float, height: float, *, sigma: float 
     n = src.shape[0]
     if sigma is None and n < 5:
         raise EstimationError("covariance needs at least 5 points to estimate the noise", n_points=n)
-    from . import _kernels as K
-
     Ta, xs = hartley_normalization(src)
     Tb, xd = hartley_normalization(dst)
-    M = Tb @ H @ np.linalg.inv(Ta)
-    corners = image_corners(width, height)
-    cn = np.ascontiguousarray(corners @ Ta[:2, :2].T + Ta[:2, 2])
-    xs, xd, w = np.ascontiguousarray(xs), np.ascontiguousarray(xd), np.ones(n)
-    s_b = Tb[0, 0]
-    if sigma is None:
-        cov = K.corner_covariance(xs, xd, w, M, cn)
-    else:
-        cov = K.corner_covariance_sigma(xs, xd, w, M, cn, float(sigma * s_b) ** 2)
+    cov = normalised_corner_covariance(H, Ta, xs, Tb, xd, width, height, sigma=sigma)
     if not np.isfinite(cov).all():
         raise EstimationError("degenerate points: the covariance is singular", n_points=n)
+    return cov
+
+
+def normalised_corner_covariance(H, Ta, xs, Tb, xd, width: float, height: float, *,
+                                 sigma: float | None = None) -> np.ndarray:
+    """:func:`corner_covariance` (px^2, NaN when singular) from points already normalised by the
+    similarities ``Ta`` and ``Tb`` (any: first-order propagation does not depend on which), as the
+    estimator has them; no checks."""
+    from . import _kernels as K
+
+    M = Tb @ H @ np.linalg.inv(Ta)
+    cn = np.ascontiguousarray(image_corners(width, height) @ Ta[:2, :2].T + Ta[:2, 2])
+    s_b = Tb[0, 0]
+    sigma2 = -1.0 if sigma is None else float(sigma * s_b) ** 2
+    cov = K.corner_covariance(np.ascontiguousarray(xs), np.ascontiguousarray(xd), np.ones(xs.shape[0]), M, cn,
+                              sigma2)
     # Residuals and corner positions are both in b's normalised units.
     return cov / s_b**2
 

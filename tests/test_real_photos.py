@@ -107,11 +107,15 @@ def test_an_exif_block_that_cannot_be_read_warns_and_goes_on(tmp_path, monkeypat
 
 def test_an_invalid_orientation_value_warns(tmp_path):
     scene = render_scene("easy", rng=scene_seed(4, 0))
-    pa = tmp_path / "a.jpg"
+    pa, pb = tmp_path / "a.jpg", tmp_path / "b.png"
     pa.write_bytes(_jpeg_with_exif(scene.image_a, exif_payload=(
         b"MM\x00\x2a\x00\x00\x00\x08\x00\x01\x01\x12\x00\x03\x00\x00\x00\x01\x00\x09\x00\x00\x00\x00\x00\x00")))
+    cv2.imwrite(str(pb), scene.image_b)
     li = load_image(pa)
     assert li.orientation == 1 and not li.orientation_applied
+    res = CliRunner().invoke(main, ["estimate", str(pa), str(pb), "--json", "--no-escalate"])
+    assert res.exit_code == 0, res.output
+    assert "EXIF orientation 9 is not 1-8; ignored" in res.stderr
 
 
 def _upscaled(scene, f: int = 2):

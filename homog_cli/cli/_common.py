@@ -2,7 +2,8 @@
 
 No maths here. Results go to stdout (or ``-o FILE``), logs and progress to stderr. Exit codes:
 0 success, 1 an estimate could not be made (``HomogError``), 2 bad usage or unreadable input
-(``InvalidInputError`` and click's usage errors). No traceback reaches the user unless ``--debug``.
+(``InvalidInputError`` and click's usage errors), 3 an internal error. No traceback reaches the
+user unless ``--debug``.
 Heavy modules (numpy, OpenCV) are imported inside the commands so that ``homog --help`` is fast.
 """
 
@@ -14,7 +15,7 @@ import sys
 
 import click
 
-from .. import __version__
+from .. import NOTICE, __version__
 
 log = logging.getLogger("homog")
 
@@ -30,8 +31,6 @@ class _Ctx:
 
 
 def _setup_logging(verbose: int, quiet: int) -> None:
-    from .. import NOTICE
-
     logging.addLevelName(NOTICE, "NOTICE")
     level = NOTICE - 10 * verbose + 10 * quiet
     handler = logging.StreamHandler(sys.stderr)
@@ -101,19 +100,23 @@ def _set_debug(ctx, param, value):
         _Ctx.debug = True
 
 
+def _add(func, opts):
+    """Apply click option decorators in the order listed (the first is the first in --help)."""
+    for opt in reversed(opts):
+        func = opt(func)
+    return func
+
+
 def verbosity_options(func):
     """-v/-q/--debug, added to the group and to every subcommand (users type them at either end)."""
-    opts = [
+    return _add(func, [
         click.option("-v", "--verbose", count=True, expose_value=False, callback=_set_verbose, is_eager=True,
                      help="More log output on stderr (repeatable): -v each stage with its time and counts."),
         click.option("-q", "--quiet", count=True, expose_value=False, callback=_set_quiet, is_eager=True,
                      help="Less log output on stderr (repeatable)."),
         click.option("--debug", is_flag=True, expose_value=False, callback=_set_debug, is_eager=True,
                      help="Show tracebacks instead of one-line errors."),
-    ]
-    for opt in reversed(opts):
-        func = opt(func)
-    return func
+    ])
 
 
 class HomogGroup(click.Group):
@@ -215,12 +218,6 @@ def _default(section: str, key: str) -> str:
     return f"[default: {value}]"
 
 
-def _add(func, opts):
-    for opt in reversed(opts):
-        func = opt(func)
-    return func
-
-
 def _robust_opts():
     from ..config import METHODS, SCORES
 
@@ -304,13 +301,6 @@ def _check_outputs(*paths) -> None:
             check_output_file(path)
 
 
-def check_result_output(path) -> None:
-    """Before any work: ``-o`` names a result format (.json, .txt, .npy) or ``-``, and can be written."""
-    from ..io import check_result_path
-
-    check_result_path(path)
-
-
 def write_or_print_json(obj, output, as_json: bool, *, json_only: bool = False) -> bool:
     """A result to ``-o FILE`` (by its extension: .json, .txt, .npy; ``json_only`` always writes
     JSON) and/or, with ``--json`` or ``-o -``, as JSON on stdout. Returns whether stdout got the
@@ -338,6 +328,15 @@ def write_image_output(path, image) -> None:
         write_image(path, image)
 
 
+def preload_estimator(cfg) -> None:
+    """Start loading the compiled estimator (:func:`homog_cli.robust.preload`) when the config
+    uses it, so that it loads while the command reads its images and detects their features."""
+    if cfg.robust.method == "homog":
+        from ..robust import preload
+
+        preload()
+
+
 def format_H(H) -> str:
     """H as an aligned, pasteable nested list (valid Python and JSON), one notation for every entry."""
     rows = ["[" + ", ".join(f"{v: .9e}" for v in row) + "]" for row in H]
@@ -348,46 +347,39 @@ class _Progress:
     """Progress on stderr: a bar redrawn in place on a terminal, a plain line every ``every`` items
     or 10 s otherwise (CI logs), at the NOTICE level so that ``-q`` silences it.
 
-    Called with one record per item done (a batch record, a stitch pair): a ``status`` or
-    ``verdict`` other than ok counts as failed.
+    Called with one record per item done (a batch record, a stitch pair); with ``count="failed"``
+    it counts the records whose ``status`` (or ``verdict``) is not ok, with ``"verified"`` those
+    whose is.
     """
 
     def __init__(self, total: int, label: str, unit: str = "pairs", every: int = 25, count: str = "failed"):
         import time
 
         self.total, self.label, self.unit, self.every, self.count = total, label, unit, every, count
-        self.done = self.failed = 0
+        self.done = self.counted = 0
         self.t0 = self.last = time.perf_counter()
-        self.tty = sys.stderr.isatty() and log.isEnabledFor(_notice())
+        self.tty = sys.stderr.isatty() and log.isEnabledFor(NOTICE)
 
     def __call__(self, rec) -> None:
         import time
 
         self.done += 1
         self.total = max(self.total, self.done)  # stitching retries some pairs with escalation
-        self.failed += ((rec.get("status") or rec.get("verdict")) == "ok") == (self.count == "verified")
+        self.counted += ((rec.get("status") or rec.get("verdict")) == "ok") == (self.count == "verified")
         now = time.perf_counter()
         rate = self.done / max(now - self.t0, 1e-9)
-        line = f"{self.label}: {self.done}/{self.total} {self.unit}, {rate:.2f}/s, {self.failed} {self.count}"
+        line = f"{self.label}: {self.done}/{self.total} {self.unit}, {rate:.2f}/s, {self.counted} {self.count}"
         if self.tty:
             width = 24
             filled = round(width * self.done / max(self.total, 1))
             click.echo(f"\r[{'#' * filled}{'.' * (width - filled)}] {line}", err=True, nl=False)
         elif self.done == self.total or self.done % self.every == 0 or now - self.last >= 10:
             self.last = now
-            log.log(_notice(), line)
+            log.log(NOTICE, line)
 
     def close(self) -> None:
         if self.tty and self.done:
             click.echo("", err=True)
-
-
-def _notice() -> int:
-    from .. import NOTICE
-
-    return NOTICE
-
-
 
 
 def _correspondences(pair) -> str:

@@ -17,8 +17,6 @@ def _note_cold_cache() -> None:
                    err=True)
 
 
-
-
 @main.command()
 @click.option("-o", "--output", "out_dir", default="homog-demo", show_default=True, type=click.Path(),
               help="Folder for the demo's outputs.")

@@ -8,12 +8,12 @@ from .. import NOTICE
 from ._common import (
     _check_outputs,
     _correspondences,
-    check_result_output,
     format_H,
     handle_errors,
     log,
     main,
     pipeline_options,
+    preload_estimator,
     write_or_print_json,
 )
 
@@ -55,15 +55,12 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
     unreadable input or bad usage.
     """
     from ..errors import EstimationError
-    from ..io import load_image, write_image
+    from ..io import check_result_path, load_image, write_image
     from ..pipeline import align_pair
 
-    check_result_output(output)
+    check_result_path(output)
     _check_outputs(draw_matches, overlay_path, warped)
-    if cfg.robust.method == "homog":
-        from ..robust import preload
-
-        preload()  # the compiled estimator loads while the images are read and their features detected
+    preload_estimator(cfg)
     la = load_image(image_a, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
     lb = load_image(image_b, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
     a, b = la.pixels, lb.pixels
@@ -96,8 +93,6 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
             from ..stitching import warp_to_canvas
 
             rgba, _ = warp_to_canvas(a, pair.H, (b.shape[1], b.shape[0]), max_pixels=cfg.pipeline.max_pixels)
-            if warped.lower().endswith((".jpg", ".jpeg", ".bmp", ".ppm", ".pgm")):
-                rgba = rgba[..., :3]  # no alpha in these formats
             write_image(warped, rgba)
     if not write_or_print_json(d, output, as_json):
         click.echo(_summary_pair(pair))

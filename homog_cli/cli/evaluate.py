@@ -41,18 +41,29 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
              plot, per_pair, as_json, workers, cfg, seed):
     """Score the pipeline against the ground truth of MANIFEST (CSV id,a,b,truth[,points])."""
     import json as _json
+    from pathlib import Path
 
     from ..batch import load_results
-    from ..evaluation import (PLOT_FORMATS, compare, evaluate_manifest, junit_xml, markdown_table, per_pair_table,
-                              plot_curves)
-    from ..io import atomic_write_bytes, atomic_write_text, read_json, read_manifest, write_json
+    from ..errors import InvalidInputError
+    from ..evaluation import (
+        PLOT_FORMATS,
+        compare,
+        evaluate_manifest,
+        junit_xml,
+        markdown_table,
+        per_pair_table,
+        plot_curves,
+    )
+    from ..io import (
+        atomic_write_bytes,
+        atomic_write_text,
+        read_json,
+        read_manifest,
+        write_json,
+    )
 
     _check_outputs(save_baseline, junit, markdown, plot)
     if plot:
-        from pathlib import Path
-
-        from ..errors import InvalidInputError
-
         if Path(plot).suffix.lower() not in PLOT_FORMATS:
             raise InvalidInputError(f"--plot {plot}: expected one of {', '.join(PLOT_FORMATS)}")
         try:
@@ -63,10 +74,6 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
     names = tuple(e.strip() for e in estimators.split(",") if e.strip())
     results = None
     if results_path:
-        from pathlib import Path
-
-        from ..errors import InvalidInputError
-
         if not Path(results_path).is_file():
             raise InvalidInputError(f"{results_path}: no such results file")
         results = load_results(Path(results_path))

@@ -5,7 +5,6 @@ from __future__ import annotations
 import click
 
 from ._common import (
-    check_result_output,
     feature_options,
     format_H,
     handle_errors,
@@ -44,10 +43,10 @@ def fit(matches, cfg, seed, as_json, output):
     import numpy as np
 
     from ..errors import InvalidInputError
-    from ..io import read_matches, read_points
+    from ..io import check_result_path, read_matches, read_points
     from ..robust import find_homography
 
-    check_result_output(output)
+    check_result_path(output)
     if len(matches) == 1:
         src, dst, scores = read_matches(matches[0])
     elif len(matches) == 2:
@@ -74,9 +73,15 @@ def fit(matches, cfg, seed, as_json, output):
 @handle_errors
 def match_cmd(image_a, image_b, output, cfg):
     """Detect and match features; write putative matches as the CSV that `homog fit` reads."""
-    from ..features import to_grey
     from ..errors import InvalidInputError
-    from ..io import MATCH_FORMATS, check_output_file, format_matches, read_image, write_matches
+    from ..features import to_grey
+    from ..io import (
+        MATCH_FORMATS,
+        check_output_file,
+        format_matches,
+        read_image,
+        write_matches,
+    )
     from ..pipeline import match_pair
 
     if output and output != "-":

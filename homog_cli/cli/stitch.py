@@ -5,12 +5,13 @@ from __future__ import annotations
 import click
 
 from ._common import (
+    _check_outputs,
     _Progress,
     handle_errors,
     log,
     main,
     pipeline_options,
-    _check_outputs,
+    preload_estimator,
     write_image_output,
     write_or_print_json,
 )
@@ -58,10 +59,7 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
             reference = int(ref)
         else:
             raise InvalidInputError(f"--ref: {ref!r} is neither one of the images nor an index below {len(images)}")
-    if cfg.robust.method == "homog":
-        from ..robust import preload
-
-        preload()  # the compiled estimator loads while the images are read and their features detected
+    preload_estimator(cfg)
     loaded = [load_image(p, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
               for p in images]
     pics = [li.pixels for li in loaded]
@@ -89,10 +87,6 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
                               + " (--partial stitches the rest)") from exc
     bar.close()
     pano = result.pano
-    from pathlib import Path
-
-    if Path(output).suffix.lower() in (".jpg", ".jpeg", ".bmp", ".ppm", ".pgm"):
-        pano = pano[..., :3]
     write_image_output(output, pano)
     d = result.to_dict(list(images))
     d.update(status="ok", config=cfg.to_dict(), seed=seed, output=output, images=[li.to_dict() for li in loaded])

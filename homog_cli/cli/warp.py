@@ -57,10 +57,6 @@ def warp(image, h_path, output, ref, size, inverse, interpolation, max_pixels, i
         r = read_image(ref, max_pixels, ignore_orientation=ignore_orientation)
         out_size = (r.shape[1], r.shape[0])
     rgba, H_out = warp_to_canvas(img, H, out_size, interpolation=interpolation, max_pixels=max_pixels)
-    from pathlib import Path
-
-    if Path(output).suffix.lower() in (".jpg", ".jpeg", ".bmp", ".ppm", ".pgm"):
-        rgba = rgba[..., :3]  # no alpha in these formats
     write_image_output(output, rgba)
     log.info("wrote %s (%dx%d); H into the output: %s", output, rgba.shape[1], rgba.shape[0], H_out.tolist())
     if output != "-":  # stdout holds the image
