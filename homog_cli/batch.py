@@ -9,15 +9,17 @@ complete lines; ``resume`` skips the pairs already recorded with the same inputs
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import os
 import re
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import SCHEMA_VERSION, __version__
+from ._workers import dask_client, init_worker, new_pool
 from .config import Config
 from .errors import HomogError, InvalidInputError
 
@@ -100,40 +102,6 @@ def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, s
         rec.update(status="failed", error=f"internal error: {type(exc).__name__}: {exc}")
     rec["seconds"] = round(time.perf_counter() - t0, 4)
     return rec
-
-
-def _init_worker():
-    import cv2
-
-    cv2.setNumThreads(1)  # one OpenCV thread per worker: the pool is the parallelism
-
-
-#: How often a pool worker checks that the batch process that started it is still alive (s).
-_ORPHAN_POLL_S = 0.5
-
-
-def _exit_when_orphaned(parent_pid: int) -> None:
-    """In a pool worker: exit as soon as the batch process is gone.
-
-    A batch killed by ``kill -9`` or the OOM killer runs no cleanup, and its workers would stay
-    alive, re-parented, holding their memory. The worker's parent id changes when that happens,
-    so a daemon thread polls it (portable, and unlike ``PR_SET_PDEATHSIG`` it does not depend on
-    which thread of the parent spawned the worker).
-    """
-    import threading
-
-    def watch():
-        while True:
-            time.sleep(_ORPHAN_POLL_S)
-            if os.getppid() != parent_pid:
-                os._exit(75)
-
-    threading.Thread(target=watch, name="homog-orphan-watch", daemon=True).start()
-
-
-def _init_pool_worker(parent_pid: int):
-    _init_worker()
-    _exit_when_orphaned(parent_pid)
 
 
 @dataclass
@@ -274,7 +242,7 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
         if scheduler:
             _run_dask(scheduler, args, emit)
         elif workers == 1 or len(args) <= 1:
-            _init_worker()
+            init_worker()
             for a in args:
                 emit(run_pair(*a))
         else:
@@ -290,10 +258,7 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
 
 
 def _new_pool(workers: int):
-    import multiprocessing as mp
-
-    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                               initializer=_init_pool_worker, initargs=(os.getpid(),))
+    return new_pool(workers)
 
 
 def _isolated(a) -> dict:
@@ -320,16 +285,21 @@ def _run_pool(args: list, workers: int, emit) -> None:
     inflight = {}
     pool = _new_pool(workers)
     try:
+        refused = []  # pairs the pool refused because a worker had just died
+
         def fill():
-            while len(inflight) < workers:
+            while len(inflight) < workers and not refused:
                 a = next(queue, None)
                 if a is None:
                     return
-                inflight[pool.submit(run_pair, *a)] = a
+                try:
+                    inflight[pool.submit(run_pair, *a)] = a
+                except BrokenProcessPool:  # the death is noticed at submission, not by a future
+                    refused.append(a)
 
         fill()
-        while inflight:
-            done, _ = wait(inflight, return_when=FIRST_COMPLETED)
+        while inflight or refused:
+            done, _ = wait(inflight, return_when=FIRST_COMPLETED) if inflight else (set(), set())
             broken = []
             for f in done:
                 a = inflight.pop(f)
@@ -337,7 +307,10 @@ def _run_pool(args: list, workers: int, emit) -> None:
                     emit(f.result())
                 except BrokenProcessPool:
                     broken.append(a)
-            if broken:
+            if broken or refused:
+                # A refused pair never ran: it goes back in the queue rather than alone.
+                queue = itertools.chain(list(refused), queue)
+                refused.clear()
                 broken += list(inflight.values())
                 inflight.clear()
                 pool.shutdown(wait=False, cancel_futures=True)
@@ -355,19 +328,14 @@ def _run_pool(args: list, workers: int, emit) -> None:
 
 def _run_pair_single_threaded(*args):
     """:func:`run_pair` in a dask worker, with one OpenCV thread like a pool worker."""
-    _init_worker()
+    init_worker()
     return run_pair(*args)
 
 
 def _run_dask(scheduler: str, args: list, emit) -> None:
-    try:
-        from distributed import Client, as_completed
-    except ImportError as exc:
-        raise InvalidInputError("--scheduler needs dask.distributed: pip install 'homog[dask]'") from exc
-    if os.path.exists(scheduler):
-        client = Client(scheduler_file=scheduler)
-    else:
-        client = Client(scheduler)
+    client = dask_client(scheduler)
+    from distributed import as_completed
+
     try:
         futures = [client.submit(_run_pair_single_threaded, *a, pure=False) for a in args]
         for fut in as_completed(futures):

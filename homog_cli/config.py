@@ -253,6 +253,20 @@ class PipelineConfig:
     stitch_prescreen_matches : int
         A pair goes on to full verification with at least this many pre-screen matches (a real
         overlap keeps 12 or more of 600 on the synthetic strips).
+    stitch_max_partners : int
+        Stitching more than ``stitch_max_partners + 1`` images verifies, for each image, only the
+        images that its features vote for most (:func:`homog_cli.features.image_votes`), at most
+        this many (at least 2 each); every pair below that. A grid view overlaps 8 neighbours, a
+        zoomed-out one a few more.
+    stitch_min_overlap : float
+        After the first verification, untried pairs whose footprints, placed by the verified
+        pairs, overlap by at least this fraction of the smaller image are verified too: they close
+        the loops that the votes missed.
+    stitch_adjust : bool
+        Adjust every transform jointly over every verified pair (robust least squares), so that
+        loops close, when the verified pairs contain a loop.
+    stitch_adjust_points : int
+        Most inlier correspondences of one pair that the adjustment uses (evenly chosen).
     """
 
     escalate: bool = True
@@ -265,6 +279,10 @@ class PipelineConfig:
     stitch_detect_scale: float = 0.5
     stitch_prescreen_features: int = 600
     stitch_prescreen_matches: int = 12
+    stitch_max_partners: int = 12
+    stitch_min_overlap: float = 0.1
+    stitch_adjust: bool = True
+    stitch_adjust_points: int = 200
 
     def __post_init__(self):
         esc = tuple(self.escalation)
@@ -276,11 +294,13 @@ class PipelineConfig:
             raise InvalidInputError(f"max_pixels: expected a positive integer, got {self.max_pixels!r}")
         if isinstance(self.track_points, bool) or not isinstance(self.track_points, int) or self.track_points < 8:
             raise InvalidInputError(f"track_points: expected an integer >= 8, got {self.track_points!r}")
-        for name in ("stitch_prescreen_features", "stitch_prescreen_matches"):
+        for name in ("stitch_prescreen_features", "stitch_prescreen_matches", "stitch_max_partners",
+                     "stitch_adjust_points"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 4:
                 raise InvalidInputError(f"{name}: expected an integer >= 4, got {v!r}")
-        for name, lo, hi in (("track_threshold", 0.0, 100.0), ("stitch_detect_scale", 0.0, 1.0)):
+        for name, lo, hi in (("track_threshold", 0.0, 100.0), ("stitch_detect_scale", 0.0, 1.0),
+                             ("stitch_min_overlap", 0.0, 1.0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo < v <= hi:
                 raise InvalidInputError(f"{name}: expected a number in ({lo:g}, {hi:g}], got {v!r}")

@@ -326,3 +326,28 @@ def evaluate_manifest(rows: list[dict], config: Config, *, estimators=("homog",)
 def some_ids(ids: list, most: int = 10) -> str:
     """Up to ``most`` ids joined by commas, and how many more: ``"a, b and 3 more"``."""
     return ", ".join(ids[:most]) + (f" and {len(ids) - most} more" if len(ids) > most else "")
+
+
+def view_errors(transforms: list, truth_to_ref: list, sizes: list, reference: int) -> list[float]:
+    """Mean corner error (px, in the reference view) of each view of a mosaic against its truth.
+
+    ``transforms[k]`` maps view k into the mosaic (None for a view left out: ``inf``);
+    ``truth_to_ref[k]`` maps it into view ``reference`` (``views.json``). The estimate is taken
+    into the same frame, ``inv(transforms[reference]) @ transforms[k]``, so the mosaic's own
+    reference and canvas do not matter; the reference view itself scores 0.
+
+    Raises
+    ------
+    InvalidInputError
+        Lists of different lengths, or the reference view left out of the mosaic.
+    """
+    from .errors import InvalidInputError
+    from .geometry import corner_error
+
+    if not len(transforms) == len(truth_to_ref) == len(sizes):
+        raise InvalidInputError("view_errors: expected as many transforms, truths and sizes")
+    if transforms[reference] is None:
+        raise InvalidInputError(f"view_errors: the reference view {reference} is not in the mosaic")
+    back = np.linalg.inv(transforms[reference])
+    return [float("inf") if T is None else corner_error(back @ T, H, w, h)
+            for T, H, (w, h) in zip(transforms, truth_to_ref, sizes)]

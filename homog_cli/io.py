@@ -775,26 +775,54 @@ def _quiet_opencv() -> None:
         pass
 
 
-def write_synthetic_strip(out_dir, strip_id: str, strip) -> list[dict]:
-    """Write a strip as ``out_dir/strip_id/view{k}.png``, ``strip.json`` (each view's H to view 0)
-    and one truth JSON per consecutive pair; returns the manifest rows of those pairs."""
+def write_synthetic_views(out_dir, scene_id: str, views) -> list[dict]:
+    """Write a strip or grid (:class:`~homog_cli.synthetic.SyntheticViews`) as
+    ``out_dir/scene_id/view{k}.png``, ``views.json`` (``{"reference": k, "views": [{"image", "H"}]}``,
+    each H mapping the view into the reference view) and one truth JSON per pair of neighbours in
+    the layout, ``pair{i}-{j}.json``; returns the manifest rows of those pairs."""
     import numpy as np
 
-    folder = Path(out_dir) / strip_id
+    folder = Path(out_dir) / scene_id
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InvalidInputError(f"{folder}: cannot create the folder ({exc.strerror or exc})") from exc
-    for k, img in enumerate(strip.images):
-        write_image(folder / f"view{k}.png", img, SUITE_PNG_COMPRESSION)
-    write_json(folder / "strip.json", strip.to_dict())
+    names = views.names
+    for name, img in zip(names, views.images):
+        write_image(folder / name, img, SUITE_PNG_COMPRESSION)
+    write_json(folder / "views.json", views.to_dict())
     rows = []
-    for k in range(len(strip.images) - 1):
-        # H(k -> k+1) = H(k+1 -> ref)^-1 H(k -> ref)
-        H = np.linalg.inv(strip.H_to_ref[k + 1]) @ strip.H_to_ref[k]
+    for i, j in views.neighbours():
+        # H(i -> j) = H(j -> ref)^-1 H(i -> ref)
+        H = np.linalg.inv(views.H_to_ref[j]) @ views.H_to_ref[i]
         H = H / H[2, 2]
-        write_json(folder / f"pair{k}.json", {"H": H.tolist(), "convention": "x_b ~ H @ [x_a, y_a, 1]",
-                                             "a": f"view{k}.png", "b": f"view{k + 1}.png"})
-        rows.append({"id": f"{strip_id}-{k}", "a": f"{strip_id}/view{k}.png", "b": f"{strip_id}/view{k + 1}.png",
-                     "truth": f"{strip_id}/pair{k}.json"})
+        write_json(folder / f"pair{i}-{j}.json", {"H": H.tolist(), "convention": "x_b ~ H @ [x_a, y_a, 1]",
+                                                 "a": names[i], "b": names[j]})
+        rows.append({"id": f"{scene_id}-{i}-{j}", "a": f"{scene_id}/{names[i]}", "b": f"{scene_id}/{names[j]}",
+                     "truth": f"{scene_id}/pair{i}-{j}.json"})
     return rows
+
+
+def read_views(path) -> dict:
+    """A ``views.json``: ``{"reference": k, "views": [{"image", "H"}]}`` with each ``H`` as a
+    (3, 3) float64 array (maps the view into the reference view) and ``image`` resolved against
+    the file's folder.
+
+    Raises
+    ------
+    InvalidInputError
+        An unreadable file, or one without a reference index and a 3x3 H per view.
+    """
+    import numpy as np
+
+    path = Path(path)
+    d = read_json(path)
+    try:
+        views = [{"image": str(path.parent / v["image"]), "H": np.asarray(v["H"], dtype=np.float64)}
+                 for v in d["views"]]
+        ref = int(d["reference"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{path}: expected {{'reference': k, 'views': [{{'image', 'H'}}, ...]}}") from exc
+    if not 0 <= ref < len(views) or any(v["H"].shape != (3, 3) for v in views):
+        raise InvalidInputError(f"{path}: expected a reference index below {len(views)} and a 3x3 H per view")
+    return dict(d, reference=ref, views=views)

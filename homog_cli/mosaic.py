@@ -1,8 +1,13 @@
-"""Many images of one plane: pairwise verification, the spanning tree, the transforms into one canvas.
+"""Many images of one plane: candidate pairs, pairwise verification, global adjustment, the
+transforms into one canvas.
 
-:func:`stitch_images` registers the images with :func:`homog_cli.pipeline.align_pair` (features
-detected once per image), chains them to a reference along the maximum spanning tree of verified
-inlier counts, and hands the pixels to :mod:`homog_cli.stitching` for composition.
+:func:`stitch_images` detects features once per image, chooses which pairs to verify
+(:func:`candidate_pairs`: every pair of a few images, the pairs the features vote for among many),
+verifies them with :func:`homog_cli.pipeline.align_pair` (on a process pool or a dask cluster if
+asked), adds the pairs that the verified ones place over each other, chains the images to a
+reference along the maximum spanning tree of verified inlier counts, adjusts every transform
+jointly over every verified pair (:func:`adjust_transforms`) so that loops close, and hands the
+pixels to :mod:`homog_cli.stitching` for composition.
 """
 
 from __future__ import annotations
@@ -15,11 +20,11 @@ import numpy as np
 
 from . import SCHEMA_VERSION, __version__
 from .config import Config
-from .errors import EstimationError, InvalidInputError, StitchError
-from .features import Keypoints, detect, match, to_grey
+from .errors import EstimationError, HomogError, InvalidInputError, StitchError
+from .features import Keypoints, detect, image_votes, match, to_grey
 from .pipeline import align_pair
 
-__all__ = ["StitchResult", "stitch_images"]
+__all__ = ["Adjustment", "StitchResult", "adjust_transforms", "candidate_pairs", "stitch_images"]
 
 
 @dataclass(frozen=True)
@@ -36,8 +41,12 @@ class StitchResult:
     used, skipped : tuple of int
         Images in the mosaic, and those that connect to nothing (only with ``partial``).
     edges : tuple of dict
-        Every pair tried: ``i``, ``j``, verdict, inliers, and whether the spanning tree used it.
+        Every pair tried: ``i``, ``j``, verdict, inliers, why it was tried (``candidate``:
+        ``all``, ``votes`` or ``overlap``), whether the spanning tree used it, and after the
+        adjustment its median residual (``residual_px``) and whether it was kept.
     timings : dict
+    adjustment : dict or None
+        What :func:`adjust_transforms` did (:meth:`Adjustment.to_dict`), None when it did not run.
     """
 
     pano: np.ndarray
@@ -47,6 +56,7 @@ class StitchResult:
     skipped: tuple
     edges: tuple
     timings: dict
+    adjustment: dict | None = None
 
     def to_dict(self, names: list[str] | None = None) -> dict:
         names = names or [str(i) for i in range(len(self.transforms))]
@@ -57,6 +67,7 @@ class StitchResult:
             "skipped": [names[i] for i in self.skipped],
             "pairs": [dict(e, a=names[e["i"]], b=names[e["j"]]) for e in self.edges],
             "timings": {k: round(float(v), 3) for k, v in self.timings.items()},
+            "adjustment": self.adjustment,
             "schema_version": SCHEMA_VERSION, "version": __version__,
         }
 
@@ -87,106 +98,594 @@ def _describe(u: dict) -> str:
 
 def _spanning_tree(n: int, weights: dict, root: int):
     """Maximum spanning tree from ``root`` (Prim) over ``weights[(i, j)] > 0``: parent of each node."""
+    import heapq
+
     parent = {root: None}
-    while True:
-        best = None
-        for (i, j), w in weights.items():
-            for u, v in ((i, j), (j, i)):
-                if u in parent and v not in parent and (best is None or w > best[0]):
-                    best = (w, u, v)
-        if best is None:
-            return parent
-        parent[best[2]] = best[1]
+    adj = {}
+    for (i, j), w in weights.items():
+        adj.setdefault(i, []).append((w, j))
+        adj.setdefault(j, []).append((w, i))
+    # Ties broken by the node indices, so that the tree does not depend on dict order.
+    heap = [(-w, root, v) for w, v in adj.get(root, [])]
+    heapq.heapify(heap)
+    while heap:
+        _, u, v = heapq.heappop(heap)
+        if v in parent:
+            continue
+        parent[v] = u
+        for w, x in adj.get(v, []):
+            if x not in parent:
+                heapq.heappush(heap, (-w, v, x))
+    return parent
 
 
-def stitch_images(images: list, config: Config | None = None, *, reference: int | None = None,
-                  blend: str = "feather", gain: bool = False, crop: bool = False, seams: bool = False,
-                  partial: bool = False, names: list[str] | None = None, rng=0, progress=None) -> StitchResult:
-    """Stitch two or more images of a plane into one mosaic.
+def _chain(parent: dict, reference: int, H_pair: dict) -> dict:
+    """Transforms into the reference along the tree: ``T[child] = T[parent] @ H(child -> parent)``."""
+    T = {reference: np.eye(3)}
+    children = {}
+    for c, p in parent.items():
+        if p is not None:
+            children.setdefault(p, []).append(c)
+    stack = [reference]
+    while stack:
+        p = stack.pop()
+        for c in sorted(children.get(p, [])):
+            T[c] = T[p] @ (np.linalg.inv(H_pair[(p, c)]) if (p, c) in H_pair else H_pair[(c, p)])
+            stack.append(c)
+    return T
 
-    Estimates every pairwise homography with :func:`align_pair`, keeps the verified ones (verdict
-    ``ok``; a ``suspect`` pair would bend the whole chain), picks the reference (``reference``,
-    else the image with the most verified inliers), chains the others to it along the maximum
-    spanning tree of verified inlier counts, and composites with :func:`homog_cli.stitching.mosaic`.
 
-    ``progress``, when given, is called with each pair's edge record (``i``, ``j``, ``verdict``,
-    ...) as it is verified.
+def candidate_pairs(votes: np.ndarray, max_partners: int = 12, min_votes: int = 12, min_partners: int = 2) -> list:
+    """The pairs ``(i, j)``, ``i < j``, worth verifying, from :func:`~homog_cli.features.image_votes`.
+
+    With at most ``max_partners + 1`` images, every pair. Otherwise each image keeps the images
+    its pair score (votes both ways) ranks highest: at most ``max_partners`` of them with at least
+    ``min_votes``, and its best ``min_partners`` whatever their score (an image with weak votes
+    still gets tried, and escalated if it connects to nothing). A pair is verified when either
+    image keeps it, so the number of pairs grows with the images' neighbours, not their square.
 
     Raises
     ------
     InvalidInputError
-        Fewer than two images or a reference out of range.
+        A non-square vote matrix.
+    """
+    votes = np.asarray(votes)
+    if votes.ndim != 2 or votes.shape[0] != votes.shape[1]:
+        raise InvalidInputError(f"candidate_pairs: expected a square vote matrix, got shape {votes.shape}")
+    n = votes.shape[0]
+    if n <= max_partners + 1:
+        return [(i, j) for i in range(n) for j in range(i + 1, n)]
+    S = votes + votes.T
+    np.fill_diagonal(S, -1)
+    keep = set()
+    for i in range(n):
+        order = np.argsort(-S[i], kind="stable")
+        order = order[order != i]
+        strong = [j for j in order[:max_partners] if S[i, j] >= min_votes]
+        for j in list(order[:min_partners]) + strong:
+            keep.add((min(i, int(j)), max(i, int(j))))
+    return sorted(keep)
+
+
+# ----------------------------------------------------------------------------- global adjustment
+@dataclass(frozen=True)
+class Adjustment:
+    """Outcome of :func:`adjust_transforms`.
+
+    Attributes
+    ----------
+    transforms : dict
+        ``transforms[k]`` maps image k into the reference image (the reference: identity).
+    residuals : dict
+        ``residuals[(i, j)]``: median distance (px, in the images, see :func:`adjust_transforms`)
+        between the two images' points of pair ``(i, j)`` after the adjustment.
+    dropped : tuple of (i, j)
+        Pairs left out because they disagree with the others (a median residual above
+        ``max_residual`` that is not the only link of an image).
+    rms_before, rms_after : float
+        RMS residual (px) of all correspondences kept, chained and adjusted.
+    evaluations : int
+    """
+
+    transforms: dict
+    residuals: dict
+    dropped: tuple
+    rms_before: float
+    rms_after: float
+    evaluations: int
+    n_points: int
+
+    def to_dict(self) -> dict:
+        return {"pairs": len(self.residuals), "points": self.n_points, "rms_before_px": round(self.rms_before, 4),
+                "rms_after_px": round(self.rms_after, 4), "evaluations": self.evaluations,
+                "dropped": [list(p) for p in self.dropped]}
+
+
+def _normaliser(w: int, h: int) -> np.ndarray:
+    s = max(w, h) / 2.0
+    return np.array([[1 / s, 0, -(w - 1) / (2 * s)], [0, 1 / s, -(h - 1) / (2 * s)], [0, 0, 1]])
+
+
+def _project(A: np.ndarray, z: np.ndarray):
+    """``pi(A_m z_m)`` for (M, 3, 3) matrices and (M, 2) points, with the denominators."""
+    w = A[:, 2, 0] * z[:, 0] + A[:, 2, 1] * z[:, 1] + A[:, 2, 2]
+    u = (A[:, 0, 0] * z[:, 0] + A[:, 0, 1] * z[:, 1] + A[:, 0, 2]) / w
+    v = (A[:, 1, 0] * z[:, 0] + A[:, 1, 1] * z[:, 1] + A[:, 1, 2]) / w
+    return u, v, w
+
+
+def adjust_transforms(transforms: dict, reference: int, correspondences: dict, sizes: list, *,
+                      f_scale: float = 1.0, max_residual: float = 3.0, max_nfev: int = 100) -> Adjustment:
+    """Adjust every image's transform into the reference jointly over every verified pair.
+
+    Minimises, over the transforms of all images but the reference (8 parameters each, in
+    coordinates normalised per image), ``sum rho(|r|^2)`` over the correspondences ``(x_i, x_j)``
+    of every pair, with ``r = (T_i x_i - T_j x_j) / l``: the two images' points carried into the
+    reference frame, in pixels of the images (``l`` is the local scale of the transforms at the
+    point, from the starting ones, so that a zoomed-out image counts in its own pixels) and
+    ``rho`` the soft-L1 loss ``2 f^2 (sqrt(1 + |r|^2 / f^2) - 1)`` with ``f = f_scale`` px, on
+    the length of each correspondence's residual. Solved by Levenberg-Marquardt on iteratively
+    reweighted normal equations (:func:`_robust_gauss_newton`), built from the sparse analytic
+    Jacobian (SciPy sparse; each residual involves two images): the normal matrix has 8 rows an
+    image, so a hundred images cost a fraction of a second. The gauge is fixed by the reference. This is the bundle adjustment of
+    Brown and Lowe ("Automatic panoramic image stitching", IJCV 2007, Sec. 4) with homographies
+    in place of rotations, and a robust loss in place of their Huber.
+
+    A pair whose median residual stays above ``max_residual`` after the adjustment disagrees with
+    the others (a wrong verification, or a second plane): it is dropped and the adjustment rerun,
+    unless it is the only link of an image.
+
+    Parameters
+    ----------
+    transforms : dict
+        Starting transforms ``{k: (3, 3)}`` of the connected images into the reference (the
+        spanning tree's chain).
+    reference : int
+    correspondences : dict
+        ``{(i, j): ((M, 2) points of image i, (M, 2) points of image j)}`` for verified pairs of
+        images in ``transforms``.
+    sizes : list of (width, height)
+
+    Returns
+    -------
+    Adjustment
+
+    Raises
+    ------
+    InvalidInputError
+        The reference not among the transforms, or a pair naming an image that is not.
+    """
+    from scipy.sparse import csr_matrix
+
+    if reference not in transforms:
+        raise InvalidInputError(f"adjust_transforms: the reference {reference} has no transform")
+    for (i, j) in correspondences:
+        if i not in transforms or j not in transforms:
+            raise InvalidInputError(f"adjust_transforms: pair ({i}, {j}) names an image without a transform")
+    free = sorted(k for k in transforms if k != reference)
+    col = {k: 8 * c for c, k in enumerate(free)}
+    N = {k: _normaliser(*sizes[k]) for k in transforms}
+    N_ref_inv = np.linalg.inv(N[reference])
+    s_ref = 1.0 / N[reference][0, 0]
+
+    def to_param(T, k):
+        A = N[reference] @ T @ np.linalg.inv(N[k])
+        return (A / A[2, 2]).ravel()[:8]
+
+    x0 = np.concatenate([to_param(transforms[k], k) for k in free]) if free else np.zeros(0)
+
+    slot = {k: s for s, k in enumerate(sorted(transforms))}
+    free_slots = np.array([slot[k] for k in free], np.int64)
+
+    def matrices(x):
+        """Every image's A as one (n_images, 3, 3) array, in ``slot`` order."""
+        A = np.tile(np.eye(3), (len(slot), 1, 1))
+        if len(free):
+            A[free_slots] = np.concatenate([x.reshape(-1, 8), np.ones((len(free), 1))], axis=1).reshape(-1, 3, 3)
+        return A
+
+    pairs = sorted(correspondences)
+
+    def build(pairs):
+        ii, jj, zi, zj, scale, pid = [], [], [], [], [], []
+        for p, (i, j) in enumerate(pairs):
+            pa, pb = correspondences[(i, j)]
+            m = len(pa)
+            ii.append(np.full(m, i))
+            jj.append(np.full(m, j))
+            zi.append(pa @ N[i][:2, :2].T + N[i][:2, 2])
+            zj.append(pb @ N[j][:2, :2].T + N[j][:2, 2])
+            # Local scale (ref px per image px) of the starting transforms at each point: the
+            # residual is divided by it, so it reads in pixels of the images.
+            li = _local_scale(transforms[i], pa)
+            lj = _local_scale(transforms[j], pb)
+            scale.append(np.sqrt(li * lj))
+            pid.append(np.full(m, p))
+        cat = np.concatenate
+        to_slot = np.vectorize(slot.get, otypes=[np.int64])  # once per image pair's block, below
+        ii, jj = cat(ii), cat(jj)
+        return to_slot(ii) if len(ii) else ii, to_slot(jj) if len(jj) else jj, cat(zi), cat(zj), cat(scale), cat(pid)
+
+    def problem(pairs):
+        ii, jj, zi, zj, scale, pid = build(pairs)
+        c = s_ref / scale
+        M = len(ii)
+
+        # Column of each image's first parameter, by slot (-1: the reference, fixed).
+        first = np.full(len(slot), -1, np.int64)
+        for k in free:
+            first[slot[k]] = col[k]
+
+        def residual(x):
+            A = matrices(x)
+            ui, vi, _ = _project(A[ii], zi)
+            uj, vj, _ = _project(A[jj], zj)
+            return np.concatenate([c * (ui - uj), c * (vi - vj)])
+
+        def jacobian(x):
+            A = matrices(x)
+            rows, cols, vals = [], [], []
+            for sign, idx, z in ((1.0, ii, zi), (-1.0, jj, zj)):
+                u, v, w = _project(A[idx], z)
+                movable = first[idx] >= 0
+                base = first[idx][movable]
+                r = np.arange(M)[movable]
+                g = sign * c[movable] / w[movable]
+                zx, zy = z[movable, 0], z[movable, 1]
+                um, vm = u[movable], v[movable]
+                # d(u)/d(a0, a1, a2, a6, a7) and d(v)/d(a3, a4, a5, a6, a7), a = A's first 8 entries.
+                for off, val in ((0, zx), (1, zy), (2, np.ones_like(zx)), (6, -um * zx), (7, -um * zy)):
+                    rows.append(r)
+                    cols.append(base + off)
+                    vals.append(g * val)
+                for off, val in ((3, zx), (4, zy), (5, np.ones_like(zx)), (6, -vm * zx), (7, -vm * zy)):
+                    rows.append(r + M)
+                    cols.append(base + off)
+                    vals.append(g * val)
+            return csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                              shape=(2 * M, len(x)))
+
+        return residual, jacobian, pid
+
+    def solve(residual, jacobian, x_start):
+        if len(x_start) == 0:
+            return x_start, residual(x_start), 0
+        return _robust_gauss_newton(residual, jacobian, x_start, f_scale, max_nfev)
+
+    if not pairs:
+        return Adjustment(transforms={k: np.asarray(T, float) for k, T in transforms.items()}, residuals={},
+                          dropped=(), rms_before=0.0, rms_after=0.0, evaluations=0, n_points=0)
+    residual, jacobian, pid = problem(pairs)
+    x, r1, nfev = solve(residual, jacobian, x0)
+    med = _pair_medians(r1, pid, len(pairs))
+    dropped = []
+    for p in np.argsort(-med, kind="stable"):  # worst first, never cutting an image off
+        if med[p] <= max_residual:
+            break
+        rest = [q for q in pairs if q != pairs[p] and q not in dropped]
+        if _still_connected(set(transforms), rest):
+            dropped.append(pairs[p])
+    if dropped:
+        pairs = [q for q in pairs if q not in dropped]
+        residual, jacobian, pid = problem(pairs)
+        x, r1, more = solve(residual, jacobian, x)
+        nfev += more
+    r0 = residual(x0)
+    A = matrices(x)
+    out = {}
+    for k in transforms:
+        T = N_ref_inv @ A[slot[k]] @ N[k]
+        out[k] = T / T[2, 2]
+    out[reference] = np.eye(3)
+    med = _pair_medians(r1, pid, len(pairs))
+
+    def rms(r):  # per correspondence: sqrt(mean(rx^2 + ry^2))
+        return float(np.sqrt(np.mean(r**2) * 2)) if len(r) else 0.0
+
+    return Adjustment(transforms=out, residuals={q: float(med[p]) for p, q in enumerate(pairs)},
+                      dropped=tuple(dropped), rms_before=rms(r0), rms_after=rms(r1), evaluations=nfev,
+                      n_points=int(len(pid)))
+
+
+def _robust_gauss_newton(residual, jacobian, x, f_scale: float, max_nfev: int):
+    """Levenberg-Marquardt on iteratively reweighted least squares for the soft-L1 cost of
+    :func:`adjust_transforms` (residuals stacked as all x components, then all y components):
+    ``(x, residuals, evaluations)``.
+
+    Each step solves ``(J^T W J + lambda diag(J^T W J)) dx = -J^T W r`` with the weights
+    ``w = 1 / sqrt(1 + |r|^2 / f^2)`` of each correspondence (the soft-L1 loss's IRLS weights;
+    Triggs et al., "Bundle adjustment - a modern synthesis", 2000, Sec. 3.3), accepts it when the
+    robust cost drops and adapts lambda (Marquardt 1963). SciPy's ``least_squares`` with the same
+    sparse Jacobian spent hundreds of LSMR iterations a step (0.6 s on a 5x5 grid): the normal
+    matrix is small (8 rows an image), so it is formed and solved directly.
+    """
+    from scipy.sparse import diags
+
+    f2 = f_scale**2
+
+    def cost(r):
+        m = len(r) // 2
+        return float(np.sum(2 * f2 * (np.sqrt(1 + (r[:m] ** 2 + r[m:] ** 2) / f2) - 1)))
+
+    r = residual(x)
+    c = cost(r)
+    nfev, lam = 1, 1e-4
+    while nfev < max_nfev:
+        m = len(r) // 2
+        w = 1.0 / np.sqrt(1 + (r[:m] ** 2 + r[m:] ** 2) / f2)
+        J = jacobian(x)
+        JW = diags(np.concatenate([w, w])) @ J
+        A = (J.T @ JW).toarray()
+        g = JW.T @ r
+        d = np.diag(A).copy()
+        d[d <= 0] = 1.0
+        improved = False
+        while nfev < max_nfev and lam < 1e10:
+            try:
+                step = np.linalg.solve(A + lam * np.diag(d), -g)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            r_new = residual(x + step)
+            nfev += 1
+            c_new = cost(r_new)
+            if np.isfinite(c_new) and c_new < c:
+                improved = True
+                done = c - c_new <= 1e-10 * c or np.linalg.norm(step) <= 1e-10 * (1 + np.linalg.norm(x))
+                x, r, c = x + step, r_new, c_new
+                lam = max(lam / 10, 1e-12)
+                break
+            lam *= 10
+        if not improved or done:
+            break
+    return x, r, nfev
+
+
+def _local_scale(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """sqrt |det J| of the homography ``T`` at each point: its local areal scale, as a length."""
+    h = np.c_[pts, np.ones(len(pts))] @ T.T
+    w = h[:, 2]
+    # det J of x -> pi(T x) is det(T) / w^3 (T scaled so that its third row gives w).
+    d = np.linalg.det(T) / w**3
+    return np.sqrt(np.maximum(np.abs(d), 1e-12))
+
+
+def _pair_medians(r: np.ndarray, pid: np.ndarray, n_pairs: int) -> np.ndarray:
+    M = len(pid)
+    if M == 0:
+        return np.zeros(n_pairs)
+    d = np.hypot(r[:M], r[M:])
+    order = np.argsort(pid, kind="stable")
+    groups = np.split(d[order], np.flatnonzero(np.diff(pid[order])) + 1)
+    med = np.zeros(n_pairs)
+    for p, g in zip(np.unique(pid[order]), groups):
+        med[p] = float(np.median(g))
+    return med
+
+
+def _still_connected(nodes: set, pairs: list) -> bool:
+    adj = {k: [] for k in nodes}
+    for i, j in pairs:
+        adj[i].append(j)
+        adj[j].append(i)
+    start = next(iter(nodes))
+    seen, stack = {start}, [start]
+    while stack:
+        for v in adj[stack.pop()]:
+            if v not in seen:
+                seen.add(v)
+                stack.append(v)
+    return len(seen) == len(nodes)
+
+
+def _has_loop(nodes: set, pairs: list) -> bool:
+    """Whether the verified pairs among ``nodes`` contain a cycle (more pairs than a tree has)."""
+    return len([p for p in pairs if p[0] in nodes and p[1] in nodes]) > len(nodes) - 1
+
+
+# ----------------------------------------------------------------------------- pairwise verification
+def _subsample(k: Keypoints, n: int) -> Keypoints:
+    """``n`` features evenly chosen along the detector's order (its strongest first)."""
+    if len(k) <= n:
+        return k
+    idx = np.linspace(0, len(k) - 1, n).astype(np.int64)
+    return Keypoints(k.points[idx], k.sizes[idx], k.descriptors[idx], k.binary, k.scale)
+
+
+def _evenly(n: int, most: int) -> np.ndarray:
+    return np.arange(n) if n <= most else np.linspace(0, n - 1, most).astype(np.int64)
+
+
+def verify_pair(state: tuple, i: int, j: int, escalate: bool):
+    """Verify one pair of a mosaic: ``(edge record, H(i -> j) or None, inlier correspondences or
+    None)``. ``state = (images, features, prescreen features, config, seed)``; a pure function of
+    it, so that any worker, local or remote, gives the same answer."""
+    images, feats, small, cfg, rng = state
+    pcfg = cfg.pipeline
+    if not escalate:
+        cfg = dataclasses.replace(cfg, pipeline=dataclasses.replace(pcfg, escalate=False))
+        # Pre-screen (PipelineConfig.stitch_prescreen_*): pairs that share nothing are common.
+        if len(match(small[i], small[j], cfg.matching)) < pcfg.stitch_prescreen_matches:
+            return {"i": i, "j": j, "verdict": "failed", "n_inliers": 0,
+                    "error": f"no overlap (fewer than {pcfg.stitch_prescreen_matches} matches among "
+                             f"{pcfg.stitch_prescreen_features} features each)"}, None, None
+    try:
+        pair = align_pair(images[i], images[j], cfg, rng=rng, keypoints=(feats[i], feats[j]))
+    except EstimationError as exc:
+        return {"i": i, "j": j, "verdict": "failed", "n_inliers": 0, "error": str(exc)}, None, None
+    edge = {"i": i, "j": j, "verdict": pair.verdict, "n_inliers": pair.robust.n_inliers,
+            "reasons": list(pair.quality.reasons), "escalated": pair.escalated,
+            "tracked": pair.detector.endswith("+track")}
+    if pair.verdict != "ok":
+        return edge, None, None
+    inl = np.flatnonzero(pair.robust.inliers)
+    keep = inl[_evenly(len(inl), pcfg.stitch_adjust_points)]
+    return edge, pair.H, (pair.points_a[keep].copy(), pair.points_b[keep].copy())
+
+
+_STATE = None  # a pool worker's copy of the mosaic's state, sent once by the pool's set-up
+
+
+def _set_state(state):
+    global _STATE
+    _STATE = state
+
+
+def _pool_verify(i, j, escalate):
+    return verify_pair(_STATE, i, j, escalate)
+
+
+def _dask_verify(state, i, j, escalate):
+    from ._workers import init_worker
+
+    init_worker()
+    return verify_pair(state, i, j, escalate)
+
+
+class _Verifier:
+    """Runs :func:`verify_pair` over lists of pairs: here, on a spawned process pool (the state
+    sent once per worker) or on a dask cluster (the state scattered once); results in the order
+    of the pairs whatever order they finish in, so the mosaic does not depend on the executor."""
+
+    def __init__(self, state, workers: int = 1, scheduler: str | None = None):
+        self.state, self.workers, self.scheduler = state, workers, scheduler
+        self.pool = self.client = self.remote = None
+
+    def __enter__(self):
+        from ._workers import dask_client, new_pool
+
+        if self.scheduler:
+            self.client = dask_client(self.scheduler)
+            self.remote = self.client.scatter(self.state, broadcast=True)
+        elif self.workers > 1:
+            self.pool = new_pool(self.workers, _set_state, (self.state,))
+        return self
+
+    def __exit__(self, *exc):
+        if self.pool is not None:
+            self.pool.shutdown(wait=False, cancel_futures=True)
+        if self.client is not None:
+            self.client.close()
+
+    def run(self, pairs: list, escalate: bool, progress=None) -> list:
+        out = [None] * len(pairs)
+        if self.client is not None:
+            from distributed import as_completed
+
+            futs = {self.client.submit(_dask_verify, self.remote, i, j, escalate, pure=False): n
+                    for n, (i, j) in enumerate(pairs)}
+            done = as_completed(futs)
+        elif self.pool is not None:
+            from concurrent.futures import as_completed
+
+            futs = {self.pool.submit(_pool_verify, i, j, escalate): n for n, (i, j) in enumerate(pairs)}
+            done = as_completed(futs)
+        else:
+            futs, done = None, None
+        if futs is None:
+            for n, (i, j) in enumerate(pairs):
+                out[n] = verify_pair(self.state, i, j, escalate)
+                if progress is not None:
+                    progress(out[n][0])
+            return out
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            for f in done:
+                out[futs[f]] = f.result()
+                if progress is not None:
+                    progress(out[futs[f]][0])
+        except BrokenProcessPool as exc:
+            raise HomogError("stitch: a worker process died (out of memory, or killed); each worker holds "
+                             "every image: try fewer --workers") from exc
+        return out
+
+
+def _detect_all(images: list, cfg: Config, workers: int) -> list:
+    """Features of every image, on ``workers`` threads (OpenCV's detectors release the GIL)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    # At the registration scale (work_megapixels) capped further by stitch_detect_scale (half
+    # size by default: detection is the dearest step), which relies on tracking at full
+    # resolution for the precision, so it applies only with tracking.
+    cap = cfg.pipeline.stitch_detect_scale if cfg.pipeline.track else 1.0
+
+    def one(img):
+        grey, mask = to_grey(img)
+        return detect(grey, cfg.features, mask, max_scale=cap)
+
+    if workers <= 1 or len(images) < 2:
+        return [one(img) for img in images]
+    with ThreadPoolExecutor(max_workers=workers) as ex:
+        return list(ex.map(one, images))
+
+
+def stitch_images(images: list, config: Config | None = None, *, reference: int | None = None,
+                  blend: str = "feather", gain: bool = False, crop: bool = False, seams: bool = False,
+                  partial: bool = False, names: list[str] | None = None, rng=0, progress=None, workers: int = 1,
+                  scheduler: str | None = None) -> StitchResult:
+    """Stitch two or more images of a plane into one mosaic.
+
+    1. Features once per image.
+    2. Candidate pairs (:func:`candidate_pairs`): every pair of up to
+       ``stitch_max_partners + 1`` images, else those the features vote for
+       (:func:`~homog_cli.features.image_votes`).
+    3. Each verified by :func:`align_pair` without escalation, after a pre-screen on a few
+       hundred features; a pair counts when its verdict is ``ok`` (a ``suspect`` pair would bend
+       the whole chain).
+    4. The maximum spanning tree of verified inlier counts chains every image to the reference
+       (``reference``, else the image with the most verified inliers); the pairs it then places
+       over each other by at least ``stitch_min_overlap`` and not yet tried are verified too
+       (loop closures the votes missed), and images still unconnected get their pairs escalated.
+    5. :func:`adjust_transforms` over every verified pair when they contain a loop
+       (``stitch_adjust``).
+    6. Composition by :func:`homog_cli.stitching.mosaic`.
+
+    ``workers > 1`` verifies pairs on a spawned process pool (and detects on as many threads);
+    ``scheduler`` (a dask.distributed address or scheduler file) on a cluster. Every pair is
+    verified with the same seed and the results are used in the pairs' order, so the mosaic is the
+    same for any executor. ``progress``, when given, is called with each pair's edge record as it
+    is verified.
+
+    Raises
+    ------
+    InvalidInputError
+        Fewer than two images, a reference out of range, ``workers < 1``.
     EstimationError
         Images that connect to nothing (named), unless ``partial``, which leaves them out.
     CanvasError
         A horizon through an image or a canvas above ``config.pipeline.max_pixels``.
     """
-    from .stitching import mosaic
+    from .stitching import footprint_overlap, mosaic
 
     cfg = config or Config()
+    pcfg = cfg.pipeline
     n = len(images)
     names = names or [f"image {i}" for i in range(n)]
     if n < 2:
         raise InvalidInputError(f"stitch: expected at least two images, got {n}")
     if reference is not None and not 0 <= reference < n:
         raise InvalidInputError(f"stitch: reference {reference} is not an image index (0..{n - 1})")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise InvalidInputError(f"stitch: expected workers >= 1, got {workers!r}")
     t0 = time.perf_counter()
-    H_pair, weights, edges = {}, {}, {}
+    sizes = [(im.shape[1], im.shape[0]) for im in images]
+    feats = _detect_all(images, cfg, workers)
+    small = [_subsample(f, pcfg.stitch_prescreen_features) for f in feats]
+    t_detect = time.perf_counter()
+    if n <= pcfg.stitch_max_partners + 1:
+        candidates, why = candidate_pairs(np.zeros((n, n)), pcfg.stitch_max_partners), "all"
+    else:
+        candidates = candidate_pairs(image_votes(small), pcfg.stitch_max_partners, pcfg.stitch_prescreen_matches)
+        why = "votes"
+    H_pair, weights, edges, corr = {}, {}, {}, {}
 
-    # Features once per image, not once per pair, at the registration scale (work_megapixels)
-    # capped further by stitch_detect_scale (half size by default: detection is the dearest
-    # step), which relies on tracking at full resolution for the precision, so it applies only
-    # with tracking.
-    feats = []
-    cap = cfg.pipeline.stitch_detect_scale if cfg.pipeline.track else 1.0
-    for img in images:
-        grey, mask = to_grey(img)
-        feats.append(detect(grey, cfg.features, mask, max_scale=cap))
-
-    def subsample(k: Keypoints, n: int = cfg.pipeline.stitch_prescreen_features) -> Keypoints:
-        if len(k) <= n:
-            return k
-        idx = np.linspace(0, len(k) - 1, n).astype(np.int64)
-        return Keypoints(k.points[idx], k.sizes[idx], k.descriptors[idx], k.binary, k.scale)
-
-    small = [subsample(f) for f in feats]
-
-    def overlaps(i, j) -> bool:
-        # Pre-screen (PipelineConfig.stitch_prescreen_*): pairs that share nothing are common.
-        return len(match(small[i], small[j], cfg.matching)) >= cfg.pipeline.stitch_prescreen_matches
-
-    def try_pair(i, j, pair_cfg):
-        _verify_pair(i, j, pair_cfg)
-        if progress is not None:
-            progress(edges[(i, j)])
-
-    def _verify_pair(i, j, pair_cfg):
-        if pair_cfg is cheap and not overlaps(i, j):
-            edges[(i, j)] = {"i": i, "j": j, "verdict": "failed", "n_inliers": 0,
-                             "error": f"no overlap (fewer than {cfg.pipeline.stitch_prescreen_matches} matches among "
-                                      f"{cfg.pipeline.stitch_prescreen_features} features each)"}
-            return
-        try:
-            pair = align_pair(images[i], images[j], pair_cfg, rng=rng, keypoints=(feats[i], feats[j]))
-        except EstimationError as exc:
-            edges[(i, j)] = {"i": i, "j": j, "verdict": "failed", "n_inliers": 0, "error": str(exc)}
-            return
-        edges[(i, j)] = {"i": i, "j": j, "verdict": pair.verdict, "n_inliers": pair.robust.n_inliers,
-                         "reasons": list(pair.quality.reasons), "escalated": pair.escalated,
-                         "tracked": pair.detector.endswith("+track")}
-        if pair.verdict == "ok":
-            H_pair[(i, j)] = pair.H
-            weights[(i, j)] = pair.robust.n_inliers
-
-    # Most pairs of a strip do not overlap: try every pair the cheap way first, and escalate only
-    # the pairs of images that would otherwise connect to nothing. Every verified pair is tracked:
-    # tracking only the spanning tree's pairs (weights from the feature inliers) made boat's six
-    # 1.5 s faster but chained graf's through worse pairs (views 4-6 off their truth by 2.9-4.5 px
-    # against 1.0-3.5 px).
-    cheap = dataclasses.replace(cfg, pipeline=dataclasses.replace(cfg.pipeline, escalate=False))
-    for i in range(n):
-        for j in range(i + 1, n):
-            try_pair(i, j, cheap)
+    def record(pairs, results, how):
+        for (i, j), (edge, H, c) in zip(pairs, results):
+            edge["candidate"] = how if (i, j) not in edges else edges[(i, j)]["candidate"]
+            edges[(i, j)] = edge
+            if H is not None:
+                H_pair[(i, j)], weights[(i, j)], corr[(i, j)] = H, edge["n_inliers"], c
 
     def tree():
         ref = reference
@@ -195,12 +694,23 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
             ref = int(np.argmax(score))
         return ref, _spanning_tree(n, weights, ref)
 
-    ref, parent = tree()
-    if cfg.pipeline.escalate and len(parent) < n:
-        for (i, j) in list(edges):
-            if (i not in parent or j not in parent) and (i, j) not in H_pair:
-                try_pair(i, j, cfg)
+    state = (images, feats, small, cfg, rng)
+    with _Verifier(state, workers, scheduler) as verifier:
+        record(candidates, verifier.run(candidates, False, progress), why)
         ref, parent = tree()
+        # Loop closures: pairs the verified ones place over each other, not tried yet.
+        T = _chain(parent, ref, H_pair)
+        ov = footprint_overlap([T.get(k) for k in range(n)], sizes)
+        more = [(i, j) for i in range(n) for j in range(i + 1, n)
+                if ov[i, j] >= pcfg.stitch_min_overlap and (i, j) not in edges]
+        if more:
+            record(more, verifier.run(more, False, progress), "overlap")
+            ref, parent = tree()
+        if pcfg.escalate and len(parent) < n:
+            retry = [(i, j) for (i, j) in sorted(edges)
+                     if (i not in parent or j not in parent) and (i, j) not in H_pair]
+            record(retry, verifier.run(retry, True, progress), None)
+            ref, parent = tree()
     reference = ref
     edges = [edges[k] for k in sorted(edges)]
     t1 = time.perf_counter()
@@ -211,25 +721,32 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
         raise StitchError("these images connect to no other: " + "; ".join(_describe(u) for u in unconnected)
                           + " (partial=True stitches the rest)", unconnected=unconnected, pairs=named,
                           n_images=n, n_connected=n - len(skipped))
-    # Chain homographies along the tree: T[child] = T[parent] @ H(child -> parent).
-    T = {reference: np.eye(3)}
-    order = [reference]
-    while len(order) < len(parent):
-        for child, par in parent.items():
-            if child not in T and par in T:
-                H_cp = np.linalg.inv(H_pair[(par, child)]) if (par, child) in H_pair else H_pair[(child, par)]
-                T[child] = T[par] @ H_cp
-                order.append(child)
+    T = _chain(parent, reference, H_pair)
     used = tuple(sorted(T))
-    tree = {(min(c, p), max(c, p)) for c, p in parent.items() if p is not None}
+    in_tree = {(min(c, p), max(c, p)) for c, p in parent.items() if p is not None}
     for e in edges:
-        e["in_tree"] = (e["i"], e["j"]) in tree
+        e["in_tree"] = (e["i"], e["j"]) in in_tree
+    adjustment = None
+    verified = [p for p in sorted(corr) if p[0] in T and p[1] in T]
+    if pcfg.stitch_adjust and _has_loop(set(T), verified):
+        adj = adjust_transforms(T, reference, {p: corr[p] for p in verified}, sizes)
+        T = adj.transforms
+        adjustment = adj.to_dict()
+        for e in edges:
+            p = (e["i"], e["j"])
+            if p in adj.residuals:
+                e["residual_px"] = round(adj.residuals[p], 4)
+            if p in adj.dropped:
+                e["adjusted"] = False
+    t2 = time.perf_counter()
     pano, T0 = mosaic([images[k] for k in used], [T[k] for k in used], blend=blend, gain=gain, crop=crop,
-                      seams=seams, max_pixels=cfg.pipeline.max_pixels, names=[names[k] for k in used])
+                      seams=seams, max_pixels=pcfg.max_pixels, names=[names[k] for k in used])
     transforms = [None] * n
     for k in used:
         transforms[k] = T0 @ T[k]
-    t2 = time.perf_counter()
+    t3 = time.perf_counter()
     return StitchResult(pano=pano, transforms=transforms, reference=reference, used=used, skipped=skipped,
-                        edges=tuple(edges), timings={"pairs": (t1 - t0) * 1e3, "compose": (t2 - t1) * 1e3,
-                                                     "total": (t2 - t0) * 1e3})
+                        edges=tuple(edges), timings={"features": (t_detect - t0) * 1e3, "pairs": (t1 - t_detect) * 1e3,
+                                                     "adjust": (t2 - t1) * 1e3, "compose": (t3 - t2) * 1e3,
+                                                     "total": (t3 - t0) * 1e3},
+                        adjustment=adjustment)

@@ -13,7 +13,7 @@ from .errors import CanvasError, InvalidInputError
 from .features import to_bgr8
 from .geometry import apply_homography, check_homography, pixel_scale, translation
 
-__all__ = ["warp_image", "warp_to_canvas", "overlay", "outline", "canvas_bounds", "mosaic"]
+__all__ = ["warp_image", "warp_to_canvas", "overlay", "outline", "canvas_bounds", "footprint_overlap", "mosaic"]
 
 _INTERP = {"nearest": 0, "linear": 1, "cubic": 2, "lanczos": 4, "area": 3}
 
@@ -183,6 +183,42 @@ def plan_canvas(sizes: list[tuple[int, int]], transforms: list[np.ndarray], max_
                           f"{names[big]} spreads the most")
     _check_canvas(w, h, max_pixels, "mosaic")
     return w, h, translation(-ox, -oy)
+
+
+def footprint_overlap(transforms: list, sizes: list) -> np.ndarray:
+    """``(n, n)`` overlap of the images' footprints placed by ``transforms`` (each image into one
+    common frame; None for an image not placed): the area of the intersection over the smaller
+    footprint's area, 0 where an image is not placed or its footprint is not a convex
+    quadrilateral in front of the camera (a horizon through it)."""
+    import cv2
+
+    n = len(transforms)
+    quads, areas = [None] * n, np.zeros(n)
+    for k, (T, (w, h)) in enumerate(zip(transforms, sizes)):
+        if T is None:
+            continue
+        c = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
+        hom = np.c_[c, np.ones(4)] @ np.asarray(T, np.float64).T
+        if np.any(hom[:, 2] <= 0):
+            continue
+        q = (hom[:, :2] / hom[:, 2:]).astype(np.float32)
+        if not cv2.isContourConvex(q):
+            continue
+        quads[k], areas[k] = q, abs(cv2.contourArea(q))
+    box = np.array([[q[:, 0].min(), q[:, 1].min(), q[:, 0].max(), q[:, 1].max()] if q is not None
+                     else [np.inf, np.inf, -np.inf, -np.inf] for q in quads]) if n else np.zeros((0, 4))
+    out = np.zeros((n, n))
+    for i in range(n):  # pairs whose bounding boxes meet only: a few per image in a grid
+        if quads[i] is None:
+            continue
+        meet = np.flatnonzero((box[:, 0] < box[i, 2]) & (box[:, 2] > box[i, 0]) & (box[:, 1] < box[i, 3])
+                              & (box[:, 3] > box[i, 1]))
+        for j in meet[meet > i]:
+            if quads[j] is None:
+                continue
+            area, _ = cv2.intersectConvexConvex(quads[i], quads[j])
+            out[i, j] = out[j, i] = max(0.0, area) / max(1e-9, min(areas[i], areas[j]))
+    return out
 
 
 def _footprint_roi(H: np.ndarray, w_img: int, h_img: int, W: int, H_c: int):

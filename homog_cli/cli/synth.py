@@ -9,6 +9,16 @@ import click
 from ._common import handle_errors, log, main
 
 
+def parse_grid(spec: str) -> tuple[int, int]:
+    """``"5x5"`` -> ``(5, 5)``; InvalidInputError otherwise."""
+    from ..errors import InvalidInputError
+
+    parts = spec.lower().replace("×", "x").split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() and int(p) > 0 for p in parts):
+        raise InvalidInputError(f"--grid: expected ROWSxCOLS with positive integers (e.g. 5x5), got {spec!r}")
+    return int(parts[0]), int(parts[1])
+
+
 @main.command()
 @click.option("-o", "--output", "out_dir", required=True, type=click.Path(),
               help="Folder to write the pairs and manifest.csv into.")
@@ -21,14 +31,21 @@ from ._common import handle_errors, log, main
 @click.option("--grey", is_flag=True, help="Single-channel images (smaller files).")
 @click.option("--views", default=2, show_default=True, type=int,
               help="Views per scene; above 2, a strip of overlapping views with the truth of each to view 0.")
+@click.option("--grid", default=None, metavar="RxC",
+              help="A grid of R rows and C columns of overlapping views per scene (e.g. 5x5), with the truth "
+                   "of each view to the centre view.")
+@click.option("--overlap", default=0.5, show_default=True, type=float,
+              help="Fraction of a view shared with its neighbour (strips and grids).")
 @handle_errors
 def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: int, grey: bool,
-          views: int) -> None:
+          views: int, grid: str | None, overlap: float) -> None:
     """Render synthetic pairs of a textured plane with their ground-truth H.
 
     Writes OUT/ID/a.png, OUT/ID/b.png, OUT/ID/truth.json per pair and OUT/manifest.csv
-    (columns id,a,b,truth; paths relative to OUT). With --views K (K != 2): OUT/ID/view0..K-1.png,
-    OUT/ID/strip.json (the H of each view to view 0) and a manifest of consecutive pairs.
+    (columns id,a,b,truth; paths relative to OUT). With --views K (K != 2) or --grid RxC:
+    OUT/ID/view0..png (a grid row by row), OUT/ID/views.json (the H of each view into the
+    reference view: view 0 of a strip, the centre of a grid), OUT/ID/pairI-J.json for each pair of
+    neighbours and a manifest of those pairs.
     """
     from ..errors import InvalidInputError
     from ..io import check_output_dir, write_manifest, write_synthetic_pair
@@ -38,15 +55,23 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
         raise InvalidInputError(f"--count: expected a positive integer, got {count}")
     presets = parse_presets(preset)
     out = check_output_dir(out_dir)
-    if views != 2:
-        from ..io import write_synthetic_strip
-        from ..synthetic import iter_strips
+    if grid is not None and views != 2:
+        raise InvalidInputError("--grid and --views: give one layout, not both")
+    if grid is not None or views != 2:
+        from ..io import write_synthetic_views
+        from ..synthetic import iter_views
 
+        layout = parse_grid(grid) if grid is not None else (1, views)
         rows = []
-        for strip_id, strip in iter_strips(count, presets, seed, views=views, width=width, height=height, grey=grey):
-            rows.extend(write_synthetic_strip(out, strip_id, strip))
+        with click.progressbar(length=count, label="rendering", file=sys.stderr,
+                               hidden=not sys.stderr.isatty()) as bar:
+            for scene_id, scene in iter_views(count, presets, seed, layout=layout, width=width, height=height,
+                                              grey=grey, overlap=overlap):
+                rows.extend(write_synthetic_views(out, scene_id, scene))
+                bar.update(1)
         write_manifest(out / "manifest.csv", rows)
-        click.echo(f"wrote {count} strip(s) of {views} views to {out} (manifest {out / 'manifest.csv'})")
+        what = f"grid(s) of {layout[0]}x{layout[1]}" if grid is not None else f"strip(s) of {views}"
+        click.echo(f"wrote {count} {what} views to {out} (manifest {out / 'manifest.csv'})")
         return
     rows = []
     with click.progressbar(length=count, label="rendering", file=sys.stderr,
