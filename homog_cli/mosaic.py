@@ -569,6 +569,8 @@ class _Verifier:
 
     def run(self, pairs: list, escalate: bool, progress=None) -> list:
         out = [None] * len(pairs)
+        if hasattr(progress, "expect"):
+            progress.expect(len(pairs))
         if self.client is not None:
             from distributed import as_completed
 
@@ -645,7 +647,8 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
     ``scheduler`` (a dask.distributed address or scheduler file) on a cluster. Every pair is
     verified with the same seed and the results are used in the pairs' order, so the mosaic is the
     same for any executor. ``progress``, when given, is called with each pair's edge record as it
-    is verified.
+    is verified (and, if it has one, its ``expect(k)`` method with the number of pairs of each
+    stage before the stage runs).
 
     Raises
     ------

@@ -259,28 +259,40 @@ def gain_compensation(images: list[np.ndarray], transforms: list[np.ndarray], si
 
     Minimises ``sum_ij N_ij ((g_i I_ij - g_j I_ji)^2 / sigma_n^2 + (1 - g_i)^2 / sigma_g^2)`` on a
     downscaled canvas (Brown and Lowe, "Automatic panoramic image stitching", IJCV 2007, Sec. 6).
+    Each image is kept over its footprint's rectangle only, and only pairs whose rectangles meet
+    are compared, so memory and time grow with the images and their overlaps, not the canvas
+    times the number of images.
     """
     import cv2
 
     W, Hc = size
     S, w, h = _work_canvas(W, Hc, work_pixels)
-    greys, masks = [], []
-    for img, T in zip(images, transforms):
-        g = cv2.cvtColor(to_bgr8(img), cv2.COLOR_BGR2GRAY).astype(np.float32)
-        greys.append(cv2.warpPerspective(g, S @ T, (w, h), flags=cv2.INTER_LINEAR))
-        masks.append(cv2.warpPerspective(np.ones(g.shape, np.uint8), S @ T, (w, h), flags=cv2.INTER_NEAREST) > 0)
     n = len(images)
+    rois, greys, masks = [], [], []
+    for img, T in zip(images, transforms):
+        ST = S @ T
+        roi = _footprint_roi(ST, img.shape[1], img.shape[0], w, h)
+        g = cv2.cvtColor(to_bgr8(img), cv2.COLOR_BGR2GRAY).astype(np.float32)
+        rois.append(roi)
+        greys.append(_warp_roi(g, ST, roi, cv2.INTER_LINEAR))
+        masks.append(_warp_roi(np.ones(g.shape, np.uint8), ST, roi, cv2.INTER_NEAREST) > 0)
     A = np.zeros((n, n))
     b = np.zeros(n)
     for i in range(n):
+        xi, yi, wi, hi = rois[i]
         for j in range(n):
-            if i == j:
+            xj, yj, wj, hj = rois[j]
+            x0, y0, x1, y1 = max(xi, xj), max(yi, yj), min(xi + wi, xj + wj), min(yi + hi, yj + hj)
+            if i == j or x1 <= x0 or y1 <= y0:
                 continue
-            both = masks[i] & masks[j]
+            mi = masks[i][y0 - yi:y1 - yi, x0 - xi:x1 - xi]
+            mj = masks[j][y0 - yj:y1 - yj, x0 - xj:x1 - xj]
+            both = mi & mj
             N = float(both.sum())
             if N == 0:
                 continue
-            Iij, Iji = float(greys[i][both].mean()), float(greys[j][both].mean())
+            Iij = float(greys[i][y0 - yi:y1 - yi, x0 - xi:x1 - xi][both].mean())
+            Iji = float(greys[j][y0 - yj:y1 - yj, x0 - xj:x1 - xj][both].mean())
             A[i, i] += N * (Iij**2 / sigma_n**2 + 1.0 / sigma_g**2)
             A[i, j] -= N * Iij * Iji / sigma_n**2
             b[i] += N / sigma_g**2
@@ -388,7 +400,7 @@ def mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, blend: str
         warped = _warp_roi(bgr, T, roi, cv2.INTER_LINEAR)
         foot = _warp_roi(np.full(bgr.shape[:2], 255, np.uint8), T, roi, cv2.INTER_NEAREST)
         coverage[y:y + h, x:x + w] |= foot
-        use = foot if seam_masks is None else cv2.bitwise_and(foot, seam_masks[i][y:y + h, x:x + w])
+        use = foot if seam_masks is None else cv2.bitwise_and(foot, _seam_roi(seam_masks[0][i], seam_masks[1], roi))
         if blend == "multiband":
             blender.feed(warped.astype(np.int16), use, (x, y))
             continue
@@ -426,23 +438,40 @@ def mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, blend: str
 
 
 def _seam_masks(images, Tc, size, work_pixels: int = 400_000):
-    """Per-image masks (canvas size, uint8) cut along dynamic-programming seams in the overlaps."""
+    """Per-image masks cut along dynamic-programming seams in the overlaps (OpenCV's
+    DpSeamFinder), on a downscaled canvas: ``(masks, S)``, each mask ``(uint8 array, (x, y))``
+    over the image's rectangle of the work canvas, ``S`` the canvas -> work-canvas scale. Images
+    go to the finder as their rectangles with their corners, and :func:`_seam_roi` brings a mask
+    up to the image's rectangle of the full canvas when it is drawn, so nothing of canvas size is
+    held per image."""
     import cv2
 
     W, Hc = size
     S, w, h = _work_canvas(W, Hc, work_pixels)
-    imgs, masks = [], []
+    imgs, masks, corners = [], [], []
     for im, T in zip(images, Tc):
         bgr = to_bgr8(im)
-        imgs.append(cv2.warpPerspective(bgr, S @ T, (w, h), flags=cv2.INTER_LINEAR).astype(np.float32))
-        masks.append(cv2.UMat(cv2.warpPerspective(np.full(bgr.shape[:2], 255, np.uint8), S @ T, (w, h),
-                                                  flags=cv2.INTER_NEAREST)))
+        ST = S @ T
+        roi = _footprint_roi(ST, bgr.shape[1], bgr.shape[0], w, h)
+        roi = (roi[0], roi[1], max(1, roi[2]), max(1, roi[3]))
+        imgs.append(_warp_roi(bgr, ST, roi, cv2.INTER_LINEAR).astype(np.float32))
+        masks.append(cv2.UMat(_warp_roi(np.full(bgr.shape[:2], 255, np.uint8), ST, roi, cv2.INTER_NEAREST)))
+        corners.append((int(roi[0]), int(roi[1])))
     finder = cv2.detail.DpSeamFinder("COLOR")
-    out = finder.find(imgs, [(0, 0)] * len(imgs), masks)
-    full = []
-    for m in out:
-        m = m.get() if isinstance(m, cv2.UMat) else m
-        big = cv2.resize(m, (W, Hc), interpolation=cv2.INTER_NEAREST)
-        # A little dilation so that the cut still blends across a few pixels.
-        full.append(cv2.dilate(big, np.ones((5, 5), np.uint8)))
-    return full
+    out = finder.find(imgs, corners, masks)
+    return [(m.get() if isinstance(m, cv2.UMat) else m, c) for m, c in zip(out, corners)], S
+
+
+def _seam_roi(small, S: np.ndarray, roi) -> np.ndarray:
+    """A work-canvas seam mask ``(mask, (x0, y0))`` resampled (nearest) into the canvas rectangle
+    ``roi`` and dilated a little, so that the cut still blends across a few pixels."""
+    import cv2
+
+    mask, (x0, y0) = small
+    x, y, w, h = roi
+    # Canvas pixel (x + c, y + r) sits at S @ (x + c, y + r) on the work canvas, in the mask at
+    # that minus its corner.
+    M = (translation(-x0, -y0) @ S @ translation(x, y))[:2]
+    big = cv2.warpAffine(mask, M, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return cv2.dilate(big, np.ones((5, 5), np.uint8))

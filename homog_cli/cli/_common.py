@@ -175,6 +175,7 @@ CONFIG_FLAGS = {
     "work_megapixels": ("features", "work_megapixels"), "ratio": ("matching", "ratio"),
     "escalate": ("pipeline", "escalate"), "track": ("pipeline", "track"), "max_pixels": ("pipeline", "max_pixels"),
     "ignore_orientation": ("pipeline", "ignore_orientation"), "detect_scale": ("pipeline", "stitch_detect_scale"),
+    "adjust": ("pipeline", "stitch_adjust"),
 }
 
 
@@ -376,6 +377,10 @@ class _Progress:
         elif self.done == self.total or self.done % self.every == 0 or now - self.last >= 10:
             self.last = now
             log.log(NOTICE, line)
+
+    def expect(self, more: int) -> None:
+        """``more`` items are coming (stitching learns its pairs stage by stage)."""
+        self.total = self.done + int(more)
 
     def close(self) -> None:
         if self.tty and self.done:

@@ -32,13 +32,23 @@ from ._common import (
 @click.option("--detect-scale", type=float, default=None,
               help="Detect features on copies scaled by at most this; tracking restores full precision "
                    "(full size with --no-track). [default: 0.5]")
+@click.option("--adjust/--no-adjust", default=None,
+              help="Adjust every transform jointly over every verified pair when they form loops (grids). "
+                   "[default: on]")
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1),
+              help="Verify pairs on this many worker processes (each holds every image). Same mosaic for any number.")
+@click.option("--scheduler", default=None,
+              help="Verify pairs on a dask.distributed cluster: scheduler address (tcp://host:port) or scheduler file.")
 @pipeline_options
 @handle_errors
-def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, report, cfg, seed):
+def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, report, workers, scheduler, cfg, seed):
     """Stitch two or more IMAGES of a plane into one mosaic.
 
-    Pairwise homographies from the pipeline, the reference chosen (--ref, default the best
-    connected), the others chained to it along a maximum spanning tree of verified inlier counts.
+    Pairwise homographies from the pipeline (every pair of up to 13 images; above, the pairs the
+    images' features vote for, plus those the verified pairs place over each other), the
+    reference chosen (--ref, default the best connected), the others chained to it along a
+    maximum spanning tree of verified inlier counts, then every transform adjusted jointly over
+    every verified pair so that loops close.
     """
     from .. import SCHEMA_VERSION, __version__
     from ..errors import EstimationError, InvalidInputError, StitchError
@@ -64,10 +74,11 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
               for p in images]
     pics = [li.pixels for li in loaded]
     n = len(pics)
-    bar = _Progress(n * (n - 1) // 2, "stitch", unit="pairs", every=10, count="verified")
+    bar = _Progress(n * (n - 1) // 2, "stitch", unit="pairs", every=50, count="verified")
     try:
         result = stitch_images(pics, cfg, reference=reference, blend=blend, gain=gain, crop=crop, seams=seams,
-                               partial=partial, names=list(images), rng=seed, progress=bar)
+                               partial=partial, names=list(images), rng=seed, progress=bar, workers=workers,
+                               scheduler=scheduler)
     except StitchError as exc:
         bar.close()
         # The report is what explains a failure: write it (every pair's verdict), no mosaic.
