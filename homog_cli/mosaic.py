@@ -219,17 +219,19 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
     """Adjust every image's transform into the reference jointly over every verified pair.
 
     Minimises, over the transforms of all images but the reference (8 parameters each, in
-    coordinates normalised per image), ``sum rho(|r|^2)`` over the correspondences ``(x_i, x_j)``
-    of every pair, with ``r = (T_i x_i - T_j x_j) / l``: the two images' points carried into the
-    reference frame, in pixels of the images (``l`` is the local scale of the transforms at the
-    point, from the starting ones, so that a zoomed-out image counts in its own pixels) and
-    ``rho`` the soft-L1 loss ``2 f^2 (sqrt(1 + |r|^2 / f^2) - 1)`` with ``f = f_scale`` px, on
-    the length of each correspondence's residual. Solved by Levenberg-Marquardt on iteratively
-    reweighted normal equations (:func:`_robust_gauss_newton`), built from the sparse analytic
-    Jacobian (SciPy sparse; each residual involves two images): the normal matrix has 8 rows an
-    image, so a hundred images cost a fraction of a second. The gauge is fixed by the reference. This is the bundle adjustment of
-    Brown and Lowe ("Automatic panoramic image stitching", IJCV 2007, Sec. 4) with homographies
-    in place of rotations, and a robust loss in place of their Huber.
+    coordinates normalised per image), ``sum rho(|r|^2)`` over both directions of every
+    correspondence ``(x_i, x_j)`` of every pair, ``r = pi(T_j^-1 T_i x_i) - x_j`` (and ``i``, ``j``
+    swapped): the symmetric transfer error, in pixels of the image it lands in, of the pair's
+    homography implied by the two transforms, with ``rho`` the soft-L1 loss
+    ``2 f^2 (sqrt(1 + |r|^2 / f^2) - 1)``, ``f = f_scale`` px. Solved by Levenberg-Marquardt on
+    iteratively reweighted normal equations (:func:`_robust_gauss_newton`) assembled from the
+    analytic Jacobian pair by pair (each residual involves two images, 16 parameters), so a
+    hundred images cost about a second; the gauge is fixed by the reference. This is the bundle
+    adjustment of Brown and Lowe ("Automatic panoramic image stitching", IJCV 2007, Sec. 4) with
+    homographies in place of rotations. A residual measured in the reference frame instead (both
+    points carried there) is cheaper but ill-posed: it shrinks as images shrink about the
+    reference, and even divided by the local scale it left a 7x7 grid 1.9-12 px off where the
+    transfer error leaves 0.2-0.4 px.
 
     A pair whose median residual stays above ``max_residual`` after the adjustment disagrees with
     the others (a wrong verification, or a second plane): it is dropped and the adjustment rerun,
@@ -255,8 +257,6 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
     InvalidInputError
         The reference not among the transforms, or a pair naming an image that is not.
     """
-    from scipy.sparse import csr_matrix
-
     if reference not in transforms:
         raise InvalidInputError(f"adjust_transforms: the reference {reference} has no transform")
     for (i, j) in correspondences:
@@ -266,7 +266,6 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
     col = {k: 8 * c for c, k in enumerate(free)}
     N = {k: _normaliser(*sizes[k]) for k in transforms}
     N_ref_inv = np.linalg.inv(N[reference])
-    s_ref = 1.0 / N[reference][0, 0]
 
     def to_param(T, k):
         A = N[reference] @ T @ np.linalg.inv(N[k])
@@ -287,76 +286,109 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
     pairs = sorted(correspondences)
 
     def build(pairs):
-        ii, jj, zi, zj, scale, pid = [], [], [], [], [], []
+        ii, jj, zi, zj, pid = [], [], [], [], []
         for p, (i, j) in enumerate(pairs):
             pa, pb = correspondences[(i, j)]
             m = len(pa)
-            ii.append(np.full(m, i))
-            jj.append(np.full(m, j))
+            ii.append(np.full(m, slot[i]))
+            jj.append(np.full(m, slot[j]))
             zi.append(pa @ N[i][:2, :2].T + N[i][:2, 2])
             zj.append(pb @ N[j][:2, :2].T + N[j][:2, 2])
-            # Local scale (ref px per image px) of the starting transforms at each point: the
-            # residual is divided by it, so it reads in pixels of the images.
-            li = _local_scale(transforms[i], pa)
-            lj = _local_scale(transforms[j], pb)
-            scale.append(np.sqrt(li * lj))
             pid.append(np.full(m, p))
         cat = np.concatenate
-        to_slot = np.vectorize(slot.get, otypes=[np.int64])  # once per image pair's block, below
-        ii, jj = cat(ii), cat(jj)
-        return to_slot(ii) if len(ii) else ii, to_slot(jj) if len(jj) else jj, cat(zi), cat(zj), cat(scale), cat(pid)
+        return cat(ii), cat(jj), cat(zi), cat(zj), cat(pid)
 
     def problem(pairs):
-        ii, jj, zi, zj, scale, pid = build(pairs)
-        c = s_ref / scale
+        ii, jj, zi, zj, pid = build(pairs)
         M = len(ii)
+        px = np.array([1.0 / N[k][0, 0] for k in sorted(transforms)])  # px per normalised unit
+        # Both directions of every correspondence: image i's point carried into j, and back.
+        src = np.concatenate([ii, jj])
+        dst = np.concatenate([jj, ii])
+        zs = np.concatenate([zi, zj])
+        zd = np.concatenate([zj, zi])
+        zs_h = np.c_[zs, np.ones(2 * M)]
+        scale = px[dst]
+
+        def forward(x):
+            A = matrices(x)
+            Ainv = np.linalg.inv(A)
+            y = np.einsum("mab,mb->ma", Ainv[dst], np.einsum("mab,mb->ma", A[src], zs_h))
+            return A, Ainv, y
+
+        def residual(x):
+            _, _, y = forward(x)
+            r = (y[:, :2] / y[:, 2:] - zd) * scale[:, None]
+            return np.concatenate([r[:, 0], r[:, 1]])
 
         # Column of each image's first parameter, by slot (-1: the reference, fixed).
         first = np.full(len(slot), -1, np.int64)
         for k in free:
             first[slot[k]] = col[k]
 
-        def residual(x):
-            A = matrices(x)
-            ui, vi, _ = _project(A[ii], zi)
-            uj, vj, _ = _project(A[jj], zj)
-            return np.concatenate([c * (ui - uj), c * (vi - vj)])
+        # Rows of one (pair, direction) are contiguous: groups for the normal equations' blocks.
+        group = np.concatenate([pid, pid + len(pairs)])
+        starts = np.flatnonzero(np.r_[True, np.diff(group) != 0])
+        ends = np.r_[starts[1:], len(group)]
 
-        def jacobian(x):
-            A = matrices(x)
-            rows, cols, vals = [], [], []
-            for sign, idx, z in ((1.0, ii, zi), (-1.0, jj, zj)):
-                u, v, w = _project(A[idx], z)
-                movable = first[idx] >= 0
-                base = first[idx][movable]
-                r = np.arange(M)[movable]
-                g = sign * c[movable] / w[movable]
-                zx, zy = z[movable, 0], z[movable, 1]
-                um, vm = u[movable], v[movable]
-                # d(u)/d(a0, a1, a2, a6, a7) and d(v)/d(a3, a4, a5, a6, a7), a = A's first 8 entries.
-                for off, val in ((0, zx), (1, zy), (2, np.ones_like(zx)), (6, -um * zx), (7, -um * zy)):
-                    rows.append(r)
-                    cols.append(base + off)
-                    vals.append(g * val)
-                for off, val in ((3, zx), (4, zy), (5, np.ones_like(zx)), (6, -vm * zx), (7, -vm * zy)):
-                    rows.append(r + M)
-                    cols.append(base + off)
-                    vals.append(g * val)
-            return csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                              shape=(2 * M, len(x)))
+        def normal(x, w):
+            """``(J^T W J, J^T W r)`` built block by block: every residual involves two images'
+            8 parameters, so the normal matrix is assembled from one 8x8 product per pair and
+            direction instead of a sparse Jacobian (which cost 4 s a solve on a 10x10 grid).
+            ``w`` weighs each correspondence's direction (both components)."""
+            # y = A_dst^-1 A_src z: dy/dA_src[a, b] = A_dst^-1[:, a] z_b and
+            # dy/dA_dst[a, b] = -A_dst^-1[:, a] y_b; then the projection's derivative.
+            _, Ainv, y = forward(x)
+            G = Ainv[dst]
+            inv_w = 1.0 / y[:, 2]
+            pu, pv = y[:, 0] * inv_w, y[:, 1] * inv_w
+            r = np.stack([(pu - zd[:, 0]) * scale, (pv - zd[:, 1]) * scale], axis=1)  # (m, 2)
+            s_ = scale * inv_w
+            # The 8 parameters are A's entries (a, b) in row-major order, A[2, 2] = 1 excluded.
+            a_idx = np.array([0, 0, 0, 1, 1, 1, 2, 2])
+            b_idx = np.array([0, 1, 2, 0, 1, 2, 0, 1])
+            Ga = G[:, :, a_idx]  # (m, 3, 8)
+            blocks = []
+            for factor in (zs_h, -y):
+                dy = Ga * factor[:, None, b_idx]
+                Jb = np.empty((len(y), 2, 8))
+                Jb[:, 0] = s_[:, None] * (dy[:, 0] - pu[:, None] * dy[:, 2])
+                Jb[:, 1] = s_[:, None] * (dy[:, 1] - pv[:, None] * dy[:, 2])
+                blocks.append(Jb)
+            Js, Jd = blocks
+            Js_w, Jd_w = Js * w[:, None, None], Jd * w[:, None, None]
+            H = np.zeros((len(x), len(x)))
+            g = np.zeros(len(x))
+            for s0, s1 in zip(starts, ends):  # one (pair, direction) at a time: ~2 per verified pair
+                cs, cd = first[src[s0]], first[dst[s0]]
+                A_s = Js_w[s0:s1].reshape(-1, 8)
+                A_d = Jd_w[s0:s1].reshape(-1, 8)
+                B_s, B_d = Js[s0:s1].reshape(-1, 8), Jd[s0:s1].reshape(-1, 8)
+                rr = r[s0:s1].reshape(-1)
+                if cs >= 0:
+                    H[cs:cs + 8, cs:cs + 8] += A_s.T @ B_s
+                    g[cs:cs + 8] += A_s.T @ rr
+                if cd >= 0:
+                    H[cd:cd + 8, cd:cd + 8] += A_d.T @ B_d
+                    g[cd:cd + 8] += A_d.T @ rr
+                if cs >= 0 and cd >= 0:
+                    C = A_s.T @ B_d
+                    H[cs:cs + 8, cd:cd + 8] += C
+                    H[cd:cd + 8, cs:cs + 8] += C.T
+            return H, g
 
-        return residual, jacobian, pid
+        return residual, normal, np.concatenate([pid, pid])
 
-    def solve(residual, jacobian, x_start):
+    def solve(residual, normal, x_start):
         if len(x_start) == 0:
             return x_start, residual(x_start), 0
-        return _robust_gauss_newton(residual, jacobian, x_start, f_scale, max_nfev)
+        return _robust_gauss_newton(residual, normal, x_start, f_scale, max_nfev)
 
     if not pairs:
         return Adjustment(transforms={k: np.asarray(T, float) for k, T in transforms.items()}, residuals={},
                           dropped=(), rms_before=0.0, rms_after=0.0, evaluations=0, n_points=0)
-    residual, jacobian, pid = problem(pairs)
-    x, r1, nfev = solve(residual, jacobian, x0)
+    residual, normal, pid = problem(pairs)
+    x, r1, nfev = solve(residual, normal, x0)
     med = _pair_medians(r1, pid, len(pairs))
     dropped = []
     for p in np.argsort(-med, kind="stable"):  # worst first, never cutting an image off
@@ -367,8 +399,8 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
             dropped.append(pairs[p])
     if dropped:
         pairs = [q for q in pairs if q not in dropped]
-        residual, jacobian, pid = problem(pairs)
-        x, r1, more = solve(residual, jacobian, x)
+        residual, normal, pid = problem(pairs)
+        x, r1, more = solve(residual, normal, x)
         nfev += more
     r0 = residual(x0)
     A = matrices(x)
@@ -387,20 +419,20 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
                       n_points=int(len(pid)))
 
 
-def _robust_gauss_newton(residual, jacobian, x, f_scale: float, max_nfev: int):
+def _robust_gauss_newton(residual, normal, x, f_scale: float, max_nfev: int):
     """Levenberg-Marquardt on iteratively reweighted least squares for the soft-L1 cost of
-    :func:`adjust_transforms` (residuals stacked as all x components, then all y components):
+    :func:`adjust_transforms` (residuals stacked as all x components, then all y components, one
+    weight per (x, y) pair):
     ``(x, residuals, evaluations)``.
 
     Each step solves ``(J^T W J + lambda diag(J^T W J)) dx = -J^T W r`` with the weights
     ``w = 1 / sqrt(1 + |r|^2 / f^2)`` of each correspondence (the soft-L1 loss's IRLS weights;
     Triggs et al., "Bundle adjustment - a modern synthesis", 2000, Sec. 3.3), accepts it when the
-    robust cost drops and adapts lambda (Marquardt 1963). SciPy's ``least_squares`` with the same
-    sparse Jacobian spent hundreds of LSMR iterations a step (0.6 s on a 5x5 grid): the normal
-    matrix is small (8 rows an image), so it is formed and solved directly.
+    robust cost drops and adapts lambda (Marquardt 1963). ``normal(x, w)`` gives
+    ``(J^T W J, J^T W r)``. SciPy's ``least_squares`` with a sparse Jacobian spent hundreds of
+    LSMR iterations a step (0.6 s on a 5x5 grid, where this takes 0.1 s): the normal matrix is
+    small (8 rows an image), so it is formed and solved directly.
     """
-    from scipy.sparse import diags
-
     f2 = f_scale**2
 
     def cost(r):
@@ -413,10 +445,7 @@ def _robust_gauss_newton(residual, jacobian, x, f_scale: float, max_nfev: int):
     while nfev < max_nfev:
         m = len(r) // 2
         w = 1.0 / np.sqrt(1 + (r[:m] ** 2 + r[m:] ** 2) / f2)
-        J = jacobian(x)
-        JW = diags(np.concatenate([w, w])) @ J
-        A = (J.T @ JW).toarray()
-        g = JW.T @ r
+        A, g = normal(x, w)
         d = np.diag(A).copy()
         d[d <= 0] = 1.0
         improved = False
@@ -439,15 +468,6 @@ def _robust_gauss_newton(residual, jacobian, x, f_scale: float, max_nfev: int):
         if not improved or done:
             break
     return x, r, nfev
-
-
-def _local_scale(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """sqrt |det J| of the homography ``T`` at each point: its local areal scale, as a length."""
-    h = np.c_[pts, np.ones(len(pts))] @ T.T
-    w = h[:, 2]
-    # det J of x -> pi(T x) is det(T) / w^3 (T scaled so that its third row gives w).
-    d = np.linalg.det(T) / w**3
-    return np.sqrt(np.maximum(np.abs(d), 1e-12))
 
 
 def _pair_medians(r: np.ndarray, pid: np.ndarray, n_pairs: int) -> np.ndarray:
