@@ -77,16 +77,40 @@ cv2.imwrite(sys.argv[1], pano)
 '''
 
 
-def run_process(cmd: list[str]) -> dict:
-    """Wall time (s), peak RSS (MB) and exit code of one process."""
+# Processes are started by a small launcher, not by the benchmark itself: Linux records the
+# memory high-water mark of the process image an exec replaces (exec_mmap), so a child forked from
+# a benchmark that holds rendered images and mosaics would report at least the benchmark's own
+# peak RSS (measured: 958 MB for a cv2.Stitcher run whose own peak is a third of that).
+LAUNCHER = r"""
+import json, os, subprocess, sys, time
+for line in sys.stdin:
+    cmd = json.loads(line)
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    err = proc.stderr.read().decode(errors="replace")  # to EOF first: a full pipe would block it
+    proc.stderr.close()
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t0
-    err = proc.stderr.read().decode(errors="replace")
-    proc.stderr.close()
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    return {"s": wall, "mb": usage.ru_maxrss / 1024.0, "code": proc.returncode, "stderr": err[-300:]}
+    print(json.dumps({"s": wall, "mb": usage.ru_maxrss / 1024.0, "code": os.waitstatus_to_exitcode(status),
+                      "stderr": err[-300:]}), flush=True)
+"""
+_launcher = None
+
+
+def start_launcher() -> None:
+    """Start the launcher now, while this process is small (call it first thing)."""
+    global _launcher
+    if _launcher is None:
+        _launcher = subprocess.Popen([sys.executable, "-c", LAUNCHER], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, text=True)
+
+
+def run_process(cmd: list[str]) -> dict:
+    """Wall time (s), peak RSS (MB) and exit code of one process, started by the launcher."""
+    start_launcher()
+    _launcher.stdin.write(json.dumps([str(c) for c in cmd]) + "\n")
+    _launcher.stdin.flush()
+    return json.loads(_launcher.stdout.readline())
 
 
 def homog_cmd() -> list[str]:
@@ -220,6 +244,7 @@ def bench_stitch(tmp: Path) -> None:
 
 
 def main() -> None:
+    start_launcher()
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", default="small,large,stitch", help="comma-separated: small, large, stitch")
     ap.add_argument("--sizes", default="12,27", help="large copies, MP (12 -> 4000 px, 27 -> 6000 px long side)")

@@ -253,6 +253,10 @@ class PipelineConfig:
     stitch_prescreen_matches : int
         A pair goes on to full verification with at least this many pre-screen matches (a real
         overlap keeps 12 or more of 600 on the synthetic strips).
+    stitch_prescreen_inliers : int
+        ... and with at least this many of them consistent with one homography (at twice the
+        threshold): look-alike blobs give matches, not a consensus (7 at most between views of a
+        grid that share nothing, 12 or more between neighbours).
     stitch_max_partners : int
         Stitching more than ``stitch_max_partners + 1`` images verifies, for each image, only the
         images that its features vote for most (:func:`homog_cli.features.image_votes`), at most
@@ -279,6 +283,7 @@ class PipelineConfig:
     stitch_detect_scale: float = 0.5
     stitch_prescreen_features: int = 600
     stitch_prescreen_matches: int = 12
+    stitch_prescreen_inliers: int = 10
     stitch_max_partners: int = 12
     stitch_min_overlap: float = 0.1
     stitch_adjust: bool = True
@@ -294,7 +299,8 @@ class PipelineConfig:
             raise InvalidInputError(f"max_pixels: expected a positive integer, got {self.max_pixels!r}")
         if isinstance(self.track_points, bool) or not isinstance(self.track_points, int) or self.track_points < 8:
             raise InvalidInputError(f"track_points: expected an integer >= 8, got {self.track_points!r}")
-        for name in ("stitch_prescreen_features", "stitch_prescreen_matches", "stitch_max_partners",
+        for name in ("stitch_prescreen_features", "stitch_prescreen_matches", "stitch_prescreen_inliers",
+                     "stitch_max_partners",
                      "stitch_adjust_points"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 4:

@@ -40,6 +40,7 @@ __all__ = [
     "read_points",
     "read_image",
     "load_image",
+    "load_images",
     "LoadedImage",
     "image_header",
     "apply_orientation",
@@ -601,7 +602,7 @@ def image_header(path) -> tuple[str, tuple[int, int], int, list[str]]:
                     w, h = max(w, im.size[0]), max(h, im.size[1])
                 orientation = 1
                 try:
-                    orientation = int(im.getexif().get(_EXIF_ORIENTATION, 1) or 1)
+                    orientation = int(_exif(im, fmt).get(_EXIF_ORIENTATION, 1) or 1)
                 except Exception as exc:  # noqa: BLE001 - any corrupt EXIF block is ignored
                     notes.append(f"{path}: unreadable EXIF block ignored ({type(exc).__name__})")
                 if orientation not in range(1, 9):
@@ -613,6 +614,22 @@ def image_header(path) -> tuple[str, tuple[int, int], int, list[str]]:
     except (OSError, SyntaxError, ValueError, EOFError) as exc:
         raise InvalidInputError(f"{path}: not an image that can be decoded ({exc})") from exc
     return fmt, (int(w), int(h)), orientation, notes
+
+
+def _exif(im, fmt: str):
+    """The EXIF block without decoding pixels. For a PNG, Pillow's ``getexif`` decodes the whole
+    image when no eXIf chunk precedes the image data, in case one follows it (0.7 s for 25 views
+    of 640x480, a quarter of a stitch); only a chunk before IDAT is read here, where the PNG
+    specification puts it."""
+    from PIL import Image
+
+    if fmt == "PNG":
+        data = im.info.get("exif")
+        exif = Image.Exif()
+        if data:
+            exif.load(data)
+        return exif
+    return im.getexif()
 
 
 #: Formats whose header homog checks (through Pillow) before OpenCV decodes anything.
@@ -686,6 +703,21 @@ class LoadedImage:
         return {"path": self.path, "format": self.format, "stored_size": list(self.stored_size),
                 "size": [int(self.pixels.shape[1]), int(self.pixels.shape[0])],
                 "orientation": self.orientation, "orientation_applied": self.orientation_applied}
+
+
+def load_images(paths, max_pixels: int = 100_000_000, *, ignore_orientation: bool = False,
+                threads: int | None = None) -> list[LoadedImage]:
+    """:func:`load_image` for each path, in order, decoded on a few threads (OpenCV's decoders
+    release the GIL: 25 PNGs of 640x480 in 0.15 s against 0.30 s); the first error is raised."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    paths = list(paths)
+    n = min(len(paths), threads or min(4, os.cpu_count() or 1))
+    if n <= 1 or any(str(p) == "-" for p in paths):
+        return [load_image(p, max_pixels, ignore_orientation=ignore_orientation) for p in paths]
+    with ThreadPoolExecutor(max_workers=n) as ex:
+        return list(ex.map(lambda p: load_image(p, max_pixels, ignore_orientation=ignore_orientation), paths))
 
 
 def load_image(path, max_pixels: int = 100_000_000, *, ignore_orientation: bool = False) -> LoadedImage:

@@ -525,10 +525,9 @@ def verify_pair(state: tuple, i: int, j: int, escalate: bool):
     if not escalate:
         cfg = dataclasses.replace(cfg, pipeline=dataclasses.replace(pcfg, escalate=False))
         # Pre-screen (PipelineConfig.stitch_prescreen_*): pairs that share nothing are common.
-        if len(match(small[i], small[j], cfg.matching)) < pcfg.stitch_prescreen_matches:
-            return {"i": i, "j": j, "verdict": "failed", "n_inliers": 0,
-                    "error": f"no overlap (fewer than {pcfg.stitch_prescreen_matches} matches among "
-                             f"{pcfg.stitch_prescreen_features} features each)"}, None, None
+        why = _prescreen(small[i], small[j], cfg, rng)
+        if why:
+            return {"i": i, "j": j, "verdict": "failed", "n_inliers": 0, "error": why}, None, None
     try:
         pair = align_pair(images[i], images[j], cfg, rng=rng, keypoints=(feats[i], feats[j]))
     except EstimationError as exc:
@@ -541,6 +540,33 @@ def verify_pair(state: tuple, i: int, j: int, escalate: bool):
     inl = np.flatnonzero(pair.robust.inliers)
     keep = inl[_evenly(len(inl), pcfg.stitch_adjust_points)]
     return edge, pair.H, (pair.points_a[keep].copy(), pair.points_b[keep].copy())
+
+
+def _prescreen(a: Keypoints, b: Keypoints, cfg: Config, rng) -> str | None:
+    """Why a pair is not worth verifying, from a few hundred features of each image: fewer than
+    ``stitch_prescreen_matches`` matches, or fewer than ``stitch_prescreen_inliers`` of them
+    consistent with one homography (at twice the threshold). Matches alone let through pairs that
+    share only look-alike blobs (on a 5x5 grid, 88 of 92 pairs that do not overlap reached full
+    verification); their consensus is 7 at most there, against 12 or more for true neighbours."""
+    from .errors import HomogError
+    from .robust import find_homography
+
+    pcfg = cfg.pipeline
+    m = match(a, b, cfg.matching)
+    if len(m) < pcfg.stitch_prescreen_matches:
+        return (f"no overlap (fewer than {pcfg.stitch_prescreen_matches} matches among "
+                f"{pcfg.stitch_prescreen_features} features each)")
+    try:
+        # twice the threshold, in full-resolution px of features found at the registration scale
+        thr = 2 * cfg.robust.threshold / max(1e-6, min(a.scale, b.scale))
+        r = find_homography(a.points[m.idx_a], b.points[m.idx_b], threshold=thr, rng=rng)
+        n_in = r.n_inliers
+    except HomogError:
+        n_in = 0
+    if n_in < pcfg.stitch_prescreen_inliers:
+        return (f"no overlap (of {len(m)} matches among {pcfg.stitch_prescreen_features} features each, "
+                f"{n_in} agree on a homography; {pcfg.stitch_prescreen_inliers} needed)")
+    return None
 
 
 _STATE = None  # a pool worker's copy of the mosaic's state, sent once by the pool's set-up
@@ -624,8 +650,12 @@ class _Verifier:
 
 
 def _detect_all(images: list, cfg: Config, workers: int) -> list:
-    """Features of every image, on ``workers`` threads (OpenCV's detectors release the GIL)."""
+    """Features of every image, on a few threads (OpenCV's detectors release the GIL: 25 views
+    of 640x480 in 0.36 s on 2 threads against 0.58 s on one; the features do not depend on it)."""
+    import os
     from concurrent.futures import ThreadPoolExecutor
+
+    workers = max(workers, min(4, os.cpu_count() or 1))
 
     # At the registration scale (work_megapixels) capped further by stitch_detect_scale (half
     # size by default: detection is the dearest step), which relies on tracking at full
@@ -663,7 +693,7 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
        (``stitch_adjust``).
     6. Composition by :func:`homog_cli.stitching.mosaic`.
 
-    ``workers > 1`` verifies pairs on a spawned process pool (and detects on as many threads);
+    ``workers > 1`` verifies pairs on a spawned process pool (features are detected on threads);
     ``scheduler`` (a dask.distributed address or scheduler file) on a cluster. Every pair is
     verified with the same seed and the results are used in the pairs' order, so the mosaic is the
     same for any executor. ``progress``, when given, is called with each pair's edge record as it

@@ -52,7 +52,7 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
     """
     from .. import SCHEMA_VERSION, __version__
     from ..errors import EstimationError, InvalidInputError, StitchError
-    from ..io import load_image
+    from ..io import load_images
     from ..mosaic import stitch_images
 
     if len(images) < 2:
@@ -70,8 +70,7 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
         else:
             raise InvalidInputError(f"--ref: {ref!r} is neither one of the images nor an index below {len(images)}")
     preload_estimator(cfg)
-    loaded = [load_image(p, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
-              for p in images]
+    loaded = load_images(images, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
     pics = [li.pixels for li in loaded]
     n = len(pics)
     bar = _Progress(n * (n - 1) // 2, "stitch", unit="pairs", every=50, count="verified")
