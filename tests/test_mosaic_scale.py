@@ -183,6 +183,12 @@ def test_stitching_a_grid_registers_every_view_and_any_executor_agrees(grid, tmp
     assert one.adjustment is not None and one.adjustment["rms_after_px"] < one.adjustment["rms_before_px"]
     tried = {(e["i"], e["j"]) for e in one.edges}
     assert set(grid.overlapping_pairs(0.1)) <= tried and len(tried) < 16 * 15 / 2
+    verified = {(e["i"], e["j"]) for e in one.edges if e["verdict"] == "ok"}
+    assert set(grid.overlapping_pairs(0.1)) <= verified  # measured: 46 of 46
+    # The pre-screen's consensus stops the pairs that share nothing: none reaches the pipeline
+    # (measured 0 of 61; with the match count alone, most of them did).
+    some = set(grid.overlapping_pairs(0.01))
+    assert not [e for e in one.edges if (e["i"], e["j"]) not in some and "no overlap" not in e.get("error", "")]
     two = stitch_images(grid.images, workers=2)
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address=None) as cluster:

@@ -118,6 +118,37 @@ def test_an_invalid_orientation_value_warns(tmp_path):
     assert "EXIF orientation 9 is not 1-8; ignored" in res.stderr
 
 
+def test_png_orientation_is_read_without_decoding_the_pixels(tmp_path, monkeypatch):
+    # An eXIf chunk before the image data (where the PNG specification puts it) is honoured, and
+    # reading the header never decodes the image (Pillow's getexif() did, for every PNG).
+    from PIL import Image, ImageFile
+
+    from homog_cli.io import image_header
+
+    pix = np.zeros((20, 30, 3), np.uint8)
+    pix[:5, :5] = 255
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    buf = io.BytesIO()
+    Image.fromarray(pix).save(buf, format="PNG", exif=exif.tobytes())
+    data = buf.getvalue()
+    assert data.find(b"eXIf") < data.find(b"IDAT")
+    (tmp_path / "o.png").write_bytes(data)
+    plain = tmp_path / "plain.png"
+    cv2.imwrite(str(plain), pix)
+
+    def no_decoding(self, *a, **k):
+        raise AssertionError("the header check decoded the pixels")
+
+    monkeypatch.setattr(ImageFile.ImageFile, "load", no_decoding)
+    assert image_header(tmp_path / "o.png")[2] == 6
+    assert image_header(plain)[2] == 1
+    monkeypatch.undo()
+    li = load_image(tmp_path / "o.png")
+    assert li.orientation == 6 and li.pixels.shape[:2] == (30, 20)
+    assert li.pixels[:5, -5:].min() == 255  # the stored top-left corner is now top-right
+
+
 def _upscaled(scene, f: int = 2):
     """The scene at ``f`` times its size (pixel centres kept: x' = f x + (f - 1) / 2)."""
     up = lambda im: cv2.resize(im, (im.shape[1] * f, im.shape[0] * f), interpolation=cv2.INTER_CUBIC)
