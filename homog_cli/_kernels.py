@@ -261,31 +261,62 @@ def _affine_solve(xs, xd, idx, M, A, b):
 
 @njit(inline="always")
 def _homography_solve(xs, xd, idx, M, A, b):
-    """The 8x8 system of four correspondences with h33 = 1."""
-    _clear_system(A, b, 8)
-    for k in range(4):
-        x, y = xs[idx[k], 0], xs[idx[k], 1]
-        u, v = xd[idx[k], 0], xd[idx[k], 1]
-        r = 2 * k
-        A[r, 0] = x
-        A[r, 1] = y
-        A[r, 2] = 1.0
-        A[r, 6] = -x * u
-        A[r, 7] = -y * u
-        b[r] = u
-        A[r + 1, 3] = x
-        A[r + 1, 4] = y
-        A[r + 1, 5] = 1.0
-        A[r + 1, 6] = -x * v
-        A[r + 1, 7] = -y * v
-        b[r + 1] = v
-    if not _solve_linear(A, b, 8):
+    """The homography of four correspondences, through the projective bases they define.
+
+    With ``P = [p1 p2 p3]`` (homogeneous source points as columns), ``c = adj(P) p4`` and the same
+    ``Q``, ``d`` for the destination points, ``H ~ Q diag(d_i / c_i) adj(P)`` maps each ``p_k`` to
+    ``q_k`` (Hartley & Zisserman, Sec. 2.3 and Exercise 2.4): about 120 multiplications, no
+    pivoting, against an 8x8 elimination; and no ``h33 = 1`` assumption, so a homography with
+    ``h33 = 0`` is solved too. Scaled so that its largest entry is 1. ``A`` and ``b`` are unused
+    (kept for the affine solver's signature). False when a triple is collinear (some ``c_i`` or
+    ``d_i`` is 0) or the result is not finite.
+    """
+    i0, i1, i2, i3 = idx[0], idx[1], idx[2], idx[3]
+    # adj(P) rows are cross products of P's columns: adj(P)[r] = p_(r+1) x p_(r+2).
+    x0, y0 = xs[i0, 0], xs[i0, 1]
+    x1, y1 = xs[i1, 0], xs[i1, 1]
+    x2, y2 = xs[i2, 0], xs[i2, 1]
+    x3, y3 = xs[i3, 0], xs[i3, 1]
+    # columns p0, p1, p2 = (x, y, 1); rows of adj(P): p1 x p2, p2 x p0, p0 x p1
+    a00, a01, a02 = y1 - y2, x2 - x1, x1 * y2 - x2 * y1
+    a10, a11, a12 = y2 - y0, x0 - x2, x2 * y0 - x0 * y2
+    a20, a21, a22 = y0 - y1, x1 - x0, x0 * y1 - x1 * y0
+    c0 = a00 * x3 + a01 * y3 + a02
+    c1 = a10 * x3 + a11 * y3 + a12
+    c2 = a20 * x3 + a21 * y3 + a22
+    u0, v0 = xd[i0, 0], xd[i0, 1]
+    u1, v1 = xd[i1, 0], xd[i1, 1]
+    u2, v2 = xd[i2, 0], xd[i2, 1]
+    u3, v3 = xd[i3, 0], xd[i3, 1]
+    d0 = (v1 - v2) * u3 + (u2 - u1) * v3 + (u1 * v2 - u2 * v1)
+    d1 = (v2 - v0) * u3 + (u0 - u2) * v3 + (u2 * v0 - u0 * v2)
+    d2 = (v0 - v1) * u3 + (u1 - u0) * v3 + (u0 * v1 - u1 * v0)
+    if c0 == 0.0 or c1 == 0.0 or c2 == 0.0 or d0 == 0.0 or d1 == 0.0 or d2 == 0.0:
         return False
-    for i in range(8):
-        if not np.isfinite(b[i]):
+    # diag(d_i / c_i) times a common factor c0 c1 c2 (no division).
+    s0 = d0 * c1 * c2
+    s1 = d1 * c0 * c2
+    s2 = d2 * c0 * c1
+    # H = Q diag(s) adj(P), Q = [q0 q1 q2] with q = (u, v, 1).
+    h = np.empty(9)
+    for c in range(3):
+        r0 = s0 * (a00 if c == 0 else (a01 if c == 1 else a02))
+        r1 = s1 * (a10 if c == 0 else (a11 if c == 1 else a12))
+        r2 = s2 * (a20 if c == 0 else (a21 if c == 1 else a22))
+        h[c] = u0 * r0 + u1 * r1 + u2 * r2
+        h[3 + c] = v0 * r0 + v1 * r1 + v2 * r2
+        h[6 + c] = r0 + r1 + r2
+    big = 0.0
+    for k in range(9):
+        if not np.isfinite(h[k]):
             return False
-        M[i // 3, i % 3] = b[i]
-    M[2, 2] = 1.0
+        big = max(big, abs(h[k]))
+    if not big > 0.0:
+        return False
+    # h33 = 1 when it is not tiny (the project's convention), else the largest entry = 1.
+    scale = h[8] if abs(h[8]) > 1e-8 * big else big
+    for k in range(9):
+        M[k // 3, k % 3] = h[k] / scale
     return True
 
 
@@ -488,6 +519,12 @@ def ransac_loop(kind, xs, xd, thr, score_thr, score_kind, confidence, max_iters,
     loss_max = _magsac_loss(score2, sigma_max, gamma_k)
     # SPRT checks points in a random order so that early ones are not special.
     order = np.random.permutation(n)
+    # Samples come from an inline xorshift64* generator (Marsaglia 2003; Vigna 2016) mapped to
+    # [0, pool) by a multiply-shift (Lemire 2019): 2 ns a number against numba's randint's 8, and
+    # at 90% outliers a call draws about 110 000 samples (nine in ten fail the screen).
+    rs = (np.uint64(seed) + np.uint64(1)) * np.uint64(0x9E3779B97F4A7C15)
+    if rs == np.uint64(0):
+        rs = np.uint64(1)
     best = np.zeros((3, 3))
     M = np.zeros((3, 3))
     lo_out = np.zeros((3, 3))
@@ -545,8 +582,12 @@ def ransac_loop(kind, xs, xd, thr, score_thr, score_kind, confidence, max_iters,
         if fixed >= 0:
             idx[0] = fixed
             j = 1
+        early_out = False
         while j < m:
-            c = np.random.randint(0, pool)
+            rs ^= rs >> np.uint64(12)
+            rs ^= rs << np.uint64(25)
+            rs ^= rs >> np.uint64(27)
+            c = int((((rs * np.uint64(0x2545F4914F6CDD1D)) >> np.uint64(32)) * np.uint64(pool)) >> np.uint64(32))
             dup = False
             for q in range(j):
                 if idx[q] == c:
@@ -555,7 +596,12 @@ def ransac_loop(kind, xs, xd, thr, score_thr, score_kind, confidence, max_iters,
             if not dup:
                 idx[j] = c
                 j += 1
-        if not sample_ok(kind, xs, xd, idx):
+                if j == 3 and m == 4 and not _affine_sample_ok(xs, xd, idx):
+                    # The screen of the triple (0, 1, 2): most samples at high outlier ratios
+                    # fail there, and need no fourth point.
+                    early_out = True
+                    break
+        if early_out or not sample_ok(kind, xs, xd, idx):
             n_degen += 1
             continue
         if not solve_minimal(kind, xs, xd, idx, M, A, b):
@@ -653,31 +699,87 @@ def _point_jacobian(h, fix, x, y, ju, jv):
 
 @njit
 def _lm_accumulate(xs, xd, w, h, fix, JtJ, Jtr):
-    """Weighted cost and normal equations of the one-way transfer error, H entry ``fix`` held."""
-    for p in range(8):
-        Jtr[p] = 0.0
-        for q in range(8):
-            JtJ[p, q] = 0.0
+    """Weighted cost and normal equations of the one-way transfer error, H entry ``fix`` held.
+
+    With ``p = (x, y, 1)``, ``d`` the denominator and ``(u, v)`` the mapped point, the Jacobian
+    rows are ``[p, 0, -u p] / d`` and ``[0, p, -v p] / d``, so ``J^T W J`` is made of five 3x3
+    blocks, ``a p p^T`` times ``1``, ``-u``, ``-v`` and ``u^2 + v^2`` (``a = w / d^2``; the two
+    diagonal blocks are equal, the off-diagonal one between u and v is zero): 24 sums a point
+    instead of the 72 of the 8x8 upper triangle, 2-3x faster, which is most of the final fit and
+    of the covariance.
+    """
+    S = np.zeros((4, 6))  # sums of a p p^T times 1, u, v, u^2 + v^2 (entries xx xy x yy y 1)
+    g = np.zeros(9)
     cost = 0.0
-    ju = np.zeros(8)
-    jv = np.zeros(8)
     for i in range(xs.shape[0]):
         wi = w[i]
         if wi <= 0.0:
             continue
-        u, v, ok = _point_jacobian(h, fix, xs[i, 0], xs[i, 1], ju, jv)
-        if not ok:
+        x = xs[i, 0]
+        y = xs[i, 1]
+        den = h[6] * x + h[7] * y + h[8]
+        if not (abs(den) > 1e-300):
             return np.inf
+        inv = 1.0 / den
+        u = (h[0] * x + h[1] * y + h[2]) * inv
+        v = (h[3] * x + h[4] * y + h[5]) * inv
         ru = u - xd[i, 0]
         rv = v - xd[i, 1]
         cost += wi * (ru * ru + rv * rv)
-        for p in range(8):
-            Jtr[p] += wi * (ju[p] * ru + jv[p] * rv)
-            for q in range(p, 8):
-                JtJ[p, q] += wi * (ju[p] * ju[q] + jv[p] * jv[q])
-    for p in range(8):
-        for q in range(p):
-            JtJ[p, q] = JtJ[q, p]
+        a = wi * inv * inv
+        pxx = a * x * x
+        pxy = a * x * y
+        px = a * x
+        pyy = a * y * y
+        py = a * y
+        uv2 = u * u + v * v
+        for k, f in ((0, 1.0), (1, u), (2, v), (3, uv2)):
+            S[k, 0] += f * pxx
+            S[k, 1] += f * pxy
+            S[k, 2] += f * px
+            S[k, 3] += f * pyy
+            S[k, 4] += f * py
+            S[k, 5] += f * a
+        c = wi * inv
+        gu = c * ru
+        gv = c * rv
+        gw = -c * (u * ru + v * rv)
+        g[0] += gu * x
+        g[1] += gu * y
+        g[2] += gu
+        g[3] += gv * x
+        g[4] += gv * y
+        g[5] += gv
+        g[6] += gw * x
+        g[7] += gw * y
+        g[8] += gw
+    # Assemble the 9x9 normal matrix from the blocks, then drop the held entry.
+    F = np.zeros((9, 9))
+    for r in range(3):
+        for c2 in range(3):
+            lo = min(r, c2)
+            hi = max(r, c2)
+            e = 0 if lo == 0 and hi == 0 else (1 if lo == 0 and hi == 1 else (2 if lo == 0 else (
+                3 if hi == 1 else (4 if lo == 1 else 5))))
+            F[r, c2] = S[0, e]
+            F[3 + r, 3 + c2] = S[0, e]
+            F[r, 6 + c2] = -S[1, e]
+            F[6 + r, c2] = -S[1, e]
+            F[3 + r, 6 + c2] = -S[2, e]
+            F[6 + r, 3 + c2] = -S[2, e]
+            F[6 + r, 6 + c2] = S[3, e]
+    kp = 0
+    for p in range(9):
+        if p == fix:
+            continue
+        Jtr[kp] = g[p]
+        kq = 0
+        for q in range(9):
+            if q == fix:
+                continue
+            JtJ[kp, kq] = F[p, q]
+            kq += 1
+        kp += 1
     return cost
 
 

@@ -55,7 +55,8 @@ class RobustResult:
         Score of the best hypothesis inside the loop (MAGSAC++ or MSAC units).
     corner_uncertainty : float or None
         Largest 1-sigma semi-axis (px) of the corners of ``region`` mapped by ``H``, from the
-        covariance on the inliers; None with fewer than 5 inliers.
+        covariance on the inliers; None with fewer than 5 inliers. Computed when first read (a
+        tenth of a millisecond on 500 points that a caller who wants only ``H`` does not pay).
     region : tuple
         ``(width, height)`` whose corners the uncertainty refers to: the image size when given,
         else the bounding box of the inlier src points (from the origin).
@@ -73,12 +74,18 @@ class RobustResult:
     degenerate_samples: int
     rejected_models: int
     score: float
-    corner_uncertainty: float | None
+    uncertainty: object  # a float, None, or a _LazyUncertainty evaluated on first read
     region: tuple
     timings: dict
     config: RobustConfig
     seed: int | None = None
     method_detail: dict = field(default_factory=dict)
+
+    @property
+    def corner_uncertainty(self) -> float | None:
+        if isinstance(self.uncertainty, _LazyUncertainty):
+            object.__setattr__(self, "uncertainty", self.uncertainty())
+        return self.uncertainty
 
     @property
     def n_inliers(self) -> int:
@@ -325,10 +332,11 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
         _check_degenerate(src, dst, m)
         raise EstimationError("no model is supported by more than its minimal sample", n_points=n,
                               best_support=n_inl, iterations=stats.get("iterations", 0))
-    unc, region = _uncertainty(H, src, dst, inliers, image_size, kind, normalised)
+    region = _region(src, inliers, image_size)
+    unc = _LazyUncertainty(H, src, dst, inliers, region, kind, normalised)
     t_end = time.perf_counter()
     timings = {"loop": (t_loop - t0) * 1e3, "refine": (t_refine - t_loop) * 1e3, "total": (t_end - t0) * 1e3}
-    return RobustResult(H=H, inliers=inliers, residuals=residuals, corner_uncertainty=unc, region=region,
+    return RobustResult(H=H, inliers=inliers, residuals=residuals, uncertainty=unc, region=region,
                         timings=timings, config=cfg, seed=seed_int, method_detail=detail, **stats)
 
 
@@ -369,20 +377,33 @@ def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: R
     return tight if s_tight >= s_loop else Mn
 
 
-def _uncertainty(H, src, dst, inliers, image_size, kind, normalised=None):
+def _region(src, inliers, image_size) -> tuple:
+    """``(width, height)`` whose corners the uncertainty refers to (see :class:`RobustResult`)."""
+    if image_size is not None:
+        return (float(image_size[0]), float(image_size[1]))
+    if inliers.any():
+        return (float(src[inliers, 0].max()) + 1.0, float(src[inliers, 1].max()) + 1.0)
+    return (1.0, 1.0)
+
+
+class _LazyUncertainty:
+    """The corner uncertainty of a result, computed when first asked for (picklable)."""
+
+    def __init__(self, H, src, dst, inliers, region, kind, normalised):
+        self.args = (H, src, dst, inliers, region, kind, normalised)
+
+    def __call__(self):
+        return _uncertainty(*self.args)
+
+
+def _uncertainty(H, src, dst, inliers, region, kind, normalised=None):
     """Largest 1-sigma corner semi-axis (px) of ``region`` mapped by H, from the inliers' covariance.
 
     ``normalised`` = ``(Ta, xs, Tb, xd)``: a Hartley normalisation of all the points already made
     (the loop's). First-order propagation to the corners does not depend on which similarity
     normalises the problem, so reusing it saves normalising the inliers again."""
-    if image_size is not None:
-        region = (float(image_size[0]), float(image_size[1]))
-    elif inliers.any():
-        region = (float(src[inliers, 0].max()) + 1.0, float(src[inliers, 1].max()) + 1.0)
-    else:
-        region = (1.0, 1.0)
     if kind != "homography" or inliers.sum() < 5:
-        return None, region
+        return None
     from .solvers import normalised_corner_covariance
 
     if normalised is not None:
@@ -393,12 +414,12 @@ def _uncertainty(H, src, dst, inliers, image_size, kind, normalised=None):
             Ta, xs = hartley_normalization(src[inliers])
             Tb, xd = hartley_normalization(dst[inliers])
         except EstimationError:
-            return None, region
+            return None
     cov = normalised_corner_covariance(H, Ta, xs, Tb, xd, *region)
     if not np.isfinite(cov).all():
-        return None, region
+        return None
     value = float(np.sqrt(np.linalg.eigvalsh(cov).max()))
-    return (value if math.isfinite(value) else None), region
+    return value if math.isfinite(value) else None
 
 
 _OPENCV_FLAGS = {

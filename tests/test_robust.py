@@ -80,17 +80,18 @@ def test_prosac_scores_find_the_model_with_few_iterations(rng):
     H, src, dst, out_idx = _problem(rng, n=1000, outliers=0.85, sigma=0.5)
     scores = np.zeros(len(src))
     scores[np.setdiff1d(np.arange(len(src)), out_idx)] = 1.0  # good matches scored higher
-    # 200 samples at 15% inliers: uniform sampling draws an all-inlier sample with p ~ 0.1.
-    r = find_homography(src, dst, scores=scores, max_iters=200)
+    # 50 hypotheses at 15% inliers (about 500 samples, nine in ten screened out): uniform sampling
+    # draws an all-inlier sample with p ~ 0.2; PROSAC tries the well-scored matches first.
+    r = find_homography(src, dst, scores=scores, max_iters=50)
     assert corner_error(r.H, H, 640, 480) < 0.5
     failures = 0
-    for seed in range(5):
+    for seed in range(20):
         try:
-            u = find_homography(src, dst, max_iters=200, rng=seed)
+            u = find_homography(src, dst, max_iters=50, rng=seed)
             failures += corner_error(u.H, H, 640, 480) > 3
         except EstimationError:
             failures += 1
-    assert failures >= 3, failures
+    assert failures >= 10, failures  # measured 19 of 20
     with pytest.raises(InvalidInputError, match="scores"):
         find_homography(src, dst, scores=scores[:-1])
 
