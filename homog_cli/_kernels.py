@@ -784,11 +784,12 @@ def _lm_accumulate(xs, xd, w, h, fix, JtJ, Jtr):
 
 
 @njit
-def refine_lm(xs, xd, w, M, iters):
+def refine_lm(xs, xd, w, M, iters, tol=1e-10):
     """Weighted Levenberg-Marquardt on the one-way transfer error, in place on ``M`` (3x3).
 
     The entry of largest magnitude is held at its value (8 free parameters), which works for any
-    homography, ``h33 = 0`` included. Returns the final weighted cost.
+    homography, ``h33 = 0`` included. Stops after a step that lowers the cost by less than ``tol``
+    of it. Returns the final weighted cost.
     """
     h, fix = _fixed_entry(M)
     JtJ = np.zeros((8, 8))
@@ -834,7 +835,7 @@ def refine_lm(xs, xd, w, M, iters):
                 improved = True
                 break
             lam *= 10.0
-        if not improved or rel < 1e-10:
+        if not improved or rel < tol:
             break
     for j in range(9):
         M[j // 3, j % 3] = h[j]
@@ -890,7 +891,10 @@ def polish(xs, xd, M, thr, max_radius, rounds, iters):
                 w[i] = 0.0
         if cnt < 5:
             break
-        refine_lm(xs, xd, w, M, iters)
+        # Near the optimum LM converges quadratically: inside the loop a step that lowers the cost
+        # by less than 1e-6 of it leaves the next ~1e-13 (measured on bench_estimator's scenes),
+        # far below what the noise moves; 1e-10 paid one more pass over the points per fit.
+        refine_lm(xs, xd, w, M, iters, 1e-6)
         if cnt == prev_cnt:
             break
         prev_cnt = cnt
@@ -984,3 +988,56 @@ def screen_4pt_batch(xs, xd, ok):
     idx = np.arange(4)
     for s in range(xs.shape[0]):
         ok[s] = sample_ok(MODEL_HOMOGRAPHY, xs[s], xd[s], idx)
+
+
+# ----------------------------------------------------------------------------- per-call set-up
+@njit(cache=True, nogil=True)
+def _hartley_into(p, out):
+    n = p.shape[0]
+    cx = 0.0
+    cy = 0.0
+    for i in range(n):
+        cx += p[i, 0]
+        cy += p[i, 1]
+    cx /= n
+    cy /= n
+    d = 0.0
+    for i in range(n):
+        d += math.sqrt((p[i, 0] - cx) ** 2 + (p[i, 1] - cy) ** 2)
+    d /= n
+    if not (math.isfinite(d) and d > 1e-12 * max(1.0, abs(cx), abs(cy))):
+        return np.zeros((3, 3))
+    s = math.sqrt(2.0) / d
+    for i in range(n):
+        out[i, 0] = (p[i, 0] - cx) * s
+        out[i, 1] = (p[i, 1] - cy) * s
+    T = np.zeros((3, 3))
+    T[0, 0] = s
+    T[1, 1] = s
+    T[0, 2] = -s * cx
+    T[1, 2] = -s * cy
+    T[2, 2] = 1.0
+    return T
+
+
+@njit(cache=True, nogil=True)
+def normalise_pair(src, dst):
+    """Hartley normalisation of both point sets at once (as :func:`homog_cli.geometry.
+    hartley_normalization`): ``(Ta, xs, Tb, xd)``; a T of zeros where all points coincide."""
+    xs = np.empty_like(src)
+    xd = np.empty_like(dst)
+    Ta = _hartley_into(src, xs)
+    Tb = _hartley_into(dst, xd)
+    return Ta, xs, Tb, xd
+
+
+@njit(cache=True, nogil=True)
+def transfer_errors(H, src, dst):
+    """One-way transfer error of every correspondence (inf at the horizon), as
+    :func:`homog_cli.geometry.transfer_error`."""
+    n = src.shape[0]
+    out = np.empty(n)
+    for i in range(n):
+        r2 = _transfer_residual2(H, src[i, 0], src[i, 1], dst[i, 0], dst[i, 1])
+        out[i] = math.sqrt(r2) if math.isfinite(r2) else np.inf
+    return out

@@ -30,7 +30,6 @@ from .geometry import (
     check_point_pairs,
     hartley_normalization,
     normalize_homography,
-    transfer_error,
 )
 
 __all__ = ["RobustResult", "find_homography", "find_affine", "adaptive_iterations"]
@@ -293,8 +292,10 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
     else:
         from . import _kernels as K
 
-        Ta, xs = hartley_normalization(src)
-        Tb, xd = hartley_normalization(dst)
+        Ta, xs, Tb, xd = K.normalise_pair(src, dst)  # one compiled pass over both sets
+        if not (Ta[2, 2] and Tb[2, 2]):
+            hartley_normalization(src if not Ta[2, 2] else dst)  # raises, naming the cause
+            raise EstimationError("all points coincide", n_points=n, n_distinct=1)
         normalised = (Ta, xs, Tb, xd)  # in the input's order, for the uncertainty
         order = np.arange(n)
         if scores is not None:
@@ -324,7 +325,9 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
     H = normalize_homography(H)
     if kind == "affine":
         H = H / H[2, 2]
-    residuals = transfer_error(H, src, dst)
+    from ._kernels import transfer_errors
+
+    residuals = transfer_errors(H, src, dst)
     inliers = residuals <= cfg.threshold
     n_inl = int(inliers.sum())
     need = min(n, m + 1)
