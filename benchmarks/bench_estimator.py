@@ -7,11 +7,17 @@ Run by hand (not in CI); a few minutes on 2 cores:
     python benchmarks/bench_estimator.py --json out.json
 
 Every estimator runs in the same process on the same correspondences, single-threaded
-(cv2.setNumThreads(1)). Scenes: two pinhole cameras (f = 800 px, 640x480) look at a random plane;
+(cv2.setNumThreads(1)). pydegensac and PoseLib join as peers when they are installed
+(``pip install pydegensac poselib``). Scenes: two pinhole cameras (f = 800 px, 640x480) look at a random plane;
 the truth H comes from ``homography_from_plane``. Inliers get Gaussian noise of sigma px in both
 images; outliers are uniform in image b. The oracle is DLT + Levenberg-Marquardt on the true
 inliers. Reported per cell and overall: median corner error (HPatches metric, px), success rate at
-1/3/5 px, median ms per call, and ratios to USAC_MAGSAC and to the oracle.
+1/3/5 px, median ms per call, and ratios to USAC_MAGSAC and to the oracle; per outlier band the
+median time ratio to USAC_MAGSAC.
+
+Real correspondences (``--real``, on by default when ``../shared/data/real`` is there): the 20
+real pairs' putative matches as homog matches them (its default features and ratio test, the
+points ``homog match`` writes), 10 seeds each, scored against the pairs' ground truth.
 """
 
 from __future__ import annotations
@@ -45,6 +51,19 @@ SIGMAS = (0.5, 1.0, 2.0)
 OUTLIERS = (0.0, 0.3, 0.5, 0.7, 0.8, 0.9)
 SIZES = (100, 500, 2000)
 METHODS = ("homog", "homog-magsac", "opencv-magsac", "opencv-accurate", "opencv-ransac")
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+
+
+def _peers() -> tuple:
+    """The optional peers that import here."""
+    out = []
+    for name, module in (("pydegensac", "pydegensac"), ("poselib", "poselib")):
+        try:
+            __import__(module)
+            out.append(name)
+        except ImportError:
+            print(f"({name} is not installed: pip install {module} to add it as a peer)")
+    return tuple(out)
 
 
 def random_scene(rng: np.random.Generator):
@@ -85,7 +104,18 @@ def make_problem(rng, sigma, outlier_ratio, n):
 def run_one(method, src, dst, is_in, threshold, seed):
     t = time.perf_counter()
     try:
-        if method == "oracle":
+        if method == "pydegensac":
+            import pydegensac
+
+            Hs, _ = pydegensac.findHomography(src, dst, threshold, 0.999, 10000)
+            Hs = None if Hs is None or not np.isfinite(Hs).all() else Hs
+        elif method == "poselib":
+            import poselib
+
+            Hs, _ = poselib.estimate_homography(src, dst, {"max_reproj_error": threshold, "max_iterations": 10000,
+                                                           "success_prob": 0.999, "seed": int(seed)}, {})
+            Hs = None if Hs is None or not np.isfinite(Hs).all() or abs(Hs).max() == 0 else Hs
+        elif method == "oracle":
             Hs = refine_homography(dlt(src[is_in], dst[is_in]), src[is_in], dst[is_in])
         else:
             # "homog-magsac": our loop with the MAGSAC++ score instead of the default MSAC.
@@ -111,16 +141,20 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "bench_estimator.json")
     ap.add_argument("--quick", action="store_true", help="a smoke run: sigma 1, three outlier ratios, N=500")
+    ap.add_argument("--real", action=argparse.BooleanOptionalAction, default=True,
+                    help="also the real pairs' putative matches (needs ../shared/data/real)")
+    ap.add_argument("--real-seeds", type=int, default=10)
     args = ap.parse_args(argv)
 
     import cv2
 
     cv2.setNumThreads(1)
     sigmas, outliers, sizes = (SIGMAS, OUTLIERS, SIZES) if not args.quick else ((1.0,), (0.0, 0.5, 0.8), (500,))
-    methods = ("oracle",) + METHODS
+    peers = _peers()
+    methods = ("oracle",) + METHODS + peers
     # Warm-up: load compiled code once so that no call pays for it.
     _, s, d, i = make_problem(np.random.default_rng(123), 1.0, 0.5, 200)
-    for m in METHODS:
+    for m in METHODS + peers:
         run_one(m, s, d, i, args.threshold, 0)
 
     rng = np.random.default_rng(args.seed)
@@ -165,6 +199,12 @@ def main(argv=None):
     print(f"\nhomog median err / oracle, cells <= 80% outliers: median {np.median(upto80):.3f}, max {max(upto80):.3f}")
     print(f"cell where homog trails USAC_MAGSAC most in succ@3: sigma={worst['sigma']} out={worst['outliers']} "
           f"N={worst['n']}: {worst['homog']['succ3']:.2f} vs {worst['opencv-magsac']['succ3']:.2f}")
+    print("\nmedian time ratio to USAC_MAGSAC per outlier band (median over the band's cells):")
+    for band in outliers:
+        cs = [c for c in cells if c["outliers"] == band]
+        print(f"  {int(band * 100):>2}% outliers: " + ", ".join(
+            f"{m} {np.median([c[m]['median_ms'] / c['opencv-magsac']['median_ms'] for c in cs]):.2f}x "
+            f"(succ@3 {np.mean([c[m]['succ3'] for c in cs]):.2f})" for m in ("homog", "opencv-magsac") + peers))
     # Scale: 100 000 correspondences at 50% outliers (sigma 1), median of 5 runs each.
     scale = {}
     for m in ("homog", "opencv-magsac"):
@@ -175,11 +215,63 @@ def main(argv=None):
         scale[m] = float(np.median(times))
     print(f"100 000 correspondences, 50% outliers: homog {scale['homog']:.0f} ms, USAC_MAGSAC "
           f"{scale['opencv-magsac']:.0f} ms ({scale['homog'] / scale['opencv-magsac']:.2f}x)")
+    real = real_correspondences(methods[1:], args.threshold, args.real_seeds) if args.real and REAL.exists() else None
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps({"cells": cells, "overall": overall, "scale_100k_ms": scale,
+    args.json.write_text(json.dumps({"cells": cells, "overall": overall, "scale_100k_ms": scale, "real": real,
                                      "trials": args.trials,
                                      "threshold": args.threshold, "seed": args.seed}, indent=1))
     print(f"wrote {args.json}")
+
+
+def real_correspondences(methods, threshold: float, seeds: int) -> dict:
+    """Every estimator on the real pairs' putative matches, ``seeds`` seeds each."""
+    import cv2
+
+    from homog_cli.config import Config
+    from homog_cli.features import to_grey
+    from homog_cli.pipeline import match_pair
+
+    cfg = Config()
+    pairs = json.loads((REAL / "manifest.json").read_text())["pairs"]
+    rows = {}
+    for p in pairs:
+        name = f"{p['a'].split('/')[0]} {p['a'].split('/')[1][:-4][-1]}-{p['b'].split('/')[1][:-4][-1]}"
+        ga, _ = to_grey(cv2.imread(str(REAL / p["a"]), cv2.IMREAD_UNCHANGED))
+        gb, _ = to_grey(cv2.imread(str(REAL / p["b"]), cv2.IMREAD_UNCHANGED))
+        ka, kb, m, _ = match_pair(ga, gb, cfg, cfg.features.detector)
+        src, dst = ka.points[m.idx_a], kb.points[m.idx_b]
+        H_true = np.loadtxt(REAL / p["H_a_to_b"])
+        w, h = ga.shape[1], ga.shape[0]
+        rows[name] = {"n": len(src)}
+        for meth in methods:
+            errs, times = [], []
+            for seed in range(seeds):
+                Hs, ms = run_one(meth, src, dst, None, threshold, seed) if len(src) >= 4 else (None, 0.0)
+                e = corner_error(Hs, H_true, w, h) if Hs is not None else math.inf
+                errs.append(e if math.isfinite(e) else 1e9)
+                times.append(ms)
+            rows[name][meth] = {"err": errs, "ms": times}
+    cap = 50.0  # px: one blow-up (1e9 for a failure) must not decide a mean of 200 runs
+    print(f"\nreal correspondences: 20 pairs x {seeds} seeds, homog's matches ({min(r['n'] for r in rows.values())}-"
+          f"{max(r['n'] for r in rows.values())}"
+          f" a pair); mean error capped at {cap:.0f} px; median ms over all runs")
+    print(f"{'estimator':<16} {'mean err':>9} {'median err':>10} {'succ@3':>7} {'median ms':>10} {'ms/magsac':>10}")
+    mg_ms = np.median([t for r in rows.values() for t in r["opencv-magsac"]["ms"]])
+    summary = {}
+    for meth in methods:
+        errs = np.array([e for r in rows.values() for e in r[meth]["err"]])
+        ms = np.median([t for r in rows.values() for t in r[meth]["ms"]])
+        summary[meth] = {"mean_err_capped": float(np.minimum(errs, cap).mean()), "median_err": float(np.median(errs)),
+                         "succ3": float((errs < 3).mean()), "median_ms": float(ms)}
+        print(f"{meth:<16} {summary[meth]['mean_err_capped']:>9.2f} {summary[meth]['median_err']:>10.2f} "
+              f"{summary[meth]['succ3']:>7.2f} {ms:>10.2f} {ms / mg_ms:>10.2f}")
+    worse = [(n, max(r["homog"]["err"])) for n, r in rows.items()
+             if max(r["opencv-magsac"]["err"]) < 3 and max(r["homog"]["err"]) > 3]
+    print("pairs where a homog seed is over 3 px and every USAC_MAGSAC seed under: "
+          + (", ".join(f"{n} (worst seed {e:.1f} px)" for n, e in worse) or "none"))
+    spread = sorted(((max(r["homog"]["err"]) - min(r["homog"]["err"]), n) for n, r in rows.items()), reverse=True)[:3]
+    print("largest spread of homog's error over seeds: " + ", ".join(f"{n} {d:.2f} px" for d, n in spread))
+    return {"pairs": rows, "summary": summary, "worse": worse}
 
 
 if __name__ == "__main__":
