@@ -269,8 +269,10 @@ def real_correspondences(methods, threshold: float, seeds: int) -> dict:
              if max(r["opencv-magsac"]["err"]) < 3 and max(r["homog"]["err"]) > 3]
     print("pairs where a homog seed is over 3 px and every USAC_MAGSAC seed under: "
           + (", ".join(f"{n} (worst seed {e:.1f} px)" for n, e in worse) or "none"))
-    spread = sorted(((max(r["homog"]["err"]) - min(r["homog"]["err"]), n) for n, r in rows.items()), reverse=True)[:3]
-    print("largest spread of homog's error over seeds: " + ", ".join(f"{n} {d:.2f} px" for d, n in spread))
+    spread = sorted(((min(max(r["homog"]["err"]), cap) - min(min(r["homog"]["err"]), cap), n)
+                     for n, r in rows.items()), reverse=True)[:3]
+    print(f"largest spread of homog's error over seeds (capped at {cap:.0f} px): "
+          + ", ".join(f"{n} {d:.2f} px" for d, n in spread))
     return {"pairs": rows, "summary": summary, "worse": worse}
 
 
