@@ -497,6 +497,24 @@ def local_optimise(kind, xs, xd, order, M, score, thr2, score2, score_kind, sigm
 
 
 # ----------------------------------------------------------------------------- the loop
+#: Support below which the loop keeps a rival model (see :func:`ransac_loop`), and the fraction of
+#: the best score from which a distinct model counts as one.
+RIVAL_MAX_INLIERS = 50
+RIVAL_FRACTION = 0.7
+
+
+@njit
+def _distinct(kind, A, B, xs, xd, thr2):
+    """Whether most inliers of ``A`` are not inliers of ``B`` (a different structure, not a
+    perturbed copy of the same one)."""
+    own = 0
+    shared = 0
+    for i in range(xs.shape[0]):
+        if residual2(kind, A, xs[i, 0], xs[i, 1], xd[i, 0], xd[i, 1]) < thr2:
+            own += 1
+            if residual2(kind, B, xs[i, 0], xs[i, 1], xd[i, 0], xd[i, 1]) < thr2:
+                shared += 1
+    return own > 0 and shared <= own // 2
 @njit(cache=True, nogil=True)
 def ransac_loop(kind, xs, xd, thr, score_thr, score_kind, confidence, max_iters, min_iters, prosac, seed,
                 lo_iters, use_sprt):
@@ -533,6 +551,11 @@ def ransac_loop(kind, xs, xd, thr, score_thr, score_kind, confidence, max_iters,
     idx = np.zeros(m, np.int64)
     best_score = -1.0
     best_inl = 0
+    # The best model distinct from the best (most of its inliers not the best's), kept while the
+    # best's support is thin (fewer than RIVAL_MAX_INLIERS inliers), where a second structure
+    # can be as well supported: the caller reports such ties instead of hiding them.
+    rival = np.zeros((3, 3))
+    rival_score = -1.0
     n_lo = 0
     n_degen = 0
     n_rej = 0
@@ -608,8 +631,12 @@ def ransac_loop(kind, xs, xd, thr, score_thr, score_kind, confidence, max_iters,
             n_degen += 1
             continue
         it += 1
+        thin = best_inl < RIVAL_MAX_INLIERS
+        # With thin support, models that could reach RIVAL_FRACTION of the best are scored in full
+        # (the exact bound would cut them), so that a rival is seen whichever comes first.
+        bound = max(rival_score, RIVAL_FRACTION * best_score) if thin and best_score > 0 else best_score
         s, inl, tested, rejected = score_model(kind, M, xs, xd, order, thr2, score2, score_kind, sigma_max,
-                                               gamma_k, loss_max, best_score, sprt_A, eps, delta)
+                                               gamma_k, loss_max, bound, sprt_A, eps, delta)
         if rejected:
             n_rej += 1
             if use_sprt and tested > 0:
@@ -625,7 +652,17 @@ def ransac_loop(kind, xs, xd, thr, score_thr, score_kind, confidence, max_iters,
                             sprt_A = -1.0
                         good_reject = max(good_reject, 1.0 / sprt_A)
             continue
+        if s <= best_score:
+            # Scored in full only under thin support (above): a rival if distinct from the best.
+            if thin and s > rival_score and s >= RIVAL_FRACTION * best_score and _distinct(kind, M, best, xs, xd,
+                                                                                                  thr2):
+                rival[:, :] = M
+                rival_score = s
+            continue
         if s > best_score:
+            if thin and best_score > 0 and best_score > rival_score and _distinct(kind, best, M, xs, xd, thr2):
+                rival[:, :] = best  # the old best, beaten by a different model
+                rival_score = best_score
             cand_score = s
             if lo_iters > 0 and inl > m:
                 cand_score = local_optimise(kind, xs, xd, order, M, s, thr2, score2, score_kind, sigma_max,
@@ -646,7 +683,9 @@ def ransac_loop(kind, xs, xd, thr, score_thr, score_kind, confidence, max_iters,
                     sprt_A = _sprt_threshold(eps, delta, t_model, 1.0)
                     good_reject = max(good_reject, 1.0 / sprt_A)
             k_limit = adaptive_iterations(ratio, m, confidence, good_reject if use_sprt else 0.0, max_draws)
-    return best, best_score, best_inl, it, n_lo, n_degen, n_rej
+    if rival_score > 0 and not _distinct(kind, rival, best, xs, xd, thr2):
+        rival_score = -1.0  # LO moved the best onto it
+    return best, best_score, best_inl, it, n_lo, n_degen, n_rej, rival, rival_score
 
 
 # ----------------------------------------------------------------------------- final refinement

@@ -84,6 +84,10 @@ def assess(result, points_a: np.ndarray, size_a: tuple[int, int], n_matches: int
         suspect.append(f"few inliers: {n_in} (< {cfg.suspect_inliers})")
     if ratio < cfg.min_inlier_ratio:
         suspect.append(f"low inlier ratio: {ratio:.2f} (< {cfg.min_inlier_ratio})")
+    rival = getattr(result, "rival", None)
+    if rival:
+        suspect.append(f"ambiguous: another homography has {rival['n_inliers']} inliers against {n_in}, "
+                       f"its corners {rival['corner_distance_px']:.1f} px away")
 
     # Spatial coverage: fraction of an 8x8 grid over image a holding at least one inlier.
     src_in = np.asarray(points_a)[result.inliers]
@@ -128,3 +132,14 @@ def assess(result, points_a: np.ndarray, size_a: tuple[int, int], n_matches: int
         "mirrored": mirrored, "horizon": horizon,
     }
     return Quality(verdict=verdict, reasons=tuple(failed + suspect), metrics=metrics)
+
+
+def fit_verdict(result) -> tuple[str, list[str]]:
+    """The verdict ``homog fit`` gives a :class:`~homog_cli.robust.RobustResult` (no images, so
+    no coverage or scale checks): ``suspect`` when another homography is about as well supported
+    (:attr:`~homog_cli.robust.RobustResult.rival`), else ``ok``; with the reasons."""
+    rival = getattr(result, "rival", None)
+    if rival:
+        return "suspect", [f"ambiguous: another homography has {rival['n_inliers']} inliers against "
+                           f"{result.n_inliers}, its corners {rival['corner_distance_px']:.1f} px away"]
+    return "ok", []

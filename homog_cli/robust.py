@@ -63,6 +63,12 @@ class RobustResult:
         Milliseconds: ``loop``, ``refine``, ``total``.
     config : RobustConfig
     seed : int or None
+    rival : dict or None
+        A second homography about as well supported as ``H`` (at least 80% of its inliers, most
+        of them not ``H``'s, corners more than two thresholds away): ``n_inliers``,
+        ``corner_distance_px``, ``H``. Looked for while the support is thin (under 50 inliers):
+        a repeated structure or a second plane can then explain the matches as well, and the
+        verdict of :func:`homog_cli.quality.assess` becomes ``suspect``.
     """
 
     H: np.ndarray
@@ -79,6 +85,7 @@ class RobustResult:
     config: RobustConfig
     seed: int | None = None
     method_detail: dict = field(default_factory=dict)
+    rival: dict | None = None
 
     @property
     def corner_uncertainty(self) -> float | None:
@@ -116,6 +123,7 @@ class RobustResult:
         }
         if self.method_detail:
             d["method_detail"] = self.method_detail
+        d["rival"] = self.rival
         if include_inliers:
             d["inliers"] = self.inliers.astype(bool).tolist()
         return d
@@ -285,6 +293,7 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
     seed32, seed_int = _seed_from(rng)
 
     normalised = None
+    H_rival = None
     if cfg.method != "homog":
         H, detail, stats = _opencv(src, dst, cfg, seed32)
         t_loop = time.perf_counter()
@@ -304,7 +313,7 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
         thr_n = cfg.threshold * Tb[0, 0]
         model = K.MODEL_HOMOGRAPHY if kind == "homography" else K.MODEL_AFFINE
         score_kind = K.SCORE_MAGSAC if cfg.score == "magsac" else K.SCORE_MSAC
-        Mn, score, n_inl, iters, n_lo, n_degen, n_rej = K.ransac_loop(
+        Mn, score, n_inl, iters, n_lo, n_degen, n_rej, rival_n, rival_score = K.ransac_loop(
             model, np.ascontiguousarray(xs), np.ascontiguousarray(xd), float(thr_n),
             float(thr_n * cfg.score_radius), score_kind,
             float(cfg.confidence), int(cfg.max_iters), int(min(cfg.min_iters, cfg.max_iters)),
@@ -319,6 +328,9 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
                                   iterations=int(iters), degenerate_samples=int(n_degen))
         Mn = _polish(Mn, xs, xd, thr_n, cfg, kind)
         H = np.linalg.inv(Tb) @ Mn @ Ta
+        H_rival = None
+        if rival_score > 0:
+            H_rival = np.linalg.inv(Tb) @ _polish(rival_n.copy(), xs, xd, thr_n, cfg, kind) @ Ta
         t_refine = time.perf_counter()
         detail = {}
 
@@ -337,10 +349,37 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
                               best_support=n_inl, iterations=stats.get("iterations", 0))
     region = _region(src, inliers, image_size)
     unc = _LazyUncertainty(H, src, dst, inliers, region, kind, normalised)
+    rival = _rival(H, H_rival, src, dst, n_inl, region, cfg.threshold) if H_rival is not None else None
     t_end = time.perf_counter()
     timings = {"loop": (t_loop - t0) * 1e3, "refine": (t_refine - t_loop) * 1e3, "total": (t_end - t0) * 1e3}
     return RobustResult(H=H, inliers=inliers, residuals=residuals, uncertainty=unc, region=region,
-                        timings=timings, config=cfg, seed=seed_int, method_detail=detail, **stats)
+                        timings=timings, config=cfg, seed=seed_int, method_detail=detail, rival=rival, **stats)
+
+
+#: A rival model is reported when its support reaches this fraction of the result's and its
+#: corners lie this many thresholds away (see :func:`_rival`).
+RIVAL_SUPPORT = 0.8
+RIVAL_DISTANCE = 2.0
+
+
+def _rival(H, H_rival, src, dst, n_inl: int, region: tuple, threshold: float) -> dict | None:
+    """The loop's rival (a model most of whose inliers are not the result's, kept while the
+    support is thin), when it is about as well supported and really elsewhere: ``{"n_inliers",
+    "corner_distance_px", "H"}``, else None. Which of two such models is right the data cannot
+    say; the loop keeps the one with the better score (MSAC or MAGSAC++, not the first found),
+    and the verdict says that the other exists."""
+    from ._kernels import transfer_errors
+
+    from .geometry import corner_error
+
+    H_rival = normalize_homography(H_rival)
+    support = int((transfer_errors(H_rival, src, dst) <= threshold).sum())
+    if support < RIVAL_SUPPORT * n_inl:
+        return None
+    dist = corner_error(H_rival, H, *region)
+    if not dist > RIVAL_DISTANCE * threshold:
+        return None
+    return {"n_inliers": support, "corner_distance_px": float(dist), "H": H_rival.tolist()}
 
 
 #: The noise-adaptive final fit is kept while it keeps this fraction of the best consensus, or

@@ -1,3 +1,4 @@
+import json
 import subprocess
 import sys
 
@@ -205,3 +206,48 @@ def test_second_process_does_not_recompile(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.split()
     misses, hits = int(out[0]), int(out[1])
     assert misses == 0 and hits >= 1, (misses, hits)
+
+
+def _two_structures(rng, n_each=14, n_out=23):
+    """Two homographies each explaining ``n_each`` matches (a repeated structure, a second plane)
+    among ``n_out`` random ones: the thin-support tie of the extreme-zoom real pair."""
+    H1 = np.array([[1.0, 0.02, 5], [0.01, 1.0, -3], [1e-5, 0, 1]])
+    H2 = np.array([[0.9, -0.05, 60], [0.03, 1.05, 40], [0, 2e-5, 1]])
+    a1, a2 = rng.uniform(0, 640, (n_each, 2)), rng.uniform(0, 640, (n_each, 2))
+    src = np.r_[a1, a2, rng.uniform(0, 640, (n_out, 2))]
+    dst = np.r_[apply_homography(H1, a1), apply_homography(H2, a2), rng.uniform(0, 640, (n_out, 2))]
+    dst[:2 * n_each] += rng.normal(0, 0.5, (2 * n_each, 2))
+    return src, dst, H1, H2
+
+
+def test_a_thin_support_tie_is_reported_for_every_seed(rng):
+    src, dst, H1, H2 = _two_structures(rng)
+    for seed in range(8):
+        r = find_homography(src, dst, rng=seed, image_size=(640, 480))
+        e1, e2 = corner_error(r.H, H1, 640, 480), corner_error(r.H, H2, 640, 480)
+        assert min(e1, e2) < 2.0, seed  # one of the two structures, fitted
+        assert r.rival is not None, seed
+        other = H2 if e1 < e2 else H1
+        assert corner_error(np.array(r.rival["H"]), other, 640, 480) < 2.0, seed  # the other one
+        assert r.rival["n_inliers"] >= 0.8 * r.n_inliers
+    # One structure with the same thin support: no rival, no false alarm.
+    one_src, one_dst = src[np.r_[0:14, 28:51]], dst[np.r_[0:14, 28:51]]
+    for seed in range(8):
+        assert find_homography(one_src, one_dst, rng=seed).rival is None, seed
+
+
+def test_fit_says_suspect_when_two_models_tie(rng, tmp_path):
+    from click.testing import CliRunner
+
+    from homog_cli.cli import main
+
+    src, dst, _, _ = _two_structures(rng)
+    path = tmp_path / "m.csv"
+    path.write_text("x_a,y_a,x_b,y_b\n" + "".join(f"{a[0]},{a[1]},{b[0]},{b[1]}\n" for a, b in zip(src, dst)))
+    res = CliRunner().invoke(main, ["fit", str(path), "--json"])
+    assert res.exit_code == 0, res.output
+    d = json.loads(res.stdout)
+    assert d["verdict"] == "suspect" and "ambiguous" in d["reasons"][0] and d["rival"]["n_inliers"] >= 11
+    assert "suspect: ambiguous" in res.stderr
+    res = CliRunner().invoke(main, ["fit", str(path)])
+    assert res.exit_code == 0 and "verdict: suspect (ambiguous" in res.stdout

@@ -44,6 +44,7 @@ def fit(matches, cfg, seed, as_json, output):
 
     from ..errors import InvalidInputError
     from ..io import check_result_path, read_matches, read_points
+    from ..quality import fit_verdict
     from ..robust import find_homography
 
     check_result_path(output)
@@ -59,8 +60,12 @@ def fit(matches, cfg, seed, as_json, output):
     result = find_homography(np.asarray(src), np.asarray(dst), scores=scores, rng=seed, config=cfg.robust)
     d = result.to_dict()
     d["config"] = cfg.to_dict()
+    d["verdict"], d["reasons"] = fit_verdict(result)
+    if d["verdict"] != "ok":
+        log.warning("suspect: %s", "; ".join(d["reasons"]))
     if not write_or_print_json(d, output, as_json):
-        click.echo(_summary_fit(result))
+        click.echo(_summary_fit(result) + f"\nverdict: {d['verdict']}"
+                   + (f" ({'; '.join(d['reasons'])})" if d["reasons"] else ""))
 
 
 @main.command("match")
