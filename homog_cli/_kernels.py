@@ -564,7 +564,9 @@ def ransac_loop(kind, xs, xd, thr, score_thr, score_kind, confidence, max_iters,
     # (OpenCV's USAC starts there too), and learns both as the run goes.
     eps = 0.02
     delta = 0.008
-    t_model = 200.0  # cost of a hypothesis in units of one point check
+    t_model = 100.0  # cost of a hypothesis in units of one point check (the bases solver and the
+    # inline sampler made a hypothesis cheap: about 80 point checks with its screened draws; 200 before,
+    # which left the 90%-outlier cells 5% slower with the same successes)
     sprt_A = _sprt_threshold(eps, delta, t_model, 1.0) if use_sprt else -1.0
     good_reject = 1.0 / sprt_A if use_sprt else 0.0
     delta_sum = 0.0
