@@ -141,6 +141,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "bench_estimator.json")
     ap.add_argument("--quick", action="store_true", help="a smoke run: sigma 1, three outlier ratios, N=500")
+    ap.add_argument("--outliers", type=str, default=None,
+                    help="comma-separated outlier ratios to run instead of all (e.g. 0.9)")
     ap.add_argument("--real", action=argparse.BooleanOptionalAction, default=True,
                     help="also the real pairs' putative matches (needs ../shared/data/real)")
     ap.add_argument("--real-seeds", type=int, default=10)
@@ -150,6 +152,8 @@ def main(argv=None):
 
     cv2.setNumThreads(1)
     sigmas, outliers, sizes = (SIGMAS, OUTLIERS, SIZES) if not args.quick else ((1.0,), (0.0, 0.5, 0.8), (500,))
+    if args.outliers:
+        outliers = tuple(float(v) for v in args.outliers.split(","))
     peers = _peers()
     methods = ("oracle",) + METHODS + peers
     # Warm-up: load compiled code once so that no call pays for it.
