@@ -200,7 +200,9 @@ def main(argv=None):
     # Median error ratio to the oracle over the cells up to 80% outliers (the target).
     upto80 = [c["homog"]["median_err"] / c["oracle"]["median_err"] for c in cells if c["outliers"] <= 0.8]
     worst = max(cells, key=lambda c: c["opencv-magsac"]["succ3"] - c["homog"]["succ3"])
-    print(f"\nhomog median err / oracle, cells <= 80% outliers: median {np.median(upto80):.3f}, max {max(upto80):.3f}")
+    if upto80:
+        print(f"\nhomog median err / oracle, cells <= 80% outliers: median {np.median(upto80):.3f}, "
+              f"max {max(upto80):.3f}")
     print(f"cell where homog trails USAC_MAGSAC most in succ@3: sigma={worst['sigma']} out={worst['outliers']} "
           f"N={worst['n']}: {worst['homog']['succ3']:.2f} vs {worst['opencv-magsac']['succ3']:.2f}")
     print("\nmedian time ratio to USAC_MAGSAC per outlier band (median over the band's cells):")
