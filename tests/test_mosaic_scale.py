@@ -230,3 +230,24 @@ def test_cli_stitch_report_names_candidates_and_adjustment(grid, tmp_path):
                                     "--no-adjust"])
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["adjustment"] is None
+
+
+def test_cli_stitch_workers_give_the_same_report(tmp_path):
+    import cv2
+
+    strip = render_strip(3, "easy", rng=5, texture="coffee")
+    paths = []
+    for k, img in enumerate(strip.images):
+        p = tmp_path / f"v{k}.png"
+        cv2.imwrite(str(p), img)
+        paths.append(str(p))
+    out = {}
+    for w in ("1", "2"):
+        res = CliRunner().invoke(main, ["stitch", *paths, "-o", str(tmp_path / f"m{w}.png"), "--json", "-q",
+                                        "--workers", w])
+        assert res.exit_code == 0, res.output
+        out[w] = json.loads(res.stdout)
+    assert out["1"]["transforms"] == out["2"]["transforms"]
+    assert (tmp_path / "m1.png").read_bytes() == (tmp_path / "m2.png").read_bytes()
+    res = CliRunner().invoke(main, ["stitch", *paths, "-o", str(tmp_path / "m0.png"), "--workers", "0"])
+    assert res.exit_code == 2 and not (tmp_path / "m0.png").exists()
