@@ -656,35 +656,35 @@ def ransac_loop(kind, xs, xd, thr, score_thr, score_kind, confidence, max_iters,
             continue
         if s <= best_score:
             # Scored in full only under thin support (above): a rival if distinct from the best.
+            # (Otherwise only a model that beats the best gets here.)
             if thin and s > rival_score and s >= RIVAL_FRACTION * best_score and _distinct(kind, M, best, xs, xd,
                                                                                                   thr2):
                 rival[:, :] = M
                 rival_score = s
             continue
-        if s > best_score:
-            if thin and best_score > 0 and best_score > rival_score and _distinct(kind, best, M, xs, xd, thr2):
-                rival[:, :] = best  # the old best, beaten by a different model
-                rival_score = best_score
-            cand_score = s
-            if lo_iters > 0 and inl > m:
-                cand_score = local_optimise(kind, xs, xd, order, M, s, thr2, score2, score_kind, sigma_max,
-                                            gamma_k, loss_max, lo_iters, lo_out)
-                n_lo += 1
-                if cand_score > s:
-                    M[:, :] = lo_out
-            best[:, :] = M
-            best_score = cand_score
-            best_inl = 0
-            for i in range(n):
-                if residual2(kind, best, xs[i, 0], xs[i, 1], xd[i, 0], xd[i, 1]) < thr2:
-                    best_inl += 1
-            ratio = best_inl / n
-            if use_sprt:
-                eps = min(max(ratio, 0.02), 0.999)
-                if eps > 1.5 * delta:
-                    sprt_A = _sprt_threshold(eps, delta, t_model, 1.0)
-                    good_reject = max(good_reject, 1.0 / sprt_A)
-            k_limit = adaptive_iterations(ratio, m, confidence, good_reject if use_sprt else 0.0, max_draws)
+        if thin and best_score > 0 and best_score > rival_score and _distinct(kind, best, M, xs, xd, thr2):
+            rival[:, :] = best  # the old best, beaten by a different model
+            rival_score = best_score
+        cand_score = s
+        if lo_iters > 0 and inl > m:
+            cand_score = local_optimise(kind, xs, xd, order, M, s, thr2, score2, score_kind, sigma_max,
+                                        gamma_k, loss_max, lo_iters, lo_out)
+            n_lo += 1
+            if cand_score > s:
+                M[:, :] = lo_out
+        best[:, :] = M
+        best_score = cand_score
+        best_inl = 0
+        for i in range(n):
+            if residual2(kind, best, xs[i, 0], xs[i, 1], xd[i, 0], xd[i, 1]) < thr2:
+                best_inl += 1
+        ratio = best_inl / n
+        if use_sprt:
+            eps = min(max(ratio, 0.02), 0.999)
+            if eps > 1.5 * delta:
+                sprt_A = _sprt_threshold(eps, delta, t_model, 1.0)
+                good_reject = max(good_reject, 1.0 / sprt_A)
+        k_limit = adaptive_iterations(ratio, m, confidence, good_reject if use_sprt else 0.0, max_draws)
     if rival_score > 0 and not _distinct(kind, rival, best, xs, xd, thr2):
         rival_score = -1.0  # LO moved the best onto it
     return best, best_score, best_inl, it, n_lo, n_degen, n_rej, rival, rival_score

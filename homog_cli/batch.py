@@ -257,15 +257,11 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
     return summary
 
 
-def _new_pool(workers: int):
-    return new_pool(workers)
-
-
 def _isolated(a) -> dict:
     """Retry one pair alone in a fresh process; a second death marks it failed."""
     from concurrent.futures.process import BrokenProcessPool
 
-    with _new_pool(1) as pool:
+    with new_pool(1) as pool:
         try:
             return pool.submit(run_pair, *a).result()
         except BrokenProcessPool:
@@ -283,7 +279,7 @@ def _run_pool(args: list, workers: int, emit) -> None:
 
     queue = iter(args)
     inflight = {}
-    pool = _new_pool(workers)
+    pool = new_pool(workers)
     try:
         refused = []  # pairs the pool refused because a worker had just died
 
@@ -316,7 +312,7 @@ def _run_pool(args: list, workers: int, emit) -> None:
                 pool.shutdown(wait=False, cancel_futures=True)
                 for a in broken:
                     emit(_isolated(a))
-                pool = _new_pool(workers)
+                pool = new_pool(workers)
             fill()
     except KeyboardInterrupt:
         for f in inflight:

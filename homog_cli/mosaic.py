@@ -263,7 +263,6 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
         if i not in transforms or j not in transforms:
             raise InvalidInputError(f"adjust_transforms: pair ({i}, {j}) names an image without a transform")
     free = sorted(k for k in transforms if k != reference)
-    col = {k: 8 * c for c, k in enumerate(free)}
     N = {k: _normaliser(*sizes[k]) for k in transforms}
     N_ref_inv = np.linalg.inv(N[reference])
 
@@ -273,8 +272,11 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
 
     x0 = np.concatenate([to_param(transforms[k], k) for k in free]) if free else np.zeros(0)
 
+    # Images by slot (sorted ids); the parameters of the free ones, 8 each, in that order.
     slot = {k: s for s, k in enumerate(sorted(transforms))}
     free_slots = np.array([slot[k] for k in free], np.int64)
+    first = np.full(len(slot), -1, np.int64)  # column of each slot's first parameter (-1: reference)
+    first[free_slots] = 8 * np.arange(len(free))
 
     def matrices(x):
         """Every image's A as one (n_images, 3, 3) array, in ``slot`` order."""
@@ -313,18 +315,12 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
         def forward(x):
             A = matrices(x)
             Ainv = np.linalg.inv(A)
-            y = np.einsum("mab,mb->ma", Ainv[dst], np.einsum("mab,mb->ma", A[src], zs_h))
-            return A, Ainv, y
+            return Ainv, np.einsum("mab,mb->ma", Ainv[dst], np.einsum("mab,mb->ma", A[src], zs_h))
 
         def residual(x):
-            _, _, y = forward(x)
+            _, y = forward(x)
             r = (y[:, :2] / y[:, 2:] - zd) * scale[:, None]
             return np.concatenate([r[:, 0], r[:, 1]])
-
-        # Column of each image's first parameter, by slot (-1: the reference, fixed).
-        first = np.full(len(slot), -1, np.int64)
-        for k in free:
-            first[slot[k]] = col[k]
 
         # Rows of one (pair, direction) are contiguous: groups for the normal equations' blocks.
         group = np.concatenate([pid, pid + len(pairs)])
@@ -332,13 +328,13 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
         ends = np.r_[starts[1:], len(group)]
 
         def normal(x, w):
-            """``(J^T W J, J^T W r)`` built block by block: every residual involves two images'
-            8 parameters, so the normal matrix is assembled from one 8x8 product per pair and
-            direction instead of a sparse Jacobian (which cost 4 s a solve on a 10x10 grid).
-            ``w`` weighs each correspondence's direction (both components)."""
+            """``(J^T W J, J^T W r)`` at ``x``, built block by block: every residual involves two images' 8 parameters, so the normal
+            matrix is assembled from one 8x8 product per pair and direction instead of a sparse
+            Jacobian (3.6 s an adjustment on a 10x10 grid). ``w`` weighs each correspondence's
+            direction (both components)."""
             # y = A_dst^-1 A_src z: dy/dA_src[a, b] = A_dst^-1[:, a] z_b and
             # dy/dA_dst[a, b] = -A_dst^-1[:, a] y_b; then the projection's derivative.
-            _, Ainv, y = forward(x)
+            Ainv, y = forward(x)
             G = Ainv[dst]
             inv_w = 1.0 / y[:, 2]
             pu, pv = y[:, 0] * inv_w, y[:, 1] * inv_w
@@ -429,7 +425,7 @@ def _robust_gauss_newton(residual, normal, x, f_scale: float, max_nfev: int):
     ``w = 1 / sqrt(1 + |r|^2 / f^2)`` of each correspondence (the soft-L1 loss's IRLS weights;
     Triggs et al., "Bundle adjustment - a modern synthesis", 2000, Sec. 3.3), accepts it when the
     robust cost drops and adapts lambda (Marquardt 1963). ``normal(x, w)`` gives
-    ``(J^T W J, J^T W r)``. SciPy's ``least_squares`` with a sparse Jacobian spent hundreds of
+    ``(J^T W J, J^T W r)`` at ``x``. SciPy's ``least_squares`` with a sparse Jacobian spent hundreds of
     LSMR iterations a step (0.6 s on a 5x5 grid, where this takes 0.1 s): the normal matrix is
     small (8 rows an image), so it is formed and solved directly.
     """
@@ -504,16 +500,17 @@ def _has_loop(nodes: set, pairs: list) -> bool:
 
 
 # ----------------------------------------------------------------------------- pairwise verification
+def _evenly(n: int, most: int) -> np.ndarray:
+    """At most ``most`` indices of ``range(n)``, evenly spread."""
+    return np.arange(n) if n <= most else np.linspace(0, n - 1, most).astype(np.int64)
+
+
 def _subsample(k: Keypoints, n: int) -> Keypoints:
     """``n`` features evenly chosen along the detector's order (its strongest first)."""
     if len(k) <= n:
         return k
-    idx = np.linspace(0, len(k) - 1, n).astype(np.int64)
+    idx = _evenly(len(k), n)
     return Keypoints(k.points[idx], k.sizes[idx], k.descriptors[idx], k.binary, k.scale)
-
-
-def _evenly(n: int, most: int) -> np.ndarray:
-    return np.arange(n) if n <= most else np.linspace(0, n - 1, most).astype(np.int64)
 
 
 def verify_pair(state: tuple, i: int, j: int, escalate: bool):
@@ -614,23 +611,10 @@ class _Verifier:
             self.client.close()
 
     def run(self, pairs: list, escalate: bool, progress=None) -> list:
-        out = [None] * len(pairs)
         if hasattr(progress, "expect"):
             progress.expect(len(pairs))
-        if self.client is not None:
-            from distributed import as_completed
-
-            futs = {self.client.submit(_dask_verify, self.remote, i, j, escalate, pure=False): n
-                    for n, (i, j) in enumerate(pairs)}
-            done = as_completed(futs)
-        elif self.pool is not None:
-            from concurrent.futures import as_completed
-
-            futs = {self.pool.submit(_pool_verify, i, j, escalate): n for n, (i, j) in enumerate(pairs)}
-            done = as_completed(futs)
-        else:
-            futs, done = None, None
-        if futs is None:
+        out = [None] * len(pairs)
+        if self.client is None and self.pool is None:
             for n, (i, j) in enumerate(pairs):
                 out[n] = verify_pair(self.state, i, j, escalate)
                 if progress is not None:
@@ -638,8 +622,17 @@ class _Verifier:
             return out
         from concurrent.futures.process import BrokenProcessPool
 
+        if self.client is not None:
+            from distributed import as_completed
+
+            futs = {self.client.submit(_dask_verify, self.remote, i, j, escalate, pure=False): n
+                    for n, (i, j) in enumerate(pairs)}
+        else:
+            from concurrent.futures import as_completed
+
+            futs = {self.pool.submit(_pool_verify, i, j, escalate): n for n, (i, j) in enumerate(pairs)}
         try:
-            for f in done:
+            for f in as_completed(futs):
                 out[futs[f]] = f.result()
                 if progress is not None:
                     progress(out[futs[f]][0])

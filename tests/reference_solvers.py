@@ -10,35 +10,22 @@ References
 R. Hartley and A. Zisserman, *Multiple View Geometry in Computer Vision*, 2nd ed., 2004:
 Alg. 4.1/4.2 (DLT, normalisation), Sec. 4.2.5 and A6 (Levenberg-Marquardt), Sec. 5.2
 (covariance of the estimated transformation).
+
+Only the arithmetic is here: inputs are taken as valid (the public solvers check them, and the
+tests of bad input call those).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from homog_cli.errors import EstimationError, InvalidInputError
-from homog_cli.geometry import (
-    check_homography,
-    check_point_pairs,
-    hartley_normalization,
-    image_corners,
-    normalize_homography,
-)
+from homog_cli.geometry import hartley_normalization, image_corners, normalize_homography
 from homog_cli.solvers import (
     _forward,
     _refine_numpy,
     _similarity_normalise,
     _tangent_basis,
 )
-
-__all__ = [
-    "sample_is_valid",
-    "solve_4pt",
-    "dlt",
-    "refine_homography",
-    "corner_covariance",
-    "corner_uncertainty",
-]
 
 # |sin| of the angle below which three points of a minimal sample count as collinear.
 _COLLINEAR_SIN = 1e-6
@@ -75,8 +62,6 @@ def solve_4pt(src, dst, *, check: bool = True) -> tuple[np.ndarray, np.ndarray]:
     single = src.ndim == 2
     if single:
         src, dst = src[None], dst[None]
-    if src.shape != dst.shape or src.ndim != 3 or src.shape[1:] != (4, 2):
-        raise InvalidInputError(f"solve_4pt: expected src and dst of shape (B, 4, 2), got {src.shape} and {dst.shape}")
     B = src.shape[0]
     valid = sample_is_valid(src, dst) if check else np.isfinite(src).all((1, 2)) & np.isfinite(dst).all((1, 2))
     H = np.full((B, 3, 3), np.nan)
@@ -148,25 +133,16 @@ def _dlt_normalised(xs: np.ndarray, xd: np.ndarray, sqrt_w: np.ndarray | None) -
 
 def dlt(src, dst, weights=None) -> np.ndarray:
     """The normalised weighted DLT in numpy, by SVD of the design matrix (H&Z Alg. 4.2)."""
-    src, dst = check_point_pairs(src, dst, min_count=4)
+    src, dst = np.asarray(src, dtype=np.float64), np.asarray(dst, dtype=np.float64)
     sqrt_w = None
     if weights is not None:
         w = np.asarray(weights, dtype=np.float64)
-        if w.shape != (src.shape[0],) or not np.isfinite(w).all() or (w < 0).any():
-            raise InvalidInputError(f"weights: expected {src.shape[0]} finite non-negative values, got shape {w.shape}")
         keep = w > 0
-        if keep.sum() < 4:
-            raise EstimationError("fewer than 4 points carry weight", n_points=src.shape[0], n_weighted=int(keep.sum()))
         src, dst, w = src[keep], dst[keep], w[keep]
         sqrt_w = np.sqrt(w / w.max())
     Ta, xs = hartley_normalization(src)
     Tb, xd = hartley_normalization(dst)
-    h, s = _dlt_normalised(xs, xd, sqrt_w)
-    # With a unique solution the null space is one-dimensional: the second-smallest singular
-    # value stays well above zero. Collinear or coincident data leave it near zero.
-    if s[-2] <= 1e-9 * s[0]:
-        raise EstimationError("degenerate points: the homography is not unique (collinear or coincident)",
-                              n_points=src.shape[0])
+    h, _ = _dlt_normalised(xs, xd, sqrt_w)
     Hn = h.reshape(3, 3)
     H = np.linalg.inv(Tb) @ Hn @ Ta
     return normalize_homography(H)
@@ -176,8 +152,8 @@ def dlt(src, dst, weights=None) -> np.ndarray:
 def refine_homography(H, src, dst, *, weights=None, loss: str = "transfer", max_iters: int = 30) -> np.ndarray:
     """Levenberg-Marquardt in numpy (homog_cli.solvers' symmetric-cost code, here for the one-way
     cost too), against which the compiled one-way refinement is compared."""
-    H = check_homography(H)
-    src, dst = check_point_pairs(src, dst, min_count=4)
+    H = np.asarray(H, dtype=np.float64)
+    src, dst = np.asarray(src, dtype=np.float64), np.asarray(dst, dtype=np.float64)
     sw = None
     if weights is not None:
         w = np.asarray(weights, dtype=np.float64)
@@ -192,11 +168,9 @@ def refine_homography(H, src, dst, *, weights=None, loss: str = "transfer", max_
 def corner_covariance(H, src, dst, width: float, height: float, *, sigma: float | None = None) -> np.ndarray:
     """First-order corner covariance in numpy (tangent-space Jacobians, H&Z Sec. 5.2), against
     which the compiled one is compared."""
-    H = check_homography(H)
-    src, dst = check_point_pairs(src, dst, min_count=4)
+    H = np.asarray(H, dtype=np.float64)
+    src, dst = np.asarray(src, dtype=np.float64), np.asarray(dst, dtype=np.float64)
     n = src.shape[0]
-    if sigma is None and n < 5:
-        raise EstimationError("covariance needs at least 5 points to estimate the noise", n_points=n)
     Ta, xs = hartley_normalization(src)
     Tb, xd = hartley_normalization(dst)
     h = (Tb @ H @ np.linalg.inv(Ta)).ravel()
@@ -207,11 +181,7 @@ def corner_covariance(H, src, dst, width: float, height: float, *, sigma: float 
     s_b = Tb[0, 0]
     if sigma is None:
         sigma = float(np.sqrt((r @ r) / (2 * n - 8))) / s_b
-    JtJ = Jt.T @ Jt
-    try:
-        JtJ_inv = np.linalg.inv(JtJ)
-    except np.linalg.LinAlgError as exc:
-        raise EstimationError("degenerate points: the covariance is singular", n_points=n) from exc
+    JtJ_inv = np.linalg.inv(Jt.T @ Jt)
     corners = image_corners(width, height)
     cn = corners @ Ta[:2, :2].T + Ta[:2, 2]
     _, Jc = _forward(h, cn, np.zeros_like(cn), True)
@@ -219,7 +189,3 @@ def corner_covariance(H, src, dst, width: float, height: float, *, sigma: float 
     # Residuals and corner positions are both in b's normalised units, so s_b cancels.
     return sigma**2 * np.einsum("cij,jk,clk->cil", Jc, JtJ_inv, Jc)
 
-
-def corner_uncertainty(cov: np.ndarray) -> float:
-    """One number from :func:`corner_covariance`: the largest 1-sigma semi-axis over the corners (px)."""
-    return float(np.sqrt(np.linalg.eigvalsh(cov).max()))
