@@ -7,8 +7,10 @@ the command line. :mod:`homog_cli.robust` validates the input, normalises it, ca
 The loop is generic over the model through ``kind`` (the homography is kind 0, the affine map
 kind 1): each model brings five functions (see "the models" below), and only their dispatchers
 name the models.
-Numba compiles one specialisation and caches it (``cache=True``), so a second process loads
-machine code instead of compiling again.
+Callers reach these functions through :func:`homog_cli._native.kernels`: ``pip install`` compiles
+the entry points ahead of time (:data:`homog_cli._native.SIGNATURES`), so a process need not import
+numba; without that build, numba compiles one specialisation of each and caches it on disk
+(``cache=True``), so a second process loads machine code instead of compiling again.
 
 References
 ----------
@@ -29,11 +31,7 @@ import math
 import numpy as np
 from numba import njit
 
-SCORE_MSAC = 0
-SCORE_MAGSAC = 1
-
-MODEL_HOMOGRAPHY = 0
-MODEL_AFFINE = 1
+from ._native import MODEL_AFFINE, MODEL_HOMOGRAPHY, SCORE_MAGSAC, SCORE_MSAC  # noqa: F401 - shared with callers
 
 # MAGSAC++ for 2-D residuals (2 degrees of freedom, as OpenCV uses for homographies):
 # sigma_max = tau_max / K with K = sqrt of the 0.99 quantile of chi^2(2).
@@ -81,16 +79,6 @@ def point_weight(r2, thr2, kind, sigma_max, gamma_k):
         t = 1.0 - r2 / thr2
         return t * t
     return _upper_gamma_05(r2 / (2.0 * sigma_max * sigma_max)) - gamma_k
-
-
-@njit(cache=True, nogil=True)
-def weights(r2, thr2, kind, sigma_max):
-    """:func:`point_weight` over an array of squared residuals."""
-    gamma_k = _upper_gamma_05(MAGSAC_K * MAGSAC_K / 2.0)
-    out = np.empty(r2.shape[0])
-    for i in range(r2.shape[0]):
-        out[i] = point_weight(r2[i], thr2, kind, sigma_max, gamma_k)
-    return out
 
 
 # ----------------------------------------------------------------------------- models
@@ -386,12 +374,81 @@ def _homography_fit(xs, xd, w, M):
     for p in range(9):
         for q in range(p):
             N[p, q] = N[q, p]
-    vals, vecs = np.linalg.eigh(N)
-    if not (vals[1] > 1e-12 * max(vals[8], 1e-300)):
+    lo, second, hi = _smallest_eigenvector(N, r1)
+    if not (second > 1e-12 * max(hi, 1e-300)):
         return False
     for i in range(9):
-        M[i // 3, i % 3] = vecs[i, 0]
+        M[i // 3, i % 3] = r1[i]
     return True
+
+
+@njit
+def _smallest_eigenvector(N, v):
+    """Eigen-decomposition of the symmetric 9x9 ``N`` (destroyed) by cyclic Jacobi rotations.
+
+    Writes the unit eigenvector of the smallest eigenvalue into ``v`` and returns the smallest,
+    second-smallest and largest eigenvalues. Jacobi's method (Golub & Van Loan, "Matrix
+    Computations", 4th ed., section 8.5) instead of LAPACK's ``syevd``: a compiled call into
+    LAPACK makes numba import SciPy's LAPACK bindings in every process (0.2 s), and for a 9x9
+    positive semi-definite matrix Jacobi is as accurate, small eigenvalues included (Demmel &
+    Veselic 1992), at 10-20 microseconds.
+    """
+    n = 9
+    V = np.zeros((n, n))
+    for i in range(n):
+        V[i, i] = 1.0
+    for sweep in range(60):
+        rotated = False
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                apq = N[p, q]
+                app = N[p, p]
+                aqq = N[q, q]
+                # Rotate only while the entry matters against the two diagonal ones (the
+                # relative criterion keeps small eigenvalues accurate).
+                if abs(apq) <= 1e-18 * math.sqrt(abs(app * aqq)) or apq == 0.0:
+                    continue
+                rotated = True
+                tau = (aqq - app) / (2.0 * apq)
+                if tau >= 0.0:
+                    t = 1.0 / (tau + math.sqrt(1.0 + tau * tau))
+                else:
+                    t = -1.0 / (-tau + math.sqrt(1.0 + tau * tau))
+                c = 1.0 / math.sqrt(1.0 + t * t)
+                s = t * c
+                for k in range(n):
+                    akp = N[k, p]
+                    akq = N[k, q]
+                    N[k, p] = c * akp - s * akq
+                    N[k, q] = s * akp + c * akq
+                for k in range(n):
+                    apk = N[p, k]
+                    aqk = N[q, k]
+                    N[p, k] = c * apk - s * aqk
+                    N[q, k] = s * apk + c * aqk
+                N[p, q] = 0.0
+                N[q, p] = 0.0
+                for k in range(n):
+                    vkp = V[k, p]
+                    vkq = V[k, q]
+                    V[k, p] = c * vkp - s * vkq
+                    V[k, q] = s * vkp + c * vkq
+        if not rotated:
+            break
+    lo = 0
+    hi = 0
+    for i in range(1, n):
+        if N[i, i] < N[lo, lo]:
+            lo = i
+        if N[i, i] > N[hi, hi]:
+            hi = i
+    second = np.inf
+    for i in range(n):
+        if i != lo and N[i, i] < second:
+            second = N[i, i]
+    for i in range(n):
+        v[i] = V[i, lo]
+    return N[lo, lo], second, N[hi, hi]
 
 
 # ----------------------------------------------------------------------------- scoring
@@ -979,12 +1036,19 @@ def corner_covariance(xs, xd, w, M, corners, sigma2_given):
         _, _, ok = _point_jacobian(h, fix, corners[k, 0], corners[k, 1], ju, jv)
         if not ok:
             return np.full((corners.shape[0], 2, 2), np.nan)
-        a = ju @ inv
-        b = jv @ inv
-        out[k, 0, 0] = sigma2 * (a @ ju)
-        out[k, 0, 1] = sigma2 * (a @ jv)
-        out[k, 1, 0] = sigma2 * (b @ ju)
-        out[k, 1, 1] = sigma2 * (b @ jv)
+        # J inv J^T by loops: a compiled ``@`` would load SciPy's BLAS bindings (0.2 s a process).
+        uu = 0.0
+        uv = 0.0
+        vv = 0.0
+        for p in range(8):
+            for q in range(8):
+                uu += ju[p] * inv[p, q] * ju[q]
+                uv += ju[p] * inv[p, q] * jv[q]
+                vv += jv[p] * inv[p, q] * jv[q]
+        out[k, 0, 0] = sigma2 * uu
+        out[k, 0, 1] = sigma2 * uv
+        out[k, 1, 0] = sigma2 * uv
+        out[k, 1, 1] = sigma2 * vv
     return out
 
 
@@ -1032,7 +1096,7 @@ def screen_4pt_batch(xs, xd, ok):
 
 
 # ----------------------------------------------------------------------------- per-call set-up
-@njit(cache=True, nogil=True)
+@njit
 def _hartley_into(p, out):
     n = p.shape[0]
     cx = 0.0

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import SCHEMA_VERSION, __version__
+from ._native import MODEL_AFFINE, MODEL_HOMOGRAPHY, SCORE_MAGSAC, SCORE_MSAC, kernels
 from .config import METHODS, RobustConfig
 from .errors import EstimationError, InvalidInputError
 from .geometry import (
@@ -135,7 +136,7 @@ def adaptive_iterations(inlier_ratio: float, confidence: float = 0.99, sample_si
 
     ``N = log(1 - p) / log(1 - w^s)`` (Hartley & Zisserman, eq. 4.18 and Table 4.3), rounded up.
     """
-    from ._kernels import adaptive_iterations as _adaptive
+    _adaptive = kernels().adaptive_iterations
 
     if not 0 <= inlier_ratio <= 1:
         raise InvalidInputError(f"inlier_ratio: expected a value in [0, 1], got {inlier_ratio}")
@@ -249,14 +250,21 @@ def find_affine(src, dst, *, threshold: float | None = None, confidence: float |
 
 
 def preload():
-    """Load the compiled estimator in a background thread; returns the (started) thread.
+    """Load the just-in-time build of the estimator in a background thread; returns the (started)
+    thread, or None when there is nothing to load (the ahead-of-time build, see
+    :mod:`homog_cli._native`).
 
-    A new process pays about 0.7 s to import numba and load the cached kernels on its first
-    estimate, nearly all of it Python holding the GIL, while feature detection (OpenCV) releases
-    it: a command that starts this before reading its images overlaps the two. The warm-up is
-    one tiny, fixed estimate of each kind (same argument types as real calls, so the same compiled
-    versions load); it touches no caller's state and no random stream, so results do not change.
+    Without the ahead-of-time build a new process pays about 0.6 s to import numba and load the
+    cached kernels on its first estimate, nearly all of it Python holding the GIL, while feature
+    detection (OpenCV) releases it: a command that starts this before reading its images overlaps
+    the two. The warm-up is one tiny, fixed estimate of each kind (same argument types as real
+    calls, so the same compiled versions load); it touches no caller's state and no random
+    stream, so results do not change.
     """
+    from ._native import is_ahead_of_time
+
+    if is_ahead_of_time():
+        return None
     import threading
 
     def run():
@@ -299,7 +307,7 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
         t_loop = time.perf_counter()
         t_refine = t_loop
     else:
-        from . import _kernels as K
+        K = kernels()
 
         Ta, xs, Tb, xd = K.normalise_pair(src, dst)  # one compiled pass over both sets
         if not (Ta[2, 2] and Tb[2, 2]):
@@ -311,8 +319,8 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
             order = np.argsort(-scores, kind="stable")
             xs, xd = xs[order], xd[order]
         thr_n = cfg.threshold * Tb[0, 0]
-        model = K.MODEL_HOMOGRAPHY if kind == "homography" else K.MODEL_AFFINE
-        score_kind = K.SCORE_MAGSAC if cfg.score == "magsac" else K.SCORE_MSAC
+        model = MODEL_HOMOGRAPHY if kind == "homography" else MODEL_AFFINE
+        score_kind = SCORE_MAGSAC if cfg.score == "magsac" else SCORE_MSAC
         Mn, score, n_inl, iters, n_lo, n_degen, n_rej, rival_n, rival_score = K.ransac_loop(
             model, np.ascontiguousarray(xs), np.ascontiguousarray(xd), float(thr_n),
             float(thr_n * cfg.score_radius), score_kind,
@@ -337,7 +345,7 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
     H = normalize_homography(H)
     if kind == "affine":
         H = H / H[2, 2]
-    from ._kernels import transfer_errors
+    transfer_errors = kernels().transfer_errors
 
     residuals = transfer_errors(H, src, dst)
     inliers = residuals <= cfg.threshold
@@ -368,7 +376,7 @@ def _rival(H, H_rival, src, dst, n_inl: int, region: tuple, threshold: float) ->
     "corner_distance_px", "H"}``, else None. Which of two such models is right the data cannot
     say; the loop keeps the one with the better score (MSAC or MAGSAC++, not the first found),
     and the verdict says that the other exists."""
-    from ._kernels import transfer_errors
+    transfer_errors = kernels().transfer_errors
 
     from .geometry import corner_error
 
@@ -392,7 +400,7 @@ def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: R
     """Final refinement in normalised coordinates (see :func:`homog_cli._kernels.polish`)."""
     if not cfg.refine or kind != "homography":
         return Mn
-    from . import _kernels as K
+    K = kernels()
 
     def support(M):
         return int(K.support(xs, xd, M, float(thr_n)))

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._native import kernels
 from .errors import EstimationError, InvalidInputError
 from .geometry import (
     check_homography,
@@ -47,7 +48,7 @@ def sample_is_valid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     outlier or straddles the horizon (Chum and Matas; the same test as OpenCV's USAC sample check).
     Three points are collinear when the sine of their angle is at most 1e-6.
     """
-    from . import _kernels as K
+    K = kernels()
 
     src = np.ascontiguousarray(src, dtype=np.float64)
     dst = np.ascontiguousarray(dst, dtype=np.float64)
@@ -102,7 +103,7 @@ def solve_4pt(src, dst, *, check: bool = True) -> tuple[np.ndarray, np.ndarray]:
         src, dst = src[None], dst[None]
     if src.shape != dst.shape or src.ndim != 3 or src.shape[1:] != (4, 2):
         raise InvalidInputError(f"solve_4pt: expected src and dst of shape (B, 4, 2), got {src.shape} and {dst.shape}")
-    from . import _kernels as K
+    K = kernels()
 
     B = src.shape[0]
     finite = np.isfinite(src).all((1, 2)) & np.isfinite(dst).all((1, 2))
@@ -161,7 +162,7 @@ def dlt(src, dst, weights=None) -> np.ndarray:
     ----------
     Hartley & Zisserman, 2nd ed., Alg. 4.2.
     """
-    from . import _kernels as K
+    K = kernels()
 
     src, dst = check_point_pairs(src, dst, min_count=4)
     w = np.ones(src.shape[0])
@@ -298,7 +299,7 @@ def refine_homography(H, src, dst, *, weights=None, loss: str = "transfer", max_
     Ta, xs = hartley_normalization(src)
     Tb, xd = hartley_normalization(dst)
     if loss == "transfer":
-        from . import _kernels as K
+        K = kernels()
 
         M = Tb @ H @ np.linalg.inv(Ta)
         M /= np.linalg.norm(M)
@@ -411,7 +412,7 @@ def normalised_corner_covariance(H, Ta, xs, Tb, xd, width: float, height: float,
     """:func:`corner_covariance` (px^2, NaN when singular) from points already normalised by the
     similarities ``Ta`` and ``Tb`` (any: first-order propagation does not depend on which), as the
     estimator has them; no checks."""
-    from . import _kernels as K
+    K = kernels()
 
     M = Tb @ H @ np.linalg.inv(Ta)
     cn = np.ascontiguousarray(image_corners(width, height) @ Ta[:2, :2].T + Ta[:2, 2])

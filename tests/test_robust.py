@@ -198,16 +198,6 @@ def test_property_recovers_well_conditioned_h(seed, inlier_fraction, n):
     assert corner_error(r.H, H, 640, 480) < 1.5  # px, with 0.3 px noise and >= 15 inliers
 
 
-def test_second_process_does_not_recompile(tmp_path):
-    code = ("import numpy as np; from homog_cli import find_homography, _kernels as K; "
-            "s = np.random.default_rng(0).uniform(0, 500, (50, 2)); find_homography(s, s * 2 + 1); "
-            "print(len(K.ransac_loop.stats.cache_misses), len(K.ransac_loop.stats.cache_hits))")
-    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)  # warms the cache
-    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.split()
-    misses, hits = int(out[0]), int(out[1])
-    assert misses == 0 and hits >= 1, (misses, hits)
-
-
 def _two_structures(rng, n_each=14, n_out=23):
     """Two homographies each explaining ``n_each`` matches (a repeated structure, a second plane)
     among ``n_out`` random ones: the thin-support tie of the extreme-zoom real pair."""

@@ -8,9 +8,14 @@ from ._common import _correspondences, handle_errors, main
 
 
 def _note_cold_cache() -> None:
-    """Say so on stderr when numba has not compiled the estimator yet (the first run pays ~20-60 s)."""
+    """Say so on stderr when the estimator's kernels were not built at install time and numba has
+    not compiled them yet (the first run pays ~20-60 s)."""
     from pathlib import Path
 
+    from .._native import is_ahead_of_time
+
+    if is_ahead_of_time():
+        return
     cache = Path(__file__).resolve().parent.parent / "__pycache__"
     if not any(cache.glob("_kernels.ransac_loop-*.nbi")):
         click.echo("homog: compiling the estimator's kernels once (20-60 s); later runs load them from the cache",

@@ -1,0 +1,21 @@
+"""Builds the estimator's kernels ahead of time (see homog_cli/_native.py); everything else is in
+pyproject.toml. Without a C compiler the install still succeeds and numba compiles the kernels on
+first use instead; HOMOG_NO_AOT=1 skips the build on purpose."""
+
+import os
+import sys
+
+from setuptools import setup
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+
+def ext_modules():
+    if os.environ.get("HOMOG_NO_AOT"):
+        return []
+    from homog_cli._native import build_extension
+
+    return [build_extension()]
+
+
+setup(ext_modules=ext_modules())
