@@ -585,6 +585,10 @@ def _dask_verify(state, i, j, escalate):
     return verify_pair(state, i, j, escalate)
 
 
+#: Threads that verify pairs in the stitching process itself (no ``--workers``).
+_LOCAL_THREADS = 2
+
+
 class _Verifier:
     """Runs :func:`verify_pair` over lists of pairs: here, on a spawned process pool (the state
     sent once per worker) or on a dask cluster (the state scattered once); results in the order
@@ -614,7 +618,7 @@ class _Verifier:
         if hasattr(progress, "expect"):
             progress.expect(len(pairs))
         out = [None] * len(pairs)
-        if self.client is None and self.pool is None:
+        if self.client is None and self.pool is None and len(pairs) < 2:
             for n, (i, j) in enumerate(pairs):
                 out[n] = verify_pair(self.state, i, j, escalate)
                 if progress is not None:
@@ -622,6 +626,20 @@ class _Verifier:
             return out
         from concurrent.futures.process import BrokenProcessPool
 
+        if self.client is None and self.pool is None:
+            # In this process, on two threads: OpenCV's tracking and detection release the GIL and
+            # leave a core idle between their parallel sections (boat's 15 pairs: 0.87 -> 0.7 s).
+            # Each pair is a pure function of the state, and OpenCV's random generator (FLANN's
+            # trees) is per thread and seeded right before use, so the answer is the same.
+            from concurrent.futures import ThreadPoolExecutor, as_completed
+
+            with ThreadPoolExecutor(max_workers=_LOCAL_THREADS) as ex:
+                futs = {ex.submit(verify_pair, self.state, i, j, escalate): n for n, (i, j) in enumerate(pairs)}
+                for f in as_completed(futs):
+                    out[futs[f]] = f.result()
+                    if progress is not None:
+                        progress(out[futs[f]][0])
+            return out
         if self.client is not None:
             from distributed import as_completed
 
