@@ -1146,3 +1146,68 @@ def transfer_errors(H, src, dst):
         r2 = _transfer_residual2(H, src[i, 0], src[i, 1], dst[i, 0], dst[i, 1])
         out[i] = math.sqrt(r2) if math.isfinite(r2) else np.inf
     return out
+
+
+# ----------------------------------------------------------------------------- corner spacing
+@njit(cache=True, nogil=True)
+def spaced_subset(points, min_dist, max_n):
+    """Indices of the points kept by greedy spacing: in the given order (strongest first), a point
+    is kept when no point kept before lies closer than ``min_dist``; at most ``max_n`` of them.
+
+    The rule of OpenCV's ``goodFeaturesToTrack`` (its ``minDistance``), on a grid of cells
+    ``min_dist`` wide (enlarged when the points' bounding box would need over ~4 million cells),
+    each holding a linked list of the points kept in it, so that a point is compared with the
+    points of its 3x3 cells only.
+    """
+    n = points.shape[0]
+    keep = np.empty(min(n, max(max_n, 0)), np.int64)
+    if n == 0 or max_n <= 0:
+        return keep[:0]
+    x0 = points[0, 0]
+    y0 = points[0, 1]
+    x1 = x0
+    y1 = y0
+    for i in range(n):
+        x0 = min(x0, points[i, 0])
+        x1 = max(x1, points[i, 0])
+        y0 = min(y0, points[i, 1])
+        y1 = max(y1, points[i, 1])
+    cell = max(min_dist, 1e-9)
+    while ((x1 - x0) / cell + 1.0) * ((y1 - y0) / cell + 1.0) > 4.0e6:
+        cell *= 2.0
+    reach = int(math.ceil(min_dist / cell))  # cells to search each side (1 unless min_dist > cell)
+    gw = int((x1 - x0) / cell) + 1
+    gh = int((y1 - y0) / cell) + 1
+    head = np.full(gw * gh, -1, np.int64)
+    nxt = np.full(n, -1, np.int64)
+    d2 = min_dist * min_dist
+    k = 0
+    for i in range(n):
+        if k >= max_n:
+            break
+        px = points[i, 0]
+        py = points[i, 1]
+        cx = int((px - x0) / cell)
+        cy = int((py - y0) / cell)
+        free = True
+        for gy in range(max(0, cy - reach), min(gh, cy + reach + 1)):
+            for gx in range(max(0, cx - reach), min(gw, cx + reach + 1)):
+                j = head[gy * gw + gx]
+                while j >= 0:
+                    dx = points[j, 0] - px
+                    dy = points[j, 1] - py
+                    if dx * dx + dy * dy < d2:
+                        free = False
+                        break
+                    j = nxt[j]
+                if not free:
+                    break
+            if not free:
+                break
+        if free:
+            c = cy * gw + cx
+            nxt[i] = head[c]
+            head[c] = i
+            keep[k] = i
+            k += 1
+    return keep[:k]

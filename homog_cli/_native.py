@@ -53,6 +53,7 @@ SIGNATURES = {
     "screen_4pt_batch": f"none({_A3}, {_A3}, {_B1})",
     "dlt_fit": f"b1({_A2}, {_A2}, {_A1}, {_A2})",
     "refine_transfer": f"f8({_A2}, {_A2}, {_A1}, {_A2}, i8)",
+    "spaced_subset": f"i8[::1]({_A2}, f8, i8)",
 }
 
 _HERE = Path(__file__).resolve().parent

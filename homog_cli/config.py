@@ -242,7 +242,9 @@ class PipelineConfig:
     track_points : int
         Most corners tracked, half from each image.
     track_threshold : float
-        Inlier threshold of the refit to the tracks, px in image b (tracks are sub-pixel).
+        Inlier threshold of the refit to the tracks, px in image b (tracks are sub-pixel), at the
+        registration size: divided by the registration scale for larger images (their patches
+        are scaled likewise).
     stitch_detect_scale : float
         Stitching detects features on copies scaled by this (in (0, 1]) and relies on tracking
         for full-resolution precision; 1 = full size. Ignored (full size) when ``track`` is off.

@@ -26,8 +26,8 @@ from .config import FeatureConfig, MatchConfig
 from .errors import InvalidInputError
 from .geometry import apply_homography, pixel_scale, translation
 
-__all__ = ["Keypoints", "Matches", "to_grey", "to_bgr8", "detect", "match", "guided_match", "refine_matches",
-           "track", "draw_matches", "DETECTORS"]
+__all__ = ["Keypoints", "Matches", "Corners", "to_grey", "to_bgr8", "detect", "match", "guided_match",
+           "refine_matches", "corner_candidates", "pick_corners", "track", "draw_matches", "DETECTORS"]
 
 from .config import DETECTORS  # noqa: E402  (one list, declared in config)
 
@@ -596,9 +596,92 @@ def refine_matches(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, points
     return out, ok
 
 
+@dataclass(frozen=True)
+class Corners:
+    """Corner candidates of one image: the local maxima of the Shi-Tomasi measure, strongest first.
+
+    Attributes
+    ----------
+    points : (K, 2) float64 array
+        Positions, px of the full-resolution image (pixel centres; on a scaled copy, mapped back).
+    response : (K,) float32 array
+        The smaller eigenvalue of the 7x7 structure tensor, decreasing.
+    scale : float
+        The copy they were picked on (1 = full resolution).
+    """
+
+    points: np.ndarray
+    response: np.ndarray
+    scale: float
+
+
+#: Shi-Tomasi parameters of the tracked corners (as goodFeaturesToTrack's qualityLevel, blockSize).
+CORNER_QUALITY = 0.01
+CORNER_BLOCK = 7
+
+
+def corner_candidates(grey: np.ndarray, scale: float = 1.0, window: int = 21, offset=(0, 0)) -> Corners:
+    """Every local maximum (3x3) of the Shi-Tomasi corner measure of an 8-bit grey image.
+
+    The first half of OpenCV's ``goodFeaturesToTrack`` (``cornerMinEigenVal``, block 7, then
+    non-maximum suppression), kept so that one image's candidates serve all its pairs
+    (:func:`pick_corners` does the rest per overlap: 30 tracks of boat's six images cost 0.17 s of
+    corner search, six images' candidates 0.03 s). ``scale`` in (0, 1) picks them on a copy scaled
+    by it (INTER_AREA) when its short side stays at least ``2 * window``; ``offset`` is added to
+    the positions (``grey`` being a crop at that position).
+    """
+    import cv2
+
+    img = grey
+    s = float(scale)
+    sx = sy = 1.0
+    if 0 < s < 1 and min(grey.shape[:2]) * s >= 2 * window:
+        size = (max(1, round(grey.shape[1] * s)), max(1, round(grey.shape[0] * s)))
+        sx, sy = size[0] / grey.shape[1], size[1] / grey.shape[0]
+        img = cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
+    else:
+        s = 1.0
+    eig = cv2.cornerMinEigenVal(img, CORNER_BLOCK, ksize=3)
+    peak = cv2.dilate(eig, np.ones((3, 3), np.uint8))
+    # Not on the outermost pixels (as goodFeaturesToTrack), and only strict corners (> 0).
+    core = np.zeros(eig.shape, bool)
+    core[1:-1, 1:-1] = True
+    ys, xs = np.nonzero(core & (eig == peak) & (eig > 0))
+    resp = eig[ys, xs]
+    order = np.argsort(-resp, kind="stable")  # ties in raster order
+    pts = np.stack([xs[order], ys[order]], axis=1).astype(np.float64)
+    # Pixel centres: x_full = (x_small + 0.5) / s - 0.5 (exactly x_small at full size).
+    pts = (pts + 0.5) / [sx, sy] - 0.5 + np.asarray(offset, dtype=np.float64)
+    return Corners(np.ascontiguousarray(pts), resp[order], s)
+
+
+def pick_corners(corners: Corners, region: np.ndarray, max_points: int, min_distance: float,
+                 quality: float = CORNER_QUALITY) -> np.ndarray:
+    """The corners to track inside ``region``: the second half of ``goodFeaturesToTrack``.
+
+    Candidates inside the uint8 mask ``region`` (full-resolution px) whose response exceeds
+    ``quality`` times the strongest inside it, then greedily spaced by ``min_distance`` px,
+    strongest first (:func:`homog_cli._kernels.spaced_subset`), at most ``max_points``:
+    ``(M, 2)`` float64 positions.
+    """
+    from ._native import kernels
+
+    p = corners.points
+    h, w = region.shape[:2]
+    inside = region[np.clip(np.rint(p[:, 1]).astype(np.int64), 0, h - 1),
+                    np.clip(np.rint(p[:, 0]).astype(np.int64), 0, w - 1)] > 0
+    inside &= (p[:, 0] > -0.5) & (p[:, 0] < w - 0.5) & (p[:, 1] > -0.5) & (p[:, 1] < h - 0.5)
+    if not inside.any():
+        return np.zeros((0, 2))
+    resp = corners.response[inside]
+    cand = p[inside][resp > quality * resp[0]]  # resp is decreasing: resp[0] is the strongest inside
+    keep = kernels().spaced_subset(np.ascontiguousarray(cand), float(min_distance), int(max_points))
+    return cand[keep]
+
+
 def track(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, max_points: int = 2000,
           masks=(None, None), window: int = 21, max_shift: float = 3.0,
-          corner_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+          corner_scale: float = 1.0, corners: Corners | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Correspondences by tracking corners of a into b under a known ``H`` (a -> b).
 
     Shi-Tomasi corners (well conditioned for Lucas-Kanade, unlike blob centres, which slide along
@@ -620,6 +703,9 @@ def track(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, max_points: int
         scale), then track them at full resolution. A corner only says where the texture is; the
         track's precision comes from the full-resolution patches, and picking on a 12 MP image
         costs ~0.25 s against ~0.02 s on its 2 MP copy.
+    corners : Corners, optional
+        Image a's candidates from :func:`corner_candidates` (at ``corner_scale``), when the caller
+        tracks the same image in several pairs; else they are found in the overlap's bounding box.
 
     Returns
     -------
@@ -645,29 +731,16 @@ def track(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, max_points: int
     if area < window * window:
         return empty, empty
     spacing = max(3.0, 0.5 * np.sqrt(area / max_points))
-    # Corners are searched in the overlap's bounding box only (a strip's overlap is a fraction
-    # of each view); the box keeps a margin so that the corner measure near its edge is exact.
-    x, y, w, h = cv2.boundingRect(overlap)
-    m = 4
-    x0, y0, x1, y1 = max(0, x - m), max(0, y - m), min(w_a, x + w + m), min(h_a, y + h + m)
-    roi, roi_mask = np.ascontiguousarray(grey_a[y0:y1, x0:x1]), np.ascontiguousarray(overlap[y0:y1, x0:x1])
-    s = float(corner_scale)
-    scaled = 0 < s < 1 and min(roi.shape) * s >= 2 * window
-    sx = sy = 1.0
-    if scaled:
-        size = (max(1, round(roi.shape[1] * s)), max(1, round(roi.shape[0] * s)))
-        sx, sy = size[0] / roi.shape[1], size[1] / roi.shape[0]
-        roi = cv2.resize(roi, size, interpolation=cv2.INTER_AREA)
-        roi_mask = cv2.resize(roi_mask, size, interpolation=cv2.INTER_NEAREST)
-    corners = cv2.goodFeaturesToTrack(roi, maxCorners=int(max_points), qualityLevel=0.01,
-                                      minDistance=max(1.0, spacing * min(sx, sy)), mask=roi_mask, blockSize=7)
     if corners is None:
+        # Searched in the overlap's bounding box only (a strip's overlap is a fraction of each
+        # view), with a margin so that the corner measure near its edge is exact.
+        x, y, w, h = cv2.boundingRect(overlap)
+        m = 4
+        x0, y0, x1, y1 = max(0, x - m), max(0, y - m), min(w_a, x + w + m), min(h_a, y + h + m)
+        corners = corner_candidates(np.ascontiguousarray(grey_a[y0:y1, x0:x1]), corner_scale, window, (x0, y0))
+    pts = pick_corners(corners, overlap, max_points, spacing)
+    if len(pts) == 0:
         return empty, empty
-    # Pixel centres: x_full = (x_small + 0.5) / s - 0.5 (exactly x_small at full size).
-    pts = (corners.reshape(-1, 2).astype(np.float64) + 0.5) / [sx, sy] - 0.5 + [x0, y0]
-    if scaled:  # a corner of the reduced mask can round to a full-size pixel just outside it
-        pts = pts[overlap[np.clip(np.rint(pts[:, 1]).astype(int), 0, h_a - 1),
-                          np.clip(np.rint(pts[:, 0]).astype(int), 0, w_a - 1)] > 0]
     q, ok = refine_matches(grey_a, grey_b, H, pts, window=window, max_shift=max_shift)
     return pts[ok], q[ok]
 

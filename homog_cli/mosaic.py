@@ -22,7 +22,7 @@ from . import SCHEMA_VERSION, __version__
 from .config import Config
 from .errors import EstimationError, HomogError, InvalidInputError, StitchError
 from .features import Keypoints, detect, image_votes, match, to_grey
-from .pipeline import align_pair
+from .pipeline import align_pair, tracking_corners
 
 __all__ = ["Adjustment", "StitchResult", "adjust_transforms", "candidate_pairs", "stitch_images"]
 
@@ -515,9 +515,9 @@ def _subsample(k: Keypoints, n: int) -> Keypoints:
 
 def verify_pair(state: tuple, i: int, j: int, escalate: bool):
     """Verify one pair of a mosaic: ``(edge record, H(i -> j) or None, inlier correspondences or
-    None)``. ``state = (images, features, prescreen features, config, seed)``; a pure function of
-    it, so that any worker, local or remote, gives the same answer."""
-    images, feats, small, cfg, rng = state
+    None)``. ``state = (images, features, prescreen features, tracking corners, config, seed)``; a
+    pure function of it, so that any worker, local or remote, gives the same answer."""
+    images, feats, small, corners, cfg, rng = state
     pcfg = cfg.pipeline
     if not escalate:
         cfg = dataclasses.replace(cfg, pipeline=dataclasses.replace(pcfg, escalate=False))
@@ -526,7 +526,8 @@ def verify_pair(state: tuple, i: int, j: int, escalate: bool):
         if why:
             return {"i": i, "j": j, "verdict": "failed", "n_inliers": 0, "error": why}, None, None
     try:
-        pair = align_pair(images[i], images[j], cfg, rng=rng, keypoints=(feats[i], feats[j]))
+        pair = align_pair(images[i], images[j], cfg, rng=rng, keypoints=(feats[i], feats[j]),
+                          corners=(corners[i], corners[j]))
     except EstimationError as exc:
         return {"i": i, "j": j, "verdict": "failed", "n_inliers": 0, "error": str(exc)}, None, None
     edge = {"i": i, "j": j, "verdict": pair.verdict, "n_inliers": pair.robust.n_inliers,
@@ -661,7 +662,7 @@ class _Verifier:
 
 
 def _detect_all(images: list, cfg: Config, workers: int) -> list:
-    """Features of every image, on a few threads (OpenCV's detectors release the GIL: 25 views
+    """Features and tracking corners of every image, on a few threads (OpenCV's detectors release the GIL: 25 views
     of 640x480 in 0.36 s on 2 threads against 0.58 s on one; the features do not depend on it)."""
     import os
     from concurrent.futures import ThreadPoolExecutor
@@ -675,7 +676,9 @@ def _detect_all(images: list, cfg: Config, workers: int) -> list:
 
     def one(img):
         grey, mask = to_grey(img)
-        return detect(grey, cfg.features, mask, max_scale=cap)
+        k = detect(grey, cfg.features, mask, max_scale=cap)
+        # Each image is tracked in several pairs: its corner candidates are found once.
+        return k, (tracking_corners(grey, k) if cfg.pipeline.track else None)
 
     if workers <= 1 or len(images) < 2:
         return [one(img) for img in images]
@@ -734,7 +737,7 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
         raise InvalidInputError(f"stitch: expected workers >= 1, got {workers!r}")
     t0 = time.perf_counter()
     sizes = [(im.shape[1], im.shape[0]) for im in images]
-    feats = _detect_all(images, cfg, workers)
+    feats, corners = (list(x) for x in zip(*_detect_all(images, cfg, workers)))
     small = [_subsample(f, pcfg.stitch_prescreen_features) for f in feats]
     t_detect = time.perf_counter()
     if n <= pcfg.stitch_max_partners + 1:
@@ -758,7 +761,7 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
             ref = int(np.argmax(score))
         return ref, _spanning_tree(n, weights, ref)
 
-    state = (images, feats, small, cfg, rng)
+    state = (images, feats, small, corners, cfg, rng)
     with _Verifier(state, workers, scheduler) as verifier:
         record(candidates, verifier.run(candidates, False, progress), why)
         ref, parent = tree()

@@ -29,7 +29,7 @@ import numpy as np
 from . import SCHEMA_VERSION, __version__
 from .config import Config
 from .errors import EstimationError, InvalidInputError
-from .features import Keypoints, Matches, detect, guided_match, match, to_grey, track
+from .features import Corners, Keypoints, Matches, corner_candidates, detect, guided_match, match, to_grey, track
 from .quality import Quality, assess
 from .robust import RobustResult, find_homography
 
@@ -272,7 +272,20 @@ def _guided_attempt(base: _Attempt, H: np.ndarray, size_a, config: Config, rng, 
     return att
 
 
-def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config, rng) -> _Attempt:
+def _track_window(scale: float) -> int:
+    """Side (odd px) of the tracked patch for an image registered at ``scale``: what a 21 px patch
+    covers at the registration scale, at most 61 px."""
+    return min(61, int(round(21 / scale)) | 1)
+
+
+def tracking_corners(grey, keypoints: Keypoints) -> Corners:
+    """The corner candidates :func:`align_pair` tracks in an image whose features are
+    ``keypoints``, for callers that track one image in several pairs (``corners=``)."""
+    return corner_candidates(grey, keypoints.scale, _track_window(keypoints.scale))
+
+
+def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config, rng,
+                   corners=(None, None)) -> _Attempt:
     """Full-resolution tracks of corners under ``base``'s H and a refit to them (Lucas-Kanade
     refinement): features found on a downscaled copy, or localised coarsely, get sub-pixel
     precision. Only the tracks are kept: the refit has a tight threshold.
@@ -296,16 +309,23 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
     # pairs, 21 px patches left boat 1-2 5.4 px off, scaled ones 2.9 px; graf 1-2 3.3 -> 2.5 px).
     # Rejecting refits where fewer than half the tracks agree, or widening the refit's threshold
     # likewise, helped some of those pairs and broke graf 1-3 (3.3 -> 20 px): not done.
-    win = lambda s: min(61, int(round(21 / s)) | 1)
+    win = _track_window
+    use = [c if c is not None and c.scale in (1.0, s) else None for c, s in zip(corners, (s_a, s_b))]
     pa, pb = track(grey_a, grey_b, H, max_points=n_a, masks=masks, max_shift=shift, corner_scale=s_a,
-                   window=win(s_a))
+                   window=win(s_a), corners=use[0])
     qb, qa = track(grey_b, grey_a, np.linalg.inv(H), max_points=pc.track_points - n_a, masks=masks[::-1],
-                   max_shift=shift, corner_scale=s_b, window=win(s_b))
+                   max_shift=shift, corner_scale=s_b, window=win(s_b), corners=use[1])
     pa, pb = np.vstack([pa, qa]), np.vstack([pb, qb])
+    # The refit's threshold is scaled like the patches: an image registered at scale s need not
+    # have detail finer than 1/s px, and its tracks scatter about 1/s times as far (12 MP copies
+    # of the real pairs at s = 0.4: boat 1-2 4.61 px off at 1 px against 1.93 at 2.5 px, graf 1-2
+    # 3.13 -> 1.75, v_dogman 1-3 5.58 -> 2.15; a 1 px cut kept a subset that one local structure
+    # fitted). Images at or below the registration size keep track_threshold.
+    track_thr = pc.track_threshold / min(1.0, s_a, s_b)
     m = Matches(np.arange(len(pa)), np.arange(len(pa)), np.ones(len(pa)))
     att = _Attempt(f"{base.detector}+track", base.keypoints, m, None, None, pa, pb, m.score, None, {})
     try:
-        r = find_homography(pa, pb, rng=rng, config=dataclasses.replace(config.robust, threshold=pc.track_threshold),
+        r = find_homography(pa, pb, rng=rng, config=dataclasses.replace(config.robust, threshold=track_thr),
                             image_size=size_a)
     except (EstimationError, InvalidInputError) as exc:
         att.error = f"{len(pa)} tracks: {exc}"
@@ -340,7 +360,8 @@ def _log_attempt(att: _Attempt) -> None:
              f": {s['error']}" if s.get("error") else "")
 
 
-def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoints=None) -> PairResult:
+def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoints=None,
+               corners=None) -> PairResult:
     """Estimate the homography mapping image a to image b.
 
     Parameters
@@ -355,6 +376,9 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
     keypoints : (Keypoints, Keypoints), optional
         Features of both images already detected with ``config.features`` (the first attempt then
         only matches); escalation detects its own.
+    corners : (Corners, Corners), optional
+        Both images' corner candidates for tracking (:func:`~homog_cli.features.corner_candidates`
+        at the keypoints' scale), when the caller tracks each image in several pairs.
 
     Returns
     -------
@@ -411,7 +435,7 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
     best = max(attempts, key=lambda a: a.rank())
     t_track = 0.0
     if cfg.pipeline.track and best.robust is not None and best.quality.verdict != "failed":
-        tracked = _track_attempt(best, grey_a, grey_b, (mask_a, mask_b), size_a, cfg, rng)
+        tracked = _track_attempt(best, grey_a, grey_b, (mask_a, mask_b), size_a, cfg, rng, corners or (None, None))
         attempts.append(tracked)
         _log_attempt(tracked)
         t_track = tracked.timings["track"]

@@ -114,6 +114,7 @@ def test_builds_agree_bit_for_bit():
     jit.solve_4pt_batch(s4, d4, True, Mj, okj)
     assert _same(Ma, Mj) and _same(oka, okj)
     assert aot.adaptive_iterations(0.3, 4, 0.99, 0.0, 10**6) == jit.adaptive_iterations(0.3, 4, 0.99, 0.0, 10**6)
+    assert _same(aot.spaced_subset(src, 9.0, 300), jit.spaced_subset(src, 9.0, 300))
 
 
 def test_stale_or_missing_extension_is_never_used(monkeypatch):
