@@ -243,8 +243,8 @@ class PipelineConfig:
         Most corners tracked, half from each image.
     track_threshold : float
         Inlier threshold of the refit to the tracks, px in image b (tracks are sub-pixel), at the
-        registration size: divided by the registration scale for larger images (their patches
-        are scaled likewise).
+        registration size: divided by the square root of the registration scale for larger images
+        (see the README's phone-sized photos).
     stitch_detect_scale : float
         Stitching detects features on copies scaled by this (in (0, 1]) and relies on tracking
         for full-resolution precision; 1 = full size. Ignored (full size) when ``track`` is off.

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -316,12 +317,15 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
     qb, qa = track(grey_b, grey_a, np.linalg.inv(H), max_points=pc.track_points - n_a, masks=masks[::-1],
                    max_shift=shift, corner_scale=s_b, window=win(s_b), corners=use[1])
     pa, pb = np.vstack([pa, qa]), np.vstack([pb, qb])
-    # The refit's threshold is scaled like the patches: an image registered at scale s need not
-    # have detail finer than 1/s px, and its tracks scatter about 1/s times as far (12 MP copies
-    # of the real pairs at s = 0.4: boat 1-2 4.61 px off at 1 px against 1.93 at 2.5 px, graf 1-2
-    # 3.13 -> 1.75, v_dogman 1-3 5.58 -> 2.15; a 1 px cut kept a subset that one local structure
-    # fitted). Images at or below the registration size keep track_threshold.
-    track_thr = pc.track_threshold / min(1.0, s_a, s_b)
+    # The refit's threshold grows with the image past the registration size, by 1/sqrt(s): tracks
+    # on an image registered at scale s scatter between 1x (detail at full resolution) and 1/s
+    # times as far (none beyond the copy, as in an enlargement), and a 1 px cut then keeps a subset
+    # that one local structure fits. On the 12 MP copies of the real pairs (s = 0.4): 1 px left
+    # boat 1-2 4.61 px off, graf 1-2 3.13, v_dogman 1-3 5.58; 1/s fixed those (1.93, 1.75, 2.15)
+    # but followed graf 1-3's wrong feature H (20.6 px, where 1 px had pulled it to 3.1); 1/sqrt(s)
+    # gives 1.43, 2.07, 2.15 and 3.5 (27 MP: boat 1-2 4.0, graf 1-3 5.6 px). Images at or below the
+    # registration size keep track_threshold.
+    track_thr = pc.track_threshold / math.sqrt(min(1.0, s_a, s_b))
     m = Matches(np.arange(len(pa)), np.arange(len(pa)), np.ones(len(pa)))
     att = _Attempt(f"{base.detector}+track", base.keypoints, m, None, None, pa, pb, m.score, None, {})
     try:

@@ -66,12 +66,12 @@ def test_corners_found_once_give_the_same_estimate(scene):
 
 def test_tracked_refit_threshold_follows_the_registration_scale(scene):
     # Registered on a 0.1 MP copy of a 0.3 MP pair (s ~ 0.57): the tracks' refit threshold is
-    # track_threshold / s, as the patches are scaled by 1 / s.
+    # track_threshold / sqrt(s).
     cfg = Config(features=FeatureConfig(work_megapixels=0.1), pipeline=PipelineConfig(escalate=False))
     r = align_pair(scene.image_a, scene.image_b, cfg, rng=0)
     w, h = scene.size
     s = min(1.0, (0.1e6 / (w * h)) ** 0.5)
     assert r.detector == "sift+track"
-    assert r.robust.config.threshold == pytest.approx(cfg.pipeline.track_threshold / s, rel=0.02)
+    assert r.robust.config.threshold == pytest.approx(cfg.pipeline.track_threshold / s ** 0.5, rel=0.02)
     full = align_pair(scene.image_a, scene.image_b, Config(pipeline=PipelineConfig(escalate=False)), rng=0)
     assert full.robust.config.threshold == cfg.pipeline.track_threshold
