@@ -13,9 +13,15 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 def ext_modules():
     if os.environ.get("HOMOG_NO_AOT"):
         return []
-    from homog_cli._native import build_extension
+    try:
+        from homog_cli._native import build_extension
 
-    return [build_extension()]
+        return [build_extension()]
+    except Exception as exc:  # noqa: BLE001 - e.g. numba.pycc finds no C compiler: install without it
+        print(f"homog: not compiling the kernels ahead of time ({exc.__class__.__name__}: "
+              f"{str(exc).splitlines()[0] if str(exc) else ''}); numba compiles them on first use instead",
+              file=sys.stderr)
+        return []
 
 
 setup(ext_modules=ext_modules())
