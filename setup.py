@@ -24,4 +24,5 @@ def ext_modules():
         return []
 
 
-setup(ext_modules=ext_modules())
+if __name__ == "__main__":  # as setuptools runs it; a test imports ext_modules() alone
+    setup(ext_modules=ext_modules())

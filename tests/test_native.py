@@ -134,3 +134,24 @@ def test_every_entry_point_exists_in_the_source():
 
     for name in _native.SIGNATURES:
         assert hasattr(getattr(_kernels, name), "py_func"), name
+
+
+def test_install_goes_on_without_a_compiler(monkeypatch, capsys):
+    # numba.pycc refuses at setup time when no C compiler is found: setup.py must then install
+    # without the extension (the JIT build), saying why, instead of failing the install.
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("homog_setup", Path(__file__).parents[1] / "setup.py")
+    setup_py = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(setup_py)
+
+    def refuse():
+        raise RuntimeError("Attempted to compile AOT function without the compiler")
+
+    monkeypatch.setattr(_native, "build_extension", refuse)
+    monkeypatch.delenv("HOMOG_NO_AOT", raising=False)
+    assert setup_py.ext_modules() == []
+    assert "not compiling the kernels ahead of time (RuntimeError" in capsys.readouterr().err
+    monkeypatch.setenv("HOMOG_NO_AOT", "1")
+    assert setup_py.ext_modules() == []
