@@ -380,21 +380,26 @@ def mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, blend: str
     gains = gain_compensation(images, Tc, (W, Hc)) if gain and len(images) > 1 else np.ones(len(images))
     seam_masks = _seam_masks(images, Tc, (W, Hc)) if seams and len(images) > 1 else None
 
+    # All 8-bit grey (boat's PGMs): composed in one channel and copied into B, G and R at the end,
+    # a third of the warping and blending for the same bytes (each channel of a grey image's BGR
+    # copy is warped and blended alike). The multi-band blender takes three channels only.
+    grey = blend != "multiband" and all(im.dtype == np.uint8 and im.ndim == 2 for im in images)
+    shape = (Hc, W) if grey else (Hc, W, 3)
     coverage = np.zeros((Hc, W), np.uint8)
     if blend == "multiband":
         blender = cv2.detail.MultiBandBlender(0, 5)
         blender.prepare((0, 0, W, Hc))
     elif blend == "none":
-        out = np.zeros((Hc, W, 3), np.uint8)
+        out = np.zeros(shape, np.uint8)
     else:
-        acc = np.zeros((Hc, W, 3), np.float32)  # the running weighted mean of the colours so far
+        acc = np.zeros(shape, np.float32)  # the running weighted mean of the colours so far
         wsum = np.zeros((Hc, W), np.float32)
     for i, (im, T) in enumerate(zip(images, Tc)):
         roi = _footprint_roi(T, im.shape[1], im.shape[0], W, Hc)
         x, y, w, h = roi
         if w == 0 or h == 0:
             continue
-        bgr = to_bgr8(im)
+        bgr = im if grey else to_bgr8(im)
         if gains[i] != 1.0:
             bgr = np.clip(bgr.astype(np.float32) * gains[i], 0, 255).astype(np.uint8)
         warped = _warp_roi(bgr, T, roi, cv2.INTER_LINEAR)
@@ -427,7 +432,7 @@ def mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, blend: str
     else:
         colour = cv2.convertScaleAbs(acc)  # rounded and saturated to uint8; 0 where nothing was drawn
     colour = cv2.bitwise_and(colour, colour, mask=coverage)
-    pano = cv2.merge([*cv2.split(colour), coverage])
+    pano = cv2.merge([colour] * 3 + [coverage] if grey else [*cv2.split(colour), coverage])
     if crop:
         x, y, w, h = largest_covered_rectangle(pano[..., 3])
         if w == 0 or h == 0:

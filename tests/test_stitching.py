@@ -175,3 +175,21 @@ def test_cli_stitch_detection_and_tracking_options(tmp_path):
     out.unlink()
     res = r.invoke(main, ["stitch", *map(str, paths), "-o", str(out), "--detect-scale", "0"])
     assert res.exit_code == 2 and "stitch_detect_scale" in res.stderr and not out.exists()
+
+
+@pytest.mark.parametrize("blend,gain,seams", [("feather", False, False), ("feather", True, True), ("none", False, False)])
+def test_grey_images_compose_in_one_channel_to_the_same_bytes(blend, gain, seams):
+    # All-grey inputs are warped and blended in one channel (a third of the work); the mosaic must
+    # be byte for byte the one their BGR copies give.
+    import cv2
+
+    rng = np.random.default_rng(3)
+    base = cv2.GaussianBlur(rng.integers(0, 256, (240, 320), dtype=np.uint8), (0, 0), 2.0)
+    views = [base, np.ascontiguousarray(np.roll(base, 40, axis=1)), np.ascontiguousarray(base[::-1])]
+    Ts = [np.eye(3), np.array([[1.0, 0.02, 120.0], [0.0, 1.0, 10.0], [0.0, 0.0, 1.0]]),
+          np.array([[0.9, 0.0, 60.0], [0.05, 0.95, 90.0], [1e-4, 0.0, 1.0]])]
+    grey, Tg = mosaic(views, Ts, blend=blend, gain=gain, seams=seams)
+    colour, Tc = mosaic([cv2.cvtColor(v, cv2.COLOR_GRAY2BGR) for v in views], Ts, blend=blend, gain=gain, seams=seams)
+    assert grey.shape == colour.shape and grey.shape[2] == 4
+    assert np.array_equal(grey, colour) and np.array_equal(Tg, Tc)
+    assert (grey[..., 3] > 0).mean() > 0.5  # a real mosaic, not an empty canvas
