@@ -70,6 +70,7 @@ def source_digest() -> int:
 
 
 _loaded = None
+_why_jit = ""
 
 
 def kernels():
@@ -85,6 +86,14 @@ def kernels():
     if _loaded is None:
         _loaded = _choose(os.environ.get("HOMOG_KERNELS", "auto").lower())
     return _loaded
+
+
+def describe() -> str:
+    """One line on which build :func:`kernels` is and why (``homog --version`` prints it)."""
+    k = kernels()
+    if k.__name__.endswith("_kernels_aot"):
+        return f"compiled ahead of time ({Path(k.__file__).name})"
+    return f"numba just-in-time, cached on disk ({_why_jit})"
 
 
 def is_ahead_of_time() -> bool:
@@ -108,8 +117,10 @@ def _choose(mode: str):
         if mode == "aot":
             raise ImportError(f"HOMOG_KERNELS=aot: the compiled kernels are {why}")
         # A development checkout after an edit, or an install without a C compiler: correct, only slower
-        # to start. Said at debug level, since a user cannot act on it more than once.
-        log.debug("compiled kernels %s: using numba's just-in-time build", why)
+        # to start. Said with -v (and by homog --version), not by default: a user cannot act on it every run.
+        log.info("compiled kernels %s: using numba's just-in-time build", why)
+    global _why_jit
+    _why_jit = why if mode != "jit" else "HOMOG_KERNELS=jit"
     from . import _kernels
 
     return _kernels

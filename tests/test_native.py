@@ -155,3 +155,15 @@ def test_install_goes_on_without_a_compiler(monkeypatch, capsys):
     assert "not compiling the kernels ahead of time (RuntimeError" in capsys.readouterr().err
     monkeypatch.setenv("HOMOG_NO_AOT", "1")
     assert setup_py.ext_modules() == []
+
+
+def test_version_says_which_build_runs():
+    from click.testing import CliRunner
+
+    from homog_cli.cli import main
+
+    res = CliRunner().invoke(main, ["--version"])
+    assert res.exit_code == 0
+    assert "homog, version" in res.output
+    want = "compiled ahead of time" if _native.is_ahead_of_time() else "numba just-in-time"
+    assert f"kernels: {want}" in res.output

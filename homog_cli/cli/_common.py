@@ -153,8 +153,18 @@ class HomogGroup(click.Group):
         sys.exit(0)
 
 
+def _print_version(ctx, param, value):
+    if not value or ctx.resilient_parsing:
+        return
+    from .._native import describe
+
+    click.echo(f"homog, version {__version__}\nkernels: {describe()}")
+    ctx.exit()
+
+
 @click.group(cls=HomogGroup, context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(__version__, prog_name="homog")
+@click.option("--version", is_flag=True, expose_value=False, is_eager=True, callback=_print_version,
+              help="Show the version and which build of the estimator's kernels runs, and exit.")
 @verbosity_options
 def main() -> None:
     """Robust plane-homography estimation: align, warp and stitch images of a plane.
