@@ -374,7 +374,7 @@ def _homography_fit(xs, xd, w, M):
     for p in range(9):
         for q in range(p):
             N[p, q] = N[q, p]
-    lo, second, hi = _smallest_eigenvector(N, r1)
+    _, second, hi = _smallest_eigenvector(N, r1)  # r1 (free now) takes the eigenvector
     if not (second > 1e-12 * max(hi, 1e-300)):
         return False
     for i in range(9):
@@ -572,6 +572,8 @@ def _distinct(kind, A, B, xs, xd, thr2):
             if residual2(kind, B, xs[i, 0], xs[i, 1], xd[i, 0], xd[i, 1]) < thr2:
                 shared += 1
     return own > 0 and shared <= own // 2
+
+
 @njit(cache=True, nogil=True)
 def ransac_loop(kind, xs, xd, thr, score_thr, score_kind, confidence, max_iters, min_iters, prosac, seed,
                 lo_iters, use_sprt):
@@ -795,6 +797,10 @@ def _point_jacobian(h, fix, x, y, ju, jv):
     return u, v, True
 
 
+#: Which of the six sums of ``p p^T`` (xx xy x yy y 1, see :func:`_lm_accumulate`) is entry (r, c).
+_PP_ENTRY = ((0, 1, 2), (1, 3, 4), (2, 4, 5))
+
+
 @njit
 def _lm_accumulate(xs, xd, w, h, fix, JtJ, Jtr):
     """Weighted cost and normal equations of the one-way transfer error, H entry ``fix`` held.
@@ -855,10 +861,7 @@ def _lm_accumulate(xs, xd, w, h, fix, JtJ, Jtr):
     F = np.zeros((9, 9))
     for r in range(3):
         for c2 in range(3):
-            lo = min(r, c2)
-            hi = max(r, c2)
-            e = 0 if lo == 0 and hi == 0 else (1 if lo == 0 and hi == 1 else (2 if lo == 0 else (
-                3 if hi == 1 else (4 if lo == 1 else 5))))
+            e = _PP_ENTRY[r][c2]
             F[r, c2] = S[0, e]
             F[3 + r, 3 + c2] = S[0, e]
             F[r, 6 + c2] = -S[1, e]

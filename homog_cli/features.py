@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._native import kernels
 from .config import FeatureConfig, MatchConfig
 from .errors import InvalidInputError
 from .geometry import apply_homography, pixel_scale, translation
@@ -625,8 +626,9 @@ def corner_candidates(grey: np.ndarray, scale: float = 1.0, window: int = 21, of
 
     The first half of OpenCV's ``goodFeaturesToTrack`` (``cornerMinEigenVal``, block 7, then
     non-maximum suppression), kept so that one image's candidates serve all its pairs
-    (:func:`pick_corners` does the rest per overlap: 30 tracks of boat's six images cost 0.17 s of
-    corner search, six images' candidates 0.03 s). ``scale`` in (0, 1) picks them on a copy scaled
+    (:func:`pick_corners` does the rest per overlap). On boat's six images the 30 per-pair corner
+    searches took 0.17-0.24 s; the six images' candidates take 0.12-0.13 s and the 30 picks 0.03 s,
+    and a grid's image, in up to 16 tracks, gains more. ``scale`` in (0, 1) picks them on a copy scaled
     by it (INTER_AREA) when its short side stays at least ``2 * window``; ``offset`` is added to
     the positions (``grey`` being a crop at that position).
     """
@@ -664,8 +666,6 @@ def pick_corners(corners: Corners, region: np.ndarray, max_points: int, min_dist
     strongest first (:func:`homog_cli._kernels.spaced_subset`), at most ``max_points``:
     ``(M, 2)`` float64 positions.
     """
-    from ._native import kernels
-
     p = corners.points
     h, w = region.shape[:2]
     inside = region[np.clip(np.rint(p[:, 1]).astype(np.int64), 0, h - 1),

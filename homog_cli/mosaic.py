@@ -546,7 +546,6 @@ def _prescreen(a: Keypoints, b: Keypoints, cfg: Config, rng) -> str | None:
     consistent with one homography (at twice the threshold). Matches alone let through pairs that
     share only look-alike blobs (on a 5x5 grid, 88 of 92 pairs that do not overlap reached full
     verification); their consensus is 7 at most there, against 12 or more for true neighbours."""
-    from .errors import HomogError
     from .robust import find_homography
 
     pcfg = cfg.pipeline
@@ -591,13 +590,17 @@ _LOCAL_THREADS = 2
 
 
 class _Verifier:
-    """Runs :func:`verify_pair` over lists of pairs: here, on a spawned process pool (the state
-    sent once per worker) or on a dask cluster (the state scattered once); results in the order
-    of the pairs whatever order they finish in, so the mosaic does not depend on the executor."""
+    """Runs :func:`verify_pair` over lists of pairs: on two threads of this process (no
+    ``workers``; OpenCV's tracking and detection release the GIL and leave a core idle between
+    their parallel sections), on a spawned process pool (the state sent once per worker) or on a
+    dask cluster (the state scattered once); results in the order of the pairs whatever order
+    they finish in, so the mosaic does not depend on the executor. In threads too each pair is a
+    pure function of the state: OpenCV's random generator (FLANN's trees) is per thread and
+    seeded right before use."""
 
     def __init__(self, state, workers: int = 1, scheduler: str | None = None):
         self.state, self.workers, self.scheduler = state, workers, scheduler
-        self.pool = self.client = self.remote = None
+        self.executor = self.client = self.remote = None
 
     def __enter__(self):
         from ._workers import dask_client, new_pool
@@ -606,50 +609,38 @@ class _Verifier:
             self.client = dask_client(self.scheduler)
             self.remote = self.client.scatter(self.state, broadcast=True)
         elif self.workers > 1:
-            self.pool = new_pool(self.workers, _set_state, (self.state,))
+            self.executor = new_pool(self.workers, _set_state, (self.state,))
+        else:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self.executor = ThreadPoolExecutor(max_workers=_LOCAL_THREADS)
         return self
 
     def __exit__(self, *exc):
-        if self.pool is not None:
-            self.pool.shutdown(wait=False, cancel_futures=True)
+        if self.executor is not None:
+            # Threads finish the pair they are on (no stray work after return); a pool is left at once.
+            self.executor.shutdown(wait=self.workers == 1, cancel_futures=True)
         if self.client is not None:
             self.client.close()
 
+    def _submit(self, i, j, escalate):
+        if self.client is not None:
+            return self.client.submit(_dask_verify, self.remote, i, j, escalate, pure=False)
+        if self.workers > 1:
+            return self.executor.submit(_pool_verify, i, j, escalate)
+        return self.executor.submit(verify_pair, self.state, i, j, escalate)
+
     def run(self, pairs: list, escalate: bool, progress=None) -> list:
+        from concurrent.futures.process import BrokenProcessPool
+
+        if self.client is not None:
+            from distributed import as_completed
+        else:
+            from concurrent.futures import as_completed
         if hasattr(progress, "expect"):
             progress.expect(len(pairs))
         out = [None] * len(pairs)
-        if self.client is None and self.pool is None and len(pairs) < 2:
-            for n, (i, j) in enumerate(pairs):
-                out[n] = verify_pair(self.state, i, j, escalate)
-                if progress is not None:
-                    progress(out[n][0])
-            return out
-        from concurrent.futures.process import BrokenProcessPool
-
-        if self.client is None and self.pool is None:
-            # In this process, on two threads: OpenCV's tracking and detection release the GIL and
-            # leave a core idle between their parallel sections (boat's 15 pairs: 0.87 -> 0.7 s).
-            # Each pair is a pure function of the state, and OpenCV's random generator (FLANN's
-            # trees) is per thread and seeded right before use, so the answer is the same.
-            from concurrent.futures import ThreadPoolExecutor, as_completed
-
-            with ThreadPoolExecutor(max_workers=_LOCAL_THREADS) as ex:
-                futs = {ex.submit(verify_pair, self.state, i, j, escalate): n for n, (i, j) in enumerate(pairs)}
-                for f in as_completed(futs):
-                    out[futs[f]] = f.result()
-                    if progress is not None:
-                        progress(out[futs[f]][0])
-            return out
-        if self.client is not None:
-            from distributed import as_completed
-
-            futs = {self.client.submit(_dask_verify, self.remote, i, j, escalate, pure=False): n
-                    for n, (i, j) in enumerate(pairs)}
-        else:
-            from concurrent.futures import as_completed
-
-            futs = {self.pool.submit(_pool_verify, i, j, escalate): n for n, (i, j) in enumerate(pairs)}
+        futs = {self._submit(i, j, escalate): n for n, (i, j) in enumerate(pairs)}
         try:
             for f in as_completed(futs):
                 out[futs[f]] = f.result()
@@ -662,8 +653,9 @@ class _Verifier:
 
 
 def _detect_all(images: list, cfg: Config, workers: int) -> list:
-    """Features and tracking corners of every image, on a few threads (OpenCV's detectors release the GIL: 25 views
-    of 640x480 in 0.36 s on 2 threads against 0.58 s on one; the features do not depend on it)."""
+    """Features and tracking corners of every image, on a few threads (OpenCV's detectors release
+    the GIL: 25 views of 640x480 in 0.36 s on 2 threads against 0.58 s on one; the features do not
+    depend on it)."""
     import os
     from concurrent.futures import ThreadPoolExecutor
 

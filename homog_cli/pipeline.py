@@ -308,14 +308,13 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
     # The tracked patch covers what a 21 px patch covers at the registration scale: an image larger
     # than that need not have more texture per patch than its copy (on 12 MP copies of the real
     # pairs, 21 px patches left boat 1-2 5.4 px off, scaled ones 2.9 px; graf 1-2 3.3 -> 2.5 px).
-    # Rejecting refits where fewer than half the tracks agree, or widening the refit's threshold
-    # likewise, helped some of those pairs and broke graf 1-3 (3.3 -> 20 px): not done.
-    win = _track_window
+    # Rejecting refits where fewer than half the tracks agree helped some of those pairs and broke
+    # graf 1-3 (3.3 -> 20 px): not done. (The refit's threshold is scaled too, by less: below.)
     use = [c if c is not None and c.scale in (1.0, s) else None for c, s in zip(corners, (s_a, s_b))]
     pa, pb = track(grey_a, grey_b, H, max_points=n_a, masks=masks, max_shift=shift, corner_scale=s_a,
-                   window=win(s_a), corners=use[0])
+                   window=_track_window(s_a), corners=use[0])
     qb, qa = track(grey_b, grey_a, np.linalg.inv(H), max_points=pc.track_points - n_a, masks=masks[::-1],
-                   max_shift=shift, corner_scale=s_b, window=win(s_b), corners=use[1])
+                   max_shift=shift, corner_scale=s_b, window=_track_window(s_b), corners=use[1])
     pa, pb = np.vstack([pa, qa]), np.vstack([pb, qb])
     # The refit's threshold grows with the image past the registration size, by 1/sqrt(s): tracks
     # on an image registered at scale s scatter between 1x (detail at full resolution) and 1/s

@@ -86,8 +86,7 @@ def assess(result, points_a: np.ndarray, size_a: tuple[int, int], n_matches: int
         suspect.append(f"low inlier ratio: {ratio:.2f} (< {cfg.min_inlier_ratio})")
     rival = getattr(result, "rival", None)
     if rival:
-        suspect.append(f"ambiguous: another homography has {rival['n_inliers']} inliers against {n_in}, "
-                       f"its corners {rival['corner_distance_px']:.1f} px away")
+        suspect.append(_ambiguous(rival, n_in))
 
     # Spatial coverage: fraction of an 8x8 grid over image a holding at least one inlier.
     src_in = np.asarray(points_a)[result.inliers]
@@ -140,6 +139,11 @@ def fit_verdict(result) -> tuple[str, list[str]]:
     (:attr:`~homog_cli.robust.RobustResult.rival`), else ``ok``; with the reasons."""
     rival = getattr(result, "rival", None)
     if rival:
-        return "suspect", [f"ambiguous: another homography has {rival['n_inliers']} inliers against "
-                           f"{result.n_inliers}, its corners {rival['corner_distance_px']:.1f} px away"]
+        return "suspect", [_ambiguous(rival, result.n_inliers)]
     return "ok", []
+
+
+def _ambiguous(rival: dict, n_inliers: int) -> str:
+    """The reason a result with a rival (:attr:`~homog_cli.robust.RobustResult.rival`) is suspect."""
+    return (f"ambiguous: another homography has {rival['n_inliers']} inliers against {n_inliers}, "
+            f"its corners {rival['corner_distance_px']:.1f} px away")

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import SCHEMA_VERSION, __version__
-from ._native import MODEL_AFFINE, MODEL_HOMOGRAPHY, SCORE_MAGSAC, SCORE_MSAC, kernels
+from ._native import MODEL_AFFINE, MODEL_HOMOGRAPHY, SCORE_MAGSAC, SCORE_MSAC, is_ahead_of_time, kernels
 from .config import METHODS, RobustConfig
 from .errors import EstimationError, InvalidInputError
 from .geometry import (
@@ -261,8 +261,6 @@ def preload():
     calls, so the same compiled versions load); it touches no caller's state and no random
     stream, so results do not change.
     """
-    from ._native import is_ahead_of_time
-
     if is_ahead_of_time():
         return None
     import threading
@@ -336,7 +334,6 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
                                   iterations=int(iters), degenerate_samples=int(n_degen))
         Mn = _polish(Mn, xs, xd, thr_n, cfg, kind)
         H = np.linalg.inv(Tb) @ Mn @ Ta
-        H_rival = None
         if rival_score > 0:
             H_rival = np.linalg.inv(Tb) @ _polish(rival_n.copy(), xs, xd, thr_n, cfg, kind) @ Ta
         t_refine = time.perf_counter()
@@ -345,9 +342,7 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
     H = normalize_homography(H)
     if kind == "affine":
         H = H / H[2, 2]
-    transfer_errors = kernels().transfer_errors
-
-    residuals = transfer_errors(H, src, dst)
+    residuals = kernels().transfer_errors(H, src, dst)
     inliers = residuals <= cfg.threshold
     n_inl = int(inliers.sum())
     need = min(n, m + 1)
@@ -376,12 +371,10 @@ def _rival(H, H_rival, src, dst, n_inl: int, region: tuple, threshold: float) ->
     "corner_distance_px", "H"}``, else None. Which of two such models is right the data cannot
     say; the loop keeps the one with the better score (MSAC or MAGSAC++, not the first found),
     and the verdict says that the other exists."""
-    transfer_errors = kernels().transfer_errors
-
     from .geometry import corner_error
 
     H_rival = normalize_homography(H_rival)
-    support = int((transfer_errors(H_rival, src, dst) <= threshold).sum())
+    support = int((kernels().transfer_errors(H_rival, src, dst) <= threshold).sum())
     if support < RIVAL_SUPPORT * n_inl:
         return None
     dist = corner_error(H_rival, H, *region)
