@@ -245,6 +245,12 @@ class PipelineConfig:
         Inlier threshold of the refit to the tracks, px in image b (tracks are sub-pixel), at the
         registration size: divided by the square root of the registration scale for larger images
         (see the README's phone-sized photos).
+    track_reweight : bool
+        After the refit, reweight it over every track within the feature fit's threshold of it
+        (Tukey's biweight, :func:`homog_cli.robust.reweight`): a consensus at the tight threshold
+        is one part of a scene that is planar only to a few tenths of a pixel, and which part
+        wins depends on the seed (boat 1-2 at 27 MP: 4.0-9.2 px over five seeds, reweighted
+        1.7-2.2 px).
     stitch_detect_scale : float
         Stitching detects features on copies scaled by this (in (0, 1]) and relies on tracking
         for full-resolution precision; 1 = full size. Ignored (full size) when ``track`` is off.
@@ -282,6 +288,7 @@ class PipelineConfig:
     track: bool = True
     track_points: int = 2000
     track_threshold: float = 1.0
+    track_reweight: bool = True
     stitch_detect_scale: float = 0.5
     stitch_prescreen_features: int = 600
     stitch_prescreen_matches: int = 12
@@ -299,6 +306,9 @@ class PipelineConfig:
             raise InvalidInputError(f"escalation: unknown detector {bad[0]!r}; expected {', '.join(DETECTORS)}")
         if isinstance(self.max_pixels, bool) or not isinstance(self.max_pixels, int) or self.max_pixels < 1:
             raise InvalidInputError(f"max_pixels: expected a positive integer, got {self.max_pixels!r}")
+        for name in ("escalate", "ignore_orientation", "track", "track_reweight", "stitch_adjust"):
+            if not isinstance(getattr(self, name), bool):
+                raise InvalidInputError(f"{name}: expected true or false, got {getattr(self, name)!r}")
         if isinstance(self.track_points, bool) or not isinstance(self.track_points, int) or self.track_points < 8:
             raise InvalidInputError(f"track_points: expected an integer >= 8, got {self.track_points!r}")
         for name in ("stitch_prescreen_features", "stitch_prescreen_matches", "stitch_prescreen_inliers",

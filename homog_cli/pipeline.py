@@ -32,7 +32,7 @@ from .config import Config
 from .errors import EstimationError, InvalidInputError
 from .features import Corners, Keypoints, Matches, corner_candidates, detect, guided_match, match, to_grey, track
 from .quality import Quality, assess
-from .robust import RobustResult, find_homography
+from .robust import RobustResult, find_homography, reweight
 
 __all__ = ["PairResult", "align_pair", "match_pair", "working_config"]
 
@@ -217,6 +217,7 @@ def _attempt(grey_a, grey_b, masks, size_a, config: Config, detector: str, rng, 
     src, dst, scores = ka.points[m.idx_a], kb.points[m.idx_b], m.score
     att = _Attempt(detector, (ka, kb), m, None, None, src, dst, scores, None, timings)
     t0 = time.perf_counter()
+    first = None  # the quality of the fit before guided matching, when guided matching replaced it
     try:
         r = find_homography(src, dst, scores=scores, rng=rng, config=config.robust, image_size=size_a)
     except (EstimationError, InvalidInputError) as exc:
@@ -239,11 +240,28 @@ def _attempt(grey_a, grey_b, masks, size_a, config: Config, detector: str, rng, 
             except (EstimationError, InvalidInputError):
                 r2 = None
             if r2 is not None and r2.n_inliers > r.n_inliers:
+                first = assess(r, src, size_a, n_matches=len(m), config=config.quality)
                 r, src, dst, scores, m = r2, gsrc, gdst, g.score, g
         timings["guided"] = (time.perf_counter() - t1) * 1e3
     att.robust, att.src, att.dst, att.scores, att.matches = r, src, dst, scores, m
     att.quality = assess(r, src, size_a, n_matches=len(m), config=config.quality)
+    if first is not None and _RANK[att.quality.verdict] > _RANK[first.verdict]:
+        # Guided matches are searched around the first H's predictions, so they agree with it
+        # whether it is right or not: they refine a verified H, they cannot verify one. Around a
+        # wrong first H (graf 1-5 with seeds 1, 4 and 5: 8-10 chance inliers), descriptor
+        # neighbours inside the radius gave 34 of 71 "inliers" 21.6 px off the truth, verdict ok,
+        # where escalation would have found it (1.7 px).
+        att.quality = _kept_verdict(att.quality, first, "first fit", f"{len(m)} guided matches were searched "
+                                    "around its prediction and cannot raise it")
     return att
+
+
+def _kept_verdict(q: Quality, base: Quality, label: str, why_kept: str) -> Quality:
+    """``q`` (a refinement's quality) with ``base``'s lower verdict. The reasons name the
+    refinement's own numbers first (those the result reports), then ``base``'s that set the
+    verdict, labelled, then why it was kept."""
+    return dataclasses.replace(q, verdict=base.verdict, reasons=tuple(q.reasons) + tuple(
+        f"{label}: {why}" for why in base.reasons) + (f"verdict of the {label} kept: {why_kept}",))
 
 
 def _guided_attempt(base: _Attempt, H: np.ndarray, size_a, config: Config, rng, label: str) -> _Attempt:
@@ -333,6 +351,12 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
     except (EstimationError, InvalidInputError) as exc:
         att.error = f"{len(pa)} tracks: {exc}"
     else:
+        if pc.track_reweight:
+            # Out to the feature fit's threshold (the tracks' own bound, ``shift``): on the large
+            # copies of the real pairs the tight consensus alone left boat 1-2 at 27 MP 4.0-9.2 px
+            # off over seeds 0-4 (two near-planes compete), reweighted 1.7-2.2 px; graf 1-2 at 27 MP
+            # 3.3-3.5 -> 2.8 px; no pair worse by more than 0.5 px (v_dogman 1-2 at 27 MP, 8.7 -> 9.1).
+            r = reweight(r, pa, pb, cutoff=shift)
         att.robust = r
         q = assess(r, pa, size_a, n_matches=len(pa), config=config.quality)
         strong = r.n_inliers >= _TRACK_VERIFIES[0] and r.inlier_ratio >= _TRACK_VERIFIES[1]
@@ -341,12 +365,8 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
             # photometric evidence for it (under a wrong H, Lucas-Kanade loses most tracks and the
             # rest scatter: 7-39 tracks, 24-67% consistent, on unrelated views), but a few are not:
             # then they refine the H without raising its verdict.
-            # The reasons name the tracked fit's own numbers first (those the result reports),
-            # then the feature matches' that set the verdict, labelled as such.
-            q = dataclasses.replace(q, verdict=base.quality.verdict, reasons=tuple(q.reasons) + tuple(
-                f"feature matches: {why}" for why in base.quality.reasons) + (
-                f"verdict of the feature matches kept: {r.n_inliers} of {len(pa)} tracks agree "
-                f"(raising it takes {_TRACK_VERIFIES[0]} and {_TRACK_VERIFIES[1]:.0%})",))
+            q = _kept_verdict(q, base.quality, "feature matches", f"{r.n_inliers} of {len(pa)} tracks agree "
+                              f"(raising it takes {_TRACK_VERIFIES[0]} and {_TRACK_VERIFIES[1]:.0%})")
         att.quality = q
     att.timings = {"track": (time.perf_counter() - t0) * 1e3}
     return att

@@ -33,7 +33,7 @@ from .geometry import (
     normalize_homography,
 )
 
-__all__ = ["RobustResult", "find_homography", "find_affine", "adaptive_iterations"]
+__all__ = ["RobustResult", "find_homography", "find_affine", "adaptive_iterations", "reweight"]
 
 
 @dataclass(frozen=True)
@@ -357,6 +357,88 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
     timings = {"loop": (t_loop - t0) * 1e3, "refine": (t_refine - t_loop) * 1e3, "total": (t_end - t0) * 1e3}
     return RobustResult(H=H, inliers=inliers, residuals=residuals, uncertainty=unc, region=region,
                         timings=timings, config=cfg, seed=seed_int, method_detail=detail, rival=rival, **stats)
+
+
+#: Reweighting steps of :func:`reweight` (each a weighted Levenberg-Marquardt fit). On the tracks
+#: of the large real copies the corner error changes by under 0.01 px after the third.
+REWEIGHT_STEPS = 3
+
+
+def reweight(result: RobustResult, src, dst, cutoff: float, *, steps: int = REWEIGHT_STEPS) -> RobustResult:
+    """M-estimate of the homography from a robust homography fit (not an affine one): iteratively reweighted least squares with
+    Tukey's biweight on the one-way transfer error, starting at ``result.H``.
+
+    A consensus fit keeps the largest set that one homography explains within its threshold. A
+    scene that is planar only to a few tenths of a pixel (depth within a distant view, a zoom
+    lens's moving centre, grass in the wind) holds several such sets; which one the loop keeps
+    then depends on the seed, and each is biased towards its own part of the image. Reweighting
+    from the winner out to a wider ``cutoff`` fits all of them at once, with weights falling
+    smoothly to 0 at ``cutoff``: it stays in the winner's basin (points beyond ``cutoff`` of it
+    carry no weight) and no longer depends on which set won.
+
+    Parameters
+    ----------
+    result : RobustResult
+        A fit of ``src`` to ``dst`` (:func:`find_homography`).
+    src, dst : (N, 2) arrays
+        The correspondences of ``result``, px.
+    cutoff : float
+        Transfer error (px of image b) beyond which a point carries no weight; the weight of a
+        point at error ``e`` is ``(1 - (e / cutoff)^2)^2``.
+    steps : int
+        Reweighting steps.
+
+    Returns
+    -------
+    RobustResult
+        ``result`` with the reweighted ``H`` and its residuals, inlier mask (at
+        ``result.config.threshold``, as always) and corner uncertainty; ``method_detail`` gains
+        ``reweight_cutoff`` and ``reweight_points`` (points with weight). ``result`` itself
+        when fewer than 5 points carry weight, or when the inliers would drop below 5 or the
+        fit is degenerate.
+
+    Raises
+    ------
+    InvalidInputError
+        ``cutoff <= 0`` or ``steps < 1``.
+
+    References
+    ----------
+    A. E. Beaton and J. W. Tukey, "The fitting of power series, meaning polynomials, illustrated
+    on band-spectroscopic data", Technometrics 16(2), 1974 (the biweight). P. J. Huber, *Robust
+    Statistics*, Wiley, 1981, Sec. 7.8 (iteratively reweighted least squares).
+    """
+    from .solvers import refine_homography
+
+    if not (isinstance(cutoff, (int, float)) and math.isfinite(cutoff) and cutoff > 0):
+        raise InvalidInputError(f"cutoff: expected a positive number, got {cutoff!r}")
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise InvalidInputError(f"steps: expected an integer >= 1, got {steps!r}")
+    t0 = time.perf_counter()
+    src, dst = check_point_pairs(src, dst)
+    K = kernels()
+    H = result.H
+    for _ in range(steps):
+        e = K.transfer_errors(H, src, dst)
+        w = np.where(e < cutoff, (1.0 - (np.minimum(e, cutoff) / cutoff) ** 2) ** 2, 0.0)
+        if np.count_nonzero(w) < 5:
+            return result
+        try:
+            H = refine_homography(H, src, dst, weights=w)
+        except EstimationError:
+            return result
+    residuals = K.transfer_errors(H, src, dst)
+    inliers = residuals <= result.config.threshold
+    if inliers.sum() < 5:
+        return result
+    image_size = result.region
+    unc = _LazyUncertainty(H, src, dst, inliers, image_size, "homography", None)
+    timings = dict(result.timings)
+    timings["reweight"] = (time.perf_counter() - t0) * 1e3
+    timings["total"] = timings.get("total", 0.0) + timings["reweight"]
+    detail = dict(result.method_detail, reweight_cutoff=float(cutoff), reweight_points=int(np.count_nonzero(w)))
+    return dataclasses.replace(result, H=H, inliers=inliers, residuals=residuals, uncertainty=unc,
+                               timings=timings, method_detail=detail)
 
 
 #: A rival model is reported when its support reaches this fraction of the result's and its

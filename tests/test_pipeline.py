@@ -50,6 +50,40 @@ def test_guided_matching_adds_inliers():
     assert corner_error(on.H, scene.H, *scene.size) <= corner_error(off.H, scene.H, *scene.size) + 0.2
 
 
+def _guided_only(n_seed: int, rng):
+    """Keypoints whose matches support H0 by ``n_seed`` globally matched pairs, while 190 more
+    agree with H0 but are findable only by a search under it (each has a twin far away with the
+    same descriptor, which the global ratio test rejects), among 100 confident random matches."""
+    from homog_cli.features import Keypoints
+    from homog_cli.geometry import apply_homography
+
+    H0 = np.array([[0.9, 0.05, 30.0], [-0.04, 1.1, -20.0], [1e-4, 5e-5, 1.0]])
+    n_on = n_seed + 190
+    pa = rng.uniform(40, [600, 440], (n_on + 100, 2))
+    da = rng.normal(0, 1, (len(pa), 32)).astype(np.float32)
+    on = da[:n_on] + rng.normal(0, 0.01, (n_on, 32)).astype(np.float32)
+    pb = np.vstack([apply_homography(H0, pa[:n_on]) + rng.normal(0, 0.3, (n_on, 2)),
+                    rng.uniform(0, [640, 480], (190, 2)), rng.uniform(0, [640, 480], (100, 2))])
+    db = np.vstack([on, on[n_seed:], da[n_on:] + rng.normal(0, 0.4, (100, 32)).astype(np.float32)])
+    return (Keypoints(pa, np.full(len(pa), 4.0), da, False), Keypoints(pb, np.full(len(pb), 4.0), db, False))
+
+
+def test_guided_matches_refine_a_fit_but_cannot_verify_it():
+    # Guided matching searches around the first fit's predictions, so its matches agree with that
+    # fit whether it is right or not (graf 1-5 with seeds 1, 4 and 5: 34 of 71 guided "inliers"
+    # around a chance fit, 21.6 px off the truth, had verdict ok).
+    img = np.zeros((480, 640), np.uint8)
+    cfg = Config(pipeline=PipelineConfig(escalate=False, track=False))
+    weak = align_pair(img, img, cfg, keypoints=_guided_only(10, np.random.default_rng(0)))
+    assert weak.n_matches == weak.robust.n_inliers == 200  # the guided refit is kept ...
+    assert weak.verdict == "failed"  # ... with the first fit's verdict (10 of 110 inliers)
+    assert weak.quality.reasons[-1].startswith("verdict of the first fit kept: 200 guided matches")
+    assert "first fit: only 10 inliers (at least 12 needed)" in weak.quality.reasons
+    # A first fit that passes on its own (30 of 130 inliers) is refined and stays ok.
+    strong = align_pair(img, img, cfg, keypoints=_guided_only(30, np.random.default_rng(0)))
+    assert strong.verdict == "ok" and strong.robust.n_inliers == 220, strong.quality.reasons
+
+
 def test_downscaled_detection_maps_keypoints_back_exactly():
     # b is rendered at twice the size and only b is downscaled for detection: a half-pixel slip in
     # mapping its keypoints back would show as ~0.5 px of corner error.

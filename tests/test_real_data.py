@@ -45,3 +45,16 @@ def test_homog_solves_at_least_as_many_real_pairs_as_plain_opencv():
     # No pair that the baseline solves may be lost.
     lost = [(a, b) for a, b, e1, e2 in rows if e2 < SOLVED_PX and not e1 < SOLVED_PX]
     assert not lost, lost
+
+
+@pytest.mark.parametrize("seed", [1, 4, 5])
+def test_graf_1_5_is_solved_whatever_the_seed(seed):
+    # With these seeds the first SIFT fit is a chance one (8-10 inliers) and guided matching
+    # around it used to confirm it: 21.6-28 px off the truth with verdict ok. The guided fit may
+    # not raise the first fit's verdict, so the pair escalates to ASIFT (1.69-1.70 px; seed 1 was
+    # 4.94 px, so the bound is the suite's own "solved").
+    _pairs()
+    a, b = read_image(REAL_DATA / "graf/img1.png"), read_image(REAL_DATA / "graf/img5.png")
+    pair = align_pair(a, b, rng=seed)
+    err = corner_error(pair.H, read_homography(REAL_DATA / "graf/H1to5p"), a.shape[1], a.shape[0])
+    assert err < SOLVED_PX, (pair.detector, pair.verdict, err)

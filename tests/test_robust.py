@@ -239,3 +239,47 @@ def test_fit_says_suspect_when_two_models_tie(rng, tmp_path):
     assert "suspect: ambiguous" in res.stderr
     res = CliRunner().invoke(main, ["fit", str(path)])
     assert res.exit_code == 0 and "verdict: suspect (ambiguous" in res.stdout
+
+
+def _two_layers(rng, gap=2.4):
+    """Two interleaved sets of correspondences ``gap`` px apart in b (two near-planes, as depth
+    in a distant view gives), plus 150 gross outliers; and the homography halfway between."""
+    from homog_cli.geometry import translation
+
+    H = np.array([[1.02, 0.03, 12.0], [-0.02, 0.98, -7.0], [2e-5, -1e-5, 1.0]])
+    src = rng.uniform(0, [1000, 800], (1200, 2))
+    dst = apply_homography(H, src)
+    dst[600:] += [gap, 0.0]
+    dst += rng.normal(0, 0.25, dst.shape)
+    junk = rng.uniform(0, [1000, 800], (300, 2))
+    return np.vstack([src, junk[:150]]), np.vstack([dst, junk[150:]]), translation(gap / 2, 0) @ H
+
+
+def test_reweight_fits_both_layers_whatever_the_seed():
+    from homog_cli.robust import reweight
+
+    src, dst, H_mid = _two_layers(np.random.default_rng(5))
+    for seed in range(6):
+        r = find_homography(src, dst, threshold=1.0, rng=seed, image_size=(1000, 800))
+        # The tight consensus is one layer: 1.29-1.73 px from halfway at the corners.
+        assert corner_error(r.H, H_mid, 1000, 800) > 1.0
+        w = reweight(r, src, dst, cutoff=4.0)
+        assert corner_error(w.H, H_mid, 1000, 800) < 0.75  # measured 0.17-0.25 px
+        # The result's contract holds for the new H: inliers at the fit's threshold, residuals its own.
+        assert np.array_equal(w.inliers, transfer_error(w.H, src, dst) <= 1.0)
+        assert np.allclose(w.residuals, transfer_error(w.H, src, dst))
+        assert w.method_detail == {"reweight_cutoff": 4.0, "reweight_points": 1200}
+        assert w.corner_uncertainty is not None and w.seed == r.seed and w.config == r.config
+
+
+def test_reweight_returns_the_fit_when_too_few_points_carry_weight(rng):
+    from homog_cli.robust import reweight
+
+    src, dst, _ = _two_layers(rng)
+    r = find_homography(src, dst, threshold=1.0, rng=0)
+    assert reweight(r, src, dst, cutoff=1e-6) is r
+    for bad in (0.0, -1.0, float("nan"), "3"):
+        with pytest.raises(InvalidInputError, match="cutoff"):
+            reweight(r, src, dst, cutoff=bad)
+    with pytest.raises(InvalidInputError, match="steps"):
+        reweight(r, src, dst, cutoff=3.0, steps=0)

@@ -1,5 +1,7 @@
 """Corners for tracking: candidates found once per image (corner_candidates), picked per overlap
-(pick_corners, spaced_subset), and the tracked refit's threshold at the registration scale."""
+(pick_corners, spaced_subset), and the tracked refit's threshold and reweighting at the registration scale."""
+
+import dataclasses
 
 import cv2
 import numpy as np
@@ -8,6 +10,7 @@ import pytest
 from homog_cli._native import kernels
 from homog_cli.config import Config, FeatureConfig, PipelineConfig
 from homog_cli.features import corner_candidates, pick_corners, to_grey
+from homog_cli.geometry import corner_error
 from homog_cli.pipeline import align_pair, tracking_corners
 from homog_cli.synthetic import render_scene, scene_seed
 
@@ -75,3 +78,20 @@ def test_tracked_refit_threshold_follows_the_registration_scale(scene):
     assert r.robust.config.threshold == pytest.approx(cfg.pipeline.track_threshold / s ** 0.5, rel=0.02)
     full = align_pair(scene.image_a, scene.image_b, Config(pipeline=PipelineConfig(escalate=False)), rng=0)
     assert full.robust.config.threshold == cfg.pipeline.track_threshold
+
+
+def test_tracked_refit_is_reweighted_out_to_the_feature_threshold(scene):
+    # The cutoff is the feature fit's threshold in full-resolution px: robust.threshold / s.
+    cfg = Config(features=FeatureConfig(work_megapixels=0.1), pipeline=PipelineConfig(escalate=False))
+    r = align_pair(scene.image_a, scene.image_b, cfg, rng=0)
+    s = min(r.work_scale)
+    assert r.detector == "sift+track"
+    assert r.robust.method_detail["reweight_cutoff"] == pytest.approx(cfg.robust.threshold / s)
+    assert r.robust.method_detail["reweight_points"] >= r.robust.n_inliers
+    off = dataclasses.replace(cfg, pipeline=dataclasses.replace(cfg.pipeline, track_reweight=False))
+    r_off = align_pair(scene.image_a, scene.image_b, off, rng=0)
+    assert "reweight_cutoff" not in r_off.robust.method_detail
+    assert not np.array_equal(r.H, r_off.H)
+    # Both recover the rendered truth (measured 0.096 px reweighted, 0.093 px not).
+    for res in (r, r_off):
+        assert corner_error(res.H, scene.H, *scene.size) < 0.3
