@@ -44,6 +44,10 @@ _RANK = {"ok": 2, "suspect": 1, "failed": 0}
 NOTICE_ESCALATION_S = 1.0
 #: Tracks that may raise a verdict: at least this many inliers, and this fraction of the tracks.
 _TRACK_VERIFIES = (100, 0.8)
+#: A verified tracked refit replaces the feature fit it started at, whatever their uncertainties,
+#: when its corners lie more than this many of the feature fit's sigmas away (see
+#: :func:`_tracks_contradict`).
+TRACK_CONTRADICTS = 5.0
 
 
 @dataclass(frozen=True)
@@ -372,6 +376,26 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
     return att
 
 
+def _tracks_contradict(tracked: _Attempt, base: _Attempt, size_a) -> bool:
+    """Whether a verified tracked refit lies further from the feature fit it started at than that
+    fit's own uncertainty allows (:data:`TRACK_CONTRADICTS` sigmas at the corners of image a).
+
+    The corner uncertainty measures the noise of the inliers, not their bias: a feature fit that a
+    strong viewpoint change biases is as certain of itself as a right one (graf 1-3 at 12 MP,
+    registered at 3 MP: 20.4 px off the truth, uncertainty 1.3 px), and its tracks, which measure
+    it at full resolution, are then more uncertain (3.8 px off, uncertainty 1.4 px). Tracks that
+    agree with one another to within their threshold and place the corners 12 sigmas from the
+    feature fit say that the feature fit is the biased one."""
+    from .geometry import corner_error
+
+    if tracked.robust is None or base.robust is None or tracked.rank()[0] < base.rank()[0]:
+        return False
+    sigma = base.robust.corner_uncertainty
+    if sigma is None:
+        return False
+    return corner_error(tracked.robust.H, base.robust.H, *size_a) > TRACK_CONTRADICTS * sigma
+
+
 def _log_attempt(att: _Attempt) -> None:
     """With -v: one line per stage, its counts and time."""
     if not log.isEnabledFor(logging.INFO):
@@ -462,8 +486,11 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
         attempts.append(tracked)
         _log_attempt(tracked)
         t_track = tracked.timings["track"]
-        # Kept when at least as well verified and more certain (the rank's second key).
-        best = max(attempts, key=lambda a: a.rank())
+        # Kept when at least as well verified and more certain (the rank's second key), or when
+        # it contradicts the H it started from (below).
+        base, best = best, max(attempts, key=lambda a: a.rank())
+        if best is not tracked and _tracks_contradict(tracked, base, size_a):
+            best = tracked
     if best.robust is None:
         first = attempts[0]
         raise EstimationError(

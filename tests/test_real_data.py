@@ -58,3 +58,29 @@ def test_graf_1_5_is_solved_whatever_the_seed(seed):
     pair = align_pair(a, b, rng=seed)
     err = corner_error(pair.H, read_homography(REAL_DATA / "graf/H1to5p"), a.shape[1], a.shape[0])
     assert err < SOLVED_PX, (pair.detector, pair.verdict, err)
+
+
+def test_graf_1_3_at_12_mp_registered_at_3_mp_keeps_the_tracked_fit():
+    # SIFT's fit on the 3 MP copy is biased by the viewpoint change (20.4 px off at 12 MP) yet as
+    # certain of itself as the tracked refit (1.3 against 1.4 px): the tracks contradicting it by
+    # 12 of its sigmas are what keeps the refit (3.8 px).
+    import cv2
+
+    from homog_cli.config import Config, FeatureConfig
+    from homog_cli.geometry import pixel_scale
+
+    _pairs()
+    a0, b0 = read_image(REAL_DATA / "graf/img1.png"), read_image(REAL_DATA / "graf/img3.png")
+    f = 4000 / a0.shape[1]
+
+    def copy(img):  # as bench_end_to_end builds its large copies: bicubic, then JPEG at quality 92
+        big = cv2.resize(img, None, fx=f, fy=f, interpolation=cv2.INTER_CUBIC)
+        return cv2.imdecode(cv2.imencode(".jpg", big, [cv2.IMWRITE_JPEG_QUALITY, 92])[1], cv2.IMREAD_UNCHANGED)
+
+    a, b = copy(a0), copy(b0)
+    S = pixel_scale(a.shape[1] / a0.shape[1], a.shape[0] / a0.shape[0])
+    H_true = S @ read_homography(REAL_DATA / "graf/H1to3p") @ np.linalg.inv(S)
+    pair = align_pair(a, b, Config(features=FeatureConfig(work_megapixels=3)), rng=0)
+    err = corner_error(pair.H, H_true, a.shape[1], a.shape[0])
+    assert pair.detector == "sift+track", (pair.detector, err)
+    assert err < 3 * 3.8, err  # measured 3.77 px

@@ -95,3 +95,35 @@ def test_tracked_refit_is_reweighted_out_to_the_feature_threshold(scene):
     # Both recover the rendered truth (measured 0.096 px reweighted, 0.093 px not).
     for res in (r, r_off):
         assert corner_error(res.H, scene.H, *scene.size) < 0.3
+
+
+def _fit(H, rng, n=400, sigma=0.3):
+    from homog_cli.geometry import apply_homography
+    from homog_cli.quality import assess
+    from homog_cli.robust import find_homography
+
+    src = rng.uniform(0, [640, 480], (n, 2))
+    dst = apply_homography(H, src) + rng.normal(0, sigma, (n, 2))
+    r = find_homography(src, dst, image_size=(640, 480))
+    return r, assess(r, src, (640, 480), n_matches=n)
+
+
+def test_a_tracked_fit_far_beyond_the_feature_fits_uncertainty_replaces_it(rng):
+    from homog_cli.geometry import translation
+    from homog_cli.pipeline import TRACK_CONTRADICTS, _Attempt, _tracks_contradict
+
+    H = np.array([[1.0, 0.02, 5.0], [-0.01, 1.0, 3.0], [1e-5, 0.0, 1.0]])
+
+    def attempt(H_fit, sigma, n):
+        r, q = _fit(H_fit, rng, n=n, sigma=sigma)
+        return _Attempt("x", None, None, r, q, None, None, None, None, {})
+
+    base = attempt(H, 0.3, 400)
+    sigma = base.robust.corner_uncertainty
+    near = attempt(translation(0.5 * TRACK_CONTRADICTS * sigma, 0) @ H, 0.5, 100)
+    far = attempt(translation(2.0 * TRACK_CONTRADICTS * sigma, 0) @ H, 0.5, 100)
+    assert far.rank() < base.rank()  # the less certain fit: the rank alone would keep base
+    assert _tracks_contradict(far, base, (640, 480))
+    assert not _tracks_contradict(near, base, (640, 480))
+    far.quality = dataclasses.replace(far.quality, verdict="suspect")  # a worse verdict never replaces
+    assert not _tracks_contradict(far, base, (640, 480))
