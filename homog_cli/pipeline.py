@@ -382,9 +382,9 @@ def _tracks_contradict(tracked: _Attempt, base: _Attempt, size_a) -> bool:
 
     The corner uncertainty measures the noise of the inliers, not their bias: a feature fit that a
     strong viewpoint change biases is as certain of itself as a right one (graf 1-3 at 12 MP,
-    registered at 3 MP: 20.4 px off the truth, uncertainty 1.3 px), and its tracks, which measure
-    it at full resolution, are then more uncertain (3.8 px off, uncertainty 1.4 px). Tracks that
-    agree with one another to within their threshold and place the corners 12 sigmas from the
+    registered at 3 MP: 20.4 px off the truth, uncertainty 1.32 px), and its tracks, which measure
+    it at full resolution, are then no more certain (3.8 px off, uncertainty 1.33 px). Tracks that
+    agree with one another to within their threshold and place the corners 13 sigmas from the
     feature fit say that the feature fit is the biased one."""
     from .geometry import corner_error
 

@@ -62,8 +62,8 @@ def test_graf_1_5_is_solved_whatever_the_seed(seed):
 
 def test_graf_1_3_at_12_mp_registered_at_3_mp_keeps_the_tracked_fit():
     # SIFT's fit on the 3 MP copy is biased by the viewpoint change (20.4 px off at 12 MP) yet as
-    # certain of itself as the tracked refit (1.3 against 1.4 px): the tracks contradicting it by
-    # 12 of its sigmas are what keeps the refit (3.8 px).
+    # certain of itself as the tracked refit (1.32 against 1.33 px): the tracks contradicting it by
+    # 13 of its sigmas are what keeps the refit (3.8 px).
     import cv2
 
     from homog_cli.config import Config, FeatureConfig
