@@ -152,6 +152,12 @@ def read_text(path, what: str = "file") -> str:
 #: six); 1 costs a third more bytes. Committed suites (``homog synth``) keep 9: small, written once.
 PNG_COMPRESSION = 1
 SUITE_PNG_COMPRESSION = 9
+#: At the fast levels (up to this one) every row is filtered by "up" (minus the row above) instead
+#: of libpng's adaptive choice, which tries all five filters on every row: on a 4000x3200 photo
+#: (the 12 MP copy of graf 1) 0.44 s to 14.4 MB against 0.70 s to 14.7 MB as BGR, 0.61 s to
+#: 16.8 MB against 0.88 s to 17.4 MB as BGRA; boat's six-image mosaic 85 ms to 2.24 MB against
+#: 150 ms to 2.18 MB. The suites' level 9 keeps the adaptive filters (smallest files).
+PNG_FAST_LEVEL = 3
 
 
 #: Formats without an alpha channel: a BGRA image loses its alpha when written to one.
@@ -166,7 +172,11 @@ def encode_image(path, image: np.ndarray, png_compression: int = PNG_COMPRESSION
     ext = Path(path).suffix.lower() or ".png"
     if ext in _NO_ALPHA and image.ndim == 3 and image.shape[2] == 4:
         image = image[..., :3]
-    params = [cv2.IMWRITE_PNG_COMPRESSION, int(png_compression)] if ext == ".png" else []
+    params = []
+    if ext == ".png":
+        params = [cv2.IMWRITE_PNG_COMPRESSION, int(png_compression)]
+        if png_compression <= PNG_FAST_LEVEL:
+            params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
     try:
         ok, buf = cv2.imencode(ext, np.ascontiguousarray(image), params)
     except cv2.error as exc:

@@ -203,3 +203,35 @@ def test_png_outputs_are_lossless_at_the_fast_level(tmp_path):
     write_image(tmp_path / "x.png", img)
     assert PNG_COMPRESSION <= 3
     assert np.array_equal(read_image(tmp_path / "x.png"), img)
+
+
+def _png_row_filters(data: bytes, row_bytes: int) -> set:
+    """The filter type byte of every row of a non-interlaced PNG (2 = "up")."""
+    import struct
+    import zlib
+
+    pos, idat = 8, b""
+    while pos < len(data):
+        n, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        if kind == b"IDAT":
+            idat += data[pos + 8:pos + 8 + n]
+        pos += 12 + n
+    raw = zlib.decompress(idat)
+    return {raw[i] for i in range(0, len(raw), row_bytes + 1)}
+
+
+@pytest.mark.parametrize("shape,dtype", [((48, 40), np.uint8), ((48, 40, 3), np.uint8), ((48, 40, 4), np.uint8),
+                                         ((48, 40, 3), np.uint16)])
+def test_fast_pngs_filter_every_row_by_up_and_stay_lossless(tmp_path, shape, dtype):
+    # libpng's adaptive filtering tries all five filters on every row; "up" alone encodes a 12 MP
+    # photo in 0.44 s against 0.70 s, to a slightly smaller file (io.PNG_FAST_LEVEL).
+    from homog_cli.io import SUITE_PNG_COMPRESSION, encode_image, read_image, write_image
+
+    rng = np.random.default_rng(1)
+    ramp = np.add.outer(np.arange(shape[0]), np.arange(shape[1])) * (3 if dtype == np.uint8 else 700)
+    img = (ramp.reshape(shape[:2] + (1,) * (len(shape) - 2)) + rng.integers(0, 3, shape)).astype(dtype)
+    row_bytes = shape[1] * (shape[2] if len(shape) == 3 else 1) * np.dtype(dtype).itemsize
+    assert _png_row_filters(encode_image("x.png", img), row_bytes) == {2}
+    assert _png_row_filters(encode_image("x.png", img, SUITE_PNG_COMPRESSION), row_bytes) != {2}
+    write_image(tmp_path / "x.png", img)
+    assert np.array_equal(read_image(tmp_path / "x.png"), img)
