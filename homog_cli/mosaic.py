@@ -328,10 +328,10 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
         ends = np.r_[starts[1:], len(group)]
 
         def normal(x, w):
-            """``(J^T W J, J^T W r)`` at ``x``, built block by block: every residual involves two images' 8 parameters, so the normal
-            matrix is assembled from one 8x8 product per pair and direction instead of a sparse
-            Jacobian (3.6 s an adjustment on a 10x10 grid). ``w`` weighs each correspondence's
-            direction (both components)."""
+            """``(J^T W J, J^T W r)`` at ``x``, built block by block: every residual involves two
+            images' 8 parameters, so the normal matrix is assembled from one 8x8 product per pair
+            and direction instead of a sparse Jacobian (3.6 s an adjustment on a 10x10 grid).
+            ``w`` weighs each correspondence's direction (both components)."""
             # y = A_dst^-1 A_src z: dy/dA_src[a, b] = A_dst^-1[:, a] z_b and
             # dy/dA_dst[a, b] = -A_dst^-1[:, a] y_b; then the projection's derivative.
             Ainv, y = forward(x)

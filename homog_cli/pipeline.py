@@ -31,6 +31,7 @@ from . import SCHEMA_VERSION, __version__
 from .config import Config
 from .errors import EstimationError, InvalidInputError
 from .features import Corners, Keypoints, Matches, corner_candidates, detect, guided_match, match, to_grey, track
+from .geometry import corner_error
 from .quality import Quality, assess
 from .robust import RobustResult, find_homography, reweight
 
@@ -386,8 +387,6 @@ def _tracks_contradict(tracked: _Attempt, base: _Attempt, size_a) -> bool:
     it at full resolution, are then no more certain (3.8 px off, uncertainty 1.33 px). Tracks that
     agree with one another to within their threshold and place the corners 13 sigmas from the
     feature fit say that the feature fit is the biased one."""
-    from .geometry import corner_error
-
     if tracked.robust is None or base.robust is None or tracked.rank()[0] < base.rank()[0]:
         return False
     sigma = base.robust.corner_uncertainty

@@ -367,8 +367,9 @@ REWEIGHT_ITERS = 30
 
 
 def reweight(result: RobustResult, src, dst, cutoff: float, *, steps: int = REWEIGHT_STEPS) -> RobustResult:
-    """M-estimate of the homography from a robust homography fit (not an affine one): iteratively reweighted least squares with
-    Tukey's biweight on the one-way transfer error, starting at ``result.H``.
+    """M-estimate of the homography from a robust homography fit (not an affine one): iteratively
+    reweighted least squares with Tukey's biweight on the one-way transfer error, starting at
+    ``result.H``.
 
     A consensus fit keeps the largest set that one homography explains within its threshold. A
     scene that is planar only to a few tenths of a pixel (depth within a distant view, a zoom
@@ -427,7 +428,7 @@ def reweight(result: RobustResult, src, dst, cutoff: float, *, steps: int = REWE
     H = result.H
     for _ in range(steps):
         e = K.transfer_errors(H, src, dst)
-        w = np.where(e < cutoff, (1.0 - (np.minimum(e, cutoff) / cutoff) ** 2) ** 2, 0.0)
+        w = (1.0 - np.minimum(e / cutoff, 1.0) ** 2) ** 2  # 0 from the cutoff on
         if np.count_nonzero(w) < 5:
             return result
         K.refine_transfer(xs, xd, w, M, REWEIGHT_ITERS)
@@ -438,8 +439,7 @@ def reweight(result: RobustResult, src, dst, cutoff: float, *, steps: int = REWE
     inliers = residuals <= result.config.threshold
     if inliers.sum() < 5:
         return result
-    image_size = result.region
-    unc = _LazyUncertainty(H, src, dst, inliers, image_size, "homography", None)
+    unc = _LazyUncertainty(H, src, dst, inliers, result.region, "homography", (Ta, xs, Tb, xd))
     timings = dict(result.timings)
     timings["reweight"] = (time.perf_counter() - t0) * 1e3
     timings["total"] = timings.get("total", 0.0) + timings["reweight"]

@@ -177,7 +177,8 @@ def test_cli_stitch_detection_and_tracking_options(tmp_path):
     assert res.exit_code == 2 and "stitch_detect_scale" in res.stderr and not out.exists()
 
 
-@pytest.mark.parametrize("blend,gain,seams", [("feather", False, False), ("feather", True, True), ("none", False, False)])
+@pytest.mark.parametrize("blend,gain,seams",
+                         [("feather", False, False), ("feather", True, True), ("none", False, False)])
 def test_grey_images_compose_in_one_channel_to_the_same_bytes(blend, gain, seams):
     # All-grey inputs are warped and blended in one channel (a third of the work); the mosaic must
     # be byte for byte the one their BGR copies give.
