@@ -4,6 +4,7 @@ Run by hand (a few minutes):
 
     python benchmarks/bench_pipeline.py                # real pairs + data/synthetic
     python benchmarks/bench_pipeline.py --only real
+    python benchmarks/bench_pipeline.py --only real --seeds 8   # also: spread over seeds 0-7
 
 Side by side in one process, cv2.setNumThreads(1): homog without escalation, homog with escalation
 (the default), the plain OpenCV pipeline (SIFT, ratio 0.8, USAC_MAGSAC at 3 px) and ORB + RANSAC.
@@ -131,11 +132,40 @@ def run(pairs, label):
     return {"rows": rows, "summary": summary}
 
 
+def seed_spread(pairs, n_seeds: int) -> dict:
+    """Each pair's homog error over seeds ``0..n_seeds-1``, beside the plain pipeline's one answer:
+    ``cv2.findHomography`` with ``USAC_MAGSAC`` draws from a fixed internal seed (``cv2.setRNGSeed``
+    does not reach it: on 400 points at 85% outliers and 200 iterations, four seeds gave the same H,
+    where ``UsacParams.randomGeneratorState`` gave four), so a user's script answers the same way
+    every run."""
+    print(f"\nspread over seeds 0-{n_seeds - 1} (mean corner error, px)")
+    print(f"{'pair':<34} {'homog min - max (spread)':>28} {'opencv sift+magsac':>20}")
+    out = {}
+    for pid, pa, pb, H_true in pairs:
+        a, b = read_image(pa), read_image(pb)
+        size = (a.shape[1], a.shape[0])
+        errs = []
+        for seed in range(n_seeds):
+            try:
+                errs.append(corner_error(align_pair(a, b, rng=seed).H, H_true, *size))
+            except HomogError:
+                errs.append(math.inf)
+        H = opencv_pipeline(a, b, "sift")
+        e_cv = corner_error(H, H_true, *size) if H is not None else math.inf
+        out[pid] = {"homog": errs, "opencv": e_cv}
+        print(f"{pid:<34} {min(errs):9.2f} - {max(errs):7.2f} ({max(errs) - min(errs):5.2f}) {e_cv:20.2f}", flush=True)
+    spread = [max(e["homog"]) - min(e["homog"]) for e in out.values()]
+    print(f"homog: {sum(d <= 0.02 for d in spread)} of {len(spread)} pairs within 0.02 px over the seeds, "
+          f"largest spread {max(spread):.2f} px")
+    return out
+
+
 def main(argv=None):
     import cv2
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", choices=["real", "synthetic"], default=None)
+    ap.add_argument("--seeds", type=int, default=0, help="also run the real pairs with seeds 0..N-1 (0: not)")
     ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "bench_pipeline.json")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
@@ -147,6 +177,8 @@ def main(argv=None):
         pairs = real_pairs()
         if pairs:
             out["real"] = run(pairs, "real pairs")
+            if args.seeds > 0:
+                out["real_seeds"] = seed_spread(pairs, args.seeds)
         else:
             print(f"no real pairs at {REAL}")
     if args.only in (None, "synthetic"):
