@@ -567,6 +567,10 @@ def _opencv(src, dst, cfg: RobustConfig, seed: int):
     import cv2
 
     flag = getattr(cv2, _OPENCV_FLAGS[cfg.method])
+    # findHomography's RANSAC and USAC estimators draw from fixed internal seeds here: setRNGSeed
+    # does not change their results (USAC_MAGSAC, RANSAC and USAC_DEFAULT on 400 points at 85%
+    # outliers: one H for four seeds), so these methods answer the same for every ``rng``. Seeded
+    # anyway, for whatever in OpenCV does use the global generator.
     cv2.setRNGSeed(int(seed))
     H, mask = cv2.findHomography(src, dst, flag, float(cfg.threshold), maxIters=int(cfg.max_iters),
                                  confidence=float(cfg.confidence))
