@@ -123,7 +123,7 @@ def main(argv=None) -> None:
                 runs.append(run_homog(paths, grid, tmp, f"--workers {args.workers}", ["--workers", str(args.workers)]))
             if args.all_pairs:
                 cfg = tmp / "all.toml"
-                cfg.write_text("[pipeline]\nstitch_max_partners = 100000\n")
+                cfg.write_text("[stitch]\nmax_partners = 100000\n")
                 runs.append(run_homog(paths, grid, tmp, "all pairs", ["--config", str(cfg)]))
             if not args.no_stitcher:
                 runs.append(run_stitcher(paths, grid, tmp))

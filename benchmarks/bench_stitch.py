@@ -87,7 +87,7 @@ def _score(strip, pano):
 
     from homog_cli import find_homography
     from homog_cli.errors import HomogError
-    from homog_cli.stitching import plan_canvas
+    from homog_cli.compose import plan_canvas
 
     W, H, T = plan_canvas([(640, 480)] * len(strip.images), strip.H_to_ref, 10**9)
     gt = np.clip(strip.render_mosaic(T, W, H), 0, 255).astype(np.uint8)

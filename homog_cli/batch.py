@@ -19,9 +19,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import SCHEMA_VERSION, __version__
-from ._workers import dask_client, init_worker, new_pool
+from ._workers import dask_client, init_worker, new_pool, opencv_threads
 from .config import Config
 from .errors import HomogError, InvalidInputError
+from .io import AppendLog, file_digest, load_results, remove_file
 
 __all__ = ["sanitise_id", "pair_key", "run_pair", "run_batch", "load_results", "BatchSummary", "RESULTS_NAME"]
 
@@ -42,20 +43,9 @@ def sanitise_id(pair_id: str) -> str:
     return safe
 
 
-def _digest(path) -> str:
-    h = hashlib.sha256()
-    try:
-        with open(path, "rb") as fh:
-            for chunk in iter(lambda: fh.read(1 << 20), b""):
-                h.update(chunk)
-    except OSError:
-        return "unreadable"
-    return h.hexdigest()
-
-
 def pair_key(row: dict, config: Config, seed: int) -> str:
     """What makes a result reusable: the id, the bytes of both images, the config and the seed."""
-    payload = {"id": row["id"], "a": _digest(row["a"]), "b": _digest(row["b"]), "config": config.to_dict(),
+    payload = {"id": row["id"], "a": file_digest(row["a"]), "b": file_digest(row["b"]), "config": config.to_dict(),
                "seed": seed, "version": __version__}
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:32]
 
@@ -63,7 +53,7 @@ def pair_key(row: dict, config: Config, seed: int) -> str:
 def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, save_overlays: bool = False,
              key: str | None = None) -> dict:
     """Align one manifest row; never raises for a bad pair: the record says ``status: failed``."""
-    from .io import load_image, write_image
+    from .io import load_image, make_dir, write_image
     from .pipeline import align_pair
 
     t0 = time.perf_counter()
@@ -89,10 +79,9 @@ def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, s
         if pair.verdict == "failed":
             rec["error"] = "estimation failed: " + "; ".join(pair.quality.reasons)
         if save_overlays and out_dir is not None and pair.verdict != "failed":
-            from .stitching import overlay
+            from .compose import overlay
 
-            folder = Path(out_dir) / "overlays"
-            folder.mkdir(exist_ok=True)
+            folder = make_dir(Path(out_dir) / "overlays")
             write_image(folder / f"{sanitise_id(row['id'])}.png", overlay(a, b, pair.H))
     except HomogError as exc:
         rec.update(status="failed", error=str(exc).splitlines()[0])
@@ -131,25 +120,6 @@ class BatchSummary:
     interrupted: bool = False
     failed_ids: list = field(default_factory=list)
     missing_ids: list = field(default_factory=list)
-
-
-def load_results(results: Path) -> list[dict]:
-    """The records of a ``results.ndjson``: complete, parseable lines (a torn last line is dropped)."""
-    if not results.exists():
-        return []
-    try:
-        text = results.read_text(encoding="utf-8", errors="replace")
-    except OSError as exc:
-        raise InvalidInputError(f"{results}: cannot read the results file ({exc.strerror or exc})") from exc
-    out = []
-    for line in text.splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(rec, dict) and "id" in rec:
-            out.append(rec)
-    return out
 
 
 def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, workers: int = 1, resume: bool = False,
@@ -213,22 +183,17 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
                 status[rec["id"]] = rec.get("status")
                 lines.append(json.dumps(rec, sort_keys=True))
         atomic_write_text(results, "".join(line + "\n" for line in lines))
-    elif results.is_file():
-        results.unlink()
+    else:
+        remove_file(results)
     todo = [r for r in rows if r["id"] not in done_ids]
     summary = BatchSummary(total=len(rows), done=0, skipped=len(rows) - len(todo), failed=0, seconds=0.0)
     args = [(r, config, seed, str(out), save_overlays, keys[r["id"]]) for r in todo]
 
-    try:
-        fh = open(results, "a", encoding="utf-8")  # noqa: SIM115 - kept open for the run, closed below
-    except OSError as exc:
-        raise InvalidInputError(f"{results}: cannot open the results file for writing ({exc.strerror or exc})") from exc
+    log = AppendLog(results)
 
     def emit(rec):
         try:
-            fh.write(json.dumps(rec, sort_keys=True) + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
+            log.write(json.dumps(rec, sort_keys=True))
         except OSError as exc:
             raise HomogError(f"{results}: cannot write ({exc.strerror or exc}); every line before this pair is "
                              f"complete, and --resume goes on from there") from exc
@@ -242,15 +207,15 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
         if scheduler:
             _run_dask(scheduler, args, emit)
         elif workers == 1 or len(args) <= 1:
-            init_worker()
-            for a in args:
-                emit(run_pair(*a))
+            with opencv_threads(1):  # as a pool worker runs (the same answers), restored after
+                for a in args:
+                    emit(run_pair(*a))
         else:
             _run_pool(args, workers, emit)
     except KeyboardInterrupt:
         summary.interrupted = True
     finally:
-        fh.close()
+        log.close()
     summary.seconds = time.perf_counter() - t0
     summary.failed_ids = [r["id"] for r in rows if r["id"] in status and status[r["id"]] != "ok"]
     summary.missing_ids = [r["id"] for r in rows if r["id"] not in status]

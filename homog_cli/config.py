@@ -1,26 +1,74 @@
 """Every default of homog, declared once, in frozen dataclasses; TOML presets load over them.
 
-A preset file (``configs/*.toml``) has one table per section (``[robust]``, ...); a flag given on
-the command line wins over the file, which wins over these defaults. Unknown sections or keys are
-an error naming the valid ones.
+A preset file has one table per section (``[robust]``, ``[features]``, ``[matching]``,
+``[quality]``, ``[pipeline]``, ``[stitch]``); a flag given on the command line wins over the
+file, which wins over these defaults. Unknown sections or keys are an error naming the valid
+ones, and every value is type- and range-checked (a boolean must be ``true`` or ``false``, not a
+string). The presets that ship with homog (``default``, ``fast``, ``accurate``) are package data,
+found by name (:data:`PRESETS`, read by :func:`homog_cli.io.read_config`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field, fields
 
 from .errors import InvalidInputError
 
-__all__ = ["RobustConfig", "FeatureConfig", "MatchConfig", "QualityConfig", "PipelineConfig", "Config",
-           "load_config", "config_from_dict", "METHODS", "SCORES", "DETECTORS", "MATCHERS"]
+__all__ = ["RobustConfig", "FeatureConfig", "MatchConfig", "QualityConfig", "PipelineConfig", "StitchConfig",
+           "Config", "load_config", "config_from_dict", "METHODS", "SCORES", "DETECTORS", "MATCHERS", "BLENDERS",
+           "INTERPOLATIONS", "OVERLAY_MODES", "PRESETS", "MAX_ITERS"]
 
 #: Estimators behind ``find_homography(method=...)``: ours and OpenCV's, like for like.
 METHODS = ("homog", "opencv-ransac", "opencv-lmeds", "opencv-rho", "opencv-magsac", "opencv-accurate",
            "opencv-prosac", "opencv-default", "opencv-fast")
 SCORES = ("msac", "magsac")
+DETECTORS = ("sift", "rootsift", "orb", "akaze", "brisk", "asift")
+MATCHERS = ("auto", "bf", "flann")
+#: Blenders of :func:`homog_cli.compose.compose_mosaic`.
+BLENDERS = ("feather", "multiband", "none")
+#: Interpolations of :func:`homog_cli.compose.warp_image`.
+INTERPOLATIONS = ("nearest", "linear", "cubic", "lanczos", "area")
+#: Modes of :func:`homog_cli.compose.overlay`.
+OVERLAY_MODES = ("checkerboard", "blend")
+#: The presets that ship as package data, by name (``--config fast``).
+PRESETS = ("default", "fast", "accurate")
+#: Most hypotheses ``max_iters`` may ask for: at 1-10 us a hypothesis, 10^8 is already minutes.
+MAX_ITERS = 10**8
 
 
+# ----------------------------------------------------------------------------- value checks
+def _int(obj, name: str, lo: int | None = None, hi: int | None = None) -> None:
+    v = getattr(obj, name)
+    if isinstance(v, bool) or not isinstance(v, int) or (lo is not None and v < lo) or (hi is not None and v > hi):
+        rng = f" from {lo} to {hi}" if lo is not None and hi is not None else (f" >= {lo}" if lo is not None else "")
+        raise InvalidInputError(f"{name}: expected an integer{rng}, got {v!r}")
+
+
+def _num(obj, name: str, lo: float, hi: float, *, lo_open: bool = False, hi_open: bool = False) -> None:
+    v = getattr(obj, name)
+    ok = (not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+          and (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi))
+    if not ok:
+        interval = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+        raise InvalidInputError(f"{name}: expected a number in {interval}, got {v!r}")
+
+
+def _bool(obj, *names: str) -> None:
+    for name in names:
+        v = getattr(obj, name)
+        if not isinstance(v, bool):
+            raise InvalidInputError(f"{name}: expected true or false, got {v!r}")
+
+
+def _choice(obj, name: str, choices: tuple) -> None:
+    v = getattr(obj, name)
+    if v not in choices:
+        raise InvalidInputError(f"{name}: expected one of {', '.join(choices)}, got {v!r}")
+
+
+# ----------------------------------------------------------------------------- sections
 @dataclass(frozen=True)
 class RobustConfig:
     """Options of the robust estimator (see :func:`homog_cli.robust.find_homography`).
@@ -33,8 +81,9 @@ class RobustConfig:
         Probability, in (0, 1), that the adaptive stopping rule has drawn one all-inlier sample.
     max_iters : int
         Upper bound on the number of hypotheses: minimal samples that pass the screen (no
-        collinear triple, consistent orientation) and solve. Screened-out samples are drawn on top,
-        up to 100 x max_iters in all, as OpenCV's USAC counts.
+        collinear triple, consistent orientation) and solve, at most :data:`MAX_ITERS`.
+        Screened-out samples are drawn on top, up to 100 x max_iters in all, as OpenCV's USAC
+        counts.
     min_iters : int
         Lower bound (guards against a lucky early sample with an optimistic inlier ratio).
     score : {"msac", "magsac"}
@@ -42,7 +91,7 @@ class RobustConfig:
         default because ``benchmarks/bench_estimator.py`` measured the same median error and success
         rate for both over its 54 cells (0.541 px, 94% under 3 px) with MSAC 17% faster.
     score_radius : float
-        Radius up to which residuals contribute to the score, in thresholds (>= 1). MAGSAC++'s
+        Radius up to which residuals contribute to the score, in thresholds (1 to 10). MAGSAC++'s
         maximum residual ``K sigma_max``; 2.5 gives OpenCV's 7.5 px at the default 3 px threshold.
         The inlier mask and the stopping rule always use ``threshold`` itself.
     local_optimisation : int
@@ -53,6 +102,11 @@ class RobustConfig:
         Final Levenberg-Marquardt refinement on the inliers.
     method : str
         ``"homog"`` or one of OpenCV's estimators (:data:`METHODS`).
+    rival_support, rival_distance : float
+        A second model is reported as a rival (and the verdict becomes ``suspect``) when its support
+        reaches ``rival_support`` of the result's and its corners lie more than ``rival_distance``
+        thresholds away: a repeated structure or a second plane explains the matches as well
+        (:attr:`homog_cli.robust.RobustResult.rival`).
     """
 
     threshold: float = 3.0
@@ -65,36 +119,21 @@ class RobustConfig:
     sprt: bool = True
     refine: bool = True
     method: str = "homog"
+    rival_support: float = 0.8
+    rival_distance: float = 2.0
 
     def __post_init__(self):
-        check_robust(self)
-
-
-def check_robust(c: RobustConfig) -> None:
-    """Validate a :class:`RobustConfig`; raises InvalidInputError naming the value."""
-    if not isinstance(c.threshold, (int, float)) or not (c.threshold > 0) or c.threshold != c.threshold \
-            or c.threshold == float("inf"):
-        raise InvalidInputError(f"threshold: expected a finite number > 0 (px), got {c.threshold!r}")
-    if not isinstance(c.confidence, (int, float)) or not (0 < c.confidence < 1):
-        raise InvalidInputError(f"confidence: expected a number in (0, 1), got {c.confidence!r}")
-    for name in ("max_iters", "min_iters", "local_optimisation"):
-        v = getattr(c, name)
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise InvalidInputError(f"{name}: expected an integer, got {v!r}")
-    if not isinstance(c.score_radius, (int, float)) or not (1.0 <= c.score_radius <= 10.0):
-        raise InvalidInputError(f"score_radius: expected a number from 1 to 10, got {c.score_radius!r}")
-    if c.max_iters < 1:
-        raise InvalidInputError(f"max_iters: expected >= 1, got {c.max_iters}")
-    if c.min_iters < 0 or c.local_optimisation < 0:
-        raise InvalidInputError("min_iters and local_optimisation: expected >= 0")
-    if c.score not in SCORES:
-        raise InvalidInputError(f"score: expected one of {', '.join(SCORES)}, got {c.score!r}")
-    if c.method not in METHODS:
-        raise InvalidInputError(f"method: expected one of {', '.join(METHODS)}, got {c.method!r}")
-
-
-DETECTORS = ("sift", "rootsift", "orb", "akaze", "brisk", "asift")
-MATCHERS = ("auto", "bf", "flann")
+        _num(self, "threshold", 0.0, 1e6, lo_open=True)
+        _num(self, "confidence", 0.0, 1.0, lo_open=True, hi_open=True)
+        _int(self, "max_iters", 1, MAX_ITERS)
+        _int(self, "min_iters", 0, MAX_ITERS)
+        _int(self, "local_optimisation", 0, 100)
+        _choice(self, "score", SCORES)
+        _num(self, "score_radius", 1.0, 10.0)
+        _bool(self, "sprt", "refine")
+        _choice(self, "method", METHODS)
+        _num(self, "rival_support", 0.0, 1.0, lo_open=True)
+        _num(self, "rival_distance", 0.0, 1e6)
 
 
 @dataclass(frozen=True)
@@ -105,7 +144,7 @@ class FeatureConfig:
     ----------
     detector : {"sift", "rootsift", "orb", "akaze", "brisk", "asift"}
     max_features : int
-        Keep at most this many keypoints per image, strongest first.
+        Keep at most this many keypoints per image, strongest first (4 to 10^6).
     work_megapixels : float
         Registration resolution: detect and match on a copy scaled down to at most this many
         megapixels (0 = full size), as cv2.Stitcher's ``registrationResol``; keypoints are mapped
@@ -126,15 +165,11 @@ class FeatureConfig:
     asift_max_size: int = 640
 
     def __post_init__(self):
-        if self.detector not in DETECTORS:
-            raise InvalidInputError(f"detector: expected one of {', '.join(DETECTORS)}, got {self.detector!r}")
-        wm = self.work_megapixels
-        if isinstance(wm, bool) or not isinstance(wm, (int, float)) or not 0 <= wm <= 1000:
-            raise InvalidInputError(f"work_megapixels: expected a number from 0 (full size) to 1000, got {wm!r}")
-        for name in ("max_features", "max_size", "asift_max_size"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0 or (name == "max_features" and v < 4):
-                raise InvalidInputError(f"{name}: expected a non-negative integer (max_features >= 4), got {v!r}")
+        _choice(self, "detector", DETECTORS)
+        _int(self, "max_features", 4, 10**6)
+        _num(self, "work_megapixels", 0.0, 1000.0)
+        _int(self, "max_size", 0, 10**6)
+        _int(self, "asift_max_size", 0, 10**6)
 
 
 @dataclass(frozen=True)
@@ -172,16 +207,12 @@ class MatchConfig:
     guided_max_distance: float = 1.25
 
     def __post_init__(self):
-        if self.matcher not in MATCHERS:
-            raise InvalidInputError(f"matcher: expected one of {', '.join(MATCHERS)}, got {self.matcher!r}")
-        if not isinstance(self.ratio, (int, float)) or not 0 < self.ratio <= 1:
-            raise InvalidInputError(f"ratio: expected a number in (0, 1], got {self.ratio!r}")
-        if not isinstance(self.guided_radius, (int, float)) or not self.guided_radius > 0:
-            raise InvalidInputError(f"guided_radius: expected a number > 0, got {self.guided_radius!r}")
-        if not isinstance(self.guided_ratio, (int, float)) or not 0 < self.guided_ratio <= 1:
-            raise InvalidInputError(f"guided_ratio: expected a number in (0, 1], got {self.guided_ratio!r}")
-        if not isinstance(self.guided_max_distance, (int, float)) or not self.guided_max_distance > 0:
-            raise InvalidInputError(f"guided_max_distance: expected a number > 0, got {self.guided_max_distance!r}")
+        _choice(self, "matcher", MATCHERS)
+        _num(self, "ratio", 0.0, 1.0, lo_open=True)
+        _bool(self, "mutual", "guided")
+        _num(self, "guided_radius", 0.0, 100.0, lo_open=True)
+        _num(self, "guided_ratio", 0.0, 1.0, lo_open=True)
+        _num(self, "guided_max_distance", 0.0, 100.0, lo_open=True)
 
 
 @dataclass(frozen=True)
@@ -217,6 +248,15 @@ class QualityConfig:
     max_uncertainty: float = 5.0
     max_rmse: float = 0.7
 
+    def __post_init__(self):
+        _int(self, "min_inliers", 5, 10**6)
+        _int(self, "suspect_inliers", 0, 10**6)
+        _num(self, "min_inlier_ratio", 0.0, 1.0)
+        _num(self, "min_coverage", 0.0, 1.0)
+        _num(self, "max_scale_change", 1.0, 1e6)
+        _num(self, "max_uncertainty", 0.0, 1e6, lo_open=True)
+        _num(self, "max_rmse", 0.0, 10.0, lo_open=True)
+
 
 @dataclass(frozen=True)
 class PipelineConfig:
@@ -251,34 +291,17 @@ class PipelineConfig:
         is one part of a scene that is planar only to a few tenths of a pixel, and which part
         wins depends on the seed (boat 1-2 at 27 MP: 4.0-9.2 px over five seeds, reweighted
         1.7-2.2 px).
-    stitch_detect_scale : float
-        Stitching detects features on copies scaled by this (in (0, 1]) and relies on tracking
-        for full-resolution precision; 1 = full size. Ignored (full size) when ``track`` is off.
-    stitch_prescreen_features : int
-        Stitching first matches this many features of each image (evenly chosen) to skip pairs
-        that share nothing: full matching is the dearest step, and most pairs of a strip or grid
-        do not overlap.
-    stitch_prescreen_matches : int
-        A pair goes on to full verification with at least this many pre-screen matches (a real
-        overlap keeps 12 or more of 600 on the synthetic strips).
-    stitch_prescreen_inliers : int
-        ... and with at least this many of them consistent with one homography (at twice the
-        threshold): look-alike blobs give matches, not a consensus (7 at most between views of a
-        grid that share nothing, 12 or more between neighbours).
-    stitch_max_partners : int
-        Stitching more than ``stitch_max_partners + 1`` images verifies, for each image, only the
-        images that its features vote for most (:func:`homog_cli.features.image_votes`), at most
-        this many (at least 2 each); every pair below that. A grid view overlaps 8 neighbours, a
-        zoomed-out one a few more.
-    stitch_min_overlap : float
-        After the first verification, untried pairs whose footprints, placed by the verified
-        pairs, overlap by at least this fraction of the smaller image are verified too: they close
-        the loops that the votes missed.
-    stitch_adjust : bool
-        Adjust every transform jointly over every verified pair (robust least squares), so that
-        loops close, when the verified pairs contain a loop.
-    stitch_adjust_points : int
-        Most inlier correspondences of one pair that the adjustment uses (evenly chosen).
+    track_reweight_steps : int
+        Reweighting steps (each a weighted Levenberg-Marquardt fit); on the tracks of the large
+        real copies the corner error changes by under 0.01 px after the third.
+    track_verify_tracks, track_verify_fraction : int, float
+        Tracks may raise the verdict of the fit they started at only when at least this many of
+        them, and this fraction, agree: under a wrong H, Lucas-Kanade loses most tracks and the
+        rest scatter (7-39 tracks, 24-67% consistent, on unrelated views).
+    track_contradiction : float
+        A verified tracked refit whose corners lie more than this many of the feature fit's
+        sigmas from it replaces it whatever their uncertainties (graf 1-3 at 12 MP registered at
+        3 MP: the feature fit 20.4 px off the truth, the tracks 3.8 px, 13.1 sigmas apart).
     """
 
     escalate: bool = True
@@ -289,39 +312,118 @@ class PipelineConfig:
     track_points: int = 2000
     track_threshold: float = 1.0
     track_reweight: bool = True
-    stitch_detect_scale: float = 0.5
-    stitch_prescreen_features: int = 600
-    stitch_prescreen_matches: int = 12
-    stitch_prescreen_inliers: int = 10
-    stitch_max_partners: int = 12
-    stitch_min_overlap: float = 0.1
-    stitch_adjust: bool = True
-    stitch_adjust_points: int = 200
+    track_reweight_steps: int = 3
+    track_verify_tracks: int = 100
+    track_verify_fraction: float = 0.8
+    track_contradiction: float = 5.0
 
     def __post_init__(self):
+        if isinstance(self.escalation, (str, bytes)) or not hasattr(self.escalation, "__iter__"):
+            raise InvalidInputError(f"escalation: expected a list of detectors, got {self.escalation!r}")
         esc = tuple(self.escalation)
         object.__setattr__(self, "escalation", esc)
         bad = [d for d in esc if d not in DETECTORS]
         if bad:
             raise InvalidInputError(f"escalation: unknown detector {bad[0]!r}; expected {', '.join(DETECTORS)}")
-        if isinstance(self.max_pixels, bool) or not isinstance(self.max_pixels, int) or self.max_pixels < 1:
-            raise InvalidInputError(f"max_pixels: expected a positive integer, got {self.max_pixels!r}")
-        for name in ("escalate", "ignore_orientation", "track", "track_reweight", "stitch_adjust"):
-            if not isinstance(getattr(self, name), bool):
-                raise InvalidInputError(f"{name}: expected true or false, got {getattr(self, name)!r}")
-        if isinstance(self.track_points, bool) or not isinstance(self.track_points, int) or self.track_points < 8:
-            raise InvalidInputError(f"track_points: expected an integer >= 8, got {self.track_points!r}")
-        for name in ("stitch_prescreen_features", "stitch_prescreen_matches", "stitch_prescreen_inliers",
-                     "stitch_max_partners",
-                     "stitch_adjust_points"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 4:
-                raise InvalidInputError(f"{name}: expected an integer >= 4, got {v!r}")
-        for name, lo, hi in (("track_threshold", 0.0, 100.0), ("stitch_detect_scale", 0.0, 1.0),
-                             ("stitch_min_overlap", 0.0, 1.0)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo < v <= hi:
-                raise InvalidInputError(f"{name}: expected a number in ({lo:g}, {hi:g}], got {v!r}")
+        _int(self, "max_pixels", 1, 10**12)
+        _bool(self, "escalate", "ignore_orientation", "track", "track_reweight")
+        _int(self, "track_points", 8, 10**6)
+        _num(self, "track_threshold", 0.0, 100.0, lo_open=True)
+        _int(self, "track_reweight_steps", 1, 100)
+        _int(self, "track_verify_tracks", 0, 10**6)
+        _num(self, "track_verify_fraction", 0.0, 1.0)
+        _num(self, "track_contradiction", 0.0, 1e6, lo_open=True)
+
+
+@dataclass(frozen=True)
+class StitchConfig:
+    """Stitching many images (see :mod:`homog_cli.mosaic` and :mod:`homog_cli.compose`).
+
+    Attributes
+    ----------
+    detect_scale : float
+        Features are detected on copies scaled by at most this (in (0, 1]), relying on tracking
+        for full-resolution precision; 1 = full size. Ignored (full size) when ``track`` is off.
+    prescreen_features : int
+        Each pair is first matched on this many features of each image (evenly chosen), so that
+        pairs that share nothing cost almost nothing: full matching is the dearest step, and most
+        pairs of a strip or grid do not overlap.
+    prescreen_matches : int
+        A pair goes on to full verification with at least this many pre-screen matches (a real
+        overlap keeps 12 or more of 600 on the synthetic strips) ...
+    prescreen_inliers : int
+        ... and at least this many of them consistent with one homography (at twice the
+        threshold): look-alike blobs give matches, not a consensus (7 at most between views of a
+        grid that share nothing, 12 or more between neighbours).
+    max_partners : int
+        With more than ``max_partners + 1`` images, each image is verified only with the images
+        its features vote for most (:func:`homog_cli.mosaic.votes.image_votes`), at most this
+        many, and its best 2 whatever their votes; every pair below that. A grid view overlaps 8
+        neighbours, a zoomed-out one a few more.
+    min_votes : int
+        ... of which only those with at least this many votes both ways.
+    vote_neighbours : int
+        A feature votes for the image of its nearest neighbour among its ``vote_neighbours``
+        nearest, when that one is closer than ``vote_ratio`` times the last of them (which stands
+        for a non-match; a point seen in up to ``vote_neighbours - 1`` images keeps its votes).
+    vote_ratio : float
+    min_overlap : float
+        After the first verification, untried pairs whose footprints, placed by the verified
+        pairs, overlap by at least this fraction of the smaller image are verified too: they close
+        the loops that the votes missed.
+    adjust : bool
+        Adjust every transform jointly over every verified pair (robust least squares), so that
+        loops close, when the verified pairs contain a loop.
+    adjust_points : int
+        Most inlier correspondences of one pair that the adjustment uses (evenly chosen).
+    adjust_loss_scale : float
+        px: the soft-L1 loss of the adjustment is quadratic below it and linear above.
+    adjust_max_residual : float
+        px: a pair whose median residual stays above this after the adjustment disagrees with the
+        others and is left out (unless it is an image's only link).
+    adjust_max_evaluations : int
+        Residual evaluations of one adjustment at most.
+    blend : {"feather", "multiband", "none"}
+    gain : bool
+        Equalise exposure first (Brown and Lowe's gain compensation).
+    crop : bool
+        Keep the largest rectangle fully covered.
+    seams : bool
+        Cut overlaps along dynamic-programming seams.
+    """
+
+    detect_scale: float = 0.5
+    prescreen_features: int = 600
+    prescreen_matches: int = 12
+    prescreen_inliers: int = 10
+    max_partners: int = 12
+    min_votes: int = 12
+    vote_neighbours: int = 16
+    vote_ratio: float = 0.8
+    min_overlap: float = 0.1
+    adjust: bool = True
+    adjust_points: int = 200
+    adjust_loss_scale: float = 1.0
+    adjust_max_residual: float = 3.0
+    adjust_max_evaluations: int = 100
+    blend: str = "feather"
+    gain: bool = False
+    crop: bool = False
+    seams: bool = False
+
+    def __post_init__(self):
+        _num(self, "detect_scale", 0.0, 1.0, lo_open=True)
+        for name in ("prescreen_features", "prescreen_matches", "prescreen_inliers", "max_partners", "adjust_points"):
+            _int(self, name, 4, 10**6)
+        _int(self, "min_votes", 0, 10**6)
+        _int(self, "vote_neighbours", 2, 1000)
+        _num(self, "vote_ratio", 0.0, 1.0, lo_open=True)
+        _num(self, "min_overlap", 0.0, 1.0, lo_open=True)
+        _bool(self, "adjust", "gain", "crop", "seams")
+        _num(self, "adjust_loss_scale", 0.0, 1e6, lo_open=True)
+        _num(self, "adjust_max_residual", 0.0, 1e6, lo_open=True)
+        _int(self, "adjust_max_evaluations", 1, 10**6)
+        _choice(self, "blend", BLENDERS)
 
 
 @dataclass(frozen=True)
@@ -333,24 +435,45 @@ class Config:
     matching: MatchConfig = field(default_factory=MatchConfig)
     quality: QualityConfig = field(default_factory=QualityConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    stitch: StitchConfig = field(default_factory=StitchConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
 
-def _section_from_dict(cls, values: dict, where: str):
+#: Keys that moved between sections: ``(section, old key) -> (section, new key)``, so that an old
+#: preset is refused with a message naming the new place.
+MOVED = {("pipeline", f"stitch_{k}"): ("stitch", k) for k in (
+    "detect_scale", "prescreen_features", "prescreen_matches", "prescreen_inliers", "max_partners", "min_overlap",
+    "adjust", "adjust_points")}
+
+
+def _section_from_dict(cls, values: dict, where: str, section: str):
     valid = {f.name for f in fields(cls)}
     unknown = sorted(set(values) - valid)
+    for key in unknown:
+        if (section, key) in MOVED:
+            new_section, new_key = MOVED[(section, key)]
+            raise InvalidInputError(f"{where}: [{section}] {key} moved to [{new_section}] {new_key}")
     if unknown:
         raise InvalidInputError(f"{where}: unknown key {unknown[0]!r}; valid keys: {', '.join(sorted(valid))}")
     try:
         return cls(**values)
     except TypeError as exc:
         raise InvalidInputError(f"{where}: {exc}") from exc
+    except InvalidInputError as exc:
+        raise InvalidInputError(f"{where}: [{section}] {exc}") from exc
 
 
 def config_from_dict(data: dict, base: Config | None = None, where: str = "config") -> Config:
-    """Merge a nested dict (as parsed from TOML) over ``base`` (default: the built-in defaults)."""
+    """Merge a nested dict (as parsed from TOML) over ``base`` (default: the built-in defaults).
+
+    Raises
+    ------
+    InvalidInputError
+        An unknown section or key (a moved key names its new place), or a value of the wrong
+        type or out of range, naming the section and key.
+    """
     base = base or Config()
     sections = {f.name: f for f in fields(Config)}
     unknown = sorted(set(data) - set(sections))
@@ -362,12 +485,18 @@ def config_from_dict(data: dict, base: Config | None = None, where: str = "confi
             raise InvalidInputError(f"{where}: [{name}] must be a table of keys")
         current = dataclasses.asdict(getattr(base, name))
         current.update(value)
-        updates[name] = _section_from_dict(type(getattr(base, name)), current, f"{where} [{name}]")
+        updates[name] = _section_from_dict(type(getattr(base, name)), current, where, name)
     return dataclasses.replace(base, **updates)
 
 
 def load_config(text: str, where: str = "config") -> Config:
-    """Parse TOML text (with :mod:`tomllib`) into a :class:`Config` over the defaults."""
+    """Parse TOML text (with :mod:`tomllib`) into a :class:`Config` over the defaults.
+
+    Raises
+    ------
+    InvalidInputError
+        Text that is not TOML, or any error of :func:`config_from_dict`.
+    """
     import tomllib
 
     try:

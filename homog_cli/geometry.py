@@ -53,6 +53,7 @@ __all__ = [
     "corner_error",
     "rotation_matrix",
     "pixel_scale",
+    "footprint_overlap",
 ]
 
 #: Below this ratio ``|H[2, 2]| / ||H||_F`` the homography is scaled to unit norm instead.
@@ -339,3 +340,72 @@ def corner_error(H_est, H_true, width: float, height: float) -> float:
     d = np.linalg.norm(apply_homography(H_est, c) - apply_homography(H_true, c), axis=1)
     d = np.where(np.isnan(d), np.inf, d)
     return float(d.mean())
+
+
+# ----------------------------------------------------------------------------- footprints
+def _polygon_area(p: np.ndarray) -> float:
+    """Signed area of a polygon ``(K, 2)`` (positive when its vertices turn counter-clockwise in a
+    y-up frame), by the shoelace formula."""
+    x, y = p[:, 0], p[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def _clip_convex(subject: np.ndarray, clip: np.ndarray) -> np.ndarray:
+    """The part of the polygon ``subject`` inside the convex polygon ``clip`` (both with positive
+    signed area), by Sutherland and Hodgman's re-entrant clipping (CACM 17(1), 1974)."""
+    out = subject
+    for k in range(len(clip)):
+        if len(out) == 0:
+            break
+        a, b = clip[k], clip[(k + 1) % len(clip)]
+        e = b - a
+        side = e[0] * (out[:, 1] - a[1]) - e[1] * (out[:, 0] - a[0])  # >= 0: inside (left of a->b)
+        nxt = np.roll(out, -1, axis=0)
+        side_n = np.roll(side, -1)
+        pts = []
+        for p, q, sp, sq in zip(out, nxt, side, side_n):
+            if sp >= 0:
+                pts.append(p)
+            if (sp >= 0) != (sq >= 0):
+                pts.append(p + (q - p) * (sp / (sp - sq)))
+        out = np.array(pts).reshape(-1, 2)
+    return out
+
+
+def footprint_overlap(transforms: list, sizes: list) -> np.ndarray:
+    """``(n, n)`` overlap of the images' footprints placed by ``transforms`` (each ``(3, 3)`` maps
+    an image of ``sizes[k] = (width, height)`` into one common frame; None for an image not
+    placed): the area of the intersection over the smaller footprint's area. 0 where an image is
+    not placed, or where its footprint is not a convex quadrilateral in front of the camera (a
+    horizon through it)."""
+    n = len(transforms)
+    quads, areas = [None] * n, np.zeros(n)
+    for k, (T, (w, h)) in enumerate(zip(transforms, sizes)):
+        if T is None:
+            continue
+        c = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
+        hom = np.c_[c, np.ones(4)] @ np.asarray(T, np.float64).T
+        if np.any(hom[:, 2] <= 0):
+            continue
+        q = hom[:, :2] / hom[:, 2:]
+        e = np.roll(q, -1, axis=0) - q
+        turn = e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]
+        if not (np.all(turn > 0) or np.all(turn < 0)):
+            continue  # not convex (or degenerate)
+        area = _polygon_area(q)
+        quads[k], areas[k] = (q if area > 0 else q[::-1]), abs(area)
+    box = np.array([[q[:, 0].min(), q[:, 1].min(), q[:, 0].max(), q[:, 1].max()] if q is not None
+                    else [np.inf, np.inf, -np.inf, -np.inf] for q in quads]) if n else np.zeros((0, 4))
+    out = np.zeros((n, n))
+    for i in range(n):  # pairs whose bounding boxes meet only: a few per image in a grid
+        if quads[i] is None:
+            continue
+        meet = np.flatnonzero((box[:, 0] < box[i, 2]) & (box[:, 2] > box[i, 0]) & (box[:, 1] < box[i, 3])
+                              & (box[:, 3] > box[i, 1]))
+        for j in meet[meet > i]:
+            if quads[j] is None:
+                continue
+            inter = _clip_convex(quads[i], quads[j])
+            area = abs(_polygon_area(inter)) if len(inter) >= 3 else 0.0
+            out[i, j] = out[j, i] = area / max(1e-9, min(areas[i], areas[j]))
+    return out

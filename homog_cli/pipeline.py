@@ -30,7 +30,8 @@ import numpy as np
 from . import SCHEMA_VERSION, __version__
 from .config import Config
 from .errors import EstimationError, InvalidInputError
-from .features import Corners, Keypoints, Matches, corner_candidates, detect, guided_match, match, to_grey, track
+from .features import (Corners, Keypoints, Matches, corner_candidates, descriptor_distance, detect, guided_match,
+                       match, to_grey, track)
 from .geometry import corner_error
 from .quality import Quality, assess
 from .robust import RobustResult, find_homography, reweight
@@ -43,12 +44,20 @@ _RANK = {"ok": 2, "suspect": 1, "failed": 0}
 #: An escalation that takes at least this long (s) says so at the default log level: a user
 #: waiting seconds for a result is told why; a quick one (nothing to detect) stays quiet, at -v.
 NOTICE_ESCALATION_S = 1.0
-#: Tracks that may raise a verdict: at least this many inliers, and this fraction of the tracks.
-_TRACK_VERIFIES = (100, 0.8)
-#: A verified tracked refit replaces the feature fit it started at, whatever their uncertainties,
-#: when its corners lie more than this many of the feature fit's sigmas away (see
-#: :func:`_tracks_contradict`).
-TRACK_CONTRADICTS = 5.0
+#: Guided matching runs after a first fit with at least this many inliers: below, the fit is too
+#: weak to predict where the matches lie (a chance fit of 4-7 points).
+GUIDED_MIN_INLIERS = 8
+#: The descriptor-distance bound of guided matching is ``guided_max_distance`` times this
+#: percentile of the first fit's inliers' distances (:func:`_attempt`), or of all putative
+#: matches' when re-matching under an escalated detector's H (:func:`_guided_attempt`): a lone
+#: candidate inside the radius must look like a match, not merely be the only one.
+GUIDED_INLIER_PERCENTILE = 95
+GUIDED_MATCH_PERCENTILE = 90
+#: The tracked patch covers what a 21 px patch covers at the registration scale, at most 61 px
+#: (:func:`_track_window`): on 12 MP copies of the real pairs, 21 px patches left boat 1-2 5.4 px
+#: off, scaled ones 2.9 px; graf 1-2 3.3 -> 2.5 px.
+TRACK_WINDOW = 21
+TRACK_WINDOW_MAX = 61
 
 
 @dataclass(frozen=True)
@@ -84,6 +93,11 @@ class PairResult:
     work_scale : (float, float)
         Registration scales of images a and b (``features.work_megapixels``; 1 = full size), that
         of :attr:`homog_cli.features.Keypoints.scale`.
+    effective : dict
+        The values the kept estimate ran with where the pipeline derived them from ``config``
+        (``robust.threshold`` and ``quality.max_uncertainty`` scaled to the registration scale, the
+        tracked refit's threshold, shift bound, patch sizes and reweighting cutoff, whether
+        escalation was allowed), nested by section: with ``config`` they say what ran.
     """
 
     robust: RobustResult
@@ -104,6 +118,7 @@ class PairResult:
     seed: int | None = None
     keypoints: tuple = field(default=(), repr=False)
     work_scale: tuple = (1.0, 1.0)
+    effective: dict = field(default_factory=dict)
 
     @property
     def H(self) -> np.ndarray:
@@ -139,6 +154,7 @@ class PairResult:
                           "degenerate_samples": r.degenerate_samples, "rejected_models": r.rejected_models},
             "timings": {k: round(float(v), 3) for k, v in self.timings.items()},
             "config": self.config.to_dict(),
+            "effective": self.effective,
             "seed": self.seed,
             "schema_version": SCHEMA_VERSION, "version": __version__,
         }
@@ -156,10 +172,11 @@ class _Attempt:
     scores: np.ndarray
     error: str | None
     timings: dict
+    effective: dict = field(default_factory=dict)
 
     def summary(self) -> dict:
         d = {"detector": self.detector, "n_features_a": len(self.keypoints[0]), "n_features_b": len(self.keypoints[1]),
-             "n_matches": len(self.matches), "ms": round(sum(self.timings.values()), 3)}
+             "n_matches": len(self.matches), "ms": round(sum(self.timings.values()), 3), "effective": self.effective}
         if self.robust is not None:
             d.update(n_inliers=self.robust.n_inliers, verdict=self.quality.verdict,
                      reasons=list(self.quality.reasons), H=self.robust.H.tolist())
@@ -186,13 +203,6 @@ def match_pair(grey_a, grey_b, config: Config, detector: str, masks=(None, None)
     return ka, kb, m, {"features": (t1 - t0) * 1e3, "matching": (t2 - t1) * 1e3}
 
 
-def _descriptor_distance(ka: Keypoints, kb: Keypoints, ia, ib) -> np.ndarray:
-    da, db = ka.descriptors[ia], kb.descriptors[ib]
-    if ka.binary:
-        return np.unpackbits(np.bitwise_xor(da, db), axis=1).sum(axis=1).astype(np.float64)
-    return np.sqrt(((da.astype(np.float32) - db.astype(np.float32)) ** 2).sum(axis=1)).astype(np.float64)
-
-
 def working_config(config: Config, ka: Keypoints, kb: Keypoints) -> Config:
     """The config of a feature attempt on keypoints detected at a reduced scale.
 
@@ -210,6 +220,15 @@ def working_config(config: Config, ka: Keypoints, kb: Keypoints) -> Config:
         quality=dataclasses.replace(config.quality, max_uncertainty=config.quality.max_uncertainty / s))
 
 
+def _feature_effective(config: Config, ka: Keypoints, kb: Keypoints, detector: str) -> dict:
+    """What a feature attempt ran with (``config`` already through :func:`working_config`)."""
+    return {"features": {"detector": detector, "work_scale": [round(float(ka.scale), 6), round(float(kb.scale), 6)]},
+            "robust": {"threshold": config.robust.threshold},
+            "matching": {"guided_radius_px": config.matching.guided_radius * config.robust.threshold},
+            "quality": {"max_uncertainty": config.quality.max_uncertainty},
+            "pipeline": {"escalate": config.pipeline.escalate}}
+
+
 def _attempt(grey_a, grey_b, masks, size_a, config: Config, detector: str, rng, keypoints=None) -> _Attempt:
     if keypoints is not None:  # detected once per image by the caller (stitching)
         t0 = time.perf_counter()
@@ -220,7 +239,8 @@ def _attempt(grey_a, grey_b, masks, size_a, config: Config, detector: str, rng, 
         ka, kb, m, timings = match_pair(grey_a, grey_b, config, detector, masks)
     config = working_config(config, ka, kb)
     src, dst, scores = ka.points[m.idx_a], kb.points[m.idx_b], m.score
-    att = _Attempt(detector, (ka, kb), m, None, None, src, dst, scores, None, timings)
+    att = _Attempt(detector, (ka, kb), m, None, None, src, dst, scores, None, timings,
+                   _feature_effective(config, ka, kb, detector))
     t0 = time.perf_counter()
     first = None  # the quality of the fit before guided matching, when guided matching replaced it
     try:
@@ -231,13 +251,14 @@ def _attempt(grey_a, grey_b, masks, size_a, config: Config, detector: str, rng, 
         return att
     t1 = time.perf_counter()
     timings["estimation"] = (t1 - t0) * 1e3
-    if config.matching.guided and r.n_inliers >= 8:
+    if config.matching.guided and r.n_inliers >= GUIDED_MIN_INLIERS:
         # Guided matching: search around the prediction of the first H, with a descriptor
         # distance bound taken from the accepted inliers so lone candidates are still checked.
-        d_in = _descriptor_distance(ka, kb, m.idx_a[r.inliers], m.idx_b[r.inliers])
+        d_in = descriptor_distance(ka, kb, m.idx_a[r.inliers], m.idx_b[r.inliers])
         g = guided_match(ka, kb, r.H, radius=config.matching.guided_radius * config.robust.threshold,
                          ratio=config.matching.guided_ratio,
-                         max_distance=float(np.percentile(d_in, 95)) * config.matching.guided_max_distance)
+                         max_distance=float(np.percentile(d_in, GUIDED_INLIER_PERCENTILE))
+                         * config.matching.guided_max_distance)
         if len(g) > r.n_inliers:
             gsrc, gdst = ka.points[g.idx_a], kb.points[g.idx_b]
             try:
@@ -276,15 +297,16 @@ def _guided_attempt(base: _Attempt, H: np.ndarray, size_a, config: Config, rng, 
     ka, kb = base.keypoints
     config = working_config(config, ka, kb)
     if len(base.matches):
-        d_all = _descriptor_distance(ka, kb, base.matches.idx_a, base.matches.idx_b)
-        max_distance = float(np.percentile(d_all, 90)) * config.matching.guided_max_distance
+        d_all = descriptor_distance(ka, kb, base.matches.idx_a, base.matches.idx_b)
+        max_distance = float(np.percentile(d_all, GUIDED_MATCH_PERCENTILE)) * config.matching.guided_max_distance
     else:
         max_distance = np.inf
     g = guided_match(ka, kb, H, radius=config.matching.guided_radius * config.robust.threshold,
                      ratio=config.matching.guided_ratio,
                      max_distance=max_distance)
     src, dst = ka.points[g.idx_a], kb.points[g.idx_b]
-    att = _Attempt(label, base.keypoints, g, None, None, src, dst, g.score, None, {})
+    att = _Attempt(label, base.keypoints, g, None, None, src, dst, g.score, None, {},
+                   _feature_effective(config, ka, kb, label))
     try:
         r = find_homography(src, dst, scores=g.score, rng=rng, config=config.robust, image_size=size_a)
     except (EstimationError, InvalidInputError) as exc:
@@ -297,9 +319,9 @@ def _guided_attempt(base: _Attempt, H: np.ndarray, size_a, config: Config, rng, 
 
 
 def _track_window(scale: float) -> int:
-    """Side (odd px) of the tracked patch for an image registered at ``scale``: what a 21 px patch
-    covers at the registration scale, at most 61 px."""
-    return min(61, int(round(21 / scale)) | 1)
+    """Side (odd px) of the tracked patch for an image registered at ``scale``: what a
+    :data:`TRACK_WINDOW` patch covers at the registration scale, at most :data:`TRACK_WINDOW_MAX`."""
+    return min(TRACK_WINDOW_MAX, int(round(TRACK_WINDOW / scale)) | 1)
 
 
 def tracking_corners(grey, keypoints: Keypoints) -> Corners:
@@ -349,7 +371,12 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
     # registration size keep track_threshold.
     track_thr = pc.track_threshold / math.sqrt(min(1.0, s_a, s_b))
     m = Matches(np.arange(len(pa)), np.arange(len(pa)), np.ones(len(pa)))
-    att = _Attempt(f"{base.detector}+track", base.keypoints, m, None, None, pa, pb, m.score, None, {})
+    effective = {"robust": {"threshold": track_thr},
+                 "track": {"max_shift_px": shift, "window_px": [_track_window(s_a), _track_window(s_b)],
+                           "reweight_cutoff_px": shift if pc.track_reweight else None},
+                 "quality": {"max_uncertainty": config.quality.max_uncertainty},
+                 "pipeline": {"escalate": pc.escalate}}
+    att = _Attempt(f"{base.detector}+track", base.keypoints, m, None, None, pa, pb, m.score, None, {}, effective)
     try:
         r = find_homography(pa, pb, rng=rng, config=dataclasses.replace(config.robust, threshold=track_thr),
                             image_size=size_a)
@@ -361,25 +388,26 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
             # copies of the real pairs the tight consensus alone left boat 1-2 at 27 MP 4.0-9.2 px
             # off over seeds 0-4 (two near-planes compete), reweighted 1.7-2.2 px; graf 1-2 at 27 MP
             # 3.3-3.5 -> 2.8 px; no pair worse by more than 0.5 px (v_dogman 1-2 at 27 MP, 8.7 -> 9.1).
-            r = reweight(r, pa, pb, cutoff=shift)
+            r = reweight(r, pa, pb, cutoff=shift, steps=pc.track_reweight_steps)
         att.robust = r
         q = assess(r, pa, size_a, n_matches=len(pa), config=config.quality)
-        strong = r.n_inliers >= _TRACK_VERIFIES[0] and r.inlier_ratio >= _TRACK_VERIFIES[1]
+        strong = r.n_inliers >= pc.track_verify_tracks and r.inlier_ratio >= pc.track_verify_fraction
         if _RANK[q.verdict] > _RANK[base.quality.verdict] and not strong:
             # Tracks start at the prediction of base's H. Many of them agreeing to a pixel is
             # photometric evidence for it (under a wrong H, Lucas-Kanade loses most tracks and the
             # rest scatter: 7-39 tracks, 24-67% consistent, on unrelated views), but a few are not:
             # then they refine the H without raising its verdict.
             q = _kept_verdict(q, base.quality, "feature matches", f"{r.n_inliers} of {len(pa)} tracks agree "
-                              f"(raising it takes {_TRACK_VERIFIES[0]} and {_TRACK_VERIFIES[1]:.0%})")
+                              f"(raising it takes {pc.track_verify_tracks} and {pc.track_verify_fraction:.0%})")
         att.quality = q
     att.timings = {"track": (time.perf_counter() - t0) * 1e3}
     return att
 
 
-def _tracks_contradict(tracked: _Attempt, base: _Attempt, size_a) -> bool:
+def _tracks_contradict(tracked: _Attempt, base: _Attempt, size_a, sigmas: float) -> bool:
     """Whether a verified tracked refit lies further from the feature fit it started at than that
-    fit's own uncertainty allows (:data:`TRACK_CONTRADICTS` sigmas at the corners of image a).
+    fit's own uncertainty allows (``sigmas``, ``pipeline.track_contradiction``, at the corners of
+    image a).
 
     The corner uncertainty measures the noise of the inliers, not their bias: a feature fit that a
     strong viewpoint change biases is as certain of itself as a right one (graf 1-3 at 12 MP,
@@ -392,7 +420,7 @@ def _tracks_contradict(tracked: _Attempt, base: _Attempt, size_a) -> bool:
     sigma = base.robust.corner_uncertainty
     if sigma is None:
         return False
-    return corner_error(tracked.robust.H, base.robust.H, *size_a) > TRACK_CONTRADICTS * sigma
+    return corner_error(tracked.robust.H, base.robust.H, *size_a) > sigmas * sigma
 
 
 def _log_attempt(att: _Attempt) -> None:
@@ -488,7 +516,7 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
         # Kept when at least as well verified and more certain (the rank's second key), or when
         # it contradicts the H it started from (below).
         base, best = best, max(attempts, key=lambda a: a.rank())
-        if best is not tracked and _tracks_contradict(tracked, base, size_a):
+        if best is not tracked and _tracks_contradict(tracked, base, size_a, cfg.pipeline.track_contradiction):
             best = tracked
     if best.robust is None:
         first = attempts[0]
@@ -505,4 +533,5 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
         size_a=size_a, size_b=size_b, n_features_a=len(best.keypoints[0]), n_features_b=len(best.keypoints[1]),
         n_matches=len(best.matches), detector=best.detector, escalated=escalated,
         attempts=tuple(a.summary() for a in attempts), timings=timings, config=cfg, seed=seed,
-        keypoints=best.keypoints, work_scale=(attempts[0].keypoints[0].scale, attempts[0].keypoints[1].scale))
+        keypoints=best.keypoints, work_scale=(attempts[0].keypoints[0].scale, attempts[0].keypoints[1].scale),
+        effective=best.effective)

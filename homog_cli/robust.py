@@ -301,7 +301,7 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
     normalised = None
     H_rival = None
     if cfg.method != "homog":
-        H, detail, stats = _opencv(src, dst, cfg, seed32)
+        H, detail, stats = _opencv(src, dst, cfg)
         t_loop = time.perf_counter()
         t_refine = t_loop
     else:
@@ -352,21 +352,19 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
                               best_support=n_inl, iterations=stats.get("iterations", 0))
     region = _region(src, inliers, image_size)
     unc = _LazyUncertainty(H, src, dst, inliers, region, kind, normalised)
-    rival = _rival(H, H_rival, src, dst, n_inl, region, cfg.threshold) if H_rival is not None else None
+    rival = _rival(H, H_rival, src, dst, n_inl, region, cfg) if H_rival is not None else None
     t_end = time.perf_counter()
     timings = {"loop": (t_loop - t0) * 1e3, "refine": (t_refine - t_loop) * 1e3, "total": (t_end - t0) * 1e3}
     return RobustResult(H=H, inliers=inliers, residuals=residuals, uncertainty=unc, region=region,
                         timings=timings, config=cfg, seed=seed_int, method_detail=detail, rival=rival, **stats)
 
 
-#: Reweighting steps of :func:`reweight` (each a weighted Levenberg-Marquardt fit). On the tracks
-#: of the large real copies the corner error changes by under 0.01 px after the third.
-REWEIGHT_STEPS = 3
-#: Levenberg-Marquardt iterations of one step at most (each stops earlier once the cost settles).
+#: Levenberg-Marquardt iterations of one step of :func:`reweight` at most: each stops earlier
+#: once the cost settles (a relative decrease under 1e-10), after 3-6 on the tracks of real pairs.
 REWEIGHT_ITERS = 30
 
 
-def reweight(result: RobustResult, src, dst, cutoff: float, *, steps: int = REWEIGHT_STEPS) -> RobustResult:
+def reweight(result: RobustResult, src, dst, cutoff: float, *, steps: int = 3) -> RobustResult:
     """M-estimate of the homography from a robust homography fit (not an affine one): iteratively
     reweighted least squares with Tukey's biweight on the one-way transfer error, starting at
     ``result.H``.
@@ -448,13 +446,7 @@ def reweight(result: RobustResult, src, dst, cutoff: float, *, steps: int = REWE
                                timings=timings, method_detail=detail)
 
 
-#: A rival model is reported when its support reaches this fraction of the result's and its
-#: corners lie this many thresholds away (see :func:`_rival`).
-RIVAL_SUPPORT = 0.8
-RIVAL_DISTANCE = 2.0
-
-
-def _rival(H, H_rival, src, dst, n_inl: int, region: tuple, threshold: float) -> dict | None:
+def _rival(H, H_rival, src, dst, n_inl: int, region: tuple, cfg: RobustConfig) -> dict | None:
     """The loop's rival (a model most of whose inliers are not the result's, kept while the
     support is thin), when it is about as well supported and really elsewhere: ``{"n_inliers",
     "corner_distance_px", "H"}``, else None. Which of two such models is right the data cannot
@@ -463,15 +455,20 @@ def _rival(H, H_rival, src, dst, n_inl: int, region: tuple, threshold: float) ->
     from .geometry import corner_error
 
     H_rival = normalize_homography(H_rival)
-    support = int((kernels().transfer_errors(H_rival, src, dst) <= threshold).sum())
-    if support < RIVAL_SUPPORT * n_inl:
+    support = int((kernels().transfer_errors(H_rival, src, dst) <= cfg.threshold).sum())
+    if support < cfg.rival_support * n_inl:
         return None
     dist = corner_error(H_rival, H, *region)
-    if not dist > RIVAL_DISTANCE * threshold:
+    if not dist > cfg.rival_distance * cfg.threshold:
         return None
     return {"n_inliers": support, "corner_distance_px": float(dist), "H": H_rival.tolist()}
 
 
+#: Rounds of the final fit (each re-estimates the noise and the support) and Levenberg-Marquardt
+#: iterations per round, at most (:func:`homog_cli._kernels.polish`): the support settles within
+#: two or three rounds on bench_estimator's scenes, and LM converges within a few iterations.
+POLISH_ROUNDS = 4
+POLISH_ITERS = 15
 #: The noise-adaptive final fit is kept while it keeps this fraction of the best consensus, or
 #: loses at most _WIDE_SLACK points (see :func:`_polish`).
 _WIDE_KEEPS = 0.85
@@ -487,7 +484,7 @@ def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: R
     def support(M):
         return int(K.support(xs, xd, M, float(thr_n)))
 
-    wide = K.polish(xs, xd, Mn.copy(), float(thr_n), float(thr_n * cfg.score_radius), 4, 15)
+    wide = K.polish(xs, xd, Mn.copy(), float(thr_n), float(thr_n * cfg.score_radius), POLISH_ROUNDS, POLISH_ITERS)
     s_wide = support(wide)
     n = xs.shape[0]
     if s_wide >= _WIDE_KEEPS * n or n - s_wide <= _WIDE_SLACK:
@@ -495,7 +492,7 @@ def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: R
         # one reaches, so it is not computed (the same result; at low outlier ratios it halves
         # the final refinement).
         return wide
-    tight = K.polish(xs, xd, Mn.copy(), float(thr_n), float(thr_n), 4, 15)
+    tight = K.polish(xs, xd, Mn.copy(), float(thr_n), float(thr_n), POLISH_ROUNDS, POLISH_ITERS)
     # Two fits from the loop's model: out to a noise-adaptive radius (the accurate one when the
     # noise is large: it trades a few points at the threshold for the many beyond it, keeping
     # >= 86% of the consensus on bench_estimator's scenes up to sigma = 2 px), and within the
@@ -562,16 +559,15 @@ _OPENCV_FLAGS = {
 assert set(_OPENCV_FLAGS) == set(METHODS) - {"homog"}
 
 
-def _opencv(src, dst, cfg: RobustConfig, seed: int):
+def _opencv(src, dst, cfg: RobustConfig):
     """Run one of OpenCV's estimators; raise EstimationError when it returns nothing."""
     import cv2
 
     flag = getattr(cv2, _OPENCV_FLAGS[cfg.method])
-    # findHomography's RANSAC and USAC estimators draw from fixed internal seeds here: setRNGSeed
-    # does not change their results (USAC_MAGSAC, RANSAC and USAC_DEFAULT on 400 points at 85%
-    # outliers: one H for four seeds), so these methods answer the same for every ``rng``. Seeded
-    # anyway, for whatever in OpenCV does use the global generator.
-    cv2.setRNGSeed(int(seed))
+    # findHomography's estimators draw from fixed internal seeds: cv2.setRNGSeed does not change
+    # their results (each of the eight methods on 400 points at 75% outliers: one H for three
+    # seeds), so they answer the same for every ``rng``, and OpenCV's own generator (the caller's)
+    # is left alone.
     H, mask = cv2.findHomography(src, dst, flag, float(cfg.threshold), maxIters=int(cfg.max_iters),
                                  confidence=float(cfg.confidence))
     if H is None or not np.isfinite(H).all() or abs(np.linalg.det(H)) < 1e-300:

@@ -22,7 +22,7 @@ def test_cli_module_is_light():
 
 def test_lower_layers_do_not_import_upper_ones():
     # geometry/solvers/robust know nothing of images, files or click; features not of files.
-    code = ("import sys; import homog_cli.robust, homog_cli.features, homog_cli.stitching; "
+    code = ("import sys; import homog_cli.robust, homog_cli.features, homog_cli.compose; "
             "bad = [m for m in ('homog_cli.io', 'homog_cli.pipeline', 'homog_cli.mosaic', 'homog_cli.cli', 'homog_cli.batch', 'click') "
             "if m in sys.modules]; assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)

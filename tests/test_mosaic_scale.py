@@ -10,10 +10,12 @@ from homog_cli.cli import main
 from homog_cli.config import Config
 from homog_cli.errors import InvalidInputError
 from homog_cli.evaluation import view_errors
-from homog_cli.features import detect, image_votes, to_grey
+from homog_cli.features import detect, to_grey
 from homog_cli.geometry import apply_homography, corner_error, translation
 from homog_cli.io import read_views
-from homog_cli.mosaic import _chain, _spanning_tree, _subsample, adjust_transforms, candidate_pairs, stitch_images
+from homog_cli.mosaic import adjust_transforms, candidate_pairs, image_votes, stitch_images
+from homog_cli.mosaic.graph import chain, spanning_tree
+from homog_cli.mosaic.verification import subsample
 from homog_cli.pipeline import align_pair
 from homog_cli.solvers import dlt
 from homog_cli.synthetic import render_grid, render_strip
@@ -39,7 +41,7 @@ def test_grid_truth_agrees_with_an_independent_estimate(grid):
 
 
 def test_grid_layout_overlaps_as_asked(grid):
-    from homog_cli.stitching import footprint_overlap
+    from homog_cli.geometry import footprint_overlap
 
     ov = footprint_overlap(grid.H_to_ref, [SIZE] * 16)
     # right and lower neighbours share about half a view, diagonal ones about a quarter, views
@@ -84,7 +86,7 @@ def test_synth_grid_writes_views_json_with_the_truth(tmp_path):
 def test_candidates_keep_every_true_neighbour_and_grow_with_the_neighbours():
     g = render_grid(5, 5, "medium", rng=0)
     cfg = Config()
-    small = [_subsample(detect(to_grey(im)[0], cfg.features, None, max_scale=0.5), 600) for im in g.images]
+    small = [subsample(detect(to_grey(im)[0], cfg.features, None, max_scale=0.5), 600) for im in g.images]
     votes = image_votes(small)
     cands = set(candidate_pairs(votes, 12, 12))
     truth = set(g.overlapping_pairs(0.1))
@@ -144,11 +146,11 @@ def test_adjustment_closes_the_loops_a_chain_leaves_open():
     T_true = _grid_of_transforms(rows, cols, rng)
     ref = 24  # the centre, as stitching picks the best connected: chains of up to 6 pairs
     truth = [np.linalg.inv(T_true[ref]) @ T_true[k] for k in range(rows * cols)]
-    # 200 correspondences a pair (stitch_adjust_points), 0.1 px noise (tracked corners)
+    # 200 correspondences a pair (stitch.adjust_points), 0.1 px noise (tracked corners)
     corr = _noisy_pairs(T_true, rows, cols, rng, n_points=200, sigma=0.1)
     H_pair = {p: dlt(a, b) for p, (a, b) in corr.items()}
     weights = {p: len(a) for p, (a, _) in corr.items()}
-    T_chain = _chain(_spanning_tree(rows * cols, weights, ref), ref, H_pair)
+    T_chain = chain(spanning_tree(rows * cols, weights, ref), ref, H_pair)
     chained = view_errors([T_chain[k] for k in range(rows * cols)], truth, [SIZE] * len(truth), ref)
     assert max(chained) > 1.0  # measured 8.7 px: the premise of the test
     adj = adjust_transforms(T_chain, ref, corr, [SIZE] * len(truth))
@@ -202,7 +204,7 @@ def test_adjustment_off_gives_the_chain(grid):
     cfg = Config()
     import dataclasses
 
-    off = dataclasses.replace(cfg, pipeline=dataclasses.replace(cfg.pipeline, stitch_adjust=False))
+    off = dataclasses.replace(cfg, stitch=dataclasses.replace(cfg.stitch, adjust=False))
     r = stitch_images(grid.images, off)
     assert r.adjustment is None and all("residual_px" not in e for e in r.edges)
 

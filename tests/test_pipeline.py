@@ -184,11 +184,11 @@ def test_quality_verdicts(rng):
 def test_exact_l2_matching_agrees_with_opencv_brute_force(rng):
     # The matrix-product k-NN must rank as cv2.batchDistance does (distinct random descriptors,
     # so that no ties hide a disagreement) and report the same distances.
-    from homog_cli.features import _knn_l2
+    from homog_cli.features import knn_l2
 
     a = rng.uniform(0, 200, (700, 128)).astype(np.float32)
     b = rng.uniform(0, 200, (900, 128)).astype(np.float32)
-    idx, dist = _knn_l2(a, b, 2, block=50_000)  # several blocks of rows
+    idx, dist = knn_l2(a, b, 2, block=50_000)  # several blocks of rows
     d_cv, i_cv = cv2.batchDistance(a, b, cv2.CV_32F, normType=cv2.NORM_L2, K=2)
     assert np.array_equal(idx, i_cv.astype(np.int64))
     assert np.allclose(dist, d_cv, rtol=1e-4)

@@ -7,10 +7,11 @@ import pytest
 from click.testing import CliRunner
 
 from homog_cli.cli import main
+from homog_cli.compose import compose_mosaic, warp_image, warp_to_canvas
+from homog_cli.config import Config, PipelineConfig, StitchConfig
 from homog_cli.errors import CanvasError, EstimationError
 from homog_cli.geometry import corner_error
 from homog_cli.mosaic import stitch_images
-from homog_cli.stitching import mosaic, warp_image, warp_to_canvas
 from homog_cli.synthetic import render_strip
 
 
@@ -38,7 +39,7 @@ def strip(request):
 
 @pytest.mark.parametrize("blend", ["feather", "multiband", "none"])
 def test_mosaic_matches_ground_truth(strip, blend):
-    result = stitch_images(strip.images, reference=0, blend=blend)
+    result = stitch_images(strip.images, Config(stitch=StitchConfig(blend=blend)), reference=0)
     T0 = result.transforms[0]
     for k, H_true in enumerate(strip.H_to_ref):
         H_est = np.linalg.inv(T0) @ result.transforms[k]
@@ -57,7 +58,8 @@ def test_mosaic_matches_ground_truth(strip, blend):
 
 
 def test_crop_gain_and_seams_keep_a_covered_picture(strip):
-    result = stitch_images(strip.images, reference=0, blend="multiband", gain=True, crop=True, seams=True)
+    cfg = Config(stitch=StitchConfig(blend="multiband", gain=True, crop=True, seams=True))
+    result = stitch_images(strip.images, cfg, reference=0)
     assert (result.pano[..., 3] == 255).all()
     assert result.pano.shape[1] >= 600
 
@@ -68,9 +70,9 @@ def test_canvas_guards_fail_fast_and_allocate_nothing_large():
     huge = np.diag([150.0, 150.0, 1.0])  # a 96 000 x 72 000 canvas, ~7e9 pixels
     tracemalloc.start()
     with pytest.raises(CanvasError, match="horizon"):
-        mosaic([img, img], [np.eye(3), horizon])
+        compose_mosaic([img, img], [np.eye(3), horizon])
     with pytest.raises(CanvasError, match="max_pixels"):
-        mosaic([img, img], [np.eye(3), huge])
+        compose_mosaic([img, img], [np.eye(3), huge])
     with pytest.raises(CanvasError, match="max_pixels"):
         warp_to_canvas(img, np.diag([1000.0, 1000.0, 1.0]))
     _, peak = tracemalloc.get_traced_memory()
@@ -146,10 +148,9 @@ def test_cli_warp_modes(tmp_path):
 def test_half_size_detection_with_tracking_is_precise():
     # The default stitching detects on half-size copies (fast) and tracks at full resolution:
     # it must be at least as close to the truth as full-size detection without tracking.
-    from homog_cli.config import Config, PipelineConfig
 
     strip = render_strip(3, "medium", rng=301, seed=301)
-    slow = Config(pipeline=PipelineConfig(track=False, stitch_detect_scale=1.0))
+    slow = Config(pipeline=PipelineConfig(track=False), stitch=StitchConfig(detect_scale=1.0))
 
     def worst(result):
         T0 = np.linalg.inv(result.transforms[0])
@@ -170,11 +171,11 @@ def test_cli_stitch_detection_and_tracking_options(tmp_path):
     r = CliRunner()
     res = r.invoke(main, ["stitch", *map(str, paths), "-o", str(out), "--json", "--detect-scale", "1", "--no-track"])
     assert res.exit_code == 0, res.output
-    cfg = json.loads(res.stdout)["config"]["pipeline"]
-    assert cfg["track"] is False and cfg["stitch_detect_scale"] == 1.0
+    cfg = json.loads(res.stdout)["config"]
+    assert cfg["pipeline"]["track"] is False and cfg["stitch"]["detect_scale"] == 1.0
     out.unlink()
     res = r.invoke(main, ["stitch", *map(str, paths), "-o", str(out), "--detect-scale", "0"])
-    assert res.exit_code == 2 and "stitch_detect_scale" in res.stderr and not out.exists()
+    assert res.exit_code == 2 and "detect_scale" in res.stderr and not out.exists()
 
 
 @pytest.mark.parametrize("blend,gain,seams",
@@ -189,8 +190,9 @@ def test_grey_images_compose_in_one_channel_to_the_same_bytes(blend, gain, seams
     views = [base, np.ascontiguousarray(np.roll(base, 40, axis=1)), np.ascontiguousarray(base[::-1])]
     Ts = [np.eye(3), np.array([[1.0, 0.02, 120.0], [0.0, 1.0, 10.0], [0.0, 0.0, 1.0]]),
           np.array([[0.9, 0.0, 60.0], [0.05, 0.95, 90.0], [1e-4, 0.0, 1.0]])]
-    grey, Tg = mosaic(views, Ts, blend=blend, gain=gain, seams=seams)
-    colour, Tc = mosaic([cv2.cvtColor(v, cv2.COLOR_GRAY2BGR) for v in views], Ts, blend=blend, gain=gain, seams=seams)
+    grey, Tg = compose_mosaic(views, Ts, blend=blend, gain=gain, seams=seams)
+    colour, Tc = compose_mosaic([cv2.cvtColor(v, cv2.COLOR_GRAY2BGR) for v in views], Ts, blend=blend, gain=gain,
+                                seams=seams)
     assert grey.shape == colour.shape and grey.shape[2] == 4
     assert np.array_equal(grey, colour) and np.array_equal(Tg, Tc)
     assert (grey[..., 3] > 0).mean() > 0.5  # a real mosaic, not an empty canvas

@@ -110,7 +110,10 @@ def _fit(H, rng, n=400, sigma=0.3):
 
 def test_a_tracked_fit_far_beyond_the_feature_fits_uncertainty_replaces_it(rng):
     from homog_cli.geometry import translation
-    from homog_cli.pipeline import TRACK_CONTRADICTS, _Attempt, _tracks_contradict
+    from homog_cli.config import PipelineConfig
+    from homog_cli.pipeline import _Attempt, _tracks_contradict
+
+    TRACK_CONTRADICTS = PipelineConfig().track_contradiction
 
     H = np.array([[1.0, 0.02, 5.0], [-0.01, 1.0, 3.0], [1e-5, 0.0, 1.0]])
 
@@ -123,7 +126,7 @@ def test_a_tracked_fit_far_beyond_the_feature_fits_uncertainty_replaces_it(rng):
     near = attempt(translation(0.5 * TRACK_CONTRADICTS * sigma, 0) @ H, 0.5, 100)
     far = attempt(translation(2.0 * TRACK_CONTRADICTS * sigma, 0) @ H, 0.5, 100)
     assert far.rank() < base.rank()  # the less certain fit: the rank alone would keep base
-    assert _tracks_contradict(far, base, (640, 480))
-    assert not _tracks_contradict(near, base, (640, 480))
+    assert _tracks_contradict(far, base, (640, 480), TRACK_CONTRADICTS)
+    assert not _tracks_contradict(near, base, (640, 480), TRACK_CONTRADICTS)
     far.quality = dataclasses.replace(far.quality, verdict="suspect")  # a worse verdict never replaces
-    assert not _tracks_contradict(far, base, (640, 480))
+    assert not _tracks_contradict(far, base, (640, 480), TRACK_CONTRADICTS)

@@ -6,28 +6,22 @@ import sys
 
 import click
 
-from ._common import (
-    EXIT_FAILED,
-    _Progress,
-    handle_errors,
-    main,
-    pipeline_options,
-)
+from ._common import EXIT_FAILED, _Progress, main
+from .options import FEATURES, PIPELINE, READING, ROBUST, configured, scheduler_option, workers_option
 
 
 @main.command()
 @click.argument("manifest", type=str)
 @click.option("-o", "--output", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Folder for results.ndjson (and overlays/).")
-@click.option("--workers", default=1, show_default=True, type=int, help="Worker processes.")
+@workers_option
 @click.option("--resume", is_flag=True, help="Skip pairs already recorded with the same inputs and config.")
 @click.option("--retry-failed", is_flag=True, help="Resume, and rerun the pairs recorded as failed.")
 @click.option("--overwrite", is_flag=True, help="Replace the results already in OUTDIR (default: refuse).")
 @click.option("--save-overlays", is_flag=True, help="Write OUTDIR/overlays/<id>.png for each solved pair.")
-@click.option("--scheduler", default=None, help="dask.distributed scheduler address (tcp://host:port).")
+@scheduler_option
 @click.option("--scheduler-file", default=None, type=click.Path(dir_okay=False), help="dask scheduler JSON file.")
-@pipeline_options
-@handle_errors
+@configured(FEATURES, PIPELINE, READING, ROBUST)
 def batch(manifest, out_dir, workers, resume, retry_failed, overwrite, save_overlays, scheduler, scheduler_file, cfg,
           seed):
     """Align every pair of MANIFEST (CSV id,a,b[,truth]); one JSON line per pair in OUTDIR/results.ndjson.

@@ -38,7 +38,7 @@ def demo(out_dir, preset, seed):
     from ..geometry import corner_error
     from ..io import check_output_dir, write_image, write_json
     from ..pipeline import align_pair
-    from ..stitching import mosaic, overlay
+    from ..compose import compose_mosaic, overlay
     from ..synthetic import render_scene, scene_seed
 
     t0 = time.perf_counter()
@@ -50,7 +50,7 @@ def demo(out_dir, preset, seed):
     write_image(out / "a.png", scene.image_a)
     write_image(out / "b.png", scene.image_b)
     write_image(out / "overlay.png", overlay(scene.image_a, scene.image_b, pair.H))
-    pano, _ = mosaic([scene.image_b, scene.image_a], [np.eye(3), pair.H])
+    pano, _ = compose_mosaic([scene.image_b, scene.image_a], [np.eye(3), pair.H])
     write_image(out / "stitched.png", pano)
     d = pair.to_dict()
     d["truth"] = scene.to_dict()

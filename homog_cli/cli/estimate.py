@@ -9,13 +9,12 @@ from ._common import (
     _check_outputs,
     _correspondences,
     format_H,
-    handle_errors,
     log,
     main,
-    pipeline_options,
     preload_estimator,
     write_or_print_json,
 )
+from .options import FEATURES, PIPELINE, READING, ROBUST, configured, json_option, overlay_mode_option
 
 
 def _summary_pair(pair) -> str:
@@ -34,8 +33,8 @@ def _summary_pair(pair) -> str:
 @main.command()
 @click.argument("image_a", type=str)
 @click.argument("image_b", type=str)
-@pipeline_options
-@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")
+@configured(FEATURES, PIPELINE, READING, ROBUST)
+@json_option
 @click.option("-o", "--output", type=click.Path(dir_okay=False), default=None,
               help="Write the result here: .json (all of it), .txt (H as 3x3 text), .npy (H), - (JSON on stdout).")
 @click.option("--draw-matches", type=click.Path(dir_okay=False), default=None, help="PNG of inliers and outliers.")
@@ -43,10 +42,8 @@ def _summary_pair(pair) -> str:
               help="Correspondences drawn at most by --draw-matches (chosen evenly).")
 @click.option("--overlay", "overlay_path", type=click.Path(dir_okay=False), default=None,
               help="PNG of B with A warped into it.")
-@click.option("--overlay-mode", type=click.Choice(["checkerboard", "blend"]), default="checkerboard",
-              show_default=True)
+@overlay_mode_option
 @click.option("--warped", type=click.Path(dir_okay=False), default=None, help="A warped into B's frame.")
-@handle_errors
 def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_draw, overlay_path, overlay_mode,
              warped):
     """Estimate the homography mapping IMAGE_A to IMAGE_B.
@@ -84,13 +81,13 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
         log.log(NOTICE, "drew %d of %d correspondences into %s (--max-draw)", drawn, len(pair.points_a),
                 draw_matches)
     if overlay_path or warped:
-        from ..stitching import overlay
+        from ..compose import overlay
 
         if overlay_path:
             write_image(overlay_path, overlay(a, b, pair.H, mode=overlay_mode))
         if warped:
             # RGBA like ``homog warp``: alpha marks the pixels that A covers.
-            from ..stitching import warp_to_canvas
+            from ..compose import warp_to_canvas
 
             rgba, _ = warp_to_canvas(a, pair.H, (b.shape[1], b.shape[0]), max_pixels=cfg.pipeline.max_pixels)
             write_image(warped, rgba)

@@ -6,15 +6,8 @@ import sys
 
 import click
 
-from ._common import (
-    EXIT_FAILED,
-    _check_outputs,
-    _Progress,
-    handle_errors,
-    log,
-    main,
-    pipeline_options,
-)
+from ._common import EXIT_FAILED, _check_outputs, _Progress, log, main
+from .options import FEATURES, PIPELINE, READING, ROBUST, configured, json_option
 
 
 @main.command("eval")
@@ -33,17 +26,15 @@ from ._common import (
 @click.option("--plot", default=None, type=click.Path(dir_okay=False),
               help="Cumulative error curves, .png, .svg or .pdf (needs the plot extra: matplotlib).")
 @click.option("--per-pair", is_flag=True, help="List every pair (default: those off by more than 3 px or failed).")
-@click.option("--json", "as_json", is_flag=True, help="Print the full evaluation as JSON on stdout.")
-@click.option("--workers", default=1, show_default=True, type=int)
-@pipeline_options
-@handle_errors
+@json_option
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1), help="Worker processes.")
+@configured(FEATURES, PIPELINE, READING, ROBUST)
 def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, abs_tol, rel_tol, junit, markdown,
              plot, per_pair, as_json, workers, cfg, seed):
     """Score the pipeline against the ground truth of MANIFEST (CSV id,a,b,truth[,points])."""
     import json as _json
     from pathlib import Path
 
-    from ..batch import load_results
     from ..errors import InvalidInputError
     from ..evaluation import (
         PLOT_FORMATS,
@@ -56,6 +47,7 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
     )
     from ..io import (
         atomic_write_bytes,
+        load_results,
         atomic_write_text,
         read_json,
         read_manifest,

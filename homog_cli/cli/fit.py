@@ -4,15 +4,8 @@ from __future__ import annotations
 
 import click
 
-from ._common import (
-    feature_options,
-    format_H,
-    handle_errors,
-    log,
-    main,
-    robust_options,
-    write_or_print_json,
-)
+from ._common import format_H, log, main, write_or_print_json
+from .options import FEATURES, READING, ROBUST, configured, json_option
 
 
 def _summary_fit(result) -> str:
@@ -28,11 +21,10 @@ def _summary_fit(result) -> str:
 
 @main.command()
 @click.argument("matches", nargs=-1, required=True, type=str)
-@robust_options
-@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")
+@configured(ROBUST)
+@json_option
 @click.option("-o", "--output", type=click.Path(dir_okay=False), default=None,
               help="Write the result here: .json (all of it), .txt (H as 3x3 text), .npy (H), - (JSON on stdout).")
-@handle_errors
 def fit(matches, cfg, seed, as_json, output):
     """Fit a homography to correspondences.
 
@@ -74,8 +66,7 @@ def fit(matches, cfg, seed, as_json, output):
 @click.option("-o", "--output", type=click.Path(dir_okay=False), default=None,
               help="Write the matches here: .csv or .tsv (header x_a,y_a,x_b,y_b,score) or .npy (an (N, 5) "
                    "array); default or - : CSV on stdout.")
-@feature_options
-@handle_errors
+@configured(FEATURES, READING, seed=False)
 def match_cmd(image_a, image_b, output, cfg):
     """Detect and match features; write putative matches as the CSV that `homog fit` reads."""
     from ..errors import InvalidInputError

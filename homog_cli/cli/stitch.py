@@ -7,14 +7,13 @@ import click
 from ._common import (
     _check_outputs,
     _Progress,
-    handle_errors,
     log,
     main,
-    pipeline_options,
     preload_estimator,
     write_image_output,
     write_or_print_json,
 )
+from .options import FEATURES, PIPELINE, READING, ROBUST, STITCH, configured, json_option, scheduler_option, workers_option
 
 
 @main.command()
@@ -22,26 +21,13 @@ from ._common import (
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Output mosaic (PNG: RGBA).")
 @click.option("--ref", type=str, default=None,
               help="Reference image (a path given above, or its index); default the best connected.")
-@click.option("--blend", type=click.Choice(["feather", "multiband", "none"]), default="feather", show_default=True)
-@click.option("--gain/--no-gain", default=False, show_default=True, help="Equalise exposure first.")
-@click.option("--crop", is_flag=True, help="Crop to the largest rectangle fully covered.")
-@click.option("--seams", is_flag=True, help="Cut overlaps along dynamic-programming seams.")
 @click.option("--partial", is_flag=True, help="Stitch the connected images and skip the others.")
-@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON on stdout.")
+@json_option
 @click.option("--report", type=click.Path(dir_okay=False), default=None, help="Write the JSON report here.")
-@click.option("--detect-scale", type=float, default=None,
-              help="Detect features on copies scaled by at most this; tracking restores full precision "
-                   "(full size with --no-track). [default: 0.5]")
-@click.option("--adjust/--no-adjust", default=None,
-              help="Adjust every transform jointly over every verified pair when they form loops (grids). "
-                   "[default: on]")
-@click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1),
-              help="Verify pairs on this many worker processes (each holds every image). Same mosaic for any number.")
-@click.option("--scheduler", default=None,
-              help="Verify pairs on a dask.distributed cluster: scheduler address (tcp://host:port) or scheduler file.")
-@pipeline_options
-@handle_errors
-def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, report, workers, scheduler, cfg, seed):
+@workers_option
+@scheduler_option
+@configured(STITCH, FEATURES, PIPELINE, READING, ROBUST)
+def stitch(images, output, ref, partial, as_json, report, workers, scheduler, cfg, seed):
     """Stitch two or more IMAGES of a plane into one mosaic.
 
     Pairwise homographies from the pipeline (every pair of up to 13 images; above, the pairs the
@@ -75,9 +61,8 @@ def stitch(images, output, ref, blend, gain, crop, seams, partial, as_json, repo
     n = len(pics)
     bar = _Progress(n * (n - 1) // 2, "stitch", unit="pairs", every=50, count="verified")
     try:
-        result = stitch_images(pics, cfg, reference=reference, blend=blend, gain=gain, crop=crop, seams=seams,
-                               partial=partial, names=list(images), rng=seed, progress=bar, workers=workers,
-                               scheduler=scheduler)
+        result = stitch_images(pics, cfg, reference=reference, partial=partial, names=list(images), rng=seed,
+                               progress=bar, workers=workers, scheduler=scheduler)
     except StitchError as exc:
         bar.close()
         # The report is what explains a failure: write it (every pair's verdict), no mosaic.

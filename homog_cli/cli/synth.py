@@ -48,8 +48,9 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
     neighbours and a manifest of those pairs.
     """
     from ..errors import InvalidInputError
-    from ..io import check_output_dir, write_manifest, write_synthetic_pair
+    from ..io import check_output_dir, write_manifest
     from ..synthetic import iter_suite, parse_presets
+    from ..synthetic.suites import write_synthetic_pair, write_synthetic_views
 
     if count < 1:
         raise InvalidInputError(f"--count: expected a positive integer, got {count}")
@@ -58,7 +59,6 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
     if grid is not None and views != 2:
         raise InvalidInputError("--grid and --views: give one layout, not both")
     if grid is not None or views != 2:
-        from ..io import write_synthetic_views
         from ..synthetic import iter_views
 
         layout = parse_grid(grid) if grid is not None else (1, views)

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import click
 
-from ._common import _check_outputs, handle_errors, log, main, write_image_output
+from ._common import _check_outputs, log, main, write_image_output
+from .options import READING, configured, interpolation_option
 
 
 def _parse_size(text):
@@ -27,14 +28,9 @@ def _parse_size(text):
 @click.option("--ref", type=str, default=None, help="Warp into this image's frame (its size).")
 @click.option("--size", type=str, default=None, help="Output size WIDTHxHEIGHT.")
 @click.option("--inverse", is_flag=True, help="Warp by the inverse of H (b into a).")
-@click.option("--interpolation", type=click.Choice(["nearest", "linear", "cubic", "lanczos", "area"]),
-              default="linear", show_default=True)
-@click.option("--max-pixels", type=int, default=100_000_000, show_default=True,
-              help="Refuse inputs and outputs with more pixels.")
-@click.option("--ignore-orientation", is_flag=True,
-              help="Keep the images in their stored frame (default: turned by their EXIF orientation).")
-@handle_errors
-def warp(image, h_path, output, ref, size, inverse, interpolation, max_pixels, ignore_orientation):
+@interpolation_option
+@configured(READING, seed=False)
+def warp(image, h_path, output, ref, size, inverse, interpolation, cfg):
     """Warp IMAGE by a homography into --ref's frame, a --size, or its own bounding canvas.
 
     The output has an alpha channel marking valid pixels when its format has one (PNG, TIFF, WebP).
@@ -43,7 +39,7 @@ def warp(image, h_path, output, ref, size, inverse, interpolation, max_pixels, i
 
     from ..errors import InvalidInputError
     from ..io import read_homography, read_image
-    from ..stitching import warp_to_canvas
+    from ..compose import warp_to_canvas
 
     if ref and size:
         raise InvalidInputError("--ref and --size: give one of them, not both")
@@ -51,6 +47,7 @@ def warp(image, h_path, output, ref, size, inverse, interpolation, max_pixels, i
     H = read_homography(h_path)
     if inverse:
         H = np.linalg.inv(H)
+    max_pixels, ignore_orientation = cfg.pipeline.max_pixels, cfg.pipeline.ignore_orientation
     img = read_image(image, max_pixels, ignore_orientation=ignore_orientation)
     out_size = _parse_size(size) if size else None
     if ref:

@@ -1,4 +1,6 @@
-"""Warping and compositing: an image into another's frame, overlays, and a mosaic canvas.
+"""Composition (pixels): an image warped into another's frame, overlays, and a mosaic composed
+on one canvas from images and their transforms (feather or multiband blending, gain
+compensation, seams, crop).
 
 Every warp keeps the pixel-centre convention of :mod:`homog_cli.geometry` (OpenCV's). A canvas is
 refused, before anything is allocated, when a homography sends part of an image through the
@@ -9,13 +11,17 @@ from __future__ import annotations
 
 import numpy as np
 
+from .config import BLENDERS, INTERPOLATIONS, OVERLAY_MODES
 from .errors import CanvasError, InvalidInputError
-from .features import to_bgr8
+from .features.detection import to_bgr8
 from .geometry import apply_homography, check_homography, pixel_scale, translation
 
-__all__ = ["warp_image", "warp_to_canvas", "overlay", "outline", "canvas_bounds", "footprint_overlap", "mosaic"]
+__all__ = ["warp_image", "warp_to_canvas", "overlay", "outline", "canvas_bounds", "plan_canvas", "compose_mosaic",
+           "gain_compensation", "largest_covered_rectangle"]
 
+#: OpenCV's flag of each interpolation of :func:`warp_image` (names: :data:`INTERPOLATIONS`).
 _INTERP = {"nearest": 0, "linear": 1, "cubic": 2, "lanczos": 4, "area": 3}
+assert tuple(_INTERP) == INTERPOLATIONS
 
 
 def outline(width: int, height: int, samples: int = 16) -> np.ndarray:
@@ -144,8 +150,8 @@ def warp_to_canvas(image: np.ndarray, H, size: tuple[int, int] | None = None, *,
 
 def overlay(image_a: np.ndarray, image_b: np.ndarray, H, *, mode: str = "checkerboard", tile: int = 64) -> np.ndarray:
     """B with A warped into its frame: a ``checkerboard`` of the two or a 50/50 ``blend`` (BGR uint8)."""
-    if mode not in ("checkerboard", "blend"):
-        raise InvalidInputError(f"overlay mode: expected 'checkerboard' or 'blend', got {mode!r}")
+    if mode not in OVERLAY_MODES:
+        raise InvalidInputError(f"overlay mode: expected one of {', '.join(OVERLAY_MODES)}, got {mode!r}")
     a, b = to_bgr8(image_a), to_bgr8(image_b)
     warped, mask = warp_image(a, H, (b.shape[1], b.shape[0]))
     valid = mask > 0
@@ -159,7 +165,7 @@ def overlay(image_a: np.ndarray, image_b: np.ndarray, H, *, mode: str = "checker
     return out
 
 
-BLENDERS = ("feather", "multiband", "none")
+
 
 
 def plan_canvas(sizes: list[tuple[int, int]], transforms: list[np.ndarray], max_pixels: int,
@@ -183,42 +189,6 @@ def plan_canvas(sizes: list[tuple[int, int]], transforms: list[np.ndarray], max_
                           f"{names[big]} spreads the most")
     _check_canvas(w, h, max_pixels, "mosaic")
     return w, h, translation(-ox, -oy)
-
-
-def footprint_overlap(transforms: list, sizes: list) -> np.ndarray:
-    """``(n, n)`` overlap of the images' footprints placed by ``transforms`` (each image into one
-    common frame; None for an image not placed): the area of the intersection over the smaller
-    footprint's area, 0 where an image is not placed or its footprint is not a convex
-    quadrilateral in front of the camera (a horizon through it)."""
-    import cv2
-
-    n = len(transforms)
-    quads, areas = [None] * n, np.zeros(n)
-    for k, (T, (w, h)) in enumerate(zip(transforms, sizes)):
-        if T is None:
-            continue
-        c = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
-        hom = np.c_[c, np.ones(4)] @ np.asarray(T, np.float64).T
-        if np.any(hom[:, 2] <= 0):
-            continue
-        q = (hom[:, :2] / hom[:, 2:]).astype(np.float32)
-        if not cv2.isContourConvex(q):
-            continue
-        quads[k], areas[k] = q, abs(cv2.contourArea(q))
-    box = np.array([[q[:, 0].min(), q[:, 1].min(), q[:, 0].max(), q[:, 1].max()] if q is not None
-                     else [np.inf, np.inf, -np.inf, -np.inf] for q in quads]) if n else np.zeros((0, 4))
-    out = np.zeros((n, n))
-    for i in range(n):  # pairs whose bounding boxes meet only: a few per image in a grid
-        if quads[i] is None:
-            continue
-        meet = np.flatnonzero((box[:, 0] < box[i, 2]) & (box[:, 2] > box[i, 0]) & (box[:, 1] < box[i, 3])
-                              & (box[:, 3] > box[i, 1]))
-        for j in meet[meet > i]:
-            if quads[j] is None:
-                continue
-            area, _ = cv2.intersectConvexConvex(quads[i], quads[j])
-            out[i, j] = out[j, i] = max(0.0, area) / max(1e-9, min(areas[i], areas[j]))
-    return out
 
 
 def _footprint_roi(H: np.ndarray, w_img: int, h_img: int, W: int, H_c: int):
@@ -339,9 +309,9 @@ def largest_covered_rectangle(mask: np.ndarray, work_side: int = 400) -> tuple[i
     return x0, y0, max(0, x1 - x0), max(0, y1 - y0)
 
 
-def mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, blend: str = "feather", gain: bool = False,
-           crop: bool = False, seams: bool = False, max_pixels: int = 100_000_000,
-           names: list[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+def compose_mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, blend: str = "feather",
+                   gain: bool = False, crop: bool = False, seams: bool = False, max_pixels: int = 100_000_000,
+                   names: list[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Composite images into one canvas; ``transforms[i]`` maps image i into the reference frame.
 
     The canvas covers every warped outline (sampled along the edges, not just the corners) and is

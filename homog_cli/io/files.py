@@ -1,0 +1,239 @@
+"""Files: atomic writes, output checks, capped reads. The only module of homog that opens, creates,
+renames or deletes a file (the rest of :mod:`homog_cli.io` goes through it).
+
+Every output is written to a temporary name in the destination folder and renamed into place
+(``os.replace``), so a failure never leaves a partial file behind. Every read is capped
+(:data:`MAX_FILE_BYTES`) before any byte is read.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+
+from ..errors import InvalidInputError
+
+#: Refuse files larger than this before reading them at all.
+MAX_FILE_BYTES = 2 * 1024**3
+
+
+# ----------------------------------------------------------------------------- atomic writes
+def atomic_write_bytes(path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename.
+
+    Raises
+    ------
+    InvalidInputError
+        If the folder does not exist or cannot be written (nothing is left behind).
+    """
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise InvalidInputError(f"{path}: the folder {folder} does not exist")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    except OSError as exc:
+        raise InvalidInputError(f"{path}: cannot write in {folder} ({exc.strerror or exc})") from exc
+    try:
+        # mkstemp creates 0600; give the file the mode a plain open() would (umask applies).
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise InvalidInputError(f"{path}: cannot write ({exc.strerror or exc})") from exc
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def atomic_write_text(path, text: str) -> Path:
+    """:func:`atomic_write_bytes` for UTF-8 text."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def check_output_dir(path, *, create: bool = True) -> Path:
+    """Make sure ``path`` is (or can be made) a writable folder.
+
+    Raises
+    ------
+    InvalidInputError
+        If it is a file, cannot be created, or is not writable.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InvalidInputError(f"{path}: exists and is not a folder")
+    if not path.exists():
+        if not create:
+            raise InvalidInputError(f"{path}: no such folder")
+        try:
+            path.mkdir(parents=True)
+        except OSError as exc:
+            raise InvalidInputError(f"{path}: cannot create the folder ({exc.strerror or exc})") from exc
+    try:  # os.access is not enough for root or for read-only mounts: try it
+        fd, tmp = tempfile.mkstemp(prefix=".homog-write-test.", dir=path)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as exc:
+        raise InvalidInputError(f"{path}: the folder is not writable ({exc.strerror or exc})") from exc
+    return path
+
+
+def check_output_file(path) -> Path:
+    """Check before any work that ``path`` can be written: its folder exists and is writable."""
+    path = Path(path)
+    if path.is_dir():
+        raise InvalidInputError(f"{path}: is a folder, expected a file name")
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise InvalidInputError(f"{path}: the folder {folder} does not exist")
+    check_output_dir(folder, create=False)
+    return path
+
+
+def read_bytes(path, what: str = "file", limit: int | None = None) -> bytes:
+    """The bytes of a file (or of a pipe or device), at most ``limit`` (default
+    :data:`MAX_FILE_BYTES`): a regular file's size is checked before a byte is read, anything else
+    is read up to one byte past the limit.
+
+    Raises
+    ------
+    InvalidInputError
+        Naming the file: missing, a folder, unreadable, or larger than the limit.
+    """
+    import stat
+
+    limit = MAX_FILE_BYTES if limit is None else int(limit)
+    path = Path(path)
+    try:
+        st = path.stat()
+        if stat.S_ISDIR(st.st_mode):
+            raise InvalidInputError(f"{path}: is a folder, expected a {what}")
+        if stat.S_ISREG(st.st_mode) and st.st_size > limit:
+            raise InvalidInputError(f"{path}: {st.st_size} bytes is more than the {limit} bytes homog reads at most")
+        with open(path, "rb") as fh:
+            data = fh.read(limit + 1)
+    except FileNotFoundError as exc:
+        raise InvalidInputError(f"{path}: no such {what}") from exc
+    except IsADirectoryError as exc:
+        raise InvalidInputError(f"{path}: is a folder, expected a {what}") from exc
+    except OSError as exc:
+        raise InvalidInputError(f"{path}: cannot read the {what} ({exc.strerror or exc})") from exc
+    if len(data) > limit:
+        raise InvalidInputError(f"{path}: more than the {limit} bytes homog reads at most")
+    return data
+
+
+def read_text(path, what: str = "file", *, errors: str = "strict", limit: int | None = None) -> str:
+    """A UTF-8 text file (:func:`read_bytes`, capped), or InvalidInputError naming it.
+
+    Raises
+    ------
+    InvalidInputError
+        As :func:`read_bytes`, or text that is not UTF-8 (with ``errors="strict"``).
+    """
+    data = read_bytes(path, what, limit)
+    try:
+        return data.decode("utf-8", errors=errors)
+    except UnicodeDecodeError as exc:
+        raise InvalidInputError(f"{path}: the {what} is not UTF-8 text ({exc})") from exc
+
+
+
+
+def make_dir(path) -> Path:
+    """Create the folder ``path`` (and its parents) if it is missing; return it.
+
+    Raises
+    ------
+    InvalidInputError
+        If it cannot be created, or a file of that name is in the way.
+    """
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError as exc:
+        raise InvalidInputError(f"{path}: exists and is not a folder") from exc
+    except OSError as exc:
+        raise InvalidInputError(f"{path}: cannot create the folder ({exc.strerror or exc})") from exc
+    return path
+
+
+def file_digest(path) -> str:
+    """SHA-256 of a file's bytes, read in 1 MiB blocks; ``"unreadable"`` when it cannot be read."""
+    import hashlib
+
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+    except OSError:
+        return "unreadable"
+    return h.hexdigest()
+
+
+def remove_file(path) -> None:
+    """Delete a file if it exists.
+
+    Raises
+    ------
+    InvalidInputError
+        If it exists and cannot be deleted.
+    """
+    try:
+        Path(path).unlink(missing_ok=True)
+    except OSError as exc:
+        raise InvalidInputError(f"{path}: cannot delete ({exc.strerror or exc})") from exc
+
+
+class AppendLog:
+    """A text file that grows by whole lines: each :meth:`write` appends one line, flushed and
+    synced to disk before it returns, so that an interrupted run leaves only complete lines.
+
+    Raises
+    ------
+    InvalidInputError
+        The file cannot be opened for appending (on construction).
+    """
+
+    def __init__(self, path):
+        self.path = Path(path)
+        try:
+            self._fh = open(self.path, "a", encoding="utf-8")  # noqa: SIM115 - closed by close()
+        except OSError as exc:
+            raise InvalidInputError(f"{self.path}: cannot open for writing ({exc.strerror or exc})") from exc
+
+    def write(self, line: str) -> None:
+        """Append ``line`` (without its newline).
+
+        Raises
+        ------
+        OSError
+            From the disk (full, gone): the caller decides what it means.
+        """
+        self._fh.write(line + "\n")
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+
+    def close(self) -> None:
+        try:
+            self._fh.close()
+        except OSError:  # a last flush that fails: every line written before is already synced
+            pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

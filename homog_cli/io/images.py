@@ -1,0 +1,359 @@
+"""Images: header checks before decoding (Pillow), EXIF orientation, decoding and encoding (OpenCV).
+
+Every image is checked against the pixel limit from its header before a pixel is decoded, for
+every format Pillow reads; the orientation a viewer shows is applied once, and recorded.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import logging
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InvalidInputError
+from .files import MAX_FILE_BYTES, atomic_write_bytes
+
+_log = logging.getLogger("homog")
+
+
+# ----------------------------------------------------------------------------- images
+#: zlib level of the PNGs homog writes. Lossless at any level; measured on a 4000x3200 RGBA image
+#: (one OpenCV thread): level 1 encodes in 0.75 s to 13.3 MB, 3 in 1.2 s to 12.3 MB, 6 in 3.4 s to
+#: 10.7 MB, 9 in 34 s to 10.1 MB. Level 9 made encoding dominate a stitch (4.3 of 6-7 s on boat's
+#: six); 1 costs a third more bytes. Committed suites (``homog synth``) keep 9: small, written once.
+PNG_COMPRESSION = 1
+
+
+SUITE_PNG_COMPRESSION = 9
+
+
+#: At the fast levels (up to this one) every row is filtered by "up" (minus the row above) instead
+#: of libpng's adaptive choice, which tries all five filters on every row: on a 4000x3200 photo
+#: (the 12 MP copy of graf 1) 0.44 s to 14.4 MB against 0.70 s to 14.7 MB as BGR, 0.61 s to
+#: 16.8 MB against 0.88 s to 17.4 MB as BGRA; boat's six-image mosaic 85 ms to 2.24 MB against
+#: 150 ms to 2.18 MB. The suites' level 9 keeps the adaptive filters (smallest files).
+PNG_FAST_LEVEL = 3
+
+
+#: Formats without an alpha channel: a BGRA image loses its alpha when written to one.
+_NO_ALPHA = (".jpg", ".jpeg", ".bmp", ".ppm", ".pgm")
+
+
+def encode_image(path, image: np.ndarray, png_compression: int = PNG_COMPRESSION) -> bytes:
+    """Encode ``image`` (uint8 or uint16, grey, BGR or BGRA) by the extension of ``path``; the
+    alpha channel is dropped for formats that have none (JPEG, BMP, PNM)."""
+    import cv2
+
+    ext = Path(path).suffix.lower() or ".png"
+    if ext in _NO_ALPHA and image.ndim == 3 and image.shape[2] == 4:
+        image = image[..., :3]
+    params = []
+    if ext == ".png":
+        params = [cv2.IMWRITE_PNG_COMPRESSION, int(png_compression)]
+        if png_compression <= PNG_FAST_LEVEL:
+            params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
+    try:
+        ok, buf = cv2.imencode(ext, np.ascontiguousarray(image), params)
+    except cv2.error as exc:
+        raise InvalidInputError(f"{path}: cannot encode an image as {ext!r}") from exc
+    if not ok:
+        raise InvalidInputError(f"{path}: cannot encode an image as {ext!r}")
+    return buf.tobytes()
+
+
+def write_image(path, image: np.ndarray, png_compression: int = PNG_COMPRESSION) -> Path:
+    """Write an image atomically; the format follows the extension (``.png``, ``.jpg``, ``.tif`` ...)."""
+    return atomic_write_bytes(path, encode_image(path, image, png_compression))
+
+
+def image_header(path) -> tuple[str, tuple[int, int], int, list[str]]:
+    """What the file's header declares, read by Pillow without decoding any pixel.
+
+    Returns ``(format, (width, height), orientation, warnings)``: Pillow's format name (``PNG``,
+    ``JPEG``, ``TIFF``, ``WEBP``, ...), the largest page of a multi-page file (TIFF, GIF, WebP:
+    OpenCV decodes the first, but none may exceed the limit), the EXIF Orientation tag (1 when
+    absent) and the warnings met on the way (a corrupt EXIF block is ignored, never fatal).
+    ``path`` may be the file's bytes (standard input).
+
+    Pillow's own guard (``PIL.Image.MAX_IMAGE_PIXELS``, the host process's setting) is left as it
+    is; a header above twice its limit makes Pillow raise, and is then read again with the guard
+    lifted for that one read (under a lock, and restored), so that ``max_pixels`` decides, with
+    the declared size in its message.
+
+    Raises
+    ------
+    InvalidInputError
+        When Pillow does not recognise the format: such a file cannot be checked against the pixel
+        limit before decoding, so it is refused (see :data:`CHECKED_FORMATS`).
+    """
+    from PIL import Image
+
+    name = "stdin" if isinstance(path, (bytes, bytearray)) else Path(path)
+    try:
+        return _read_header(path, name)
+    except Image.DecompressionBombError:
+        with _PILLOW_GUARD:
+            saved, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None
+            try:
+                return _read_header(path, name)
+            finally:
+                Image.MAX_IMAGE_PIXELS = saved
+
+
+#: Held while Pillow's guard is lifted for one header (:func:`image_header`).
+_PILLOW_GUARD = threading.Lock()
+
+
+def _read_header(path, name) -> tuple[str, tuple[int, int], int, list[str]]:
+    import warnings
+
+    from PIL import Image, UnidentifiedImageError
+
+    source = io.BytesIO(path) if isinstance(path, (bytes, bytearray)) else Path(path)
+    notes = []
+    try:
+        with warnings.catch_warnings():
+            # Pillow warns between its guard and twice it; the limit that matters is max_pixels.
+            warnings.simplefilter("ignore")
+            with Image.open(source) as im:
+                fmt = im.format or "unknown"
+                w, h = im.size
+                n_frames = getattr(im, "n_frames", 1) if fmt in _MULTI_PAGE else 1
+                for k in range(1, min(n_frames, _MAX_PAGES_CHECKED)):
+                    im.seek(k)
+                    w, h = max(w, im.size[0]), max(h, im.size[1])
+                orientation = 1
+                try:
+                    orientation = int(_exif(im, fmt).get(_EXIF_ORIENTATION, 1) or 1)
+                except Exception as exc:  # noqa: BLE001 - any corrupt EXIF block is ignored
+                    notes.append(f"{name}: unreadable EXIF block ignored ({type(exc).__name__})")
+                if orientation not in range(1, 9):
+                    notes.append(f"{name}: EXIF orientation {orientation} is not 1-8; ignored")
+                    orientation = 1
+    except UnidentifiedImageError as exc:
+        raise InvalidInputError(f"{name}: not an image that can be decoded (a format homog can check before "
+                                f"decoding: {', '.join(CHECKED_FORMATS)})") from exc
+    except (OSError, SyntaxError, ValueError, EOFError) as exc:
+        raise InvalidInputError(f"{name}: not an image that can be decoded ({exc})") from exc
+    return fmt, (int(w), int(h)), orientation, notes
+
+
+def _exif(im, fmt: str):
+    """The EXIF block without decoding pixels. For a PNG, Pillow's ``getexif`` decodes the whole
+    image when no eXIf chunk precedes the image data, in case one follows it (0.7 s for 25 views
+    of 640x480, a quarter of a stitch); only a chunk before IDAT is read here, where the PNG
+    specification puts it."""
+    from PIL import Image
+
+    if fmt == "PNG":
+        data = im.info.get("exif")
+        exif = Image.Exif()
+        if data:
+            exif.load(data)
+        return exif
+    return im.getexif()
+
+
+#: Formats whose header homog checks (through Pillow) before OpenCV decodes anything.
+CHECKED_FORMATS = ("PNG", "JPEG", "TIFF (and BigTIFF)", "WebP", "BMP", "GIF", "PNM", "JPEG 2000", "TGA",
+                   "Sun raster")
+
+
+_MULTI_PAGE = ("TIFF", "GIF", "WEBP", "MPO")
+
+
+_MAX_PAGES_CHECKED = 4096
+
+
+_EXIF_ORIENTATION = 0x0112
+
+
+def apply_orientation(image: np.ndarray, orientation: int) -> np.ndarray:
+    """The stored pixels turned into the displayed frame by an EXIF Orientation value (1-8).
+
+    The eight values are the four rotations and their mirrors (EXIF 2.3, tag 0x0112); 6, a
+    phone held upright, is a quarter turn clockwise. Returns a view where possible.
+    """
+    o = int(orientation)
+    if o == 2:
+        return image[:, ::-1]
+    if o == 3:
+        return image[::-1, ::-1]
+    if o == 4:
+        return image[::-1]
+    if o == 5:
+        return np.swapaxes(image, 0, 1)
+    if o == 6:
+        return np.rot90(image, k=-1)
+    if o == 7:
+        return np.swapaxes(image[::-1, ::-1], 0, 1)
+    if o == 8:
+        return np.rot90(image, k=1)
+    return image
+
+
+def _looks_truncated(data: bytes) -> bool:
+    """PNG without its IEND chunk or JPEG without its end-of-image marker: cut short."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return b"IEND" not in data[-64:]
+    if data[:2] == b"\xff\xd8":
+        return b"\xff\xd9" not in data[-64:]
+    return False
+
+
+@dataclasses.dataclass(frozen=True)
+class LoadedImage:
+    """An image as read, with what was done to it.
+
+    Attributes
+    ----------
+    pixels : array
+        BGR/BGRA/grey, 8 or 16 bits, in the displayed frame unless orientation was ignored.
+    path : str
+    format : str
+        Pillow's name of the file format.
+    stored_size : (width, height)
+        As stored in the file (before orientation).
+    orientation : int
+        The file's EXIF Orientation tag (1 = none).
+    orientation_applied : bool
+        Whether ``pixels`` were turned by it (False for 1 or with ``ignore_orientation``).
+    """
+
+    pixels: np.ndarray
+    path: str
+    format: str
+    stored_size: tuple
+    orientation: int
+    orientation_applied: bool
+
+    def to_dict(self) -> dict:
+        return {"path": self.path, "format": self.format, "stored_size": list(self.stored_size),
+                "size": [int(self.pixels.shape[1]), int(self.pixels.shape[0])],
+                "orientation": self.orientation, "orientation_applied": self.orientation_applied}
+
+
+def load_images(paths, max_pixels: int = 100_000_000, *, ignore_orientation: bool = False,
+                threads: int | None = None) -> list[LoadedImage]:
+    """:func:`load_image` for each path, in order, decoded on a few threads (OpenCV's decoders
+    release the GIL: 25 PNGs of 640x480 in 0.15 s against 0.30 s); the first error is raised."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    paths = list(paths)
+    n = min(len(paths), threads or min(4, os.cpu_count() or 1))
+    if n <= 1 or any(str(p) == "-" for p in paths):
+        return [load_image(p, max_pixels, ignore_orientation=ignore_orientation) for p in paths]
+    with ThreadPoolExecutor(max_workers=n) as ex:
+        return list(ex.map(lambda p: load_image(p, max_pixels, ignore_orientation=ignore_orientation), paths))
+
+
+def load_image(path, max_pixels: int = 100_000_000, *, ignore_orientation: bool = False) -> LoadedImage:
+    """Read an image file (``-``: standard input), checked first, in the orientation a viewer
+    shows it.
+
+    The header (read by Pillow, no pixel decoded) is checked against ``max_pixels`` for every
+    format, every page of a multi-page file included; then OpenCV decodes the first page
+    unchanged (8/16 bits, alpha kept) and the EXIF Orientation tag, as OpenCV's ``imread``
+    honours it, turns it into the displayed frame (``ignore_orientation`` keeps the stored frame).
+
+    Raises
+    ------
+    InvalidInputError
+        Naming the file: missing, a folder, empty, larger than :data:`MAX_FILE_BYTES`, a format
+        whose header cannot be checked, a header declaring more than ``max_pixels`` pixels
+        (refused before decoding), cut short, or not an image OpenCV can decode.
+    """
+    import cv2
+
+    data = None
+    if str(path) == "-":  # standard input: read (at most the limit) first, then check as a file
+        import sys
+
+        data = sys.stdin.buffer.read(MAX_FILE_BYTES + 1)
+        if len(data) > MAX_FILE_BYTES:
+            raise InvalidInputError(f"stdin: more than the {MAX_FILE_BYTES} bytes read at most")
+        if not data:
+            raise InvalidInputError("stdin: empty, expected an image")
+        fmt, dims, orientation, notes = image_header(data)
+        path = "stdin"
+    else:
+        path = Path(path)
+        if not path.exists():
+            raise InvalidInputError(f"{path}: no such file")
+        if path.is_dir():
+            raise InvalidInputError(f"{path}: is a folder, expected an image file")
+        try:
+            size = path.stat().st_size
+            if size == 0:
+                raise InvalidInputError(f"{path}: empty file (0 bytes), expected an image")
+            if size > MAX_FILE_BYTES:
+                raise InvalidInputError(f"{path}: {size} bytes is more than the {MAX_FILE_BYTES} bytes read at most")
+        except OSError as exc:
+            raise InvalidInputError(f"{path}: cannot read ({exc.strerror or exc})") from exc
+        fmt, dims, orientation, notes = image_header(path)
+    if dims[0] * dims[1] > max_pixels:
+        raise InvalidInputError(f"{path}: the header declares {dims[0]}x{dims[1]} = {dims[0] * dims[1]} pixels, "
+                                f"more than the limit of {max_pixels} (max_pixels)")
+    if dims[0] == 0 or dims[1] == 0:
+        raise InvalidInputError(f"{path}: the header declares an empty image ({dims[0]}x{dims[1]})")
+    if data is None:
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            raise InvalidInputError(f"{path}: cannot read ({exc.strerror or exc})") from exc
+    if _looks_truncated(data):
+        raise InvalidInputError(f"{path}: the file is cut short (truncated image)")
+    for note in notes:  # only for a file that is read: a refusal is its one line
+        _log.warning("%s", note)
+    with quiet_opencv():
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    del data
+    if img is None or img.size == 0:
+        raise InvalidInputError(f"{path}: not an image that can be decoded")
+    if img.shape[0] * img.shape[1] > max_pixels:  # belt and braces: the decoder disagreed with the header
+        raise InvalidInputError(f"{path}: {img.shape[1]}x{img.shape[0]} pixels is more than the limit of {max_pixels}")
+    stored = (int(img.shape[1]), int(img.shape[0]))
+    applied = orientation != 1 and not ignore_orientation
+    if applied:
+        img = np.ascontiguousarray(apply_orientation(img, orientation))
+    return LoadedImage(img, str(path), fmt, stored, orientation, applied)
+
+
+def read_image(path, max_pixels: int = 100_000_000, *, ignore_orientation: bool = False) -> np.ndarray:
+    """The pixels of :func:`load_image` (same checks, same orientation rule)."""
+    return load_image(path, max_pixels, ignore_orientation=ignore_orientation).pixels
+
+
+_QUIET_LOCK = threading.Lock()
+_quiet = {"depth": 0, "saved": None}
+
+
+@contextlib.contextmanager
+def quiet_opencv():
+    """OpenCV's own log lines silenced while inside (homog reports problems in one line of its
+    own), and its log level restored on the way out: a library call leaves the host's setting as
+    it found it. Reentrant across threads (the first in saves the level, the last out restores it)."""
+    import cv2
+
+    logging_ = getattr(cv2.utils, "logging", None)
+    if logging_ is None:  # pragma: no cover - builds without the logging module
+        yield
+        return
+    with _QUIET_LOCK:
+        if _quiet["depth"] == 0:
+            _quiet["saved"] = logging_.getLogLevel()
+            logging_.setLogLevel(logging_.LOG_LEVEL_SILENT)
+        _quiet["depth"] += 1
+    try:
+        yield
+    finally:
+        with _QUIET_LOCK:
+            _quiet["depth"] -= 1
+            if _quiet["depth"] == 0:
+                logging_.setLogLevel(_quiet["saved"])

@@ -1,0 +1,208 @@
+"""Results: JSON (results, truth, views, baselines), homography files (JSON, 3x3 text, NPY), presets.
+
+JSON is written with sorted keys and a final newline, so that the same result gives the same
+bytes; reading accepts what homog and the usual ground-truth datasets write.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InvalidInputError
+from .files import atomic_write_bytes, atomic_write_text, check_output_file, read_text
+from .tables import _np_load, _npy_bytes
+
+
+# ----------------------------------------------------------------------------- JSON and homographies
+def to_json_text(obj) -> str:
+    """Stable, pretty JSON with a final newline (sorted keys: byte-identical reruns)."""
+    return json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n"
+
+
+def write_json(path, obj) -> Path:
+    """Write ``obj`` as JSON, atomically."""
+    return atomic_write_text(path, to_json_text(obj))
+
+
+def read_json(path):
+    """Read a JSON file.
+
+    Raises
+    ------
+    InvalidInputError
+        If the file is missing, unreadable or not JSON.
+    """
+    text = read_text(path, "JSON file")
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InvalidInputError(f"{path}: not valid JSON ({exc})") from exc
+
+
+def read_homography(path) -> np.ndarray:
+    """Read a homography: JSON with an ``"H"`` key (as homog writes), a plain 3x3 text file (as
+    ``numpy.savetxt``, OpenCV's samples and the Oxford/HPatches ground truth), or a ``.npy`` 3x3.
+
+    Raises
+    ------
+    InvalidInputError
+        If the file is missing or does not hold a finite, invertible 3x3 matrix.
+    """
+    from ..geometry import check_homography
+
+    path = Path(path)
+    if path.suffix.lower() == ".npy":
+        return check_homography(_np_load(path, "homography file"), str(path))
+    text = read_text(path, "homography file")
+    stripped = text.lstrip()
+    if stripped.startswith("{"):
+        try:
+            obj = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise InvalidInputError(f"{path}: not valid JSON ({exc})") from exc
+        if "H" not in obj:
+            raise InvalidInputError(f"{path}: JSON without an 'H' key")
+        H = obj["H"]
+    else:
+        try:
+            H = np.loadtxt(io.StringIO(text), dtype=np.float64, ndmin=2)
+        except ValueError as exc:
+            raise InvalidInputError(f"{path}: expected 3 rows of 3 numbers") from exc
+    try:
+        return check_homography(H, str(path))
+    except InvalidInputError:
+        raise
+    except Exception as exc:  # ragged lists inside JSON
+        raise InvalidInputError(f"{path}: expected a 3x3 matrix") from exc
+
+
+#: What ``-o`` writes for a result that holds an H, by extension.
+RESULT_FORMATS = (".json", ".txt", ".npy")
+
+
+def check_result_path(path) -> Path | None:
+    """Before any work: ``path`` (``-`` = standard output) names a format of :data:`RESULT_FORMATS`
+    and can be written.
+
+    Raises
+    ------
+    InvalidInputError
+        Naming the formats, or the folder that cannot be written.
+    """
+    if path is None or str(path) == "-":
+        return None
+    _result_format(path)
+    return check_output_file(path)
+
+
+def _result_format(path) -> str:
+    """The extension of a result path, one of :data:`RESULT_FORMATS`, or InvalidInputError."""
+    ext = Path(path).suffix.lower()
+    if ext not in RESULT_FORMATS:
+        raise InvalidInputError(f"{path}: unknown output format {ext or '(no extension)'!r}; expected .json (the "
+                                f"whole result), .txt (H as 3x3 text) or .npy (H as a 3x3 array), or - for JSON "
+                                f"on standard output")
+    return ext
+
+
+def format_homography(H: np.ndarray) -> str:
+    """H as three lines of three numbers (full precision), as ``numpy.loadtxt`` and ``homog warp --H`` read."""
+    return "".join(" ".join(f"{v:.17g}" for v in row) + "\n" for row in np.asarray(H, np.float64))
+
+
+def write_result(path, obj: dict) -> Path:
+    """Write a result by the extension of ``path``: ``.json`` the whole object, ``.txt`` or ``.npy``
+    its ``H`` only.
+
+    Raises
+    ------
+    InvalidInputError
+        An unknown extension, or ``.txt``/``.npy`` for a result without an H (a failed one).
+    """
+    ext = _result_format(path)
+    if ext == ".json":
+        return write_json(path, obj)
+    if obj.get("H") is None:
+        raise InvalidInputError(f"{path}: the result holds no H (it failed), so there is no matrix to write")
+    H = np.asarray(obj["H"], np.float64)
+    if ext == ".txt":
+        return atomic_write_text(path, format_homography(H))
+    return atomic_write_bytes(path, _npy_bytes(H))
+
+
+# ----------------------------------------------------------------------------- text, configs, matches
+def read_config(spec):
+    """A :class:`~homog_cli.config.Config` from a preset over the built-in defaults: a name of
+    :data:`homog_cli.config.PRESETS` (``--config fast``: package data, found from any folder) or
+    the path of a TOML file (``--config ./fast`` reads a file even where the name is a preset's).
+
+    Raises
+    ------
+    InvalidInputError
+        A file that does not exist (naming the presets), cannot be read, or is not a valid
+        preset (see :func:`homog_cli.config.load_config`).
+    """
+    from ..config import PRESETS, load_config
+
+    spec = str(spec)
+    if spec in PRESETS:
+        from importlib.resources import files
+
+        return load_config(files("homog_cli.presets").joinpath(f"{spec}.toml").read_text(encoding="utf-8"),
+                           where=f"preset {spec}")
+    if not Path(spec).exists():
+        raise InvalidInputError(f"{spec}: no such preset or config file (presets: {', '.join(PRESETS)})")
+    return load_config(read_text(spec, "config file"), where=spec)
+
+
+def read_views(path) -> dict:
+    """A ``views.json``: ``{"reference": k, "views": [{"image", "H"}]}`` with each ``H`` as a
+    (3, 3) float64 array (maps the view into the reference view) and ``image`` resolved against
+    the file's folder.
+
+    Raises
+    ------
+    InvalidInputError
+        An unreadable file, or one without a reference index and a 3x3 H per view.
+    """
+    import numpy as np
+
+    path = Path(path)
+    d = read_json(path)
+    try:
+        views = [{"image": str(path.parent / v["image"]), "H": np.asarray(v["H"], dtype=np.float64)}
+                 for v in d["views"]]
+        ref = int(d["reference"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{path}: expected {{'reference': k, 'views': [{{'image', 'H'}}, ...]}}") from exc
+    if not 0 <= ref < len(views) or any(v["H"].shape != (3, 3) for v in views):
+        raise InvalidInputError(f"{path}: expected a reference index below {len(views)} and a 3x3 H per view")
+    return dict(d, reference=ref, views=views)
+
+
+def load_results(path) -> list[dict]:
+    """The records of a ``results.ndjson``: complete, parseable lines holding an ``id`` (a torn
+    last line is dropped); an empty list when the file does not exist.
+
+    Raises
+    ------
+    InvalidInputError
+        The file exists and cannot be read.
+    """
+    path = Path(path)
+    if not path.exists():
+        return []
+    text = read_text(path, "results file", errors="replace")
+    out = []
+    for line in text.splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(rec, dict) and "id" in rec:
+            out.append(rec)
+    return out

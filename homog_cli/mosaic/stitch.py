@@ -1,0 +1,280 @@
+"""Stitching many images of one plane: registration (features once per image, candidate pairs,
+verification, the spanning tree, loop closures, the global adjustment) and then composition of
+the pixels by :mod:`homog_cli.compose`."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import SCHEMA_VERSION, __version__
+from ..config import Config
+from ..errors import InvalidInputError, StitchError
+from .adjustment import adjust_transforms
+from .graph import candidate_pairs, chain, has_loop, spanning_tree
+from .verification import MosaicState, Verifier, detect_all, subsample
+from .votes import image_votes
+
+__all__ = ["Registration", "StitchResult", "register_views", "stitch_images"]
+
+
+@dataclass(frozen=True)
+class Registration:
+    """Outcome of :func:`register_views`: where every image lies in the reference image.
+
+    Attributes
+    ----------
+    transforms : dict
+        ``transforms[k]`` maps image k into the reference image, for every connected image.
+    reference : int
+    skipped : tuple of int
+        Images that connect to nothing (only with ``partial``).
+    edges : tuple of dict
+        Every pair tried: ``i``, ``j``, verdict, inliers, why it was tried (``candidate``:
+        ``all``, ``votes`` or ``overlap``), whether escalation was allowed (``escalate``), whether
+        the spanning tree used it, and after the adjustment its median residual (``residual_px``)
+        and whether it was kept.
+    adjustment : dict or None
+        What :func:`~homog_cli.mosaic.adjust_transforms` did, None when it did not run.
+    timings : dict
+        Milliseconds: ``features``, ``pairs``, ``adjust``.
+    """
+
+    transforms: dict
+    reference: int
+    skipped: tuple
+    edges: tuple
+    adjustment: dict | None
+    timings: dict
+
+
+@dataclass(frozen=True)
+class StitchResult:
+    """Outcome of :func:`stitch_images`.
+
+    Attributes
+    ----------
+    pano : (h, w, 4) uint8 BGRA array
+        Alpha = union of the footprints.
+    transforms : list of (3, 3) arrays or None
+        ``transforms[i]`` maps image i into ``pano``; None for an image left out.
+    reference : int
+    used, skipped : tuple of int
+        Images in the mosaic, and those that connect to nothing (only with ``partial``).
+    edges : tuple of dict
+        Every pair tried (see :class:`Registration`).
+    timings : dict
+    adjustment : dict or None
+    """
+
+    pano: np.ndarray
+    transforms: list
+    reference: int
+    used: tuple
+    skipped: tuple
+    edges: tuple
+    timings: dict
+    adjustment: dict | None = None
+
+    def to_dict(self, names: list[str] | None = None) -> dict:
+        names = names or [str(i) for i in range(len(self.transforms))]
+        return {
+            "canvas": {"width": int(self.pano.shape[1]), "height": int(self.pano.shape[0])},
+            "reference": names[self.reference],
+            "transforms": [{"image": names[i], "H": self.transforms[i].tolist()} for i in self.used],
+            "skipped": [names[i] for i in self.skipped],
+            "pairs": [dict(e, a=names[e["i"]], b=names[e["j"]]) for e in self.edges],
+            "timings": {k: round(float(v), 3) for k, v in self.timings.items()},
+            "adjustment": self.adjustment,
+            "schema_version": SCHEMA_VERSION, "version": __version__,
+        }
+
+
+_RANK = {"ok": 2, "suspect": 1, "failed": 0}
+
+
+def _best_pair(k: int, edges: list, names: list) -> dict | None:
+    """The pair of image ``k`` that came closest to verification: best verdict, then most inliers."""
+    mine = [e for e in edges if k in (e["i"], e["j"])]
+    if not mine:
+        return None
+    e = max(mine, key=lambda e: (_RANK.get(e["verdict"], 0), e["n_inliers"]))
+    best = {"with": names[e["j"] if e["i"] == k else e["i"]], "verdict": e["verdict"], "n_inliers": e["n_inliers"]}
+    if e.get("reasons"):
+        best["reasons"] = list(e["reasons"])
+    if e.get("error"):
+        best["error"] = e["error"]
+    return best
+
+
+def _describe(u: dict) -> str:
+    b = u["best"]
+    if b is None:
+        return f"{u['image']} (no pair tried)"
+    why = "; ".join(b.get("reasons") or []) or b.get("error") or ""
+    return f"{u['image']} (best pair with {b['with']}: {b['verdict']}, {b['n_inliers']} inliers" + \
+        (f": {why})" if why else ")")
+
+
+def _check_args(images, reference, workers) -> int:
+    n = len(images)
+    if n < 2:
+        raise InvalidInputError(f"stitch: expected at least two images, got {n}")
+    if reference is not None and not 0 <= reference < n:
+        raise InvalidInputError(f"stitch: reference {reference} is not an image index (0..{n - 1})")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise InvalidInputError(f"stitch: expected workers >= 1, got {workers!r}")
+    return n
+
+
+def register_views(images: list, config: Config | None = None, *, reference: int | None = None,
+                   partial: bool = False, names: list[str] | None = None, rng=0, progress=None, workers: int = 1,
+                   scheduler: str | None = None) -> Registration:
+    """Register two or more images of a plane: every image's transform into one reference image.
+
+    1. Features once per image (:func:`~homog_cli.mosaic.verification.detect_all`).
+    2. Candidate pairs (:func:`~homog_cli.mosaic.candidate_pairs`): every pair of up to
+       ``stitch.max_partners + 1`` images, else those the features vote for
+       (:func:`~homog_cli.mosaic.votes.image_votes`).
+    3. Each verified by :func:`~homog_cli.pipeline.align_pair` without escalation, after a
+       pre-screen on a few hundred features; a pair counts when its verdict is ``ok`` (a
+       ``suspect`` pair would bend the whole chain).
+    4. The maximum spanning tree of verified inlier counts chains every image to the reference
+       (``reference``, else the image with the most verified inliers); the pairs it then places
+       over each other by at least ``stitch.min_overlap`` and not yet tried are verified too
+       (loop closures the votes missed), and images still unconnected get their pairs escalated.
+    5. :func:`~homog_cli.mosaic.adjust_transforms` over every verified pair when they contain a
+       loop (``stitch.adjust``).
+
+    ``workers > 1`` verifies pairs on a spawned process pool (features are detected on threads);
+    ``scheduler`` (a dask.distributed address or scheduler file) on a cluster. Every pair is
+    verified with the same seed and the results are used in the pairs' order, so the result is
+    the same for any executor. ``progress``, when given, is called with each pair's edge record as
+    it is verified (and, if it has one, its ``expect(k)`` method with the number of pairs of each
+    stage before the stage runs).
+
+    Raises
+    ------
+    InvalidInputError
+        Fewer than two images, a reference out of range, ``workers < 1``.
+    StitchError
+        Images that connect to nothing (named, each with its best pair), unless ``partial``,
+        which leaves them out.
+    """
+    from ..geometry import footprint_overlap
+
+    cfg = config or Config()
+    sc = cfg.stitch
+    n = _check_args(images, reference, workers)
+    names = names or [f"image {i}" for i in range(n)]
+    t0 = time.perf_counter()
+    sizes = [(im.shape[1], im.shape[0]) for im in images]
+    feats, corners = detect_all(images, cfg, workers)
+    small = [subsample(f, sc.prescreen_features) for f in feats]
+    t_detect = time.perf_counter()
+    if n <= sc.max_partners + 1:
+        candidates, why = candidate_pairs(np.zeros((n, n)), sc.max_partners), "all"
+    else:
+        votes = image_votes(small, k=sc.vote_neighbours, ratio=sc.vote_ratio)
+        candidates, why = candidate_pairs(votes, sc.max_partners, sc.min_votes), "votes"
+    H_pair, weights, edges, corr = {}, {}, {}, {}
+
+    def record(pairs, results, how):
+        for (i, j), (edge, H, c) in zip(pairs, results):
+            edge["candidate"] = how if (i, j) not in edges else edges[(i, j)]["candidate"]
+            edges[(i, j)] = edge
+            if H is not None:
+                H_pair[(i, j)], weights[(i, j)], corr[(i, j)] = H, edge["n_inliers"], c
+
+    def tree():
+        ref = reference
+        if ref is None:
+            score = [sum(w for (i, j), w in weights.items() if k in (i, j)) for k in range(n)]
+            ref = int(np.argmax(score))
+        return ref, spanning_tree(n, weights, ref)
+
+    state = MosaicState(images, feats, small, corners, cfg, rng)
+    with Verifier(state, workers, scheduler) as verifier:
+        record(candidates, verifier.run(candidates, False, progress), why)
+        ref, parent = tree()
+        # Loop closures: pairs the verified ones place over each other, not tried yet.
+        T = chain(parent, ref, H_pair)
+        ov = footprint_overlap([T.get(k) for k in range(n)], sizes)
+        more = [(i, j) for i in range(n) for j in range(i + 1, n)
+                if ov[i, j] >= sc.min_overlap and (i, j) not in edges]
+        if more:
+            record(more, verifier.run(more, False, progress), "overlap")
+            ref, parent = tree()
+        if cfg.pipeline.escalate and len(parent) < n:
+            retry = [(i, j) for (i, j) in sorted(edges)
+                     if (i not in parent or j not in parent) and (i, j) not in H_pair]
+            record(retry, verifier.run(retry, True, progress), None)
+            ref, parent = tree()
+    edges = [edges[k] for k in sorted(edges)]
+    t1 = time.perf_counter()
+    skipped = tuple(k for k in range(n) if k not in parent)
+    if skipped and not partial:
+        named = [dict(e, a=names[e["i"]], b=names[e["j"]]) for e in edges]
+        unconnected = [{"image": names[k], "best": _best_pair(k, named, names)} for k in skipped]
+        raise StitchError("these images connect to no other: " + "; ".join(_describe(u) for u in unconnected)
+                          + " (partial=True stitches the rest)", unconnected=unconnected, pairs=named,
+                          n_images=n, n_connected=n - len(skipped))
+    T = chain(parent, ref, H_pair)
+    in_tree = {(min(c, p), max(c, p)) for c, p in parent.items() if p is not None}
+    for e in edges:
+        e["in_tree"] = (e["i"], e["j"]) in in_tree
+    adjustment = None
+    verified = [p for p in sorted(corr) if p[0] in T and p[1] in T]
+    if sc.adjust and has_loop(set(T), verified):
+        adj = adjust_transforms(T, ref, {p: corr[p] for p in verified}, sizes, loss_scale=sc.adjust_loss_scale,
+                                max_residual=sc.adjust_max_residual, max_evaluations=sc.adjust_max_evaluations)
+        T = adj.transforms
+        adjustment = adj.to_dict()
+        for e in edges:
+            p = (e["i"], e["j"])
+            if p in adj.residuals:
+                e["residual_px"] = round(adj.residuals[p], 4)
+            if p in adj.dropped:
+                e["adjusted"] = False
+    t2 = time.perf_counter()
+    return Registration(transforms=T, reference=ref, skipped=skipped, edges=tuple(edges), adjustment=adjustment,
+                        timings={"features": (t_detect - t0) * 1e3, "pairs": (t1 - t_detect) * 1e3,
+                                 "adjust": (t2 - t1) * 1e3})
+
+
+def stitch_images(images: list, config: Config | None = None, *, reference: int | None = None,
+                  partial: bool = False, names: list[str] | None = None, rng=0, progress=None, workers: int = 1,
+                  scheduler: str | None = None) -> StitchResult:
+    """Stitch two or more images of a plane into one mosaic: :func:`register_views`, then
+    :func:`homog_cli.compose.compose_mosaic` with ``config.stitch``'s blender, gain, seams and crop.
+
+    Parameters and errors as :func:`register_views`, plus:
+
+    Raises
+    ------
+    CanvasError
+        A horizon through an image or a canvas above ``config.pipeline.max_pixels``.
+    """
+    from ..compose import compose_mosaic
+
+    cfg = config or Config()
+    sc = cfg.stitch
+    n = _check_args(images, reference, workers)
+    names = names or [f"image {i}" for i in range(n)]
+    t0 = time.perf_counter()
+    reg = register_views(images, cfg, reference=reference, partial=partial, names=names, rng=rng, progress=progress,
+                         workers=workers, scheduler=scheduler)
+    t1 = time.perf_counter()
+    used = tuple(sorted(reg.transforms))
+    pano, T0 = compose_mosaic([images[k] for k in used], [reg.transforms[k] for k in used], blend=sc.blend,
+                              gain=sc.gain, crop=sc.crop, seams=sc.seams, max_pixels=cfg.pipeline.max_pixels,
+                              names=[names[k] for k in used])
+    transforms = [None] * n
+    for k in used:
+        transforms[k] = T0 @ reg.transforms[k]
+    t2 = time.perf_counter()
+    timings = dict(reg.timings, compose=(t2 - t1) * 1e3, total=(t2 - t0) * 1e3)
+    return StitchResult(pano=pano, transforms=transforms, reference=reg.reference, used=used, skipped=reg.skipped,
+                        edges=reg.edges, timings=timings, adjustment=reg.adjustment)

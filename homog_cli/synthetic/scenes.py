@@ -1,0 +1,374 @@
+"""Synthetic pairs: a textured plane seen by two pinhole cameras, with a known homography.
+
+The plane is the world plane ``Z = 0``, textured so that world point ``(X, Y, 0)`` carries the
+texture pixel ``(X, Y)`` (pixel-centre convention of :mod:`homog_cli.geometry`; the texture repeats
+by mirroring beyond its edges, so the plane has no end). Camera a looks at the plane nearly
+frontally; camera b orbits the same plane point with a tilt, roll and distance drawn from the
+preset. The truth ``H`` comes from :func:`~homog_cli.geometry.homography_from_plane` with the
+plane expressed in camera a's frame, and every view is rendered straight from the plane
+(:func:`~homog_cli.synthetic.render.render_view`).
+
+Nuisances (each a parameter of :class:`Nuisances`): photometric gain and gamma, Gaussian sensor
+noise, Gaussian blur, JPEG compression, occluders that do not follow the plane (the same patch
+pasted at unrelated places in a and b, so they match each other and mislead the estimator), and a
+second plane (a standing panel rendered with its own geometry).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from .. import SCHEMA_VERSION, __version__
+from ..errors import InvalidInputError
+from ..geometry import apply_homography, homography_from_plane
+from .render import (TEXTURES, _degrade, _draw, _intrinsics, _look_at, _paste_occluders, _plane_to_image,
+                     load_texture, plane_texture, render_view)
+
+
+@dataclass(frozen=True)
+class Nuisances:
+    """Image degradations of one pair. Applied to view b unless said otherwise.
+
+    Attributes
+    ----------
+    gain, gamma : float
+        Photometric change ``I_b = 255 * gain * (I / 255) ** gamma``.
+    noise_sigma : float
+        Standard deviation of additive Gaussian noise, grey levels (0-255), both views.
+    blur_sigma : float
+        Gaussian blur of view b, px.
+    jpeg_quality : int
+        JPEG quality 1-100 applied to view b; 0 means none.
+    occluders : int
+        Number of occluding patches pasted in each view at unrelated places.
+    second_plane : bool
+        Add a standing panel (a second plane) seen by both views.
+    """
+
+    gain: float = 1.0
+    gamma: float = 1.0
+    noise_sigma: float = 0.0
+    blur_sigma: float = 0.0
+    jpeg_quality: int = 0
+    occluders: int = 0
+    second_plane: bool = False
+
+
+@dataclass(frozen=True)
+class ScenePreset:
+    """Ranges from which one scene's geometry and nuisances are drawn.
+
+    Angles in degrees; ``scale`` is the ratio of camera b's distance to camera a's (log-uniform),
+    so ``(0.5, 2.0)`` means up to a 2x zoom either way.
+    """
+
+    name: str
+    max_tilt: float
+    max_roll: float
+    scale: tuple[float, float]
+    gain: tuple[float, float] = (1.0, 1.0)
+    gamma: tuple[float, float] = (1.0, 1.0)
+    noise_sigma: tuple[float, float] = (0.0, 0.0)
+    blur_sigma: tuple[float, float] = (0.0, 0.0)
+    jpeg_quality: tuple[int, int] = (0, 0)
+    occluders: tuple[int, int] = (0, 0)
+    second_plane: float = 0.0  # probability
+
+
+PRESETS: dict[str, ScenePreset] = {
+    p.name: p
+    for p in (
+        ScenePreset("easy", max_tilt=15, max_roll=10, scale=(0.9, 1.1)),
+        ScenePreset("medium", max_tilt=30, max_roll=30, scale=(0.75, 1.35), gain=(0.8, 1.2),
+                    gamma=(0.9, 1.1), noise_sigma=(0.0, 2.0), blur_sigma=(0.0, 0.6), occluders=(0, 1)),
+        ScenePreset("hard", max_tilt=45, max_roll=90, scale=(0.6, 1.7), gain=(0.6, 1.4), gamma=(0.8, 1.25),
+                    noise_sigma=(1.0, 4.0), blur_sigma=(0.0, 1.0), jpeg_quality=(60, 90), occluders=(1, 3),
+                    second_plane=0.3),
+        ScenePreset("extreme", max_tilt=60, max_roll=180, scale=(0.5, 2.0), gain=(0.5, 1.6), gamma=(0.7, 1.4),
+                    noise_sigma=(2.0, 6.0), blur_sigma=(0.3, 1.5), jpeg_quality=(40, 75), occluders=(2, 4),
+                    second_plane=0.5),
+    )
+}
+
+
+def scene_seed(seed: int, index: int) -> np.random.Generator:
+    """The generator of pair ``index`` of a suite made with ``seed``: independent of the count."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(index)]))
+
+
+@dataclass(frozen=True)
+class SyntheticScene:
+    """A rendered pair with its ground truth.
+
+    Attributes
+    ----------
+    image_a, image_b : (height, width, 3) uint8 arrays (BGR order, as OpenCV writes them),
+        or (height, width) when rendered grey
+    H : (3, 3) array
+        Truth, mapping a to b (:mod:`homog_cli.geometry` conventions).
+    K_a, K_b, R_ba, t_ba, n_a, d_a :
+        The cameras and the plane ``n_a^T p + d_a = 0`` in camera a's frame.
+    nuisances : Nuisances
+    preset, texture : str
+    seed : int
+    index : int
+        The pair's index in its suite (its generator is ``scene_seed(seed, index)``).
+    second_plane : dict or None
+        ``{"H": ..., "n_a": ..., "d_a": ...}`` of the standing panel when there is one.
+    """
+
+    image_a: np.ndarray
+    image_b: np.ndarray
+    H: np.ndarray
+    K_a: np.ndarray
+    K_b: np.ndarray
+    R_ba: np.ndarray
+    t_ba: np.ndarray
+    n_a: np.ndarray
+    d_a: float
+    nuisances: Nuisances
+    preset: str
+    texture: str
+    seed: int
+    index: int = 0
+    second_plane: dict | None = field(default=None)
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """``(width, height)`` of both views."""
+        return self.image_a.shape[1], self.image_a.shape[0]
+
+    def to_dict(self) -> dict:
+        """The truth as written to ``truth.json`` (everything but the pixels)."""
+        w, h = self.size
+        d = {
+            "H": self.H.tolist(),
+            "convention": "x_b ~ H @ [x_a, y_a, 1]; 0-based pixel centres",
+            "width": w,
+            "height": h,
+            "grey": self.image_a.ndim == 2,
+            "K_a": self.K_a.tolist(),
+            "K_b": self.K_b.tolist(),
+            "R_ba": self.R_ba.tolist(),
+            "t_ba": self.t_ba.tolist(),
+            "n_a": self.n_a.tolist(),
+            "d_a": float(self.d_a),
+            "nuisances": asdict(self.nuisances),
+            "preset": self.preset,
+            "texture": self.texture,
+            "seed": int(self.seed),
+            "index": int(self.index),
+            "schema_version": SCHEMA_VERSION, "version": __version__,
+        }
+        if self.second_plane is not None:
+            d["second_plane"] = {k: (np.asarray(v).tolist() if not isinstance(v, float) else v)
+                                 for k, v in self.second_plane.items()}
+        return d
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n"
+
+
+def _overlap(H: np.ndarray, width: int, height: int) -> float:
+    """Fraction of a grid of image-b pixels whose preimage under H (a -> b) lies inside a."""
+    gx, gy = np.meshgrid(np.linspace(0, width - 1, 24), np.linspace(0, height - 1, 18))
+    pb = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    pa = apply_homography(np.linalg.inv(H), pb)
+    inside = (pa[:, 0] >= 0) & (pa[:, 0] <= width - 1) & (pa[:, 1] >= 0) & (pa[:, 1] <= height - 1)
+    return float(inside.mean())
+
+
+def _in_front(H_tv: np.ndarray, width: int, height: int) -> bool:
+    """True when every view pixel sees the plane in front of the camera (no horizon in view)."""
+    H_vt = np.linalg.inv(H_tv)
+    gx, gy = np.meshgrid(np.linspace(-0.5, width - 0.5, 16), np.linspace(-0.5, height - 0.5, 12))
+    p = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)], axis=1) @ H_vt.T
+    # Plane coordinates of a visible point have a consistent sign of w (the homography from the
+    # plane is K [r1 r2 t] up to the sign that normalisation picked); mixed signs mean a horizon.
+    return bool((np.sign(p[:, 2]) == np.sign(p[0, 2])).all() and np.abs(p[:, 2]).min() > 1e-9)
+
+
+def render_scene(preset: str | ScenePreset = "easy", *, rng=0, width: int = 640, height: int = 480,
+                 texture: str | None = None, nuisances: Nuisances | None = None, index: int = 0,
+                 seed: int | None = None, grey: bool = False) -> SyntheticScene:
+    """Draw and render one synthetic pair.
+
+    Parameters
+    ----------
+    preset : str or ScenePreset
+        A name from :data:`PRESETS` (``easy``, ``medium``, ``hard``, ``extreme``) or a preset.
+    rng : int, Generator or None
+        Source of every random choice. The same generator state gives the same pixels.
+    width, height : int
+        View size in pixels (both views), 32 to 8192.
+    texture : str, optional
+        A name from :data:`TEXTURES`; drawn at random by default.
+    nuisances : Nuisances, optional
+        Overrides the nuisances drawn from the preset.
+    index, seed : int
+        Recorded in the truth (see :func:`scene_seed`).
+    grey : bool
+        Return single-channel views (the committed CI suite is grey to stay small).
+
+    Returns
+    -------
+    SyntheticScene
+
+    Raises
+    ------
+    InvalidInputError
+        For an unknown preset or texture, or a size out of range.
+    """
+    import cv2
+
+    if isinstance(preset, str):
+        if preset not in PRESETS:
+            raise InvalidInputError(f"unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
+        preset = PRESETS[preset]
+    for name, v in (("width", width), ("height", height)):
+        if not isinstance(v, (int, np.integer)) or not 32 <= v <= 8192:
+            raise InvalidInputError(f"{name}: expected an integer from 32 to 8192, got {v!r}")
+    gen = np.random.default_rng(rng)
+    if seed is None:
+        seed = rng if isinstance(rng, (int, np.integer)) else 0
+    tex_name = texture if texture is not None else TEXTURES[int(gen.integers(len(TEXTURES)))]
+    tex = plane_texture(tex_name, gen)
+
+    f_a = width * gen.uniform(1.0, 1.4)
+    f_b = width * gen.uniform(1.0, 1.4)
+    K_a, K_b = _intrinsics(f_a, width, height), _intrinsics(f_b, width, height)
+    target = np.array([tex.shape[1] / 2, tex.shape[0] / 2, 0.0])
+    ex, ey, ez = np.eye(3)
+    for _attempt in range(100):
+        # Camera a: nearly frontal at the distance where one texture pixel is about one pixel.
+        dist_a = f_a * gen.uniform(0.9, 1.1)
+        tilt_a = math.radians(gen.uniform(0, preset.max_tilt / 4))
+        az_a = gen.uniform(0, 2 * math.pi)
+        C_a = target + dist_a * np.array([math.sin(tilt_a) * math.cos(az_a), math.sin(tilt_a) * math.sin(az_a),
+                                          -math.cos(tilt_a)])
+        R_aw, t_aw = _look_at(C_a, target, math.radians(gen.uniform(-5, 5)))
+        # Camera b: orbit the (slightly shifted) target with the preset's tilt, roll and scale.
+        shift = np.array([gen.uniform(-0.1, 0.1) * width, gen.uniform(-0.1, 0.1) * height, 0.0])
+        tilt_b = math.radians(gen.uniform(0, preset.max_tilt))
+        az_b = gen.uniform(0, 2 * math.pi)
+        lo, hi = np.log(preset.scale)
+        dist_b = dist_a * (f_b / f_a) * math.exp(gen.uniform(lo, hi))
+        C_b = target + shift + dist_b * np.array([math.sin(tilt_b) * math.cos(az_b),
+                                                  math.sin(tilt_b) * math.sin(az_b), -math.cos(tilt_b)])
+        roll_b = math.radians(gen.uniform(-preset.max_roll, preset.max_roll))
+        R_bw, t_bw = _look_at(C_b, target + shift, roll_b)
+        H_ta = _plane_to_image(K_a, R_aw, t_aw, np.zeros(3), ex, ey)
+        H_tb = _plane_to_image(K_b, R_bw, t_bw, np.zeros(3), ex, ey)
+        R_ba = R_bw @ R_aw.T
+        t_ba = t_bw - R_ba @ t_aw
+        n_a = R_aw @ ez
+        d_a = float(-n_a @ t_aw)
+        H = homography_from_plane(K_a, K_b, R_ba, t_ba, n_a, d_a)
+        if _in_front(H_ta, width, height) and _in_front(H_tb, width, height) and _overlap(H, width, height) >= 0.35:
+            break
+    else:  # pragma: no cover - the presets leave ample room
+        raise InvalidInputError(f"preset {preset.name!r}: could not draw a pair of cameras that overlap")
+
+    if nuisances is None:
+        nuisances = Nuisances(
+            gain=_draw(gen, preset.gain), gamma=_draw(gen, preset.gamma),
+            noise_sigma=_draw(gen, preset.noise_sigma), blur_sigma=_draw(gen, preset.blur_sigma),
+            jpeg_quality=_draw(gen, preset.jpeg_quality, integer=True),
+            occluders=_draw(gen, preset.occluders, integer=True),
+            second_plane=bool(gen.uniform() < preset.second_plane))
+
+    view_a = render_view(tex, H_ta, width, height)
+    view_b = render_view(tex, H_tb, width, height)
+
+    second = None
+    if nuisances.second_plane:
+        # A standing panel whose foot lies on the main plane near the target, leaning towards
+        # the cameras (negative world Z), with a texture of its own.
+        tex2 = load_texture(TEXTURES[int(gen.integers(len(TEXTURES)))])
+        for _attempt in range(20):
+            yaw = gen.uniform(0, 2 * math.pi)
+            u2 = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+            lean = math.radians(gen.uniform(20, 50))
+            v2 = math.cos(lean) * -ez + math.sin(lean) * np.cross(ez, u2)
+            panel_w, panel_h = width * gen.uniform(0.25, 0.4), height * gen.uniform(0.25, 0.4)
+            o2 = target + np.array([gen.uniform(-0.25, 0.25) * width, gen.uniform(-0.25, 0.25) * height, 0.0])
+            o2 = o2 - panel_w / 2 * u2
+            corners = [o2 + a * panel_w * u2 + b * panel_h * v2 for a in (0, 1) for b in (0, 1)]
+            # With all four corners in front of both cameras no ray meets the panel behind one.
+            if all((R @ c + t)[2] > 0 for R, t in ((R_aw, t_aw), (R_bw, t_bw)) for c in corners):
+                break
+        else:
+            nuisances = replace(nuisances, second_plane=False)
+    if nuisances.second_plane:
+        H2a = _plane_to_image(K_a, R_aw, t_aw, o2, u2, v2)
+        H2b = _plane_to_image(K_b, R_bw, t_bw, o2, u2, v2)
+        n2_a = R_aw @ np.cross(u2, v2)
+        d2_a = float(-n2_a @ (R_aw @ o2 + t_aw))
+        mask_tex = np.zeros(tex2.shape[:2], np.float32)
+        mask_tex[: int(panel_h), : int(panel_w)] = 255.0
+        for view, H2v in ((view_a, H2a), (view_b, H2b)):
+            m = render_view(mask_tex, H2v, width, height, border="zero") / 255.0
+            p = render_view(tex2, H2v, width, height)
+            view[:] = view * (1 - m[..., None]) + p * m[..., None]
+        second = {"H": homography_from_plane(K_a, K_b, R_ba, t_ba, n2_a, d2_a), "n_a": n2_a, "d_a": d2_a}
+
+    if nuisances.occluders:
+        patch_tex = load_texture(TEXTURES[int(gen.integers(len(TEXTURES)))])
+        _paste_occluders([view_a, view_b], patch_tex, nuisances.occluders, gen)
+
+    clean = replace(nuisances, gain=1.0, gamma=1.0, blur_sigma=0.0, jpeg_quality=0)
+    image_a = _degrade(view_a, gen, clean, photometric=False)
+    image_b = _degrade(view_b, gen, nuisances, photometric=True)
+    # OpenCV writes BGR; the textures are RGB.
+    image_a, image_b = image_a[..., ::-1].copy(), image_b[..., ::-1].copy()
+    if grey:
+        image_a = cv2.cvtColor(image_a, cv2.COLOR_BGR2GRAY)
+        image_b = cv2.cvtColor(image_b, cv2.COLOR_BGR2GRAY)
+    return SyntheticScene(image_a=image_a, image_b=image_b, H=H, K_a=K_a, K_b=K_b, R_ba=R_ba, t_ba=t_ba,
+                          n_a=n_a, d_a=d_a, nuisances=nuisances, preset=preset.name, texture=tex_name,
+                          seed=int(seed), index=int(index), second_plane=second)
+
+
+def parse_presets(spec: str) -> list[str]:
+    """``"easy,hard"`` -> ``["easy", "hard"]``; ``"all"`` -> every preset, easiest first.
+
+    Raises
+    ------
+    InvalidInputError
+        For an empty list or an unknown name.
+    """
+    names = list(PRESETS) if spec.strip() == "all" else [s.strip() for s in spec.split(",") if s.strip()]
+    if not names:
+        raise InvalidInputError(f"preset: expected a name or a comma-separated list, got {spec!r}")
+    unknown = [n for n in names if n not in PRESETS]
+    if unknown:
+        raise InvalidInputError(f"unknown preset {unknown[0]!r}; expected one of {', '.join(PRESETS)} or 'all'")
+    return names
+
+
+def iter_suite(count: int, presets: list[str], seed: int = 0, *, width: int = 640, height: int = 480,
+               grey: bool = False):
+    """Yield ``(pair_id, SyntheticScene)`` for a suite of ``count`` pairs cycling through ``presets``.
+
+    Pair ``i`` uses preset ``presets[i % len(presets)]`` and the generator ``scene_seed(seed, i)``,
+    so a pair does not depend on how many others are made. Ids are ``{preset}-{i:04d}``.
+
+    Raises
+    ------
+    InvalidInputError
+        For a count below 1 or an unknown preset.
+    """
+    if not isinstance(count, (int, np.integer)) or count < 1:
+        raise InvalidInputError(f"count: expected a positive integer, got {count!r}")
+    for name in presets:
+        if name not in PRESETS:
+            raise InvalidInputError(f"unknown preset {name!r}; expected one of {', '.join(PRESETS)}")
+    for i in range(int(count)):
+        name = presets[i % len(presets)]
+        scene = render_scene(name, rng=scene_seed(seed, i), width=width, height=height, index=i, seed=seed,
+                             grey=grey)
+        yield f"{name}-{i:04d}", scene

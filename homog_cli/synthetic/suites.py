@@ -1,0 +1,57 @@
+"""Suite writers: synthetic pairs, strips and grids written as image files, truth JSON and
+manifest rows (through :mod:`homog_cli.io`, which does the writing)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..io import SUITE_PNG_COMPRESSION, make_dir, write_image, write_json
+
+__all__ = ["write_synthetic_pair", "write_synthetic_views"]
+
+
+def write_synthetic_pair(out_dir, pair_id: str, scene) -> dict:
+    """Write one synthetic pair (:class:`~homog_cli.synthetic.SyntheticScene`) as
+    ``out_dir/pair_id/{a.png, b.png, truth.json}``; returns its manifest row (paths relative to
+    ``out_dir``).
+
+    Raises
+    ------
+    InvalidInputError
+        A folder that cannot be created or a file that cannot be written.
+    """
+    folder = make_dir(Path(out_dir) / pair_id)
+    write_image(folder / "a.png", scene.image_a, SUITE_PNG_COMPRESSION)
+    write_image(folder / "b.png", scene.image_b, SUITE_PNG_COMPRESSION)
+    write_json(folder / "truth.json", scene.to_dict())
+    return {"id": pair_id, "a": f"{pair_id}/a.png", "b": f"{pair_id}/b.png", "truth": f"{pair_id}/truth.json"}
+
+
+def write_synthetic_views(out_dir, scene_id: str, views) -> list[dict]:
+    """Write a strip or grid (:class:`~homog_cli.synthetic.SyntheticViews`) as
+    ``out_dir/scene_id/view{k}.png``, ``views.json`` (``{"reference": k, "views": [{"image", "H"}]}``,
+    each H mapping the view into the reference view) and one truth JSON per pair of neighbours in
+    the layout, ``pair{i}-{j}.json``; returns the manifest rows of those pairs.
+
+    Raises
+    ------
+    InvalidInputError
+        A folder that cannot be created or a file that cannot be written.
+    """
+    folder = make_dir(Path(out_dir) / scene_id)
+    names = views.names
+    for name, img in zip(names, views.images):
+        write_image(folder / name, img, SUITE_PNG_COMPRESSION)
+    write_json(folder / "views.json", views.to_dict())
+    rows = []
+    for i, j in views.neighbours():
+        # H(i -> j) = H(j -> ref)^-1 H(i -> ref)
+        H = np.linalg.inv(views.H_to_ref[j]) @ views.H_to_ref[i]
+        H = H / H[2, 2]
+        write_json(folder / f"pair{i}-{j}.json", {"H": H.tolist(), "convention": "x_b ~ H @ [x_a, y_a, 1]",
+                                                 "a": names[i], "b": names[j]})
+        rows.append({"id": f"{scene_id}-{i}-{j}", "a": f"{scene_id}/{names[i]}", "b": f"{scene_id}/{names[j]}",
+                     "truth": f"{scene_id}/pair{i}-{j}.json"})
+    return rows
