@@ -1,8 +1,8 @@
 """Robust estimation: our RANSAC around the 4-point solver, and OpenCV's estimators behind the same API.
 
 :func:`find_homography` validates and normalises the correspondences (Hartley), runs the compiled
-loop of :mod:`homog_cli._kernels` once (PROSAC or uniform sampling, sample screening, the 8x8
-minimal solver, MAGSAC++ or MSAC scoring with SPRT early exit, LO+ local optimisation on each new
+loop of :mod:`homog_cli._kernels` once (PROSAC or uniform sampling, sample screening, the
+minimal solver through projective bases, MAGSAC++ or MSAC scoring with SPRT early exit, LO+ local optimisation on each new
 best model, the adaptive stopping rule of Hartley & Zisserman), then refines the best model on its
 inliers (Levenberg-Marquardt on the transfer error) and recomputes the inlier mask from the
 returned ``H``: a point is an inlier exactly when its one-way transfer error under ``H`` is at
@@ -193,7 +193,9 @@ def find_homography(src, dst, *, threshold: float | None = None, confidence: flo
     confidence : float, default 0.999
         In (0, 1): probability that the stopping rule has drawn an all-inlier sample.
     max_iters : int, default 10000
-        At most this many minimal samples.
+        At most this many hypotheses: minimal samples that pass the screen (no collinear triple,
+        consistent orientation) and solve; screened-out samples are drawn on top, up to 100 x
+        ``max_iters`` in all (as OpenCV's USAC counts).
     scores : (N,) array, optional
         Match quality, higher is better (e.g. negative descriptor distance ratio). When given,
         sampling is PROSAC-ordered: the best matches are tried first.

@@ -75,15 +75,17 @@ def _similarity_normalise(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def solve_4pt(src, dst, *, check: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Minimal 4-point homography, vectorised over a batch of samples.
 
-    Solves the 8x8 linear system with ``h33 = 1``: each correspondence ``(u1, v1) -> (u2, v2)``
-    gives the rows ``[u1 v1 1 0 0 0 -u1 u2 -v1 u2 | u2]`` and ``[0 0 0 u1 v1 1 -u1 v2 -v1 v2 | v2]``.
+    Solved through the projective bases the four points define, as the estimator's loop does:
+    with ``P = [p1 p2 p3]`` (homogeneous source points as columns), ``c = adj(P) p4`` and the
+    same ``Q``, ``d`` for the destination points, ``H ~ Q diag(d_i / c_i) adj(P)`` (Hartley &
+    Zisserman, Sec. 2.3 and Exercise 2.4): no elimination and no ``h33 = 1`` assumption, so a true
+    homography with ``h33 = 0`` is solved too. Each sample is first brought to its own similarity
+    frame (centroid at 0, mean distance sqrt(2)) for conditioning.
 
     Parameters
     ----------
     src, dst : (B, 4, 2) or (4, 2) array
-        Sample points in a and b. For good conditioning pass Hartley-normalised coordinates
-        (the robust loop does); ``h33 = 1`` fails for a true homography that sends the origin
-        to infinity, which normalised coordinates make vanishingly rare.
+        Sample points in a and b, px or any units.
     check : bool
         Screen samples with :func:`sample_is_valid` first (collinear triples, repeated points,
         inconsistent orientation).

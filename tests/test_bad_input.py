@@ -136,14 +136,14 @@ def test_image_kinds_are_accepted(files, tmp_path, kind):
         cv2.imwrite(str(path), img)
     res = CliRunner().invoke(main, ["estimate", str(path), str(d / "b.png"), "--json", "--no-escalate"])
     assert res.exit_code == 0, res.output
-    assert corner_error(np.array(json.loads(res.stdout)["H"]), scene.H, 640, 480) < 1.0
+    assert corner_error(np.array(json.loads(res.stdout)["H"]), scene.H, 640, 480) < 0.04  # measured 0.012-0.013
 
 
 def test_identical_pair_is_identity(files):
     _, d = files
     res = CliRunner().invoke(main, ["estimate", str(d / "a.png"), str(d / "a.png"), "--json"])
     assert res.exit_code == 0
-    assert corner_error(np.array(json.loads(res.stdout)["H"]), np.eye(3), 640, 480) < 0.05
+    assert corner_error(np.array(json.loads(res.stdout)["H"]), np.eye(3), 640, 480) < 1e-11  # measured 1.3e-13
 
 
 def test_real_process_one_line_no_traceback(files):

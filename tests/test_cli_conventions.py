@@ -34,7 +34,7 @@ def test_estimate_output_follows_the_extension_and_dash_is_stdout(pair, tmp_path
         assert res.exit_code == 0, res.output
         H = (np.array(json.loads(out.read_text())["H"]) if ext == "json" else
              np.loadtxt(out) if ext == "txt" else np.load(out, allow_pickle=False))
-        assert H.shape == (3, 3) and corner_error(H, truth, 640, 480) < 0.3
+        assert H.shape == (3, 3) and corner_error(H, truth, 640, 480) < 0.03  # measured 0.0094
     assert not (tmp_path / "-").exists()
     res = CliRunner().invoke(main, ["estimate", a, b, "--no-escalate", "-o", "-"])
     assert res.exit_code == 0 and json.loads(res.stdout)["verdict"] == "ok"  # stdout is only the JSON
@@ -73,7 +73,7 @@ def test_match_npy_feeds_fit(pair, tmp_path):
     assert arr.ndim == 2 and arr.shape[1] == 5 and arr.dtype == np.float64
     res = CliRunner().invoke(main, ["fit", str(m), "--json"])
     assert res.exit_code == 0, res.output
-    assert corner_error(np.array(json.loads(res.stdout)["H"]), truth, 640, 480) < 1.0
+    assert corner_error(np.array(json.loads(res.stdout)["H"]), truth, 640, 480) < 0.15  # measured 0.047
     tsv = tmp_path / "m.tsv"
     assert CliRunner().invoke(main, ["match", a, b, "-o", str(tsv)]).exit_code == 0
     assert "\t" in tsv.read_text().splitlines()[0]

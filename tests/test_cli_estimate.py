@@ -37,7 +37,7 @@ def test_estimate_json_and_artefacts(pair_files, tmp_path):
     assert res.exit_code == 0, res.output
     d = json.loads(res.stdout)  # stdout is pure JSON
     assert d == json.loads((tmp_path / "r.json").read_text())
-    assert corner_error(np.array(d["H"]), scene.H, 640, 480) < 0.5
+    assert corner_error(np.array(d["H"]), scene.H, 640, 480) < 0.04  # measured 0.0128
     assert d["verdict"] == "ok" and d["config"]["robust"]["threshold"] == 3.0 and d["seed"] == 0
     for p in outs.values():
         img = cv2.imread(str(p))
@@ -109,7 +109,7 @@ def test_match_writes_the_csv_fit_reads(pair_files, tmp_path):
     assert res.exit_code == 0, res.output
     assert csv.read_text().splitlines()[0] == "x_a,y_a,x_b,y_b,score"
     res = CliRunner().invoke(main, ["fit", str(csv), "--json"])
-    assert corner_error(np.array(json.loads(res.stdout)["H"]), scene.H, 640, 480) < 1.0
+    assert corner_error(np.array(json.loads(res.stdout)["H"]), scene.H, 640, 480) < 0.3  # measured 0.101
 
 
 def test_demo(tmp_path):
@@ -119,6 +119,6 @@ def test_demo(tmp_path):
     for name in ("a.png", "b.png", "overlay.png", "stitched.png", "result.json"):
         assert (out / name).stat().st_size > 0
     d = json.loads((out / "result.json").read_text())
-    assert d["corner_error"] < 1.0 and d["verdict"] == "ok"
+    assert d["corner_error"] < 0.07 and d["verdict"] == "ok"  # measured 0.021
     pano = cv2.imread(str(out / "stitched.png"), cv2.IMREAD_UNCHANGED)
     assert pano.shape[2] == 4 and (pano[..., 3] == 255).mean() > 0.3

@@ -34,7 +34,7 @@ def test_fit_json_stdout_is_pure_json(matches):
     res = CliRunner().invoke(main, ["fit", str(path), "--json", "--seed", "4"])
     assert res.exit_code == 0, res.output
     d = json.loads(res.stdout)
-    assert corner_error(np.array(d["H"]), H, 640, 480) < 1.0
+    assert corner_error(np.array(d["H"]), H, 640, 480) < 0.25  # measured 0.077
     assert d["n_points"] == 200 and d["n_inliers"] >= 135 and d["seed"] == 4
     assert d["config"]["robust"]["threshold"] == 3.0
 
@@ -53,7 +53,7 @@ def test_fit_output_file_tsv_npy_and_stdin(matches, tmp_path):
     for arg, inp in ((str(tsv), None), (str(npy), None), ("-", path.read_text())):
         res = CliRunner().invoke(main, ["fit", arg, "--json"], input=inp)
         assert res.exit_code == 0, res.output
-        assert corner_error(np.array(json.loads(res.stdout)["H"]), H, 640, 480) < 1.0
+        assert corner_error(np.array(json.loads(res.stdout)["H"]), H, 640, 480) < 0.25  # measured 0.077
 
 
 def test_fit_same_seed_same_json_apart_from_timings(matches):

@@ -95,7 +95,7 @@ def test_downscaled_detection_maps_keypoints_back_exactly():
     cfg = Config(features=FeatureConfig(max_size=640), pipeline=PipelineConfig(escalate=False, track=False))
     pair = align_pair(small_a, big.image_b, cfg)
     H_expected = big.H @ pixel_scale(2.0)  # small a -> big a -> big b
-    assert corner_error(pair.H, H_expected, 640, 480) < 0.3
+    assert corner_error(pair.H, H_expected, 640, 480) < 0.45  # measured 0.154
 
 
 def test_input_kinds(medium_scene):
@@ -126,7 +126,7 @@ def test_alpha_masks_detection(medium_scene):
 
 def test_identical_pair_gives_identity(medium_scene):
     pair = align_pair(medium_scene.image_a, medium_scene.image_a)
-    assert corner_error(pair.H, np.eye(3), *medium_scene.size) < 0.05
+    assert corner_error(pair.H, np.eye(3), *medium_scene.size) < 1e-11  # measured 7.6e-14
 
 
 def test_textureless_pair_raises_with_counts():

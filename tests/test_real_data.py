@@ -23,7 +23,7 @@ def _pairs():
     return json.loads(manifest.read_text())["pairs"]
 
 
-def test_homog_solves_at_least_as_many_real_pairs_as_plain_opencv():
+def test_homog_solves_more_real_pairs_than_plain_opencv():
     rows = []
     for p in _pairs():
         a = read_image(REAL_DATA / p["a"])
@@ -41,7 +41,8 @@ def test_homog_solves_at_least_as_many_real_pairs_as_plain_opencv():
     base = sum(r[3] < SOLVED_PX for r in rows)
     table = "\n".join(f"{a} -> {b}: homog {e1:.2f} px, opencv {e2:.2f} px" for a, b, e1, e2 in rows)
     print(f"\nsolved under {SOLVED_PX} px: homog {ours}/20, plain OpenCV {base}/20\n{table}")
-    assert ours >= base, table
+    # The README's claim: 17 of 20 under 3 px against the plain pipeline's 13 (measured 17 and 13).
+    assert ours >= 17 and ours >= base + 3, table
     # No pair that the baseline solves may be lost.
     lost = [(a, b) for a, b, e1, e2 in rows if e2 < SOLVED_PX and not e1 < SOLVED_PX]
     assert not lost, lost

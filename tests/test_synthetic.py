@@ -19,7 +19,7 @@ def test_independent_estimate_agrees_with_truth_on_easy_scenes():
         H = plain_opencv_pipeline(scene.image_a, scene.image_b, threshold=1.0, confidence=0.9999)
         errs.append(corner_error(H, scene.H, *scene.size))
     # A half-pixel slip in the renderer shows up as >= 0.5 px here.
-    assert np.median(errs) < 0.5, errs
+    assert np.median(errs) < 0.27, errs  # measured median 0.089 (0.03-0.20)
 
 
 def test_render_view_is_exact_on_a_linear_ramp():
