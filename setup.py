@@ -1,28 +1,52 @@
-"""Builds the estimator's kernels ahead of time (see homog_cli/_native.py); everything else is in
-pyproject.toml. Without a C compiler the install still succeeds and numba compiles the kernels on
-first use instead; HOMOG_NO_AOT=1 skips the build on purpose."""
+"""Builds the estimator's compiled kernels (``homog_cli/_kernels.pyx``, Cython); everything else is
+in pyproject.toml.
 
+Portable by default: the compiler's baseline for the target (x86-64 without AVX), so that a wheel
+or pip's cache reused on another machine runs there. ``HOMOG_NATIVE=1`` tunes the build for the
+building machine (``-march=native``; measured gain in README "Compiled kernels"). Without a C
+compiler the build stops at once with one line saying what to install.
+"""
+
+import hashlib
 import os
+import shlex
+import shutil
 import sys
+import sysconfig
+from pathlib import Path
 
-from setuptools import setup
+from setuptools import Extension, setup
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-
-def ext_modules():
-    if os.environ.get("HOMOG_NO_AOT"):
-        return []
-    try:
-        from homog_cli._native import build_extension
-
-        return [build_extension()]
-    except Exception as exc:  # noqa: BLE001 - e.g. numba.pycc finds no C compiler: install without it
-        print(f"homog: not compiling the kernels ahead of time ({exc.__class__.__name__}: "
-              f"{str(exc).splitlines()[0] if str(exc) else ''}); numba compiles them on first use instead",
-              file=sys.stderr)
-        return []
+HERE = Path(__file__).resolve().parent
+SOURCE = HERE / "homog_cli" / "_kernels.pyx"
 
 
-if __name__ == "__main__":  # as setuptools runs it; a test imports ext_modules() alone
-    setup(ext_modules=ext_modules())
+def _compiler() -> str:
+    """The C compiler the build will call (``$CC``, else Python's own), or exit naming what to
+    install."""
+    cc = os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc"
+    exe = shlex.split(cc)[0] if cc.strip() else "cc"
+    if shutil.which(exe) is None:
+        sys.exit(f"homog: building the compiled kernels needs a C compiler, and {exe!r} was not found: install one "
+                 "(Debian/Ubuntu: apt-get install gcc; Fedora: dnf install gcc; macOS: xcode-select --install), "
+                 "or set CC to one")
+    return exe
+
+
+def extensions() -> list:
+    from Cython.Build import cythonize
+
+    digest = hashlib.sha256(SOURCE.read_bytes()).hexdigest()
+    flags = ["-O3"]
+    if os.environ.get("HOMOG_NATIVE") == "1":
+        flags.append("-march=native")
+    ext = Extension("homog_cli._kernels", [str(SOURCE.relative_to(HERE))],
+                    define_macros=[("HOMOG_SOURCE_DIGEST", f'"{digest}"'),
+                                   ("NPY_NO_DEPRECATED_API", "NPY_1_7_API_VERSION")],
+                    extra_compile_args=flags)
+    return cythonize([ext], language_level=3, quiet=True)
+
+
+if __name__ == "__main__":  # as setuptools runs it
+    _compiler()
+    setup(ext_modules=extensions())

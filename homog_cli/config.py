@@ -102,11 +102,15 @@ class RobustConfig:
         Final Levenberg-Marquardt refinement on the inliers.
     method : str
         ``"homog"`` or one of OpenCV's estimators (:data:`METHODS`).
+    rival_max_inliers, rival_fraction : int, float
+        While the best model has fewer than ``rival_max_inliers`` inliers (thin support), the loop
+        scores in full every hypothesis that could reach ``rival_fraction`` of the best score, and
+        keeps the best one most of whose inliers are not the best's: a repeated structure or a
+        second plane can then explain the matches as well.
     rival_support, rival_distance : float
-        A second model is reported as a rival (and the verdict becomes ``suspect``) when its support
+        Such a model is reported as a rival (and the verdict becomes ``suspect``) when its support
         reaches ``rival_support`` of the result's and its corners lie more than ``rival_distance``
-        thresholds away: a repeated structure or a second plane explains the matches as well
-        (:attr:`homog_cli.robust.RobustResult.rival`).
+        thresholds away (:attr:`homog_cli.robust.RobustResult.rival`).
     """
 
     threshold: float = 3.0
@@ -119,6 +123,8 @@ class RobustConfig:
     sprt: bool = True
     refine: bool = True
     method: str = "homog"
+    rival_max_inliers: int = 50
+    rival_fraction: float = 0.7
     rival_support: float = 0.8
     rival_distance: float = 2.0
 
@@ -132,6 +138,8 @@ class RobustConfig:
         _num(self, "score_radius", 1.0, 10.0)
         _bool(self, "sprt", "refine")
         _choice(self, "method", METHODS)
+        _int(self, "rival_max_inliers", 0, 10**9)
+        _num(self, "rival_fraction", 0.0, 1.0)
         _num(self, "rival_support", 0.0, 1.0, lo_open=True)
         _num(self, "rival_distance", 0.0, 1e6)
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import SCHEMA_VERSION, __version__
-from ._native import MODEL_AFFINE, MODEL_HOMOGRAPHY, SCORE_MAGSAC, SCORE_MSAC, is_ahead_of_time, kernels
+from . import _kernels as K
 from .config import METHODS, RobustConfig
 from .errors import EstimationError, InvalidInputError
 from .geometry import (
@@ -34,6 +34,10 @@ from .geometry import (
 )
 
 __all__ = ["RobustResult", "find_homography", "find_affine", "adaptive_iterations", "reweight"]
+
+# The compiled loop's model and score kinds (homog_cli/_kernels.pyx).
+MODEL_HOMOGRAPHY, MODEL_AFFINE = 0, 1
+SCORE_MSAC, SCORE_MAGSAC = 0, 1
 
 
 @dataclass(frozen=True)
@@ -136,13 +140,7 @@ def adaptive_iterations(inlier_ratio: float, confidence: float = 0.99, sample_si
 
     ``N = log(1 - p) / log(1 - w^s)`` (Hartley & Zisserman, eq. 4.18 and Table 4.3), rounded up.
     """
-    _adaptive = kernels().adaptive_iterations
-
-    if not 0 <= inlier_ratio <= 1:
-        raise InvalidInputError(f"inlier_ratio: expected a value in [0, 1], got {inlier_ratio}")
-    if not 0 < confidence < 1:
-        raise InvalidInputError(f"confidence: expected a value in (0, 1), got {confidence}")
-    return int(_adaptive(float(inlier_ratio), int(sample_size), float(confidence), 0.0, int(max_iters)))
+    return int(K.adaptive_iterations(inlier_ratio, sample_size, confidence, 0.0, max_iters))
 
 
 def _seed_from(rng) -> tuple[int, int | None]:
@@ -251,37 +249,6 @@ def find_affine(src, dst, *, threshold: float | None = None, confidence: float |
     return _estimate(src, dst, cfg, scores=scores, rng=rng, image_size=None, kind="affine")
 
 
-def preload():
-    """Load the just-in-time build of the estimator in a background thread; returns the (started)
-    thread, or None when there is nothing to load (the ahead-of-time build, see
-    :mod:`homog_cli._native`).
-
-    Without the ahead-of-time build a new process pays about 0.6 s to import numba and load the
-    cached kernels on its first estimate, nearly all of it Python holding the GIL, while feature
-    detection (OpenCV) releases it: a command that starts this before reading its images overlaps
-    the two. The warm-up is one tiny, fixed estimate of each kind (same argument types as real
-    calls, so the same compiled versions load); it touches no caller's state and no random
-    stream, so results do not change.
-    """
-    if is_ahead_of_time():
-        return None
-    import threading
-
-    def run():
-        pts = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 80.0], [0.0, 80.0], [50.0, 30.0], [20.0, 60.0],
-                        [70.0, 10.0], [90.0, 50.0]])
-        dst = pts * 1.01 + 3.0
-        try:
-            find_homography(pts, dst, rng=0, image_size=(100, 80))
-            find_homography(pts, dst, rng=0, scores=np.arange(8.0), image_size=(100, 80))
-        except Exception:  # noqa: BLE001 - a warm-up must never break the command; the real call reports
-            pass
-
-    thread = threading.Thread(target=run, name="homog-preload", daemon=True)
-    thread.start()
-    return thread
-
-
 def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str) -> RobustResult:
     t0 = time.perf_counter()
     src, dst = check_point_pairs(src, dst)
@@ -307,8 +274,6 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
         t_loop = time.perf_counter()
         t_refine = t_loop
     else:
-        K = kernels()
-
         Ta, xs, Tb, xd = K.normalise_pair(src, dst)  # one compiled pass over both sets
         if not (Ta[2, 2] and Tb[2, 2]):
             hartley_normalization(src if not Ta[2, 2] else dst)  # raises, naming the cause
@@ -322,10 +287,9 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
         model = MODEL_HOMOGRAPHY if kind == "homography" else MODEL_AFFINE
         score_kind = SCORE_MAGSAC if cfg.score == "magsac" else SCORE_MSAC
         Mn, score, n_inl, iters, n_lo, n_degen, n_rej, rival_n, rival_score = K.ransac_loop(
-            model, np.ascontiguousarray(xs), np.ascontiguousarray(xd), float(thr_n),
-            float(thr_n * cfg.score_radius), score_kind,
-            float(cfg.confidence), int(cfg.max_iters), int(min(cfg.min_iters, cfg.max_iters)),
-            scores is not None, seed32, int(cfg.local_optimisation), bool(cfg.sprt))
+            model, xs, xd, float(thr_n), float(thr_n * cfg.score_radius), score_kind, cfg.confidence, cfg.max_iters,
+            min(cfg.min_iters, cfg.max_iters), scores is not None, seed32, cfg.local_optimisation, cfg.sprt,
+            cfg.rival_max_inliers, cfg.rival_fraction)
         t_loop = time.perf_counter()
         stats = dict(iterations=int(iters), local_optimisations=int(n_lo), degenerate_samples=int(n_degen),
                      rejected_models=int(n_rej), score=float(score))
@@ -337,14 +301,14 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
         Mn = _polish(Mn, xs, xd, thr_n, cfg, kind)
         H = np.linalg.inv(Tb) @ Mn @ Ta
         if rival_score > 0:
-            H_rival = np.linalg.inv(Tb) @ _polish(rival_n.copy(), xs, xd, thr_n, cfg, kind) @ Ta
+            H_rival = np.linalg.inv(Tb) @ _polish(rival_n, xs, xd, thr_n, cfg, kind) @ Ta
         t_refine = time.perf_counter()
         detail = {}
 
     H = normalize_homography(H)
     if kind == "affine":
         H = H / H[2, 2]
-    residuals = kernels().transfer_errors(H, src, dst)
+    residuals = K.transfer_errors(H, src, dst)
     inliers = residuals <= cfg.threshold
     n_inl = int(inliers.sum())
     need = min(n, m + 1)
@@ -417,7 +381,6 @@ def reweight(result: RobustResult, src, dst, cutoff: float, *, steps: int = 3) -
         raise InvalidInputError(f"steps: expected an integer >= 1, got {steps!r}")
     t0 = time.perf_counter()
     src, dst = check_point_pairs(src, dst)
-    K = kernels()
     # One normalisation for every step: each is then one compiled weighted Levenberg-Marquardt
     # fit (refine_homography's, without its per-call checks: 1.6 -> 0.9 ms on 2000 tracks).
     Ta, xs, Tb, xd = K.normalise_pair(src, dst)
@@ -431,7 +394,7 @@ def reweight(result: RobustResult, src, dst, cutoff: float, *, steps: int = 3) -
         w = (1.0 - np.minimum(e / cutoff, 1.0) ** 2) ** 2  # 0 from the cutoff on
         if np.count_nonzero(w) < 5:
             return result
-        K.refine_transfer(xs, xd, w, M, REWEIGHT_ITERS)
+        M, _ = K.refine_transfer(xs, xd, w, M, REWEIGHT_ITERS)
         if not np.isfinite(M).all():
             return result
         H = normalize_homography(np.linalg.inv(Tb) @ M @ Ta)
@@ -457,7 +420,7 @@ def _rival(H, H_rival, src, dst, n_inl: int, region: tuple, cfg: RobustConfig) -
     from .geometry import corner_error
 
     H_rival = normalize_homography(H_rival)
-    support = int((kernels().transfer_errors(H_rival, src, dst) <= cfg.threshold).sum())
+    support = int((K.transfer_errors(H_rival, src, dst) <= cfg.threshold).sum())
     if support < cfg.rival_support * n_inl:
         return None
     dist = corner_error(H_rival, H, *region)
@@ -481,12 +444,11 @@ def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: R
     """Final refinement in normalised coordinates (see :func:`homog_cli._kernels.polish`)."""
     if not cfg.refine or kind != "homography":
         return Mn
-    K = kernels()
 
     def support(M):
         return int(K.support(xs, xd, M, float(thr_n)))
 
-    wide = K.polish(xs, xd, Mn.copy(), float(thr_n), float(thr_n * cfg.score_radius), POLISH_ROUNDS, POLISH_ITERS)
+    wide = K.polish(xs, xd, Mn, thr_n, thr_n * cfg.score_radius, POLISH_ROUNDS, POLISH_ITERS)
     s_wide = support(wide)
     n = xs.shape[0]
     if s_wide >= _WIDE_KEEPS * n or n - s_wide <= _WIDE_SLACK:
@@ -494,7 +456,7 @@ def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: R
         # one reaches, so it is not computed (the same result; at low outlier ratios it halves
         # the final refinement).
         return wide
-    tight = K.polish(xs, xd, Mn.copy(), float(thr_n), float(thr_n), POLISH_ROUNDS, POLISH_ITERS)
+    tight = K.polish(xs, xd, Mn, thr_n, thr_n, POLISH_ROUNDS, POLISH_ITERS)
     # Two fits from the loop's model: out to a noise-adaptive radius (the accurate one when the
     # noise is large: it trades a few points at the threshold for the many beyond it, keeping
     # >= 86% of the consensus on bench_estimator's scenes up to sigma = 2 px), and within the

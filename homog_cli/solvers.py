@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._native import kernels
+from . import _kernels as K
 from .errors import EstimationError, InvalidInputError
 from .geometry import (
     check_homography,
@@ -48,16 +48,12 @@ def sample_is_valid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     outlier or straddles the horizon (Chum and Matas; the same test as OpenCV's USAC sample check).
     Three points are collinear when the sine of their angle is at most 1e-6.
     """
-    K = kernels()
-
-    src = np.ascontiguousarray(src, dtype=np.float64)
-    dst = np.ascontiguousarray(dst, dtype=np.float64)
+    src = np.asarray(src)
+    dst = np.asarray(dst)
     if src.shape != dst.shape or src.ndim != 3 or src.shape[1:] != (4, 2):
         raise InvalidInputError(f"sample_is_valid: expected src and dst of shape (B, 4, 2), got {src.shape} and "
                                 f"{dst.shape}")
-    ok = np.zeros(src.shape[0], bool)
-    K.screen_4pt_batch(src, dst, ok)
-    return ok
+    return K.screen_4pt_batch(src, dst)
 
 
 def _similarity_normalise(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -105,8 +101,6 @@ def solve_4pt(src, dst, *, check: bool = True) -> tuple[np.ndarray, np.ndarray]:
         src, dst = src[None], dst[None]
     if src.shape != dst.shape or src.ndim != 3 or src.shape[1:] != (4, 2):
         raise InvalidInputError(f"solve_4pt: expected src and dst of shape (B, 4, 2), got {src.shape} and {dst.shape}")
-    K = kernels()
-
     B = src.shape[0]
     finite = np.isfinite(src).all((1, 2)) & np.isfinite(dst).all((1, 2))
     # Each sample is brought to its own similarity frame (centroid at 0, mean distance sqrt(2))
@@ -118,9 +112,7 @@ def solve_4pt(src, dst, *, check: bool = True) -> tuple[np.ndarray, np.ndarray]:
     usable = finite & np.isfinite(s).all((1, 2)) & np.isfinite(d).all((1, 2))
     s[~usable] = 0.0
     d[~usable] = 0.0
-    M = np.zeros((B, 3, 3))
-    ok = np.zeros(B, bool)
-    K.solve_4pt_batch(np.ascontiguousarray(s), np.ascontiguousarray(d), bool(check), M, ok)
+    M, ok = K.solve_4pt_batch(s, d, bool(check))
     valid = ok & usable
     H = np.full((B, 3, 3), np.nan)
     idx = np.flatnonzero(valid)
@@ -164,8 +156,6 @@ def dlt(src, dst, weights=None) -> np.ndarray:
     ----------
     Hartley & Zisserman, 2nd ed., Alg. 4.2.
     """
-    K = kernels()
-
     src, dst = check_point_pairs(src, dst, min_count=4)
     w = np.ones(src.shape[0])
     if weights is not None:
@@ -178,10 +168,10 @@ def dlt(src, dst, weights=None) -> np.ndarray:
         src, dst, w = src[keep], dst[keep], w[keep] / w.max()
     Ta, xs = hartley_normalization(src)
     Tb, xd = hartley_normalization(dst)
-    Hn = np.zeros((3, 3))
     # With a unique solution the null space is one-dimensional: the second-smallest eigenvalue of
     # the normal matrix stays well above zero. Collinear or coincident data leave it near zero.
-    if not K.dlt_fit(np.ascontiguousarray(xs), np.ascontiguousarray(xd), np.ascontiguousarray(w), Hn):
+    Hn = K.dlt_fit(xs, xd, w)
+    if Hn is None:
         raise EstimationError("degenerate points: the homography is not unique (collinear or coincident)",
                               n_points=src.shape[0])
     H = np.linalg.inv(Tb) @ Hn @ Ta
@@ -301,13 +291,10 @@ def refine_homography(H, src, dst, *, weights=None, loss: str = "transfer", max_
     Ta, xs = hartley_normalization(src)
     Tb, xd = hartley_normalization(dst)
     if loss == "transfer":
-        K = kernels()
-
         M = Tb @ H @ np.linalg.inv(Ta)
         M /= np.linalg.norm(M)
         w = np.ones(src.shape[0]) if sw is None else sw**2
-        K.refine_transfer(np.ascontiguousarray(xs), np.ascontiguousarray(xd), np.ascontiguousarray(w), M,
-                          int(max_iters))
+        M, _ = K.refine_transfer(xs, xd, w, M, int(max_iters))
         return normalize_homography(np.linalg.inv(Tb) @ M @ Ta)
     # The symmetric cost, in numpy: the estimator never uses it, so there is no compiled twin.
     return _refine_numpy(H, xs, xd, Ta, Tb, sw, loss, int(max_iters))
@@ -414,14 +401,11 @@ def normalised_corner_covariance(H, Ta, xs, Tb, xd, width: float, height: float,
     """:func:`corner_covariance` (px^2, NaN when singular) from points already normalised by the
     similarities ``Ta`` and ``Tb`` (any: first-order propagation does not depend on which), as the
     estimator has them; no checks."""
-    K = kernels()
-
     M = Tb @ H @ np.linalg.inv(Ta)
-    cn = np.ascontiguousarray(image_corners(width, height) @ Ta[:2, :2].T + Ta[:2, 2])
+    cn = image_corners(width, height) @ Ta[:2, :2].T + Ta[:2, 2]
     s_b = Tb[0, 0]
     sigma2 = -1.0 if sigma is None else float(sigma * s_b) ** 2
-    cov = K.corner_covariance(np.ascontiguousarray(xs), np.ascontiguousarray(xd), np.ones(xs.shape[0]), M, cn,
-                              sigma2)
+    cov = K.corner_covariance(xs, xd, np.ones(xs.shape[0]), M, cn, sigma2)
     # Residuals and corner positions are both in b's normalised units.
     return cov / s_b**2
 

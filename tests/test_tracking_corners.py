@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from homog_cli._native import kernels
+from homog_cli import _kernels
 from homog_cli.config import Config, FeatureConfig, PipelineConfig
 from homog_cli.features import corner_candidates, pick_corners, to_grey
 from homog_cli.geometry import corner_error
@@ -23,7 +23,7 @@ def scene():
 def test_spaced_subset_is_the_greedy_rule(rng):
     pts = rng.uniform(0, 300, (3000, 2))
     for d, most in ((7.0, 10_000), (7.0, 150), (0.5, 10_000)):
-        keep = kernels().spaced_subset(pts, d, most)
+        keep = _kernels.spaced_subset(pts, d, most)
         kept = pts[keep]
         assert len(keep) <= most and np.all(np.diff(keep) > 0)  # in the given order
         gaps = np.hypot(*(kept[:, None] - kept[None]).transpose(2, 0, 1)) + np.eye(len(kept)) * 1e9
@@ -35,7 +35,7 @@ def test_spaced_subset_is_the_greedy_rule(rng):
                 assert np.hypot(*(earlier - pts[i]).T).min() < d
     # A bounding box that would need too many cells: the grid coarsens, the rule holds.
     far = np.array([[0.0, 0.0], [1e7, 1e7], [1.0, 0.0], [1e7, 1e7 + 0.5], [3.0, 0.0]])
-    assert kernels().spaced_subset(far, 2.0, 10).tolist() == [0, 1, 4]
+    assert _kernels.spaced_subset(far, 2.0, 10).tolist() == [0, 1, 4]
 
 
 def test_candidates_and_picking_are_good_features_to_track(scene):

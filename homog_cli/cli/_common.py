@@ -156,9 +156,14 @@ class HomogGroup(click.Group):
 def _print_version(ctx, param, value):
     if not value or ctx.resilient_parsing:
         return
-    from .._native import describe
-
-    click.echo(f"homog, version {__version__}\nkernels: {describe()}")
+    try:
+        from .._kernels import BUILD
+    except ImportError as exc:  # a checkout whose kernels are stale or were never built
+        kernels = f"not loadable ({exc})"
+    else:
+        kernels = (f"compiled (Cython {BUILD['cython']}, {BUILD['compiler']}; {BUILD['instructions']}; "
+                   f"from _kernels.pyx {BUILD['source_sha256'][:12]})")
+    click.echo(f"homog, version {__version__}\nkernels: {kernels}")
     ctx.exit()
 
 
@@ -211,15 +216,6 @@ def write_image_output(path, image) -> None:
         stream.flush()
     else:
         write_image(path, image)
-
-
-def preload_estimator(cfg) -> None:
-    """Start loading the compiled estimator (:func:`homog_cli.robust.preload`) when the config
-    uses it, so that it loads while the command reads its images and detects their features."""
-    if cfg.robust.method == "homog":
-        from ..robust import preload
-
-        preload()
 
 
 def format_H(H) -> str:

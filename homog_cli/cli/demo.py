@@ -7,21 +7,6 @@ import click
 from ._common import _correspondences, handle_errors, main
 
 
-def _note_cold_cache() -> None:
-    """Say so on stderr when the estimator's kernels were not built at install time and numba has
-    not compiled them yet (the first run pays ~20-60 s)."""
-    from pathlib import Path
-
-    from .._native import is_ahead_of_time
-
-    if is_ahead_of_time():
-        return
-    cache = Path(__file__).resolve().parent.parent / "__pycache__"
-    if not any(cache.glob("_kernels.ransac_loop-*.nbi")):
-        click.echo("homog: compiling the estimator's kernels once (20-60 s); later runs load them from the cache",
-                   err=True)
-
-
 @main.command()
 @click.option("-o", "--output", "out_dir", default="homog-demo", show_default=True, type=click.Path(),
               help="Folder for the demo's outputs.")
@@ -43,7 +28,6 @@ def demo(out_dir, preset, seed):
 
     t0 = time.perf_counter()
     out = check_output_dir(out_dir)
-    _note_cold_cache()
     scene = render_scene(preset, rng=scene_seed(seed, 0), seed=seed)
     pair = align_pair(scene.image_a, scene.image_b, Config(), rng=seed)
     err = corner_error(pair.H, scene.H, *scene.size)

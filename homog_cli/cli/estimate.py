@@ -11,7 +11,6 @@ from ._common import (
     format_H,
     log,
     main,
-    preload_estimator,
     write_or_print_json,
 )
 from .options import FEATURES, PIPELINE, READING, ROBUST, configured, json_option, overlay_mode_option
@@ -57,7 +56,6 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
 
     check_result_path(output)
     _check_outputs(draw_matches, overlay_path, warped)
-    preload_estimator(cfg)
     la = load_image(image_a, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
     lb = load_image(image_b, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
     a, b = la.pixels, lb.pixels

@@ -9,7 +9,6 @@ from ._common import (
     _Progress,
     log,
     main,
-    preload_estimator,
     write_image_output,
     write_or_print_json,
 )
@@ -55,7 +54,6 @@ def stitch(images, output, ref, partial, as_json, report, workers, scheduler, cf
             reference = int(ref)
         else:
             raise InvalidInputError(f"--ref: {ref!r} is neither one of the images nor an index below {len(images)}")
-    preload_estimator(cfg)
     loaded = load_images(images, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
     pics = [li.pixels for li in loaded]
     n = len(pics)

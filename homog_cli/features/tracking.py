@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._native import kernels
+from .. import _kernels
 from ..geometry import apply_homography, translation
 
 __all__ = ["Corners", "corner_candidates", "pick_corners", "refine_matches", "track", "CORNER_QUALITY",
@@ -203,7 +203,7 @@ def pick_corners(corners: Corners, region: np.ndarray, max_points: int, min_dist
         return np.zeros((0, 2))
     resp = corners.response[inside]
     cand = p[inside][resp > quality * resp[0]]  # resp is decreasing: resp[0] is the strongest inside
-    keep = kernels().spaced_subset(np.ascontiguousarray(cand), float(min_distance), int(max_points))
+    keep = _kernels.spaced_subset(cand, float(min_distance), int(max_points))
     return cand[keep]
 
 
