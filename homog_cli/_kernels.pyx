@@ -54,10 +54,13 @@ cdef double MAGSAC_K = 3.034854258770293
 cdef double SQRT_PI = 1.7724538509055159
 cdef double SQRT_PI_2 = 0.88622692545275794
 
-# SPRT (Chum & Matas 2008): the cost of a hypothesis in units of one point check. The bases solver
-# and the inline sampler made a hypothesis cheap: about 80 point checks with its screened draws;
-# 200 before, which left the 90%-outlier cells 5% slower with the same successes.
-cdef double SPRT_T_MODEL = 100.0
+# SPRT (Chum & Matas 2008): the cost of a hypothesis in units of one point check, which sets Wald's
+# threshold. Measured on bench_estimator's 90%-outlier band (10 trials a cell, time against
+# USAC_MAGSAC, success at 3 px): 100 gave 1.78x and 0.79, 50 1.71x and 0.79, 30 1.57x and 0.80, 20
+# 1.51x and 0.78, 12 1.54x and 0.77 (a smaller threshold rejects more good models, and the
+# stopping rule then draws more samples). With the staged screen a hypothesis costs about 45
+# point checks of draws and 3 of solving.
+cdef double SPRT_T_MODEL = 30.0
 # A good model's inlier ratio and a bad one's start at these lower bounds (OpenCV's USAC starts
 # there too) and are learnt as the run goes.
 cdef double SPRT_EPS0 = 0.02
@@ -113,37 +116,40 @@ cdef inline double _residual2(const double* M, double x, double y, double u, dou
 
     Both models are 3x3 maps, so they share one residual (an affine ``M`` has ``w = 1``)."""
     cdef double w = M[6] * x + M[7] * y + M[8]
-    cdef double px, py, dx, dy
+    cdef double iw, dx, dy
     if not (fabs(w) > 1e-300):
         return INFINITY
-    px = (M[0] * x + M[1] * y + M[2]) / w
-    py = (M[3] * x + M[4] * y + M[5]) / w
-    dx = px - u
-    dy = py - v
+    iw = 1.0 / w  # one division, not two: this runs for every point of every hypothesis scored
+    dx = (M[0] * x + M[1] * y + M[2]) * iw - u
+    dy = (M[3] * x + M[4] * y + M[5]) * iw - v
     return dx * dx + dy * dy
 
 
-cdef inline bint _collinear(double ax, double ay, double bx, double by, double cx, double cy,
-                            double* cross) noexcept nogil:
-    """Whether the sine of the angle at ``a`` is at most 1e-6 (repeated points included); the
-    signed cross product goes to ``cross``."""
-    cdef double e1x = bx - ax
-    cdef double e1y = by - ay
-    cdef double e2x = cx - ax
-    cdef double e2y = cy - ay
-    cross[0] = e1x * e2y - e1y * e2x
-    return fabs(cross[0]) <= 1e-6 * sqrt((e1x * e1x + e1y * e1y) * (e2x * e2x + e2y * e2y))
+cdef inline bint _same_turn(const double* xs, const double* xd, int64_t ia, int64_t ib, int64_t ic) noexcept nogil:
+    """The triple turns the same way in both images (the signs of the two cross products agree).
+    At high outlier ratios half the triples fail this, and it needs no more than the two cross
+    products: the sampler tests it on every triple before anything else."""
+    cdef double s1 = ((xs[2 * ib] - xs[2 * ia]) * (xs[2 * ic + 1] - xs[2 * ia + 1])
+                      - (xs[2 * ib + 1] - xs[2 * ia + 1]) * (xs[2 * ic] - xs[2 * ia]))
+    cdef double s2 = ((xd[2 * ib] - xd[2 * ia]) * (xd[2 * ic + 1] - xd[2 * ia + 1])
+                      - (xd[2 * ib + 1] - xd[2 * ia + 1]) * (xd[2 * ic] - xd[2 * ia]))
+    return (s1 > 0) == (s2 > 0)
+
+
+cdef inline bint _apart(const double* p, int64_t ia, int64_t ib, int64_t ic) noexcept nogil:
+    """The triple is not collinear in one image: the sine of its angle at the first point is above
+    1e-6 (repeated points are collinear), compared in squares (``cross^2 <= 1e-12 |e1|^2 |e2|^2``)
+    with no square root."""
+    cdef double e1x = p[2 * ib] - p[2 * ia], e1y = p[2 * ib + 1] - p[2 * ia + 1]
+    cdef double e2x = p[2 * ic] - p[2 * ia], e2y = p[2 * ic + 1] - p[2 * ia + 1]
+    cdef double c = e1x * e2y - e1y * e2x
+    return c * c > 1e-12 * ((e1x * e1x + e1y * e1y) * (e2x * e2x + e2y * e2y))
 
 
 cdef inline bint _triple_ok(const double* xs, const double* xd, int64_t ia, int64_t ib,
                             int64_t ic) noexcept nogil:
-    """Neither triple collinear, and the same orientation in both images."""
-    cdef double s1, s2
-    if _collinear(xs[2 * ia], xs[2 * ia + 1], xs[2 * ib], xs[2 * ib + 1], xs[2 * ic], xs[2 * ic + 1], &s1):
-        return False
-    if _collinear(xd[2 * ia], xd[2 * ia + 1], xd[2 * ib], xd[2 * ib + 1], xd[2 * ic], xd[2 * ic + 1], &s2):
-        return False
-    return (s1 > 0) == (s2 > 0)
+    """The triple has the same orientation in both images and is not collinear in either."""
+    return _same_turn(xs, xd, ia, ib, ic) and _apart(xs, ia, ib, ic) and _apart(xd, ia, ib, ic)
 
 
 cdef inline bint _homography_sample_ok(const double* xs, const double* xd, const int64_t* idx) noexcept nogil:
@@ -468,23 +474,40 @@ cdef double _score_model(const double* M, const double* xs, const double* xd, co
     the model would not beat ``best_score``) and Wald's SPRT (the likelihood ratio of 'bad model'
     against 'good model' exceeds ``sprt_A``; Chum & Matas 2008).
     """
-    cdef double score = 0.0, lam = 1.0, r2
+    cdef double score = 0.0, lam = 1.0, r2, x, y, w, dx, dy, num2, w2
+    cdef double left = <double>n  # points not scored yet (each could add at most 1)
+    # The model in registers for the whole pass (the compiler cannot know that nothing written in
+    # the loop aliases M).
+    cdef double m0 = M[0], m1 = M[1], m2 = M[2], m3 = M[3], m4 = M[4], m5 = M[5], m6 = M[6], m7 = M[7], m8 = M[8]
     cdef int64_t inl = 0, j, i
     cdef bint use_sprt = sprt_A > 0.0 and 0.0 < eps < 1.0
     cdef double up = delta / eps if use_sprt else 1.0
     cdef double down = (1.0 - delta) / (1.0 - eps) if use_sprt else 1.0
     for j in range(n):
         i = order[j]
-        r2 = _residual2(M, xs[2 * i], xs[2 * i + 1], xd[2 * i], xd[2 * i + 1])
-        if r2 < score2:
+        # The residual compared as |H x - w x'|^2 against radius^2 w^2: no division for the
+        # points outside the score radius, nearly all of them for a wrong model (a hypothesis is
+        # scored on ~30 points before SPRT rejects it, 10 000 times a call at 90% outliers).
+        x = xs[2 * i]
+        y = xs[2 * i + 1]
+        w = m6 * x + m7 * y + m8
+        dx = m0 * x + m1 * y + m2 - xd[2 * i] * w
+        dy = m3 * x + m4 * y + m5 - xd[2 * i + 1] * w
+        num2 = dx * dx + dy * dy
+        w2 = w * w
+        left -= 1.0
+        if num2 < score2 * w2:  # then w != 0 and the residual is finite
+            r2 = num2 / w2
             score += _point_gain(r2, score2, score_kind, sigma_max, gamma_k, loss_max)
-        if r2 < thr2:
-            inl += 1
-            if use_sprt:
-                lam *= up
+            if r2 < thr2:
+                inl += 1
+                if use_sprt:
+                    lam *= up
+            elif use_sprt:
+                lam *= down
         elif use_sprt:
             lam *= down
-        if (use_sprt and lam > sprt_A) or score + (n - j - 1) < best_score:
+        if (use_sprt and lam > sprt_A) or score + left < best_score:
             inl_out[0] = inl
             tested_out[0] = j + 1
             rejected_out[0] = True
@@ -585,6 +608,24 @@ cdef inline int64_t _below(uint64_t* rs, int64_t pool) noexcept nogil:
     return <int64_t>((_xorshift(rs) * <uint64_t>pool) >> 32)
 
 
+cdef inline int64_t _below_2(uint64_t* rs, uint64_t* spare, int64_t pool) noexcept nogil:
+    """:func:`_below` from half of a random number: each xorshift64* output gives two 32-bit
+    halves (``spare`` holds the second, or ~0 when used), halving the generator's work per
+    sample (at 90% outliers a call draws some 300 000 indices)."""
+    cdef uint64_t r
+    if spare[0] != <uint64_t>0xFFFFFFFFFFFFFFFF:
+        r = spare[0]
+        spare[0] = <uint64_t>0xFFFFFFFFFFFFFFFF
+    else:
+        rs[0] ^= rs[0] >> 12
+        rs[0] ^= rs[0] << 25
+        rs[0] ^= rs[0] >> 27
+        r = rs[0] * <uint64_t>0x2545F4914F6CDD1D
+        spare[0] = r & <uint64_t>0xFFFFFFFF
+        r >>= 32
+    return <int64_t>((r * <uint64_t>pool) >> 32)
+
+
 cdef inline uint64_t _seeded(uint64_t seed, uint64_t stream) noexcept nogil:
     cdef uint64_t rs = (seed + stream) * <uint64_t>0x9E3779B97F4A7C15
     return rs if rs != 0 else 1
@@ -610,7 +651,7 @@ cdef void _ransac(int kind, const double* xs, const double* xd, int64_t n, doubl
     cdef double sigma_max = score_thr / MAGSAC_K
     cdef double gamma_k = _upper_gamma_05(MAGSAC_K * MAGSAC_K / 2.0)
     cdef double loss_max = _magsac_loss(score2, sigma_max, gamma_k)
-    cdef uint64_t rs, ro
+    cdef uint64_t rs, ro, spare
     cdef int64_t i, j, q, c, tmp, pool, fixed, it, draws, max_draws, k_limit, n_sub, T_np, best_inl
     cdef int64_t n_lo = 0, n_degen = 0, n_rej = 0, inl, tested, delta_cnt
     cdef int64_t idx[4]
@@ -634,6 +675,7 @@ cdef void _ransac(int kind, const double* xs, const double* xd, int64_t n, doubl
     # 2 ns a number, and at 90% outliers a call draws about 110 000 samples (nine in ten fail
     # the screen).
     rs = _seeded(seed, 1)
+    spare = <uint64_t>0xFFFFFFFFFFFFFFFF
     memset(best, 0, 9 * sizeof(double))
     memset(rival, 0, 9 * sizeof(double))
     best_inl = 0
@@ -681,7 +723,7 @@ cdef void _ransac(int kind, const double* xs, const double* xd, int64_t n, doubl
             j = 1
         early_out = False
         while j < m:
-            c = _below(&rs, pool)
+            c = _below_2(&rs, &spare, pool)
             dup = False
             for q in range(j):
                 if idx[q] == c:
@@ -690,12 +732,26 @@ cdef void _ransac(int kind, const double* xs, const double* xd, int64_t n, doubl
             if not dup:
                 idx[j] = c
                 j += 1
-                if j == 3 and m == 4 and not _triple_ok(xs, xd, idx[0], idx[1], idx[2]):
-                    # The screen of the triple (0, 1, 2): most samples at high outlier ratios
-                    # fail there, and need no fourth point.
+                if j == 3 and m == 4 and not _same_turn(xs, xd, idx[0], idx[1], idx[2]):
+                    # The orientation of the triple (0, 1, 2): most samples at high outlier
+                    # ratios fail there, and need no fourth point.
                     early_out = True
                     break
-        if early_out or not _sample_ok(kind, xs, xd, idx):
+        if early_out:
+            n_degen += 1
+            continue
+        if m == 4:
+            # The homography's screen in the order of what fails most often and costs least: the
+            # orientation of the three other triples, then no triple collinear in either image.
+            if not (_same_turn(xs, xd, idx[0], idx[1], idx[3]) and _same_turn(xs, xd, idx[0], idx[2], idx[3])
+                    and _same_turn(xs, xd, idx[1], idx[2], idx[3])
+                    and _apart(xs, idx[0], idx[1], idx[2]) and _apart(xd, idx[0], idx[1], idx[2])
+                    and _apart(xs, idx[0], idx[1], idx[3]) and _apart(xd, idx[0], idx[1], idx[3])
+                    and _apart(xs, idx[0], idx[2], idx[3]) and _apart(xd, idx[0], idx[2], idx[3])
+                    and _apart(xs, idx[1], idx[2], idx[3]) and _apart(xd, idx[1], idx[2], idx[3])):
+                n_degen += 1
+                continue
+        elif not _sample_ok(kind, xs, xd, idx):
             n_degen += 1
             continue
         if not _solve_minimal(kind, xs, xd, idx, M):
@@ -1078,6 +1134,36 @@ cdef int _polish(const double* xs, const double* xd, int64_t n, double* M, doubl
     return 0
 
 
+cdef int _final_fit(const double* xs, const double* xd, int64_t n, double* M, double thr, double max_radius,
+                    int64_t rounds, int64_t iters, double keeps, int64_t slack) noexcept nogil:
+    """The estimator's final fit from the loop's model ``M`` (in place; see :func:`final_fit`); -1
+    when memory runs out."""
+    cdef double wide[9]
+    cdef double tight[9]
+    cdef int64_t s_wide, s_tight, s_loop, best
+    memcpy(wide, M, sizeof(wide))
+    if _polish(xs, xd, n, wide, thr, max_radius, rounds, iters) < 0:
+        return -1
+    s_wide = _support(xs, xd, n, wide, thr)
+    if s_wide >= keeps * n or n - s_wide <= slack:
+        # No consensus can exceed n: the rule below would keep the wide fit whatever the tight one
+        # reaches, so it is not computed (the same result; at low outlier ratios it halves the
+        # final refinement).
+        memcpy(M, wide, sizeof(wide))
+        return 0
+    memcpy(tight, M, sizeof(tight))
+    if _polish(xs, xd, n, tight, thr, thr, rounds, iters) < 0:
+        return -1
+    s_loop = _support(xs, xd, n, M, thr)
+    s_tight = _support(xs, xd, n, tight, thr)
+    best = max(s_loop, s_tight)
+    if s_wide >= keeps * best or best - s_wide <= slack:
+        memcpy(M, wide, sizeof(wide))
+    elif s_tight >= s_loop:
+        memcpy(M, tight, sizeof(tight))
+    return 0
+
+
 cdef void _corner_covariance(const double* xs, const double* xd, const double* w, int64_t n, const double* M,
                              const double* corners, int64_t nc, double sigma2_given, double* out) noexcept nogil:
     cdef double h[9]
@@ -1212,10 +1298,10 @@ cdef int64_t _spaced(const double* points, int64_t n, double min_dist, int64_t m
 _F64 = np.dtype(np.float64)
 
 
-cdef bint _all_finite(const double[::1] a) noexcept nogil:
+cdef bint _finite(const double* p, Py_ssize_t n) noexcept nogil:
     cdef Py_ssize_t i
-    for i in range(a.shape[0]):
-        if not isfinite(a[i]):
+    for i in range(n):
+        if not isfinite(p[i]):
             return False
     return True
 
@@ -1225,24 +1311,55 @@ cdef str _shape_text(tuple shape):
 
 
 cdef object _array(object a, str name, tuple shape, Py_ssize_t min_rows=0):
-    """``a`` as a C-contiguous float64 array of ``shape`` (-1: any length), all finite."""
-    cdef object arr
-    cdef Py_ssize_t k
-    if isinstance(a, np.ndarray) and (<object>a).dtype is _F64 and (<object>a).flags.c_contiguous:
-        arr = a
-    else:
-        if np.iscomplexobj(a):
-            raise InvalidInputError(f"{name}: expected real numbers, got complex {np.asarray(a).dtype}")
+    """``a`` as a C-contiguous float64 array of ``shape`` (1 to 3 dimensions; -1: any length), all
+    finite. An array that already is one passes through its buffer, with no copy and no Python-level
+    attribute lookups (about 0.3 us)."""
+    cdef int nd = len(shape), k
+    cdef const double[::1] v1
+    cdef const double[:, ::1] v2
+    cdef const double[:, :, ::1] v3
+    cdef Py_ssize_t dims[3]
+    cdef Py_ssize_t want
+    cdef const double* data = NULL
+    cdef Py_ssize_t size = 0
+    arr = a
+    for attempt in range(2):
         try:
-            arr = np.ascontiguousarray(a, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise InvalidInputError(f"{name}: expected an array of numbers of shape {_shape_text(shape)} "
-                                    f"({exc})") from None
-    if arr.ndim != len(shape) or any(s >= 0 and arr.shape[k] != s for k, s in enumerate(shape)):
-        raise InvalidInputError(f"{name}: expected shape {_shape_text(shape)}, got {arr.shape}")
-    if arr.shape[0] < min_rows:
-        raise InvalidInputError(f"{name}: expected at least {min_rows} rows, got {arr.shape[0]}")
-    if arr.size and not _all_finite(arr.reshape(-1)):
+            if nd == 1:
+                v1 = arr
+                dims[0] = v1.shape[0]
+                size = dims[0]
+                data = &v1[0] if size else NULL
+            elif nd == 2:
+                v2 = arr
+                dims[0], dims[1] = v2.shape[0], v2.shape[1]
+                size = dims[0] * dims[1]
+                data = &v2[0, 0] if size else NULL
+            else:
+                v3 = arr
+                dims[0], dims[1], dims[2] = v3.shape[0], v3.shape[1], v3.shape[2]
+                size = dims[0] * dims[1] * dims[2]
+                data = &v3[0, 0, 0] if size else NULL
+            break
+        except (ValueError, TypeError, BufferError):
+            if attempt:
+                raise InvalidInputError(f"{name}: expected shape {_shape_text(shape)}, got {np.shape(arr)}") from None
+            if np.iscomplexobj(a):
+                raise InvalidInputError(f"{name}: expected real numbers, got complex {np.asarray(a).dtype}") from None
+            try:
+                arr = np.ascontiguousarray(a, dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise InvalidInputError(f"{name}: expected an array of numbers of shape {_shape_text(shape)} "
+                                        f"({exc})") from None
+            if arr.ndim != nd:
+                raise InvalidInputError(f"{name}: expected shape {_shape_text(shape)}, got {arr.shape}") from None
+    for k in range(nd):
+        want = shape[k]
+        if want >= 0 and dims[k] != want:
+            raise InvalidInputError(f"{name}: expected shape {_shape_text(shape)}, got {np.shape(arr)}")
+    if dims[0] < min_rows:
+        raise InvalidInputError(f"{name}: expected at least {min_rows} rows, got {dims[0]}")
+    if size and not _finite(data, size):
         raise InvalidInputError(f"{name}: holds NaN or inf")
     return arr
 
@@ -1397,6 +1514,33 @@ def polish(xs, xd, M, thr, max_radius, rounds, iters):
         status = _polish(&a[0, 0], &b[0, 0], n, &m[0, 0], t, r, nr, ni)
     if status < 0:
         raise MemoryError("polish: out of memory")
+    return out
+
+
+def final_fit(xs, xd, M, thr, max_radius, rounds, iters, keeps, slack):
+    """The estimator's final fit from the loop's model ``M`` (normalised units): :func:`polish` out to
+    ``max_radius`` (the noise-adaptive fit) and within ``thr`` (which climbs to the largest
+    consensus), keeping the wide fit unless it loses more than ``1 - keeps`` of the best consensus
+    and more than ``slack`` points (near-model outliers pulled it), then the better supported of
+    the tight fit and ``M``. Returns the chosen ``(3, 3)`` model (``M`` is not changed)."""
+    xs, xd = _pair(xs, xd, "xs", "xd")
+    out = np.array(_array(M, "M", (3, 3)))
+    cdef double t = _number(thr, "thr", 0.0, 1e300)
+    cdef double r = _number(max_radius, "max_radius", 0.0, 1e300)
+    cdef int64_t nr = _integer(rounds, "rounds", 0, 1000), ni = _integer(iters, "iters", 0, 10000)
+    cdef double kp = _number(keeps, "keeps", 0.0, 1.0)
+    cdef int64_t sl = _integer(slack, "slack", 0, MAX_POINTS)
+    cdef int64_t n = xs.shape[0]
+    cdef int status = 0
+    if n == 0:
+        return out
+    cdef const double[:, ::1] a = xs
+    cdef const double[:, ::1] b = xd
+    cdef double[:, ::1] m = out
+    with nogil:
+        status = _final_fit(&a[0, 0], &b[0, 0], n, &m[0, 0], t, r, nr, ni, kp, sl)
+    if status < 0:
+        raise MemoryError("final_fit: out of memory")
     return out
 
 

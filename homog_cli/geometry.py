@@ -31,6 +31,8 @@ R. Hartley and A. Zisserman, *Multiple View Geometry in Computer Vision*, 2nd ed
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .errors import EstimationError, InvalidInputError
@@ -54,6 +56,7 @@ __all__ = [
     "rotation_matrix",
     "pixel_scale",
     "footprint_overlap",
+    "invert_similarity",
 ]
 
 #: Below this ratio ``|H[2, 2]| / ||H||_F`` the homography is scaled to unit norm instead.
@@ -70,22 +73,24 @@ def check_points(points, name: str = "points", *, min_count: int = 0) -> np.ndar
         If the array is not ``(N, 2)``, not numeric, has fewer than ``min_count`` rows, or
         holds NaN or inf (the offending rows are named).
     """
-    try:
-        arr = np.asarray(points)
-    except Exception as exc:  # ragged lists and the like
-        raise InvalidInputError(f"{name}: expected an (N, 2) array of numbers, got {type(points).__name__}") from exc
-    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
-        raise InvalidInputError(f"{name}: expected a numeric (N, 2) array, got dtype {arr.dtype}")
-    if arr.ndim != 2 or arr.shape[1] != 2:
-        raise InvalidInputError(f"{name}: expected shape (N, 2), got {arr.shape}")
-    if np.iscomplexobj(arr):
-        raise InvalidInputError(f"{name}: expected real coordinates, got complex dtype {arr.dtype}")
-    arr = np.ascontiguousarray(arr, dtype=np.float64)
+    if not (type(points) is np.ndarray and points.dtype == np.float64 and points.ndim == 2
+            and points.shape[1] == 2 and points.flags.c_contiguous):  # else already what it must be
+        try:
+            arr = np.asarray(points)
+        except Exception as exc:  # ragged lists and the like
+            raise InvalidInputError(f"{name}: expected an (N, 2) array of numbers, got {type(points).__name__}") from exc
+        if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+            raise InvalidInputError(f"{name}: expected a numeric (N, 2) array, got dtype {arr.dtype}")
+        if arr.ndim != 2 or arr.shape[1] != 2:
+            raise InvalidInputError(f"{name}: expected shape (N, 2), got {arr.shape}")
+        if np.iscomplexobj(arr):
+            raise InvalidInputError(f"{name}: expected real coordinates, got complex dtype {arr.dtype}")
+        points = np.ascontiguousarray(arr, dtype=np.float64)
+    arr = points
     if arr.shape[0] < min_count:
         raise InvalidInputError(f"{name}: expected at least {min_count} points, got {arr.shape[0]}")
-    bad = ~np.isfinite(arr).all(axis=1)
-    if bad.any():
-        rows = np.flatnonzero(bad)
+    if not np.isfinite(arr).all():
+        rows = np.flatnonzero(~np.isfinite(arr).all(axis=1))
         shown = ", ".join(str(r) for r in rows[:10]) + (", ..." if rows.size > 10 else "")
         raise InvalidInputError(f"{name}: {rows.size} row(s) hold NaN or inf (rows {shown})")
     return arr
@@ -146,6 +151,14 @@ def normalize_homography(H: np.ndarray) -> np.ndarray:
     largest-magnitude entry positive.
     """
     H = np.array(H, dtype=np.float64)
+    if H.shape == (3, 3):  # the common case, without the stack's bookkeeping (2 us against 20)
+        h33 = H[2, 2]
+        norm = math.sqrt(float(np.dot(H.ravel(), H.ravel())))
+        if abs(h33) >= H33_TINY * norm:
+            return H / h33
+        flat = H.ravel()
+        biggest = flat[np.argmax(np.abs(flat))]
+        return H / (math.copysign(norm, biggest) if norm > 0 else np.nan)
     single = H.ndim == 2
     Hs = H.reshape(-1, 3, 3)
     norm = np.linalg.norm(Hs.reshape(-1, 9), axis=1)
@@ -201,6 +214,13 @@ def hartley_normalization(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     s = np.sqrt(2.0) / mean_dist
     T = np.array([[s, 0.0, -s * centroid[0]], [0.0, s, -s * centroid[1]], [0.0, 0.0, 1.0]])
     return T, centred * s
+
+
+def invert_similarity(T: np.ndarray) -> np.ndarray:
+    """The inverse of a similarity ``[[s, 0, tx], [0, s, ty], [0, 0, 1]]`` (a Hartley
+    normalisation, :func:`hartley_normalization`), in closed form: 1 us against numpy's 10."""
+    s = T[0, 0]
+    return np.array([[1.0 / s, 0.0, -T[0, 2] / s], [0.0, 1.0 / s, -T[1, 2] / s], [0.0, 0.0, 1.0]])
 
 
 def pixel_scale(sx: float, sy: float | None = None) -> np.ndarray:

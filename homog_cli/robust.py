@@ -17,6 +17,7 @@ number of samples, Table 4.3). See :mod:`homog_cli._kernels` for the papers behi
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -27,11 +28,7 @@ from . import SCHEMA_VERSION, __version__
 from . import _kernels as K
 from .config import METHODS, RobustConfig
 from .errors import EstimationError, InvalidInputError
-from .geometry import (
-    check_point_pairs,
-    hartley_normalization,
-    normalize_homography,
-)
+from .geometry import check_point_pairs, hartley_normalization, invert_similarity, normalize_homography
 
 __all__ = ["RobustResult", "find_homography", "find_affine", "adaptive_iterations", "reweight"]
 
@@ -143,12 +140,18 @@ def adaptive_iterations(inlier_ratio: float, confidence: float = 0.99, sample_si
     return int(K.adaptive_iterations(inlier_ratio, sample_size, confidence, 0.0, max_iters))
 
 
+@functools.lru_cache(maxsize=256)
+def _seed32(seed: int) -> int:
+    # SeedSequence costs about 7 us, a tenth of a small estimate: callers repeat a few seeds.
+    return int(np.random.SeedSequence(seed).generate_state(1)[0] & 0x7FFFFFFF)
+
+
 def _seed_from(rng) -> tuple[int, int | None]:
     """A 31-bit seed for the compiled loop from ``rng`` (int, Generator or None)."""
     if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool):
         if rng < 0:
             raise InvalidInputError(f"rng: expected a non-negative seed, got {rng}")
-        return int(np.random.SeedSequence(int(rng)).generate_state(1)[0] & 0x7FFFFFFF), int(rng)
+        return _seed32(int(rng)), int(rng)
     if rng is None or isinstance(rng, np.random.Generator):
         gen = np.random.default_rng(rng)
         return int(gen.integers(0, 2**31 - 1)), None
@@ -168,9 +171,14 @@ def _check_degenerate(src: np.ndarray, dst: np.ndarray, sample_size: int) -> Non
             raise EstimationError(f"all {name} points are collinear", n_points=n, n_distinct=n_distinct)
 
 
+_DEFAULT = RobustConfig()
+
+
 def _config_from(config: RobustConfig | None, **overrides) -> RobustConfig:
-    base = config or RobustConfig()
+    base = config or _DEFAULT
     given = {k: v for k, v in overrides.items() if v is not None}
+    if not given:  # a frozen config needs no copy (and validating one costs 10 us)
+        return base
     try:
         return dataclasses.replace(base, **given)
     except TypeError as exc:
@@ -299,9 +307,10 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
                                   "orientation (degenerate or mirrored correspondences)", n_points=n,
                                   iterations=int(iters), degenerate_samples=int(n_degen))
         Mn = _polish(Mn, xs, xd, thr_n, cfg, kind)
-        H = np.linalg.inv(Tb) @ Mn @ Ta
+        Tb_inv = invert_similarity(Tb)
+        H = Tb_inv @ Mn @ Ta
         if rival_score > 0:
-            H_rival = np.linalg.inv(Tb) @ _polish(rival_n, xs, xd, thr_n, cfg, kind) @ Ta
+            H_rival = Tb_inv @ _polish(rival_n, xs, xd, thr_n, cfg, kind) @ Ta
         t_refine = time.perf_counter()
         detail = {}
 
@@ -386,7 +395,7 @@ def reweight(result: RobustResult, src, dst, cutoff: float, *, steps: int = 3) -
     Ta, xs, Tb, xd = K.normalise_pair(src, dst)
     if not (Ta[2, 2] and Tb[2, 2]):
         return result
-    M = Tb @ result.H @ np.linalg.inv(Ta)
+    M = Tb @ result.H @ invert_similarity(Ta)
     M /= np.linalg.norm(M)
     H = result.H
     for _ in range(steps):
@@ -397,7 +406,7 @@ def reweight(result: RobustResult, src, dst, cutoff: float, *, steps: int = 3) -
         M, _ = K.refine_transfer(xs, xd, w, M, REWEIGHT_ITERS)
         if not np.isfinite(M).all():
             return result
-        H = normalize_homography(np.linalg.inv(Tb) @ M @ Ta)
+        H = normalize_homography(invert_similarity(Tb) @ M @ Ta)
     residuals = K.transfer_errors(H, src, dst)
     inliers = residuals <= result.config.threshold
     if inliers.sum() < 5:
@@ -441,33 +450,17 @@ _WIDE_SLACK = 10
 
 
 def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: RobustConfig, kind: str) -> np.ndarray:
-    """Final refinement in normalised coordinates (see :func:`homog_cli._kernels.polish`)."""
+    """Final refinement in normalised coordinates (:func:`homog_cli._kernels.final_fit`): two fits
+    from the loop's model, out to a noise-adaptive radius (the accurate one when the noise is
+    large: it trades a few points at the threshold for the many beyond it, keeping >= 86% of the
+    consensus on bench_estimator's scenes up to sigma = 2 px) and within the threshold, which
+    climbs to the largest consensus. When the wide fit keeps less than :data:`_WIDE_KEEPS` of the
+    best consensus, near-model outliers have pulled it off (a foreshortened real pair: 80%); a
+    loss of :data:`_WIDE_SLACK` points or fewer is noise on small sets, not a pull."""
     if not cfg.refine or kind != "homography":
         return Mn
-
-    def support(M):
-        return int(K.support(xs, xd, M, float(thr_n)))
-
-    wide = K.polish(xs, xd, Mn, thr_n, thr_n * cfg.score_radius, POLISH_ROUNDS, POLISH_ITERS)
-    s_wide = support(wide)
-    n = xs.shape[0]
-    if s_wide >= _WIDE_KEEPS * n or n - s_wide <= _WIDE_SLACK:
-        # No consensus can exceed n: the rule below would keep the wide fit whatever the tight
-        # one reaches, so it is not computed (the same result; at low outlier ratios it halves
-        # the final refinement).
-        return wide
-    tight = K.polish(xs, xd, Mn, thr_n, thr_n, POLISH_ROUNDS, POLISH_ITERS)
-    # Two fits from the loop's model: out to a noise-adaptive radius (the accurate one when the
-    # noise is large: it trades a few points at the threshold for the many beyond it, keeping
-    # >= 86% of the consensus on bench_estimator's scenes up to sigma = 2 px), and within the
-    # threshold, which climbs to the largest consensus. When the wide fit keeps less than 85% of
-    # the best consensus, near-model outliers have pulled it off (a foreshortened real pair: 80%).
-    # (A loss of 10 points or fewer is noise on small sets, not a pull.)
-    s_loop, s_tight = support(Mn), support(tight)
-    best = max(s_loop, s_tight)
-    if s_wide >= _WIDE_KEEPS * best or best - s_wide <= _WIDE_SLACK:
-        return wide
-    return tight if s_tight >= s_loop else Mn
+    return K.final_fit(xs, xd, Mn, thr_n, thr_n * cfg.score_radius, POLISH_ROUNDS, POLISH_ITERS, _WIDE_KEEPS,
+                       _WIDE_SLACK)
 
 
 def _region(src, inliers, image_size) -> tuple:

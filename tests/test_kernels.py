@@ -44,6 +44,7 @@ def _calls(src, dst):
         "corner_covariance": lambda s=src, d=dst: K.corner_covariance(s, d, np.ones(len(s)), M, s[:4], -1.0),
         "dlt_fit": lambda s=src, d=dst: K.dlt_fit(s, d, np.ones(len(s))),
         "refine_transfer": lambda s=src, d=dst: K.refine_transfer(s, d, np.ones(len(s)), M, 5),
+        "final_fit": lambda s=src, d=dst: K.final_fit(s, d, M, 0.02, 0.05, 2, 5, 0.85, 10),
         "spaced_subset": lambda s=src, d=dst: K.spaced_subset(s, 3.0, 50),
         "screen_4pt_batch": lambda s=src, d=dst: K.screen_4pt_batch(np.reshape(s[:8], (2, 4, 2)),
                                                                     np.reshape(d[:8], (2, 4, 2))),
@@ -53,7 +54,7 @@ def _calls(src, dst):
 
 
 ENTRY_POINTS = ("normalise_pair", "transfer_errors", "ransac_loop", "support", "polish", "corner_covariance", "dlt_fit",
-                "refine_transfer", "spaced_subset", "screen_4pt_batch", "solve_4pt_batch", "adaptive_iterations")
+                "refine_transfer", "spaced_subset", "screen_4pt_batch", "solve_4pt_batch", "adaptive_iterations", "final_fit")
 
 
 def test_every_entry_point_is_tested():
