@@ -255,7 +255,7 @@ def main() -> None:
         tmp = Path(tmp_name)
         (tmp / "opencv_script.py").write_text(OPENCV_SCRIPT)
         (tmp / "stitcher_script.py").write_text(STITCHER_SCRIPT)
-        # One untimed run first, so that numba's on-disk cache exists (a user's second run onwards).
+        # One untimed run first, so that the files and the compiled module are in the page cache.
         run_process(homog_cmd() + ["estimate", str(REAL / "graf/img1.png"), str(REAL / "graf/img2.png"), "-q",
                                    "-o", str(tmp / "warm.json")])
         if "small" in parts:

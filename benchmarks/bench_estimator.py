@@ -52,6 +52,8 @@ OUTLIERS = (0.0, 0.3, 0.5, 0.7, 0.8, 0.9)
 SIZES = (100, 500, 2000)
 METHODS = ("homog", "homog-magsac", "opencv-magsac", "opencv-accurate", "opencv-ransac")
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+#: Sizes of the thin subsets of the real matches.
+THIN = (20, 40, 60)
 
 
 def _peers() -> tuple:
@@ -221,12 +223,54 @@ def main(argv=None):
         scale[m] = float(np.median(times))
     print(f"100 000 correspondences, 50% outliers: homog {scale['homog']:.0f} ms, USAC_MAGSAC "
           f"{scale['opencv-magsac']:.0f} ms ({scale['homog'] / scale['opencv-magsac']:.2f}x)")
+    threads = thread_scaling(args.threshold)
     real = real_correspondences(methods[1:], args.threshold, args.real_seeds) if args.real and REAL.exists() else None
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({"cells": cells, "overall": overall, "scale_100k_ms": scale, "real": real,
+                                     "threads": threads,
                                      "trials": args.trials,
                                      "threshold": args.threshold, "seed": args.seed}, indent=1))
     print(f"wrote {args.json}")
+
+
+def thread_scaling(threshold: float, calls: int = 30, rounds: int = 5) -> dict:
+    """Throughput of two threads running estimates at once against one thread running them in turn
+    (2000 correspondences, 90% outliers, sigma 1): the estimator releases the GIL, so two threads
+    of a library user's pool (or of ``homog stitch``) should nearly double it on 2 cores. The two
+    are measured in alternating rounds, and the median ratio over the rounds is reported with its
+    range (this machine is shared: a round's ratio moves with the neighbours' load), beside the
+    CPU time the two-thread rounds got per wall second (2.0 = both cores)."""
+    import threading
+
+    problems = [make_problem(np.random.default_rng(500 + k), 1.0, 0.9, 2000) for k in range(calls)]
+    out = {}
+    for m in ("homog", "opencv-magsac"):
+        def batch(part, m=m):
+            for k, (_, src, dst, is_in) in part:
+                run_one(m, src, dst, is_in, threshold, k)
+
+        items = list(enumerate(problems))
+        ratios, cores = [], []
+        for _ in range(rounds):
+            t0 = time.perf_counter()
+            batch(items)
+            one = calls / (time.perf_counter() - t0)
+            workers = [threading.Thread(target=batch, args=(items[i::2],)) for i in range(2)]
+            t0, c0 = time.perf_counter(), time.process_time()
+            for w in workers:
+                w.start()
+            for w in workers:
+                w.join()
+            wall = time.perf_counter() - t0
+            ratios.append(calls / wall / one)
+            cores.append((time.process_time() - c0) / wall)
+        out[m] = {"ratio": float(np.median(ratios)), "min": float(min(ratios)), "max": float(max(ratios)),
+                  "cores_used": float(np.median(cores))}
+    print("two threads against one (2000 correspondences, 90% outliers; median of "
+          f"{rounds} alternating rounds [range], CPU seconds per wall second of the two-thread rounds): "
+          + ", ".join(f"{m} {v['ratio']:.2f}x [{v['min']:.2f}-{v['max']:.2f}], {v['cores_used']:.2f} cores"
+                      for m, v in out.items()))
+    return out
 
 
 def real_correspondences(methods, threshold: float, seeds: int) -> dict:
@@ -239,7 +283,7 @@ def real_correspondences(methods, threshold: float, seeds: int) -> dict:
 
     cfg = Config()
     pairs = json.loads((REAL / "manifest.json").read_text())["pairs"]
-    rows = {}
+    rows, thin_ms = {}, {}
     for p in pairs:
         name = f"{p['a'].split('/')[0]} {p['a'].split('/')[1][:-4][-1]}-{p['b'].split('/')[1][:-4][-1]}"
         ga, _ = to_grey(cv2.imread(str(REAL / p["a"]), cv2.IMREAD_UNCHANGED))
@@ -257,6 +301,16 @@ def real_correspondences(methods, threshold: float, seeds: int) -> dict:
                 errs.append(e if math.isfinite(e) else 1e9)
                 times.append(ms)
             rows[name][meth] = {"err": errs, "ms": times}
+        # Thin support: subsets of 20, 40 and 60 of the pair's own matches (the same subsets for
+        # every estimator), where a fixed cost per call weighs most.
+        pick = np.random.default_rng(len(rows))
+        for k in THIN:
+            if len(src) <= k:
+                continue
+            sub = np.sort(pick.choice(len(src), k, replace=False))
+            for meth in methods:
+                times = [run_one(meth, src[sub], dst[sub], None, threshold, seed)[1] for seed in range(seeds)]
+                thin_ms.setdefault(meth, []).extend(times)
     cap = 50.0  # px: one blow-up (1e9 for a failure) must not decide a mean of 200 runs
     print(f"\nreal correspondences: 20 pairs x {seeds} seeds, homog's matches ({min(r['n'] for r in rows.values())}-"
           f"{max(r['n'] for r in rows.values())}"
@@ -271,6 +325,10 @@ def real_correspondences(methods, threshold: float, seeds: int) -> dict:
                          "succ3": float((errs < 3).mean()), "median_ms": float(ms)}
         print(f"{meth:<16} {summary[meth]['mean_err_capped']:>9.2f} {summary[meth]['median_err']:>10.2f} "
               f"{summary[meth]['succ3']:>7.2f} {ms:>10.2f} {ms / mg_ms:>10.2f}")
+    thin_mg = np.median(thin_ms["opencv-magsac"])
+    print(f"thin subsets of the same matches ({', '.join(map(str, THIN))} a pair, {len(thin_ms['homog'])} calls): "
+          + ", ".join(f"{m} {np.median(t):.3f} ms ({np.median(t) / thin_mg:.2f}x)" for m, t in thin_ms.items()))
+    summary["thin"] = {m: float(np.median(t)) for m, t in thin_ms.items()}
     worse = [(n, max(r["homog"]["err"])) for n, r in rows.items()
              if max(r["opencv-magsac"]["err"]) < 3 and max(r["homog"]["err"]) > 3]
     print("pairs where a homog seed is over 3 px and every USAC_MAGSAC seed under: "

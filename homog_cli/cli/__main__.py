@@ -1,6 +1,6 @@
 """``python -m homog_cli.cli``: the same as the ``homog`` command."""
 
-from . import main
+from . import run
 
 if __name__ == "__main__":  # pragma: no cover
-    main()
+    run()

@@ -119,9 +119,15 @@ def verbosity_options(func):
     ])
 
 
+#: The module of each command, imported when the command is asked for.
+COMMANDS = {"batch": "batch", "demo": "demo", "estimate": "estimate", "eval": "evaluate", "fit": "fit",
+            "match": "fit", "stitch": "stitch", "synth": "synth", "warp": "warp"}
+
+
 class HomogGroup(click.Group):
     """A click group whose usage errors are one line on stderr (exit 2), like every other error,
-    and whose subcommands all take -v/-q/--debug."""
+    whose subcommands all take -v/-q/--debug, and which imports a command's module only when that
+    command runs or is listed (``--help``, shell completion): 10-15 ms of every process."""
 
     def command(self, *args, **kwargs):
         register = super().command(*args, **kwargs)
@@ -130,6 +136,16 @@ class HomogGroup(click.Group):
             return register(verbosity_options(func))
 
         return decorator
+
+    def list_commands(self, ctx):
+        return sorted(set(super().list_commands(ctx)) | set(COMMANDS))
+
+    def get_command(self, ctx, name):
+        if name not in self.commands and name in COMMANDS:
+            import importlib
+
+            importlib.import_module(f"{__package__}.{COMMANDS[name]}")
+        return super().get_command(ctx, name)
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
         _Ctx.debug, _Ctx.verbose, _Ctx.quiet = False, 0, 0
@@ -151,6 +167,28 @@ class HomogGroup(click.Group):
             click.echo("homog: aborted", err=True)
             sys.exit(130)
         sys.exit(0)
+
+
+def run() -> None:
+    """The ``homog`` program: :data:`main`, then straight out of the process once its outputs are
+    written and flushed, without the interpreter's teardown of numpy, OpenCV and every module (30
+    ms of a 0.7 s command). Everything a command opens is closed by then (files, pools, dask
+    clients); what the command printed is flushed first, and a reader that closed the pipe is
+    not an error."""
+    import os
+
+    code = 0
+    try:
+        main.main(prog_name="homog")
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (BrokenPipeError, ValueError, OSError):
+            pass
+    logging.shutdown()
+    os._exit(code)
 
 
 def _print_version(ctx, param, value):

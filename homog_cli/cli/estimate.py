@@ -51,13 +51,12 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
     unreadable input or bad usage.
     """
     from ..errors import EstimationError
-    from ..io import check_result_path, load_image, write_image
+    from ..io import check_result_path, load_images, write_image
     from ..pipeline import align_pair
 
     check_result_path(output)
     _check_outputs(draw_matches, overlay_path, warped)
-    la = load_image(image_a, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
-    lb = load_image(image_b, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
+    la, lb = load_images([image_a, image_b], cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
     a, b = la.pixels, lb.pixels
     pair = align_pair(a, b, cfg, rng=seed)
     d = pair.to_dict()

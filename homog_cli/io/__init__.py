@@ -1,27 +1,34 @@
 """Everything that touches files, by job: ``files`` (atomic writes, output checks, capped reads,
 appended logs), ``images`` (headers, orientation, decoding, encoding), ``tables``
 (correspondences, points, manifests) and ``results`` (JSON, homography files, presets, views,
-batch records). No other part of homog opens, writes or deletes a file; this face hands on the
-names callers use."""
+batch records). No other part of homog opens, writes or deletes a file. This face hands on the
+names callers use, importing each submodule when one of its names is first asked for (a command
+that reads images does not import the CSV parser)."""
 
 from __future__ import annotations
 
-from .files import (MAX_FILE_BYTES, AppendLog, atomic_write_bytes, atomic_write_text, check_output_dir,
-                    check_output_file, file_digest, make_dir, read_bytes, read_text, remove_file)
-from .images import (CHECKED_FORMATS, PNG_COMPRESSION, SUITE_PNG_COMPRESSION, LoadedImage, apply_orientation,
-                     encode_image, image_header, load_image, load_images, quiet_opencv, read_image, write_image)
-from .results import (RESULT_FORMATS, check_result_path, format_homography, load_results, read_config,
-                      read_homography, read_json, read_views, to_json_text, write_json, write_result)
-from .tables import (MANIFEST_COLUMNS, MATCH_COLUMNS, MATCH_FORMATS, format_matches, matches_array, parse_matches,
-                     parse_table, read_manifest, read_matches, read_points, write_manifest, write_matches)
+_NAMES = {
+    "files": ("MAX_FILE_BYTES", "AppendLog", "atomic_write_bytes", "atomic_write_text", "check_output_dir",
+              "check_output_file", "file_digest", "make_dir", "read_bytes", "read_text", "remove_file"),
+    "images": ("CHECKED_FORMATS", "PNG_COMPRESSION", "SUITE_PNG_COMPRESSION", "LoadedImage", "apply_orientation",
+               "encode_image", "image_header", "load_image", "load_images", "quiet_opencv", "read_image",
+               "write_image"),
+    "results": ("RESULT_FORMATS", "check_result_path", "format_homography", "load_results", "read_config",
+                "read_homography", "read_json", "read_views", "to_json_text", "write_json", "write_result"),
+    "tables": ("MANIFEST_COLUMNS", "MATCH_COLUMNS", "MATCH_FORMATS", "format_matches", "matches_array",
+               "parse_matches", "parse_table", "read_manifest", "read_matches", "read_points", "write_manifest",
+               "write_matches"),
+}
+_WHERE = {name: module for module, names in _NAMES.items() for name in names}
 
-__all__ = [
-    "MAX_FILE_BYTES", "AppendLog", "atomic_write_bytes", "atomic_write_text", "check_output_dir", "check_output_file",
-    "file_digest", "make_dir", "read_bytes", "read_text", "remove_file",
-    "CHECKED_FORMATS", "PNG_COMPRESSION", "SUITE_PNG_COMPRESSION", "LoadedImage", "apply_orientation", "encode_image",
-    "image_header", "load_image", "load_images", "quiet_opencv", "read_image", "write_image",
-    "RESULT_FORMATS", "check_result_path", "format_homography", "load_results", "read_config", "read_homography",
-    "read_json", "read_views", "to_json_text", "write_json", "write_result",
-    "MANIFEST_COLUMNS", "MATCH_COLUMNS", "MATCH_FORMATS", "format_matches", "matches_array", "parse_matches",
-    "parse_table", "read_manifest", "read_matches", "read_points", "write_manifest", "write_matches",
-]
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str):
+    if name in _WHERE:
+        import importlib
+
+        value = getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

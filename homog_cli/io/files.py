@@ -237,3 +237,26 @@ class AppendLog:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _np_load(path, what: str = "file"):
+    """``numpy.load`` without pickles, its failures as InvalidInputError naming the file."""
+    import numpy as np
+
+    try:
+        return np.load(path, allow_pickle=False)
+    except FileNotFoundError as exc:
+        raise InvalidInputError(f"{path}: no such {what}") from exc
+    except (OSError, ValueError) as exc:
+        raise InvalidInputError(f"{path}: not a readable .npy array without pickles ({exc})") from exc
+
+
+def _npy_bytes(arr) -> bytes:
+    """An array as the bytes of a ``.npy`` file (no pickles)."""
+    import io
+
+    import numpy as np
+
+    buf = io.BytesIO()
+    np.save(buf, arr, allow_pickle=False)
+    return buf.getvalue()

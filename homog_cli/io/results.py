@@ -13,8 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InvalidInputError
-from .files import atomic_write_bytes, atomic_write_text, check_output_file, read_text
-from .tables import _np_load, _npy_bytes
+from .files import _np_load, _npy_bytes, atomic_write_bytes, atomic_write_text, check_output_file, read_text
 
 
 # ----------------------------------------------------------------------------- JSON and homographies

@@ -12,13 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InvalidInputError
-from .files import atomic_write_bytes, atomic_write_text, read_text
-
-
-def _npy_bytes(arr: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.save(buf, arr, allow_pickle=False)
-    return buf.getvalue()
+from .files import _np_load, _npy_bytes, atomic_write_bytes, atomic_write_text, read_text
 
 
 # ----------------------------------------------------------------------------- manifests
@@ -180,16 +174,6 @@ def read_points(path) -> np.ndarray:
         raise InvalidInputError(f"{path}: {bad.size} point(s) hold NaN or inf ({label} "
                                 + ", ".join(str(i) for i in nums[:10]) + (", ..." if bad.size > 10 else "") + ")")
     return arr
-
-
-def _np_load(path, what: str = "file") -> np.ndarray:
-    """``numpy.load`` without pickles, its failures as InvalidInputError naming the file."""
-    try:
-        return np.load(path, allow_pickle=False)
-    except FileNotFoundError as exc:
-        raise InvalidInputError(f"{path}: no such {what}") from exc
-    except (OSError, ValueError) as exc:
-        raise InvalidInputError(f"{path}: not a readable .npy array without pickles ({exc})") from exc
 
 
 def _load_npy(path, columns: tuple[int, ...]) -> np.ndarray:
