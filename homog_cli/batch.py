@@ -75,7 +75,8 @@ def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, s
                    attempts=d["attempts"],
                    reasons=d["reasons"], n_features_a=d["n_features_a"], n_features_b=d["n_features_b"],
                    n_matches=d["n_matches"], n_inliers=d["n_inliers"], corner_uncertainty=d["corner_uncertainty"],
-                   detector=d["detector"], work_scale=d["work_scale"], timings=d["timings"], size_a=d["size_a"])
+                   detector=d["detector"], work_scale=d["work_scale"], timings=d["timings"], size_a=d["size_a"],
+                   size_b=d["size_b"])
         if pair.verdict == "failed":
             rec["error"] = "estimation failed: " + "; ".join(pair.quality.reasons)
         if save_overlays and out_dir is not None and pair.verdict != "failed":

@@ -1,8 +1,12 @@
 """Evaluation against ground truth: per-pair corner error, success rates, AUC, baselines, reports.
 
-The metric is the mean corner error of image a (:func:`homog_cli.geometry.corner_error`, the
-HPatches metric) in px; a failed pair counts as an infinite error. ``AUC@t`` is the area under the
-cumulative error curve from 0 to ``t`` px divided by ``t`` (1 = every pair exact).
+The metric is the mean corner error of image a (the HPatches metric,
+:func:`homog_cli.geometry.corner_error`) in px, against the *true mapping*: the truth's H, or,
+for a synthetic pair that breaks the plane model (``homog synth`` records the lenses, the relief
+and the cameras), where each corner of a truly lies in b (:func:`true_errors`). Beside it, the RMS
+error over the overlap (the pixels of a whose true position lies inside b: what a user warps). A
+failed pair counts as an infinite error. ``AUC@t`` is the area under the cumulative error curve
+from 0 to ``t`` px divided by ``t`` (1 = every pair exact).
 """
 
 from __future__ import annotations
@@ -18,7 +22,8 @@ from .config import Config
 from .errors import InvalidInputError
 
 __all__ = ["PairScore", "Evaluation", "summarise", "auc", "compare", "junit_xml", "markdown_table",
-           "plot_curves", "per_pair_table", "evaluate_manifest", "some_ids", "PLOT_FORMATS", "SUCCESS_PX", "AUC_PX"]
+           "plot_curves", "per_pair_table", "evaluate_manifest", "some_ids", "true_errors", "PLOT_FORMATS", "SUCCESS_PX",
+           "AUC_PX", "OVERLAP_GRID"]
 
 SUCCESS_PX = (1, 3, 5, 10)
 AUC_PX = (3, 5, 10)
@@ -33,6 +38,7 @@ class PairScore:
     status: str  # ok | failed
     message: str = ""
     point_error: float | None = None
+    overlap_error: float | None = None  # px, RMS over the overlap; None when failed or no overlap
 
 
 def auc(errors: np.ndarray, t: float) -> float:
@@ -61,7 +67,62 @@ def summarise(scores: list[PairScore]) -> dict:
         "median_seconds": float(np.median(secs)) if secs.size else None,
         "total_seconds": float(secs.sum()),
         "finite_mean_error": float(finite.mean()) if finite.size else None,
+        "median_overlap_error": _median_or_none([s.overlap_error for s in scores]),
     }
+
+
+def _median_or_none(values) -> float | None:
+    """The median with failures (None) as infinite; None when more than half failed."""
+    v = np.array([math.inf if x is None else x for x in values], float)
+    return float(np.median(v)) if v.size and np.isfinite(np.median(v)) else None
+
+
+#: The grid of image a over which the overlap error is measured (pixel centres, columns x rows).
+OVERLAP_GRID = (32, 24)
+
+
+def true_errors(H: np.ndarray, mapping, size_a: tuple, size_b: tuple) -> tuple[float, float | None]:
+    """Errors of an estimate ``H`` (a -> b) against the true mapping of a pair.
+
+    Parameters
+    ----------
+    H : (3, 3) array
+    mapping : callable
+        Pixels of a ``(N, 2)`` -> their true positions in b ``(N, 2)``, NaN where there is none
+        (:class:`~homog_cli.synthetic.violations.TrueMapping`; a homography's mapping for a plain
+        truth).
+    size_a, size_b : (width, height)
+
+    Returns
+    -------
+    corner_error : float
+        Mean distance (px of b) over the corner pixels of a (centres, as
+        :func:`homog_cli.geometry.image_corners`) that have a true position; ``inf`` when ``H``
+        sends one of them to infinity; the overlap error when no corner has one.
+    overlap_error : float or None
+        RMS distance over a :data:`OVERLAP_GRID` of a's pixels whose true position lies inside b;
+        None when none does.
+    """
+    from .geometry import apply_homography, image_corners
+
+    w_a, h_a = size_a
+    w_b, h_b = size_b
+    gx, gy = np.meshgrid(np.linspace(0, w_a - 1, OVERLAP_GRID[0]), np.linspace(0, h_a - 1, OVERLAP_GRID[1]))
+    grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    t = mapping(grid)
+    inside = np.isfinite(t).all(axis=1) & (t[:, 0] >= -0.5) & (t[:, 0] <= w_b - 0.5) & (t[:, 1] >= -0.5) \
+        & (t[:, 1] <= h_b - 0.5)
+    overlap = None
+    if inside.any():
+        d = np.linalg.norm(apply_homography(H, grid[inside]) - t[inside], axis=1)
+        overlap = float(np.sqrt(np.mean(np.where(np.isfinite(d), d, np.inf) ** 2)))
+    c = image_corners(w_a, h_a)
+    tc = mapping(c)
+    known = np.isfinite(tc).all(axis=1)
+    if not known.any():
+        return (overlap if overlap is not None else math.inf), overlap
+    d = np.linalg.norm(apply_homography(H, c[known]) - tc[known], axis=1)
+    return float(np.where(np.isnan(d), np.inf, d).mean()), overlap
 
 
 @dataclass
@@ -81,7 +142,8 @@ class Evaluation:
             "summary": self.summaries,
             "pairs": {k: [{"id": s.id, "error": (None if not math.isfinite(s.error) else s.error),
                            "status": s.status, "seconds": s.seconds, "message": s.message,
-                           "point_error": s.point_error} for s in v] for k, v in self.scores.items()},
+                           "point_error": s.point_error, "overlap_error": s.overlap_error} for s in v]
+                      for k, v in self.scores.items()},
             "missing": list(self.missing),
             "schema_version": SCHEMA_VERSION, "version": __version__,
         }
@@ -248,26 +310,31 @@ def per_pair_table(ev: Evaluation, threshold: float = 3.0, all_pairs: bool = Fal
 # ----------------------------------------------------------------------------- evaluation runs
 def _score_record(rec: dict, row: dict, estimator: str):
     """A :class:`PairScore` from a batch record and its manifest row."""
-    from .geometry import corner_error, transfer_error
-    from .io import read_homography, read_image, read_matches
+    from .geometry import transfer_error
+    from .io import read_image, read_matches, read_truth
+    from .synthetic.violations import TrueMapping
 
     if row.get("truth") is None:
         raise InvalidInputError(f"pair {row['id']!r}: the manifest gives no truth (column 'truth')")
-    H_true = read_homography(row["truth"])
+    H_true, truth = read_truth(row["truth"])
+    mapping = TrueMapping.from_truth(truth, H_true)
     secs = float(rec.get("seconds", 0.0))
     if rec.get("status") != "ok" or rec.get("H") is None:
         return PairScore(row["id"], estimator, math.inf, secs, "failed", rec.get("error", ""))
     H = np.asarray(rec["H"], float)
-    size = rec.get("size_a")
-    if size is None:
-        img = read_image(row["a"])
-        size = (img.shape[1], img.shape[0])
-    err = corner_error(H, H_true, *size)
+    sizes = []
+    for key in ("a", "b"):
+        size = rec.get(f"size_{key}")
+        if size is None:
+            img = read_image(row[key])
+            size = (img.shape[1], img.shape[0])
+        sizes.append(tuple(size))
+    err, overlap_err = true_errors(H, mapping, *sizes)
     point_err = None
     if row.get("points"):
         src, dst, _ = read_matches(row["points"])
         point_err = float(np.mean(transfer_error(H, src, dst)))
-    return PairScore(row["id"], estimator, err, secs, "ok", "", point_err)
+    return PairScore(row["id"], estimator, err, secs, "ok", "", point_err, overlap_err)
 
 
 def evaluate_manifest(rows: list[dict], config: Config, *, estimators=("homog",), seed: int = 0,

@@ -8,6 +8,7 @@ from homog_cli.errors import InvalidInputError
 from homog_cli.geometry import apply_homography, corner_error
 from homog_cli.io import read_manifest
 from homog_cli.synthetic import PRESETS, iter_suite, render_scene, render_view, scene_seed
+from homog_cli.synthetic.scenes import CLASSIC
 
 from conftest import SUITE, plain_opencv_pipeline
 
@@ -87,19 +88,26 @@ def test_bad_preset_and_size_raise():
 
 
 def test_committed_suite_regenerates():
-    """data/synthetic is reproduced by `homog synth -o data/synthetic --count 24 --preset all --seed 0 --grey`.
+    """data/synthetic is reproduced by `homog synth -o data/synthetic --count 24 --preset all --seed 0 --grey`
+    and its four photo pairs (model violations) by `homog synth -o data/synthetic --count 4 --first 24
+    --preset photo --seed 0 --grey --append`.
 
     Images may differ by at most 2 grey levels (and on < 0.5% of pixels) to allow for resampling
     changes across OpenCV builds; the truth must agree to 1e-9.
     """
     rows = read_manifest(SUITE / "manifest.csv")
-    assert len(rows) >= 24
-    presets = list(PRESETS)
-    regenerated = dict(iter_suite(len(rows), presets, 0, grey=True))
+    classic = [r for r in rows if not r["id"].startswith("photo-")]
+    photo = [r for r in rows if r["id"].startswith("photo-")]
+    assert len(classic) == 24 and len(photo) == 4
+    regenerated = dict(iter_suite(24, list(CLASSIC), 0, grey=True))
+    regenerated.update(iter_suite(4, ["photo"], 0, grey=True, first=24))
     for row in rows:
         scene = regenerated[row["id"]]
         truth = json.loads(row["truth"].read_text())
         assert np.allclose(truth["H"], scene.H, rtol=0, atol=1e-9)
+        assert ("violations" in truth) == row["id"].startswith("photo-")
+        if "violations" in truth:
+            assert truth["violations"] == json.loads(json.dumps(scene.violations.to_dict()))
         for key, img in (("a", scene.image_a), ("b", scene.image_b)):
             stored = cv2.imread(str(row[key]), cv2.IMREAD_UNCHANGED)
             diff = np.abs(stored.astype(int) - img.astype(int))

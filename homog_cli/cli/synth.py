@@ -19,12 +19,38 @@ def parse_grid(spec: str) -> tuple[int, int]:
     return int(parts[0]), int(parts[1])
 
 
+def parse_violations(distortion: str | None, relief: str | None):
+    """``--distortion K1[,K2]`` and ``--relief HEIGHT[,WAVELENGTH]`` -> exact
+    :class:`~homog_cli.synthetic.scenes.ViolationRanges` (None when neither is given)."""
+    from ..errors import InvalidInputError
+    from ..synthetic.scenes import ViolationRanges
+
+    if distortion is None and relief is None:
+        return None
+
+    def numbers(spec, flag, most):
+        try:
+            vals = [float(v) for v in spec.split(",")]
+        except ValueError:
+            vals = []
+        if not 1 <= len(vals) <= most:
+            raise InvalidInputError(f"{flag}: expected {'one or two numbers' if most == 2 else 'a number'} "
+                                    f"separated by a comma, got {spec!r}")
+        return vals
+
+    k1, k2 = (numbers(distortion, "--distortion", 2) + [0.0])[:2] if distortion is not None else (0.0, 0.0)
+    height, wavelength = (numbers(relief, "--relief", 2) + [400.0])[:2] if relief is not None else (0.0, 400.0)
+    return ViolationRanges(k1=(k1, k1), k2=(k2, k2), same_lens=1.0, relief=(height, height),
+                           wavelength=(wavelength, wavelength))
+
+
 @main.command()
 @click.option("-o", "--output", "out_dir", required=True, type=click.Path(),
               help="Folder to write the pairs and manifest.csv into.")
 @click.option("--count", default=1, show_default=True, type=int, help="Number of pairs.")
 @click.option("--preset", default="easy", show_default=True,
-              help="easy, medium, hard, extreme, a comma-separated list (cycled), or 'all'.")
+              help="easy, medium, hard, extreme, photo (lens distortion and relief drawn per pair), a "
+                   "comma-separated list (cycled), or 'all' (the four without violations).")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed: same seed, same pixels.")
 @click.option("--width", default=640, show_default=True, type=int)
 @click.option("--height", default=480, show_default=True, type=int)
@@ -36,9 +62,19 @@ def parse_grid(spec: str) -> tuple[int, int]:
                    "of each view to the centre view.")
 @click.option("--overlap", default=0.5, show_default=True, type=float,
               help="Fraction of a view shared with its neighbour (strips and grids).")
+@click.option("--distortion", default=None, metavar="K1[,K2]",
+              help="Radial lens distortion of every view (OpenCV's k1, k2 on normalised coordinates; "
+                   "-0.12 is a mild barrel): breaks the plane model; the truth records it.")
+@click.option("--relief", default=None, metavar="HEIGHT[,WAVELENGTH]",
+              help="Relief on the plane: sine waves up to HEIGHT px off it over WAVELENGTH px "
+                   "(default 400); points off the plane move with parallax.")
+@click.option("--first", default=0, show_default=True, type=int,
+              help="Number (and seed) of the first pair: to add pairs to a suite.")
+@click.option("--append", is_flag=True, help="Add the pairs to OUT/manifest.csv instead of writing it anew.")
 @handle_errors
 def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: int, grey: bool,
-          views: int, grid: str | None, overlap: float) -> None:
+          views: int, grid: str | None, overlap: float, distortion: str | None, relief: str | None,
+          first: int, append: bool) -> None:
     """Render synthetic pairs of a textured plane with their ground-truth H.
 
     Writes OUT/ID/a.png, OUT/ID/b.png, OUT/ID/truth.json per pair and OUT/manifest.csv
@@ -48,16 +84,34 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
     neighbours and a manifest of those pairs.
     """
     from ..errors import InvalidInputError
-    from ..io import check_output_dir, write_manifest
-    from ..synthetic import iter_suite, parse_presets
+    from ..io import append_manifest, check_output_dir, read_manifest, write_manifest
+    from ..synthetic import PRESETS, iter_suite, parse_presets
     from ..synthetic.suites import write_synthetic_pair, write_synthetic_views
 
     if count < 1:
         raise InvalidInputError(f"--count: expected a positive integer, got {count}")
+    if first < 0:
+        raise InvalidInputError(f"--first: expected an integer >= 0, got {first}")
     presets = parse_presets(preset)
-    out = check_output_dir(out_dir)
+    ranges = parse_violations(distortion, relief)
     if grid is not None and views != 2:
         raise InvalidInputError("--grid and --views: give one layout, not both")
+    layout_views = grid is not None or views != 2
+    if ranges is not None:  # refused before anything is written
+        for name in presets:
+            ranges.check(PRESETS[name].max_tilt / (4 if layout_views else 1), width, height)
+    out = check_output_dir(out_dir)
+    save = append_manifest if append else write_manifest
+    if append and (out / "manifest.csv").exists():
+        # Refused before a pair is written over: ids are {preset}-{i:04d} (strips and grids insert
+        # their layout and add the views of each pair).
+        kind = "" if not layout_views else ("-grid" if grid is not None else "-strip")
+        planned = {f"{presets[i % len(presets)]}{kind}-{i:04d}" for i in range(first, first + count)}
+        held = {row["id"] for row in read_manifest(out / "manifest.csv")}
+        clash = sorted(p for p in planned if p in held or any(h.startswith(p + "-") for h in held))
+        if clash:
+            raise InvalidInputError(f"{out / 'manifest.csv'}: already holds {clash[0]!r}; start after its last pair "
+                                    "with --first")
     if grid is not None or views != 2:
         from ..synthetic import iter_views
 
@@ -66,19 +120,20 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
         with click.progressbar(length=count, label="rendering", file=sys.stderr,
                                hidden=not sys.stderr.isatty()) as bar:
             for scene_id, scene in iter_views(count, presets, seed, layout=layout, width=width, height=height,
-                                              grey=grey, overlap=overlap):
+                                              grey=grey, overlap=overlap, violations=ranges, first=first):
                 rows.extend(write_synthetic_views(out, scene_id, scene))
                 bar.update(1)
-        write_manifest(out / "manifest.csv", rows)
+        save(out / "manifest.csv", rows)
         what = f"grid(s) of {layout[0]}x{layout[1]}" if grid is not None else f"strip(s) of {views}"
         click.echo(f"wrote {count} {what} views to {out} (manifest {out / 'manifest.csv'})")
         return
     rows = []
     with click.progressbar(length=count, label="rendering", file=sys.stderr,
                            hidden=not sys.stderr.isatty()) as bar:
-        for pair_id, scene in iter_suite(count, presets, seed, width=width, height=height, grey=grey):
+        for pair_id, scene in iter_suite(count, presets, seed, width=width, height=height, grey=grey,
+                                         violations=ranges, first=first):
             rows.append(write_synthetic_pair(out, pair_id, scene))
             bar.update(1)
-    write_manifest(out / "manifest.csv", rows)
+    save(out / "manifest.csv", rows)
     log.info("wrote %d pair(s) and %s", len(rows), out / "manifest.csv")
     click.echo(f"wrote {len(rows)} pair(s) to {out} (manifest {out / 'manifest.csv'})")

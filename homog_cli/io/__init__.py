@@ -14,9 +14,9 @@ _NAMES = {
                "encode_image", "image_header", "load_image", "load_images", "quiet_opencv", "read_image",
                "write_image"),
     "results": ("RESULT_FORMATS", "check_result_path", "format_homography", "load_results", "read_config",
-                "read_homography", "read_json", "read_views", "to_json_text", "write_json", "write_result"),
+                "read_homography", "read_json", "read_truth", "read_views", "to_json_text", "write_json", "write_result"),
     "tables": ("MANIFEST_COLUMNS", "MATCH_COLUMNS", "MATCH_FORMATS", "format_matches", "matches_array",
-               "parse_matches", "parse_table", "read_manifest", "read_matches", "read_points", "write_manifest",
+               "append_manifest", "parse_matches", "parse_table", "read_manifest", "read_matches", "read_points", "write_manifest",
                "write_matches"),
 }
 _WHERE = {name: module for module, names in _NAMES.items() for name in names}

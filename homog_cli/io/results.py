@@ -79,6 +79,24 @@ def read_homography(path) -> np.ndarray:
         raise InvalidInputError(f"{path}: expected a 3x3 matrix") from exc
 
 
+def read_truth(path) -> tuple[np.ndarray, dict]:
+    """Read a ground-truth file: its homography (:func:`read_homography`) and, for a JSON truth,
+    the whole object (``homog synth`` records there the model violations and the cameras that
+    define the true mapping); ``{}`` for a plain matrix file.
+
+    Raises
+    ------
+    InvalidInputError
+        As :func:`read_homography`.
+    """
+    H = read_homography(path)
+    path = Path(path)
+    if path.suffix.lower() == ".npy":
+        return H, {}
+    text = read_text(path, "homography file")
+    return H, (json.loads(text) if text.lstrip().startswith("{") else {})
+
+
 #: What ``-o`` writes for a result that holds an H, by extension.
 RESULT_FORMATS = (".json", ".txt", ".npy")
 

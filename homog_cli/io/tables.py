@@ -29,6 +29,29 @@ def write_manifest(path, rows: list[dict]) -> Path:
     return atomic_write_text(path, buf.getvalue())
 
 
+def append_manifest(path, rows: list[dict]) -> Path:
+    """Add ``rows`` to the manifest at ``path`` (written anew, atomically; created when missing).
+
+    Raises
+    ------
+    InvalidInputError
+        An existing manifest that cannot be read, or a row whose id it already holds.
+    """
+    path = Path(path)
+    old = []
+    if path.exists():
+        base = path.parent
+        for row in read_manifest(path):
+            old.append({k: (str(Path(row[k]).relative_to(base)) if k in ("a", "b", "truth") and row.get(k) else
+                            row.get(k) or "") for k in MANIFEST_COLUMNS})
+    known = {r["id"] for r in old}
+    clash = [r["id"] for r in rows if r["id"] in known]
+    if clash:
+        raise InvalidInputError(f"{path}: already holds pair {clash[0]!r}; start the new pairs after the last "
+                                f"(--first)")
+    return write_manifest(path, old + list(rows))
+
+
 def read_manifest(path) -> list[dict]:
     """Read a manifest CSV into dicts whose ``a``, ``b`` (and ``truth``) are resolved paths.
 

@@ -27,6 +27,8 @@ from ..errors import InvalidInputError
 from ..geometry import apply_homography, homography_from_plane
 from .render import (TEXTURES, _degrade, _draw, _intrinsics, _look_at, _paste_occluders, _plane_to_image,
                      load_texture, plane_texture, render_view)
+from .violations import (MAX_RELIEF_SLOPE, Lens, Relief, TrueMapping, View, Violations, check_relief,
+                         render_surface)
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,71 @@ class ScenePreset:
     jpeg_quality: tuple[int, int] = (0, 0)
     occluders: tuple[int, int] = (0, 0)
     second_plane: float = 0.0  # probability
+    violations: "ViolationRanges | None" = None
+
+
+@dataclass(frozen=True)
+class ViolationRanges:
+    """Ranges from which a scene's model violations are drawn (:mod:`homog_cli.synthetic.violations`).
+
+    Attributes
+    ----------
+    k1, k2 : (float, float)
+        Radial distortion coefficients of each view, uniform in the range (normalised
+        coordinates, OpenCV's convention); with ``same_lens`` probability both views get the same
+        lens (one camera), else each its own.
+    relief : (float, float)
+        Largest height of the relief, world units (about image pixels of view a), uniform.
+    wavelength : (float, float)
+        The relief's wavelength, world units, uniform.
+    """
+
+    k1: tuple[float, float] = (0.0, 0.0)
+    k2: tuple[float, float] = (0.0, 0.0)
+    same_lens: float = 0.5
+    relief: tuple[float, float] = (0.0, 0.0)
+    wavelength: tuple[float, float] = (200.0, 700.0)
+
+    def check(self, max_tilt: float = 30.0, width: int = 640, height: int = 480) -> None:
+        """Refuse, before anything is rendered, negative strengths, ranges out of order, a lens that
+        folds the image and a relief too steep for cameras tilted up to ``max_tilt`` degrees,
+        naming the limit.
+
+        The lens is checked out to the corners of the widest camera a scene draws (focal length
+        = width); the relief's steepest slope times the tangent of the steepest ray (the tilt plus
+        half the diagonal field of view, at most 80 degrees) must stay below
+        :data:`~homog_cli.synthetic.violations.MAX_RELIEF_SLOPE`.
+
+        Raises
+        ------
+        InvalidInputError
+        """
+        for name, (lo, hi) in (("k1", self.k1), ("k2", self.k2), ("relief", self.relief),
+                               ("wavelength", self.wavelength)):
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+                raise InvalidInputError(f"{name}: expected a range (low <= high), got ({lo!r}, {hi!r})")
+        if self.relief[0] < 0:
+            raise InvalidInputError(f"relief: expected a height >= 0, got {self.relief[0]!r}")
+        if self.wavelength[0] <= 0:
+            raise InvalidInputError(f"wavelength: expected a length > 0, got {self.wavelength[0]!r}")
+        r_corner = 1.05 * math.hypot(width, height) / (2.0 * width)
+        for k1 in self.k1:
+            for k2 in self.k2:
+                Lens(k1, k2).check(r_corner, "distortion")
+        steepest = math.radians(min(80.0, max_tilt + math.degrees(math.atan(r_corner))))
+        slope = 2.0 * math.pi * self.relief[1] / self.wavelength[0]
+        if slope * math.tan(steepest) >= MAX_RELIEF_SLOPE:
+            most = MAX_RELIEF_SLOPE / math.tan(steepest) * self.wavelength[0] / (2.0 * math.pi)
+            raise InvalidInputError(f"relief: a height of {self.relief[1]:g} over a wavelength of "
+                                    f"{self.wavelength[0]:g} is too steep for rays up to "
+                                    f"{math.degrees(steepest):.0f} degrees off the plane's normal (the views "
+                                    f"would hide parts of it); at most {most:.2f} at that wavelength")
+
+
+#: What a phone or action camera does to the plane model, uncorrected: up to 4% of the half
+#: diagonal of radial distortion at the corners, and a surface that is flat only to a few pixels.
+PHOTO_VIOLATIONS = ViolationRanges(k1=(-0.12, 0.12), k2=(-0.03, 0.03), same_lens=0.5, relief=(0.0, 4.0),
+                                   wavelength=(200.0, 700.0))
 
 
 PRESETS: dict[str, ScenePreset] = {
@@ -91,8 +158,15 @@ PRESETS: dict[str, ScenePreset] = {
         ScenePreset("extreme", max_tilt=60, max_roll=180, scale=(0.5, 2.0), gain=(0.5, 1.6), gamma=(0.7, 1.4),
                     noise_sigma=(2.0, 6.0), blur_sigma=(0.3, 1.5), jpeg_quality=(40, 75), occluders=(2, 4),
                     second_plane=0.5),
+        # Like two phone photos of a poster on a wall: medium geometry, mild photometric change,
+        # sensor noise, JPEG, and the violations of PHOTO_VIOLATIONS.
+        ScenePreset("photo", max_tilt=30, max_roll=30, scale=(0.75, 1.35), gain=(0.85, 1.15), gamma=(0.9, 1.1),
+                    noise_sigma=(0.5, 2.0), blur_sigma=(0.0, 0.6), jpeg_quality=(80, 95), occluders=(0, 1),
+                    violations=PHOTO_VIOLATIONS),
     )
 }
+#: The presets ``--preset all`` cycles through (the committed suite's): the model holds exactly.
+CLASSIC = ("easy", "medium", "hard", "extreme")
 
 
 def scene_seed(seed: int, index: int) -> np.random.Generator:
@@ -136,6 +210,8 @@ class SyntheticScene:
     seed: int
     index: int = 0
     second_plane: dict | None = field(default=None)
+    views: tuple = field(default=(), repr=False)  # (View a, View b) in the world frame
+    violations: Violations = field(default_factory=Violations)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -167,7 +243,20 @@ class SyntheticScene:
         if self.second_plane is not None:
             d["second_plane"] = {k: (np.asarray(v).tolist() if not isinstance(v, float) else v)
                                  for k, v in self.second_plane.items()}
+        if not self.violations.none:
+            # With them, H is the base plane's homography and the true mapping is computed from the
+            # cameras (world frame: the plane is Z = 0), their lenses and the relief.
+            d["violations"] = self.violations.to_dict()
+            d["cameras"] = {"a": self.views[0].to_dict(), "b": self.views[1].to_dict()}
         return d
+
+    @property
+    def mapping(self) -> TrueMapping:
+        """Where each pixel of view a truly lies in view b: ``H`` when the model holds, else
+        through the lenses and onto the relief (:class:`~homog_cli.synthetic.violations.TrueMapping`)."""
+        if self.violations.none:
+            return TrueMapping(self.H)
+        return TrueMapping(self.H, self.views[0], self.views[1], self.violations.relief)
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n"
@@ -194,7 +283,8 @@ def _in_front(H_tv: np.ndarray, width: int, height: int) -> bool:
 
 def render_scene(preset: str | ScenePreset = "easy", *, rng=0, width: int = 640, height: int = 480,
                  texture: str | None = None, nuisances: Nuisances | None = None, index: int = 0,
-                 seed: int | None = None, grey: bool = False) -> SyntheticScene:
+                 seed: int | None = None, grey: bool = False,
+                 violations: "ViolationRanges | Violations | None" = None) -> SyntheticScene:
     """Draw and render one synthetic pair.
 
     Parameters
@@ -213,6 +303,12 @@ def render_scene(preset: str | ScenePreset = "easy", *, rng=0, width: int = 640,
         Recorded in the truth (see :func:`scene_seed`).
     grey : bool
         Return single-channel views (the committed CI suite is grey to stay small).
+    violations : ViolationRanges or Violations, optional
+        What breaks the plane model: ranges to draw from (after everything else, so that a scene
+        without violations has the pixels it had before they existed), or exact lenses and relief.
+        Default: the preset's (``photo`` has some, the others none). With violations the views are
+        rendered through the lenses onto the relief (:func:`~homog_cli.synthetic.violations.render_surface`),
+        ``H`` stays the base plane's homography, and the second plane is left out.
 
     Returns
     -------
@@ -221,7 +317,8 @@ def render_scene(preset: str | ScenePreset = "easy", *, rng=0, width: int = 640,
     Raises
     ------
     InvalidInputError
-        For an unknown preset or texture, or a size out of range.
+        For an unknown preset or texture, a size out of range, or violations out of their limits
+        (a negative relief, a lens that folds the image, a relief too steep for the views).
     """
     import cv2
 
@@ -281,8 +378,25 @@ def render_scene(preset: str | ScenePreset = "easy", *, rng=0, width: int = 640,
             occluders=_draw(gen, preset.occluders, integer=True),
             second_plane=bool(gen.uniform() < preset.second_plane))
 
-    view_a = render_view(tex, H_ta, width, height)
-    view_b = render_view(tex, H_tb, width, height)
+    if violations is None:
+        violations = preset.violations
+    if isinstance(violations, ViolationRanges):
+        violations.check(preset.max_tilt, width, height)
+        violations = _draw_violations(gen, violations)
+    if violations is None:
+        violations = Violations()
+    cam_a = View.of_image(K_a, R_aw, t_aw, violations.lens_a, width, height)
+    cam_b = View.of_image(K_b, R_bw, t_bw, violations.lens_b, width, height)
+    if not violations.none:
+        for name, lens, K in (("lens of view a", violations.lens_a, K_a), ("lens of view b", violations.lens_b, K_b)):
+            lens.check(1.05 * math.hypot(width, height) / 2 / K[0, 0], name)
+        check_relief(violations.relief, [cam_a, cam_b], width, height)
+        nuisances = replace(nuisances, second_plane=False)
+        view_a = render_surface(tex, cam_a, violations.relief, width, height)
+        view_b = render_surface(tex, cam_b, violations.relief, width, height)
+    else:
+        view_a = render_view(tex, H_ta, width, height)
+        view_b = render_view(tex, H_tb, width, height)
 
     second = None
     if nuisances.second_plane:
@@ -330,18 +444,29 @@ def render_scene(preset: str | ScenePreset = "easy", *, rng=0, width: int = 640,
         image_b = cv2.cvtColor(image_b, cv2.COLOR_BGR2GRAY)
     return SyntheticScene(image_a=image_a, image_b=image_b, H=H, K_a=K_a, K_b=K_b, R_ba=R_ba, t_ba=t_ba,
                           n_a=n_a, d_a=d_a, nuisances=nuisances, preset=preset.name, texture=tex_name,
-                          seed=int(seed), index=int(index), second_plane=second)
+                          seed=int(seed), index=int(index), second_plane=second, views=(cam_a, cam_b),
+                          violations=violations)
+
+
+def _draw_violations(gen: np.random.Generator, ranges: ViolationRanges) -> Violations:
+    """Lenses and a relief drawn uniformly from ``ranges``."""
+    lens_a = Lens(_draw(gen, ranges.k1), _draw(gen, ranges.k2))
+    lens_b = lens_a if gen.uniform() < ranges.same_lens else Lens(_draw(gen, ranges.k1), _draw(gen, ranges.k2))
+    amplitude = _draw(gen, ranges.relief)
+    relief = Relief.draw(gen, amplitude, _draw(gen, ranges.wavelength)) if amplitude > 0 else Relief()
+    return Violations(lens_a, lens_b, relief)
 
 
 def parse_presets(spec: str) -> list[str]:
-    """``"easy,hard"`` -> ``["easy", "hard"]``; ``"all"`` -> every preset, easiest first.
+    """``"easy,hard"`` -> ``["easy", "hard"]``; ``"all"`` -> the four classic presets (:data:`CLASSIC`,
+    the model holds exactly), easiest first; ``photo`` is named on its own.
 
     Raises
     ------
     InvalidInputError
         For an empty list or an unknown name.
     """
-    names = list(PRESETS) if spec.strip() == "all" else [s.strip() for s in spec.split(",") if s.strip()]
+    names = list(CLASSIC) if spec.strip() == "all" else [s.strip() for s in spec.split(",") if s.strip()]
     if not names:
         raise InvalidInputError(f"preset: expected a name or a comma-separated list, got {spec!r}")
     unknown = [n for n in names if n not in PRESETS]
@@ -351,11 +476,13 @@ def parse_presets(spec: str) -> list[str]:
 
 
 def iter_suite(count: int, presets: list[str], seed: int = 0, *, width: int = 640, height: int = 480,
-               grey: bool = False):
+               grey: bool = False, violations: "ViolationRanges | None" = None, first: int = 0):
     """Yield ``(pair_id, SyntheticScene)`` for a suite of ``count`` pairs cycling through ``presets``.
 
     Pair ``i`` uses preset ``presets[i % len(presets)]`` and the generator ``scene_seed(seed, i)``,
-    so a pair does not depend on how many others are made. Ids are ``{preset}-{i:04d}``.
+    so a pair does not depend on how many others are made. Ids are ``{preset}-{i:04d}``; ``first``
+    starts the numbering (and the seeds) further on, so that pairs can be added to a suite.
+    ``violations`` overrides every preset's (:func:`render_scene`).
 
     Raises
     ------
@@ -367,8 +494,13 @@ def iter_suite(count: int, presets: list[str], seed: int = 0, *, width: int = 64
     for name in presets:
         if name not in PRESETS:
             raise InvalidInputError(f"unknown preset {name!r}; expected one of {', '.join(PRESETS)}")
-    for i in range(int(count)):
+    if not isinstance(first, (int, np.integer)) or first < 0:
+        raise InvalidInputError(f"first: expected an integer >= 0, got {first!r}")
+    if violations is not None:  # before anything is rendered
+        for name in presets:
+            violations.check(PRESETS[name].max_tilt, width, height)
+    for i in range(int(first), int(first) + int(count)):
         name = presets[i % len(presets)]
         scene = render_scene(name, rng=scene_seed(seed, i), width=width, height=height, index=i, seed=seed,
-                             grey=grey)
+                             grey=grey, violations=violations)
         yield f"{name}-{i:04d}", scene

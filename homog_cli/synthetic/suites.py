@@ -5,8 +5,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from ..io import SUITE_PNG_COMPRESSION, make_dir, write_image, write_json
 
 __all__ = ["write_synthetic_pair", "write_synthetic_views"]
@@ -47,11 +45,7 @@ def write_synthetic_views(out_dir, scene_id: str, views) -> list[dict]:
     write_json(folder / "views.json", views.to_dict())
     rows = []
     for i, j in views.neighbours():
-        # H(i -> j) = H(j -> ref)^-1 H(i -> ref)
-        H = np.linalg.inv(views.H_to_ref[j]) @ views.H_to_ref[i]
-        H = H / H[2, 2]
-        write_json(folder / f"pair{i}-{j}.json", {"H": H.tolist(), "convention": "x_b ~ H @ [x_a, y_a, 1]",
-                                                 "a": names[i], "b": names[j]})
+        write_json(folder / f"pair{i}-{j}.json", views.pair_truth(i, j))
         rows.append({"id": f"{scene_id}-{i}-{j}", "a": f"{scene_id}/{names[i]}", "b": f"{scene_id}/{names[j]}",
                      "truth": f"{scene_id}/pair{i}-{j}.json"})
     return rows

@@ -13,7 +13,8 @@ from ..errors import InvalidInputError
 from ..geometry import footprint_overlap, homography_from_plane
 from .render import (TEXTURES, _degrade, _draw, _intrinsics, _look_at, _plane_to_image, plane_texture,
                      procedural_texture, render_view)
-from .scenes import PRESETS, Nuisances, ScenePreset, scene_seed
+from .scenes import PRESETS, Nuisances, ScenePreset, ViolationRanges, scene_seed
+from .violations import Lens, Relief, View, Violations, check_relief, render_surface
 
 
 @dataclass(frozen=True)
@@ -34,6 +35,12 @@ class SyntheticViews:
         ``(1, K)`` for a strip.
     H_plane : list of (3, 3) arrays
         Plane (texture pixel) -> view k, from which a ground-truth mosaic is rendered.
+    cameras : list of View
+        Each view's camera (world frame, the plane is ``Z = 0``) with its lens.
+    violations : Violations
+        What breaks the plane model (one lens for every view: one camera took them all; one
+        relief); ``H_to_ref`` is then the base plane's, and the true mapping of a pair of views
+        comes from :meth:`pair_truth`.
     """
 
     images: list
@@ -45,6 +52,19 @@ class SyntheticViews:
     layout: tuple = (1, 1)
     H_plane: list = field(default_factory=list, repr=False)
     _texture_pixels: np.ndarray | None = field(default=None, repr=False)
+    cameras: list = field(default_factory=list, repr=False)
+    violations: Violations = field(default_factory=Violations)
+
+    def pair_truth(self, i: int, j: int) -> dict:
+        """The truth of the pair ``(i, j)`` as a truth file holds it: ``H`` (view i -> view j, the
+        base plane's) and, when the model is broken, the violations and both cameras."""
+        H = np.linalg.inv(self.H_to_ref[j]) @ self.H_to_ref[i]
+        d = {"H": (H / H[2, 2]).tolist(), "convention": "x_b ~ H @ [x_a, y_a, 1]", "a": self.names[i],
+             "b": self.names[j]}
+        if not self.violations.none:
+            d["violations"] = self.violations.to_dict()
+            d["cameras"] = {"a": self.cameras[i].to_dict(), "b": self.cameras[j].to_dict()}
+        return d
 
     @property
     def names(self) -> list[str]:
@@ -97,15 +117,19 @@ class SyntheticViews:
             "convention": "H maps view k to the reference view: x_ref ~ H @ [x_k, y_k, 1]",
             "texture": self.texture, "preset": self.preset, "seed": int(self.seed), "schema_version": SCHEMA_VERSION,
             "version": __version__,
+            **({"violations": self.violations.to_dict(), "cameras": [c.to_dict() for c in self.cameras]}
+               if not self.violations.none else {}),
         }
 
 
 def _views_of_plane(tex: np.ndarray, tex_name: str, p: ScenePreset, gen: np.random.Generator, count: int,
                     target_of, reference: int, width: int, height: int, grey: bool, seed: int,
-                    layout: tuple, crop: bool = False) -> SyntheticViews:
+                    layout: tuple, crop: bool = False, violations=None) -> SyntheticViews:
     """Cameras looking down at ``target_of(k)`` on the plane from about one focal length, with the
     preset's tilt and roll scaled down to a quarter and its nuisances on every view but the
-    reference; each view's truth to the reference from :func:`homography_from_plane`."""
+    reference; each view's truth to the reference from :func:`homography_from_plane`. With
+    ``violations`` (ranges or exact; default the preset's) one lens and one relief are drawn after
+    the cameras and every view is rendered through them."""
     import cv2
 
     f = width * 1.2
@@ -129,9 +153,28 @@ def _views_of_plane(tex: np.ndarray, tex_name: str, p: ScenePreset, gen: np.rand
         n_k = R @ ez
         d_k = float(-n_k @ t)
         H_to_ref.append(homography_from_plane(K, K, R_0k, t_0k, n_k, d_k))
+    if violations is None:
+        violations = p.violations
+    if isinstance(violations, ViolationRanges):
+        violations.check(p.max_tilt / 4, width, height)
+        lens = Lens(_draw(gen, violations.k1), _draw(gen, violations.k2))
+        amplitude = _draw(gen, violations.relief)
+        relief = Relief.draw(gen, amplitude, _draw(gen, violations.wavelength)) if amplitude > 0 else Relief()
+        violations = Violations(lens, lens, relief)
+    if violations is None:
+        violations = Violations()
+    if violations.lens_a != violations.lens_b:
+        raise InvalidInputError("strips and grids: expected one lens for every view (one camera)")
+    cameras = [View.of_image(K, R, t, violations.lens_a, width, height) for R, t in poses]
+    if not violations.none:
+        violations.lens_a.check(1.05 * math.hypot(width, height) / 2 / f, "lens")
+        check_relief(violations.relief, cameras, width, height)
     images = []
     for k in range(count):
-        view = render_view(tex, H_plane[k], width, height, crop=crop)
+        if violations.none:
+            view = render_view(tex, H_plane[k], width, height, crop=crop)
+        else:
+            view = render_surface(tex, cameras[k], violations.relief, width, height)
         nz = Nuisances() if k == reference else Nuisances(
             gain=_draw(gen, p.gain), gamma=_draw(gen, p.gamma), noise_sigma=_draw(gen, p.noise_sigma),
             blur_sigma=_draw(gen, p.blur_sigma), jpeg_quality=_draw(gen, p.jpeg_quality, integer=True))
@@ -139,7 +182,7 @@ def _views_of_plane(tex: np.ndarray, tex_name: str, p: ScenePreset, gen: np.rand
         images.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if grey else img)
     return SyntheticViews(images=images, H_to_ref=H_to_ref, reference=reference, texture=tex_name,
                           preset=p.name, seed=int(seed), layout=tuple(layout), H_plane=H_plane,
-                          _texture_pixels=tex)
+                          _texture_pixels=tex, cameras=cameras, violations=violations)
 
 
 def _check_views_args(preset: str, overlap: float) -> ScenePreset:
@@ -152,14 +195,16 @@ def _check_views_args(preset: str, overlap: float) -> ScenePreset:
 
 def render_strip(views: int = 3, preset: str = "easy", *, rng=0, width: int = 640, height: int = 480,
                  overlap: float = 0.5, texture: str | None = None, seed: int | None = None,
-                 grey: bool = False) -> SyntheticViews:
+                 grey: bool = False, violations=None) -> SyntheticViews:
     """Render ``views`` overlapping views of one plane, side by side along the plane's x axis.
 
     Each camera looks down at the plane from about one focal length (one texture pixel per image
     pixel) with the preset's tilt and roll scaled down to a quarter (strips are mostly frontal,
     like scans of documents, floors or maps) and the preset's nuisances on every view but the
     reference. ``overlap`` is the fraction of a view shared with the next. The reference is
-    view 0; ``H_to_ref[k]`` comes from :func:`homography_from_plane`.
+    view 0; ``H_to_ref[k]`` comes from :func:`homography_from_plane`. ``violations``
+    (:class:`~homog_cli.synthetic.scenes.ViolationRanges` or
+    :class:`~homog_cli.synthetic.violations.Violations`, default the preset's) break the model.
 
     Raises
     ------
@@ -180,7 +225,8 @@ def render_strip(views: int = 3, preset: str = "easy", *, rng=0, width: int = 64
     def target_of(k):
         return start + np.array([k * step, gen.uniform(-0.03, 0.03) * height, 0.0])
 
-    return _views_of_plane(tex, tex_name, p, gen, views, target_of, 0, width, height, grey, seed, (1, views))
+    return _views_of_plane(tex, tex_name, p, gen, views, target_of, 0, width, height, grey, seed, (1, views),
+                           violations=violations)
 
 
 #: Largest grid :func:`render_grid` renders (rows x cols).
@@ -188,7 +234,8 @@ MAX_GRID_VIEWS = 400
 
 
 def render_grid(rows: int, cols: int, preset: str = "easy", *, rng=0, width: int = 640, height: int = 480,
-                overlap: float = 0.5, seed: int | None = None, grey: bool = False) -> SyntheticViews:
+                overlap: float = 0.5, seed: int | None = None, grey: bool = False,
+                violations=None) -> SyntheticViews:
     """Render a ``rows x cols`` grid of overlapping views of one plane (tiles of a map, a slide,
     a survey of flat ground), views numbered row by row.
 
@@ -197,7 +244,7 @@ def render_grid(rows: int, cols: int, preset: str = "easy", *, rng=0, width: int
     is the fraction of a view shared with its right and lower neighbours (diagonal neighbours
     share about its square). The plane carries :func:`procedural_texture`, which repeats nowhere,
     so that only views that overlap can match. The reference is the centre view, so chains from it
-    are as short as the layout allows.
+    are as short as the layout allows. ``violations`` as in :func:`render_strip`.
 
     Raises
     ------
@@ -227,22 +274,27 @@ def render_grid(rows: int, cols: int, preset: str = "easy", *, rng=0, width: int
 
     reference = (rows // 2) * cols + cols // 2
     return _views_of_plane(tex, "procedural", p, gen, rows * cols, target_of, reference, width, height, grey,
-                           seed, (rows, cols), crop=True)
+                           seed, (rows, cols), crop=True, violations=violations)
 
 
 def iter_views(count: int, presets: list[str], seed: int = 0, *, layout: tuple[int, int] = (1, 3),
-               width: int = 640, height: int = 480, grey: bool = False, overlap: float = 0.5):
+               width: int = 640, height: int = 480, grey: bool = False, overlap: float = 0.5,
+               violations=None, first: int = 0):
     """Yield ``(scene_id, SyntheticViews)`` like :func:`iter_suite`: strips (``layout = (1, K)``,
-    ids ``{preset}-strip-{i:04d}``) or grids (ids ``{preset}-grid-{i:04d}``)."""
+    ids ``{preset}-strip-{i:04d}``) or grids (ids ``{preset}-grid-{i:04d}``), numbered from
+    ``first``."""
     if not isinstance(count, (int, np.integer)) or count < 1:
         raise InvalidInputError(f"count: expected a positive integer, got {count!r}")
+    if not isinstance(first, (int, np.integer)) or first < 0:
+        raise InvalidInputError(f"first: expected an integer >= 0, got {first!r}")
     rows, cols = layout
-    for i in range(int(count)):
+    for i in range(int(first), int(first) + int(count)):
         name = presets[i % len(presets)]
         gen = scene_seed(seed, i)
         if rows == 1:
             yield f"{name}-strip-{i:04d}", render_strip(cols, name, rng=gen, width=width, height=height, seed=seed,
-                                                          grey=grey, overlap=overlap)
+                                                          grey=grey, overlap=overlap, violations=violations)
         else:
             yield f"{name}-grid-{i:04d}", render_grid(rows, cols, name, rng=gen, width=width, height=height,
-                                                        seed=seed, grey=grey, overlap=overlap)
+                                                        seed=seed, grey=grey, overlap=overlap,
+                                                        violations=violations)
