@@ -227,8 +227,21 @@ class MatchConfig:
 class QualityConfig:
     """Thresholds of the verdict (see :mod:`homog_cli.quality`).
 
+    The verdict a result reports comes from the evidence: ``ok`` when the 95% error bound is under
+    ``max_error_px`` and nothing else speaks against it. The keys after ``max_nfa`` are the
+    pipeline's triage of its attempts (which to escalate, which to keep) and do not decide the
+    reported verdict.
+
     Attributes
     ----------
+    max_error_px : float
+        Largest error bound (``error_bound_px``, px of b) of an ``ok`` result; above: ``suspect``.
+    min_photometric : float
+        Lowest photometric agreement of the overlap (ZNCC of gradient magnitudes,
+        :func:`homog_cli.features.agreement.photometric_agreement`) of an ``ok`` result.
+    max_nfa : float
+        Largest log10 number of false alarms of the support (:func:`homog_cli.bounds.chance_support`):
+        above, the inliers are what random correspondences give: ``failed``.
     min_inliers : int
         Fewer inliers: ``failed``.
     suspect_inliers : int
@@ -248,6 +261,9 @@ class QualityConfig:
         an RMS above 0.7 means no concentration at the model.
     """
 
+    max_error_px: float = 3.0
+    min_photometric: float = 0.35
+    max_nfa: float = 0.0
     min_inliers: int = 12
     suspect_inliers: int = 30
     min_inlier_ratio: float = 0.1
@@ -257,6 +273,9 @@ class QualityConfig:
     max_rmse: float = 0.7
 
     def __post_init__(self):
+        _num(self, "max_error_px", 0.0, 1e6, lo_open=True)
+        _num(self, "min_photometric", -1.0, 1.0)
+        _num(self, "max_nfa", -1e6, 1e6)
         _int(self, "min_inliers", 5, 10**6)
         _int(self, "suspect_inliers", 0, 10**6)
         _num(self, "min_inlier_ratio", 0.0, 1.0)

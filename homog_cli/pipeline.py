@@ -86,7 +86,7 @@ class PairResult:
     attempts : tuple of dict
         One summary per attempt (detector, counts, verdict, ms).
     timings : dict
-        Milliseconds: ``features``, ``matching``, ``estimation``, ``guided``, ``escalation``, ``track``,
+        Milliseconds: ``features``, ``matching``, ``estimation``, ``guided``, ``escalation``, ``track``, ``verdict``,
         ``total``.
     config : Config
     seed : int or None
@@ -146,6 +146,9 @@ class PairResult:
             "n_inliers": r.n_inliers,
             "inlier_ratio": r.inlier_ratio,
             "corner_uncertainty": r.corner_uncertainty,
+            "error_bound_px": self.quality.metrics.get("error_bound_px"),
+            "overlap_error_bound_px": self.quality.metrics.get("overlap_error_bound_px"),
+            "photometric": self.quality.metrics.get("photometric"),
             "detector": self.detector,
             "work_scale": [round(float(s), 6) for s in self.work_scale],
             "escalated": self.escalated,
@@ -173,6 +176,8 @@ class _Attempt:
     error: str | None
     timings: dict
     effective: dict = field(default_factory=dict)
+    # (quality, label, why): a verdict this attempt may not rise above (see _kept_verdict).
+    floor: tuple | None = None
 
     def summary(self) -> dict:
         d = {"detector": self.detector, "n_features_a": len(self.keypoints[0]), "n_features_b": len(self.keypoints[1]),
@@ -266,19 +271,20 @@ def _attempt(grey_a, grey_b, masks, size_a, config: Config, detector: str, rng, 
             except (EstimationError, InvalidInputError):
                 r2 = None
             if r2 is not None and r2.n_inliers > r.n_inliers:
-                first = assess(r, src, size_a, n_matches=len(m), config=config.quality)
+                first = assess(r, src, size_a, n_matches=len(m), config=config.quality, final=False)
                 r, src, dst, scores, m = r2, gsrc, gdst, g.score, g
         timings["guided"] = (time.perf_counter() - t1) * 1e3
     att.robust, att.src, att.dst, att.scores, att.matches = r, src, dst, scores, m
-    att.quality = assess(r, src, size_a, n_matches=len(m), config=config.quality)
+    att.quality = assess(r, src, size_a, n_matches=len(m), config=config.quality, final=False)
     if first is not None and _RANK[att.quality.verdict] > _RANK[first.verdict]:
         # Guided matches are searched around the first H's predictions, so they agree with it
         # whether it is right or not: they refine a verified H, they cannot verify one. Around a
         # wrong first H (graf 1-5 with seeds 1, 4 and 5: 8-10 chance inliers), descriptor
         # neighbours inside the radius gave 34 of 71 "inliers" 21.6 px off the truth, verdict ok,
         # where escalation would have found it (1.7 px).
-        att.quality = _kept_verdict(att.quality, first, "first fit", f"{len(m)} guided matches were searched "
-                                    "around its prediction and cannot raise it")
+        att.floor = (first, "first fit", f"{len(m)} guided matches were searched around its prediction and "
+                     "cannot raise it")
+        att.quality = _kept_verdict(att.quality, *att.floor)
     return att
 
 
@@ -313,7 +319,7 @@ def _guided_attempt(base: _Attempt, H: np.ndarray, size_a, config: Config, rng, 
         att.error = f"{len(g)} guided matches: {exc}"
     else:
         att.robust = r
-        att.quality = assess(r, src, size_a, n_matches=len(g), config=config.quality)
+        att.quality = assess(r, src, size_a, n_matches=len(g), config=config.quality, final=False)
     att.timings = {"guided": (time.perf_counter() - t0) * 1e3}
     return att
 
@@ -390,15 +396,16 @@ def _track_attempt(base: _Attempt, grey_a, grey_b, masks, size_a, config: Config
             # 3.3-3.5 -> 2.8 px; no pair worse by more than 0.5 px (v_dogman 1-2 at 27 MP, 8.7 -> 9.1).
             r = reweight(r, pa, pb, cutoff=shift, steps=pc.track_reweight_steps)
         att.robust = r
-        q = assess(r, pa, size_a, n_matches=len(pa), config=config.quality)
+        q = assess(r, pa, size_a, n_matches=len(pa), config=config.quality, final=False)
         strong = r.n_inliers >= pc.track_verify_tracks and r.inlier_ratio >= pc.track_verify_fraction
         if _RANK[q.verdict] > _RANK[base.quality.verdict] and not strong:
             # Tracks start at the prediction of base's H. Many of them agreeing to a pixel is
             # photometric evidence for it (under a wrong H, Lucas-Kanade loses most tracks and the
             # rest scatter: 7-39 tracks, 24-67% consistent, on unrelated views), but a few are not:
             # then they refine the H without raising its verdict.
-            q = _kept_verdict(q, base.quality, "feature matches", f"{r.n_inliers} of {len(pa)} tracks agree "
-                              f"(raising it takes {pc.track_verify_tracks} and {pc.track_verify_fraction:.0%})")
+            att.floor = (base.quality, "feature matches", f"{r.n_inliers} of {len(pa)} tracks agree (raising it "
+                         f"takes {pc.track_verify_tracks} and {pc.track_verify_fraction:.0%})")
+            q = _kept_verdict(q, *att.floor)
         att.quality = q
     att.timings = {"track": (time.perf_counter() - t0) * 1e3}
     return att
@@ -524,12 +531,20 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
             "no homography found: " + "; ".join(f"{a.detector}: {a.error}" for a in attempts),
             n_features_a=len(first.keypoints[0]), n_features_b=len(first.keypoints[1]),
             n_matches=len(first.matches))
+    # The reported verdict: from the evidence, on the kept attempt (the attempts' own are triage).
+    t_verdict = time.perf_counter()
+    quality = assess(best.robust, best.src, size_a, n_matches=len(best.matches), config=cfg.quality,
+                     points_b=best.dst, size_b=size_b, images=(grey_a, grey_b), final=True,
+                     rng=seed if seed is not None else 0)
+    if best.floor is not None and _RANK[quality.verdict] > _RANK[best.floor[0].verdict]:
+        quality = _kept_verdict(quality, *best.floor)
     timings = {k: float(attempts[0].timings.get(k, 0.0)) for k in ("features", "matching", "estimation", "guided")}
     timings["escalation"] = (t_end - t_esc) * 1e3 if escalated else 0.0
     timings["track"] = t_track
+    timings["verdict"] = (time.perf_counter() - t_verdict) * 1e3
     timings["total"] = (time.perf_counter() - t0) * 1e3
     return PairResult(
-        robust=best.robust, quality=best.quality, points_a=best.src, points_b=best.dst, scores=best.scores,
+        robust=best.robust, quality=quality, points_a=best.src, points_b=best.dst, scores=best.scores,
         size_a=size_a, size_b=size_b, n_features_a=len(best.keypoints[0]), n_features_b=len(best.keypoints[1]),
         n_matches=len(best.matches), detector=best.detector, escalated=escalated,
         attempts=tuple(a.summary() for a in attempts), timings=timings, config=cfg, seed=seed,

@@ -1,7 +1,25 @@
-"""The verdict on an estimate: ``ok``, ``suspect`` or ``failed``, with its reasons.
+"""The verdict on an estimate: ``ok``, ``suspect`` or ``failed``, with its reasons, decided here
+and only here (estimate, fit, batch, eval and stitch's views all call :func:`assess`).
 
-Batch users rely on it to find bad pairs without looking at them. Each check is cheap and says
-what it measured; ``failed`` means the estimate should not be used, ``suspect`` that it needs a look.
+From the evidence, in this order:
+
+* ``failed``: no supported model. Fewer than ``min_inliers`` inliers, support that random
+  correspondences would give as often (:func:`homog_cli.bounds.chance_support`, NFA above
+  ``max_nfa``), or an H that no two views of a plane give (singular, mirrored, everything
+  behind the camera).
+* ``suspect``: a supported H whose 95% error bound (:func:`homog_cli.bounds.error_bound`) is over
+  ``max_error_px`` or cannot be computed, another homography about as well supported (a rival),
+  an overlap that does not agree photometrically under H (below ``min_photometric``), or a
+  horizon through image a.
+* ``ok`` otherwise.
+
+Reasons name the evidence with its numbers. A large scale change, partial coverage or a low
+inlier ratio are not reasons by themselves: where they make the corners uncertain, the bound says
+so (and its reason says that the corners extrapolate).
+
+The pipeline also triages its attempts (which to escalate to a stronger detector, which to keep)
+with the cheaper checks of ``final=False``: support, coverage, conditioning, uncertainty. That
+triage never reaches a user: every reported verdict is a ``final`` one.
 Conventions are those of :mod:`homog_cli.geometry`.
 """
 
@@ -11,7 +29,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .bounds import chance_support, error_bound
 from .config import QualityConfig
+from .errors import InvalidInputError
 
 __all__ = ["Quality", "assess", "local_scales"]
 
@@ -27,7 +47,10 @@ class Quality:
         One short sentence per failed check (empty when ok).
     metrics : dict
         ``n_inliers``, ``inlier_ratio``, ``coverage``, ``rmse`` (px), ``corner_uncertainty`` (px),
-        ``scale_min``/``scale_max`` (local area scale of H over image a), ``mirrored``, ``horizon``.
+        ``scale_min``/``scale_max`` (local area scale of H over image a), ``mirrored``, ``horizon``;
+        for a final verdict also ``error_bound_px``, ``overlap_error_bound_px``, ``bound`` (its
+        parts, :class:`homog_cli.bounds.ErrorBound`), ``nfa`` (log10) and ``photometric`` (or None
+        without images).
     """
 
     verdict: str
@@ -53,24 +76,44 @@ def local_scales(H: np.ndarray, width: int, height: int, n: int = 9):
 
 
 def assess(result, points_a: np.ndarray, size_a: tuple[int, int], n_matches: int | None = None,
-           config: QualityConfig | None = None) -> Quality:
-    """Judge a :class:`~homog_cli.robust.RobustResult` on correspondences from image a of ``size_a``.
+           config: QualityConfig | None = None, *, points_b: np.ndarray | None = None, size_b=None,
+           images=None, final: bool = True, rng=0) -> Quality:
+    """Judge a :class:`~homog_cli.robust.RobustResult` fitted on ``points_a``/``points_b``.
 
     Parameters
     ----------
     result : RobustResult
-    points_a : (N, 2) array
-        The src points the result was fitted on (for the coverage check).
+    points_a, points_b : (N, 2) arrays
+        The correspondences the result was fitted on (``result.inliers`` marks its inliers);
+        ``points_b`` is needed for a final verdict.
     size_a : (width, height)
+        Image a (``homog fit``: the inliers' region, ``result.region``).
     n_matches : int, optional
         Putative matches the estimate came from (default: the result's point count).
     config : QualityConfig, optional
+    size_b : (width, height), optional
+        Image b: the overlap the bound and the photometric check cover, and the area of the
+        chance-support test (default: the inliers' bounding box in b).
+    images : (grey_a, grey_b), optional
+        For the photometric agreement of the overlap.
+    final : bool
+        The verdict reported (evidence above); False: the pipeline's triage of an attempt.
+    rng : int
+        Seed of the bound's Monte-Carlo draws.
 
     Returns
     -------
     Quality
+
+    Raises
+    ------
+    InvalidInputError
+        A final verdict asked for without ``points_b``.
     """
     cfg = config or QualityConfig()
+    if final and points_b is None:
+        raise InvalidInputError("assess: a final verdict needs points_b (the error bound is measured on the "
+                                "inliers' residuals); final=False gives the pipeline's triage")
     H = result.H
     w_a, h_a = size_a
     n_in = result.n_inliers
@@ -80,9 +123,9 @@ def assess(result, points_a: np.ndarray, size_a: tuple[int, int], n_matches: int
 
     if n_in < cfg.min_inliers:
         failed.append(f"only {n_in} inliers (at least {cfg.min_inliers} needed)")
-    elif n_in < cfg.suspect_inliers:
+    elif not final and n_in < cfg.suspect_inliers:
         suspect.append(f"few inliers: {n_in} (< {cfg.suspect_inliers})")
-    if ratio < cfg.min_inlier_ratio:
+    if not final and ratio < cfg.min_inlier_ratio:
         suspect.append(f"low inlier ratio: {ratio:.2f} (< {cfg.min_inlier_ratio})")
     rival = getattr(result, "rival", None)
     if rival:
@@ -95,7 +138,7 @@ def assess(result, points_a: np.ndarray, size_a: tuple[int, int], n_matches: int
         cx = np.clip((src_in[:, 0] / max(w_a, 1) * 8).astype(int), 0, 7)
         cy = np.clip((src_in[:, 1] / max(h_a, 1) * 8).astype(int), 0, 7)
         coverage = float(np.unique(cy * 8 + cx).size / 64.0)
-        if coverage < cfg.min_coverage:
+        if not final and coverage < cfg.min_coverage:
             suspect.append(f"inliers cover {100 * coverage:.0f}% of image a (< {100 * cfg.min_coverage:.0f}%)")
 
     Hn = H / np.linalg.norm(H)
@@ -113,7 +156,7 @@ def assess(result, points_a: np.ndarray, size_a: tuple[int, int], n_matches: int
     front = det[(w > 0) & np.isfinite(det)]
     scale_min = float(np.sqrt(np.abs(front).min())) if front.size else None
     scale_max = float(np.sqrt(np.abs(front).max())) if front.size else None
-    if front.size:
+    if not final and front.size:
         change = max(scale_max / max(scale_min, 1e-300), scale_max, 1.0 / max(scale_min, 1e-300))
         if change > cfg.max_scale_change:
             suspect.append(f"implausible scale change across image a: {change:.1f}x (> {cfg.max_scale_change:g}x)")
@@ -121,26 +164,65 @@ def assess(result, points_a: np.ndarray, size_a: tuple[int, int], n_matches: int
     if rmse is not None and rmse > cfg.max_rmse * result.config.threshold:
         suspect.append(f"high reprojection RMSE: {rmse:.2f} px")
     unc = result.corner_uncertainty
-    if unc is not None and unc > cfg.max_uncertainty:
+    if not final and unc is not None and unc > cfg.max_uncertainty:
         suspect.append(f"corner uncertainty {unc:.1f} px (> {cfg.max_uncertainty:g} px)")
 
-    verdict = "failed" if failed else ("suspect" if suspect else "ok")
     metrics = {
         "n_inliers": n_in, "n_matches": n_all, "inlier_ratio": round(ratio, 6), "coverage": coverage,
         "rmse": rmse, "corner_uncertainty": unc, "scale_min": scale_min, "scale_max": scale_max,
         "mirrored": mirrored, "horizon": horizon,
     }
+    if final:
+        _final_evidence(result, src_in, points_b, size_a, size_b, n_all, coverage, images, cfg, rng, failed,
+                        suspect, metrics)
+    verdict = "failed" if failed else ("suspect" if suspect else "ok")
     return Quality(verdict=verdict, reasons=tuple(failed + suspect), metrics=metrics)
 
 
-def fit_verdict(result) -> tuple[str, list[str]]:
-    """The verdict ``homog fit`` gives a :class:`~homog_cli.robust.RobustResult` (no images, so
-    no coverage or scale checks): ``suspect`` when another homography is about as well supported
-    (:attr:`~homog_cli.robust.RobustResult.rival`), else ``ok``; with the reasons."""
-    rival = getattr(result, "rival", None)
-    if rival:
-        return "suspect", [_ambiguous(rival, result.n_inliers)]
-    return "ok", []
+def _final_evidence(result, src_in, points_b, size_a, size_b, n_all, coverage, images, cfg, rng, failed, suspect,
+                    metrics) -> None:
+    """The evidence of a reported verdict: chance support, the error bound, photometric agreement
+    (appended to ``failed``/``suspect``, recorded in ``metrics``)."""
+    H = result.H
+    n_in = result.n_inliers
+    dst_in = None if points_b is None else np.asarray(points_b)[result.inliers]
+    if size_b is not None:
+        area_b = float(size_b[0]) * float(size_b[1])
+    elif dst_in is not None and len(dst_in):
+        area_b = float(np.prod(np.maximum(dst_in.max(axis=0) - dst_in.min(axis=0), 1.0)))
+    else:
+        area_b = float(size_a[0]) * float(size_a[1])
+    nfa = chance_support(n_all, n_in, result.config.threshold, area_b)
+    metrics["nfa"] = None if not np.isfinite(nfa) else round(nfa, 3)
+    if n_in >= cfg.min_inliers and not nfa <= cfg.max_nfa:
+        failed.append(f"{n_in} inliers of {n_all} are what random correspondences give (log10 NFA "
+                      f"{nfa:.1f} > {cfg.max_nfa:g}): no supported model")
+    bound = None
+    if dst_in is not None and not failed:
+        bound = error_bound(H, src_in, dst_in, size_a, size_b, rng=rng)
+    metrics["error_bound_px"] = None if bound is None else bound.corner_px
+    metrics["overlap_error_bound_px"] = None if bound is None else bound.overlap_px
+    metrics["bound"] = None if bound is None else bound.to_dict()
+    if bound is not None and bound.corner_px is None:
+        suspect.append(f"no error bound: {bound.reason}")
+    elif bound is not None and bound.corner_px > cfg.max_error_px:
+        parts = [f"noise {bound.noise_px:.2f} px"]
+        if bound.field:
+            parts.append(f"model violation (lens, relief) {bound.field_px:.2f} px at the corners")
+        if bound.structure_px > 0.05:
+            parts.append(f"local structure {bound.structure_px:.2f} px")
+        extra = (f"; inliers cover {100 * coverage:.0f}% of image a, the corners extrapolate" if coverage < 0.25
+                 else "")
+        suspect.append(f"error bound {bound.corner_px:.1f} px (> {cfg.max_error_px:g} px): {', '.join(parts)}{extra}")
+    photometric = None
+    if images is not None and not failed:
+        from .features.agreement import photometric_agreement
+
+        photometric = photometric_agreement(images[0], images[1], H)
+        if photometric is not None and photometric["score"] < cfg.min_photometric:
+            suspect.append(f"the overlap disagrees under H: photometric agreement {photometric['score']:.2f} "
+                           f"(< {cfg.min_photometric:g}; a right H scores 0.6-0.95 on the real pairs)")
+    metrics["photometric"] = photometric
 
 
 def _ambiguous(rival: dict, n_inliers: int) -> str:

@@ -169,16 +169,27 @@ def test_quality_verdicts(rng):
     mirror = np.array([[-1.0, 0, 640], [0, 1, 0], [0, 0, 1]])
     # Our sampler screens out orientation-flipping samples, so OpenCV's fits the mirror here.
     r = find_homography(src, src @ mirror[:2, :2].T + mirror[:2, 2], method="opencv-ransac")
-    q = assess(r, src, (640, 480))
+    dst = src @ mirror[:2, :2].T + mirror[:2, 2]
+    q = assess(r, src, (640, 480), points_b=dst)
     assert q.verdict == "failed" and any("mirror" in s for s in q.reasons)
-    good = find_homography(src, src + [3.0, 1.0])
-    assert assess(good, src, (640, 480)).verdict == "ok"
+    noisy = src + [3.0, 1.0] + rng.normal(0, 0.3, src.shape)
+    good = find_homography(src, noisy)
+    q = assess(good, src, (640, 480), points_b=noisy)
+    assert q.verdict == "ok" and q.metrics["error_bound_px"] < 1.0  # measured 0.33 px (sigma 0.3 px)
     few = find_homography(src[:8], src[:8] + 1.0)
-    q = assess(few, src[:8], (640, 480))
+    q = assess(few, src[:8], (640, 480), points_b=src[:8] + 1.0)
     assert q.verdict == "failed" and "inliers" in q.reasons[0]
     corner = rng.uniform(0, 60, (40, 2))  # every inlier in one corner cell of image a
-    q = assess(find_homography(corner, corner + 2.0), corner, (640, 480))
-    assert q.verdict == "suspect" and any("cover" in s for s in q.reasons)
+    moved = corner + 2.0 + rng.normal(0, 0.3, corner.shape)
+    fit = find_homography(corner, moved)
+    # The pipeline's triage names the coverage; the reported verdict names the bound it makes
+    # (the far corners extrapolate from one cell: measured 125 px).
+    assert any("cover" in s for s in assess(fit, corner, (640, 480), final=False).reasons)
+    q = assess(fit, corner, (640, 480), points_b=moved)
+    assert q.verdict == "suspect" and q.metrics["error_bound_px"] > 10
+    assert any("error bound" in s and "extrapolate" in s for s in q.reasons)
+    with pytest.raises(InvalidInputError, match="points_b"):
+        assess(fit, corner, (640, 480))
 
 
 def test_exact_l2_matching_agrees_with_opencv_brute_force(rng):

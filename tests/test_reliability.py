@@ -54,12 +54,13 @@ def test_ctrl_c_leaves_complete_lines_and_resume_finishes(tmp_path):
     assert proc.returncode == 130, err
     assert "Traceback" not in err
     recs = _lines(out)  # every line parses: none is torn
-    assert 2 <= len(recs) < 24
+    n = len(read_manifest(SUITE / "manifest.csv"))
+    assert 2 <= len(recs) < n
     res = CliRunner().invoke(main, ["batch", str(SUITE / "manifest.csv"), "-o", str(out), "--resume",
                                     "--no-escalate"])
     assert res.exit_code == 0, res.output
     ids = [r["id"] for r in _lines(out)]
-    assert len(ids) == 24 and len(set(ids)) == 24
+    assert len(ids) == n and len(set(ids)) == n
 
 
 def _disk_fills_after_one_line(monkeypatch):

@@ -13,26 +13,31 @@ from ._common import (
     main,
     write_or_print_json,
 )
-from .options import FEATURES, PIPELINE, READING, ROBUST, configured, json_option, overlay_mode_option
+from .fit import bound_line, raise_if_fails, report_verdict
+from .options import (FEATURES, PIPELINE, READING, ROBUST, VERDICT, configured, fail_on_option, json_option,
+                      overlay_mode_option)
 
 
 def _summary_pair(pair) -> str:
     r = pair.robust
     unc = r.corner_uncertainty
     reasons = "" if not pair.quality.reasons else "\n  - " + "\n  - ".join(pair.quality.reasons)
+    photo = pair.quality.metrics.get("photometric")
     return (f"{format_H(r.H)}  # maps a to b\n"
             f"verdict: {pair.verdict}{reasons}\n"
+            f"{bound_line(pair.quality.metrics)}\n"
             f"features: {pair.n_features_a} / {pair.n_features_b} ({pair.detector}), "
             f"{_correspondences(pair)}: {pair.n_matches}, "
             f"inliers: {r.n_inliers} ({100 * r.inlier_ratio:.1f}%)\n"
-            f"corner uncertainty: {'n/a' if unc is None else f'{unc:.3f} px'}\n"
+            f"corner uncertainty (noise, 1 sigma): {'n/a' if unc is None else f'{unc:.3f} px'}"
+            + ("" if photo is None else f", photometric agreement: {photo['score']:.2f}") + "\n"
             f"time: {pair.timings['total']:.0f} ms" + (" (escalated)" if pair.escalated else ""))
 
 
 @main.command()
 @click.argument("image_a", type=str)
 @click.argument("image_b", type=str)
-@configured(FEATURES, PIPELINE, READING, ROBUST)
+@configured(FEATURES, PIPELINE, READING, ROBUST, VERDICT)
 @json_option
 @click.option("-o", "--output", type=click.Path(dir_okay=False), default=None,
               help="Write the result here: .json (all of it), .txt (H as 3x3 text), .npy (H), - (JSON on stdout).")
@@ -43,12 +48,14 @@ def _summary_pair(pair) -> str:
               help="PNG of B with A warped into it.")
 @overlay_mode_option
 @click.option("--warped", type=click.Path(dir_okay=False), default=None, help="A warped into B's frame.")
+@fail_on_option
 def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_draw, overlay_path, overlay_mode,
-             warped):
+             warped, fail_on):
     """Estimate the homography mapping IMAGE_A to IMAGE_B.
 
-    Exit 0 when H was found with verdict ok or suspect, 1 when estimation failed, 2 for
-    unreadable input or bad usage.
+    Exit 0 when H was found with verdict ok or suspect (1 for suspect with --fail-on suspect),
+    1 when estimation failed, 2 for unreadable input or bad usage. A suspect result writes one
+    line on stderr saying why.
     """
     from ..errors import EstimationError
     from ..io import check_result_path, load_images, write_image
@@ -88,5 +95,7 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
 
             rgba, _ = warp_to_canvas(a, pair.H, (b.shape[1], b.shape[0]), max_pixels=cfg.pipeline.max_pixels)
             write_image(warped, rgba)
+    report_verdict(pair.quality, output, fail_on)
     if not write_or_print_json(d, output, as_json):
         click.echo(_summary_pair(pair))
+    raise_if_fails(pair.quality, fail_on)

@@ -5,38 +5,54 @@ from __future__ import annotations
 import click
 
 from ._common import format_H, log, main, write_or_print_json
-from .options import FEATURES, READING, ROBUST, configured, json_option
+from .options import FEATURES, READING, ROBUST, VERDICT, configured, fail_on_option, json_option
 
 
-def _summary_fit(result) -> str:
+def bound_line(metrics: dict) -> str:
+    """``error bound: 1.23 px at the corners, 0.45 px over the overlap (95%)`` or why there is none."""
+    b = metrics.get("error_bound_px")
+    if b is None:
+        why = (metrics.get("bound") or {}).get("reason") or "not computed (no supported model)"
+        return f"error bound: none ({why})"
+    o = metrics.get("overlap_error_bound_px")
+    return f"error bound: {b:.3f} px at the corners" + ("" if o is None else f", {o:.3f} px over the overlap") + " (95%)"
+
+
+def _summary_fit(result, quality) -> str:
     rmse = result.to_dict(include_inliers=False)["rmse"]
     unc = result.corner_uncertainty
     return (f"{format_H(result.H)}  # maps a to b\n"
             f"inliers: {result.n_inliers} / {result.inliers.size} ({100 * result.inlier_ratio:.1f}%)"
             f" at {result.config.threshold:g} px, rmse {rmse:.3f} px\n"
-            f"corner uncertainty: {'n/a' if unc is None else f'{unc:.3f} px'}\n"
+            f"{bound_line(quality.metrics)}\n"
+            f"corner uncertainty (noise, 1 sigma): {'n/a' if unc is None else f'{unc:.3f} px'}\n"
             f"iterations: {result.iterations}, local optimisations: {result.local_optimisations}, "
             f"time: {result.timings['total']:.1f} ms ({result.config.method})")
 
 
 @main.command()
 @click.argument("matches", nargs=-1, required=True, type=str)
-@configured(ROBUST)
+@configured(ROBUST, VERDICT)
 @json_option
 @click.option("-o", "--output", type=click.Path(dir_okay=False), default=None,
               help="Write the result here: .json (all of it), .txt (H as 3x3 text), .npy (H), - (JSON on stdout).")
-def fit(matches, cfg, seed, as_json, output):
+@fail_on_option
+def fit(matches, cfg, seed, as_json, output, fail_on):
     """Fit a homography to correspondences.
 
     MATCHES is one file of rows x_a y_a x_b y_b [score] (CSV, TSV or whitespace-separated, header
     x_a,y_a,x_b,y_b[,score] optional; or .npy of shape (N, 4|5); - for stdin), or two files of
     points x y, one per image, row k of the first matching row k of the second.
+
+    The verdict is the one homog estimate gives (without the photometric check: no images), on
+    the inliers' region of a. Exit 0 with an ok or suspect H (1 for suspect with --fail-on
+    suspect), 1 when no supported model was found, 2 for unreadable input or bad usage.
     """
     import numpy as np
 
-    from ..errors import InvalidInputError
+    from ..errors import EstimationError, InvalidInputError
     from ..io import check_result_path, read_matches, read_points
-    from ..quality import fit_verdict
+    from ..quality import assess
     from ..robust import find_homography
 
     check_result_path(output)
@@ -49,15 +65,45 @@ def fit(matches, cfg, seed, as_json, output):
                                     "expected the same number (row k of one matches row k of the other)")
     else:
         raise InvalidInputError(f"fit: expected one matches file or two point files, got {len(matches)} files")
-    result = find_homography(np.asarray(src), np.asarray(dst), scores=scores, rng=seed, config=cfg.robust)
+    src, dst = np.asarray(src, dtype=np.float64), np.asarray(dst, dtype=np.float64)
+    result = find_homography(src, dst, scores=scores, rng=seed, config=cfg.robust)
+    quality = assess(result, src, result.region, config=cfg.quality, points_b=dst, final=True, rng=seed)
     d = result.to_dict()
     d["config"] = cfg.to_dict()
-    d["verdict"], d["reasons"] = fit_verdict(result)
-    if d["verdict"] != "ok":
-        log.warning("suspect: %s", "; ".join(d["reasons"]))
+    d.update(verdict=quality.verdict, reasons=list(quality.reasons), quality=quality.metrics,
+             error_bound_px=quality.metrics["error_bound_px"],
+             overlap_error_bound_px=quality.metrics["overlap_error_bound_px"])
+    if quality.verdict == "failed":
+        # As homog estimate: the JSON says why, with no H; no .txt or .npy matrix is written.
+        d["H"] = None
+        json_out = output if output == "-" or (output or "").lower().endswith(".json") else None
+        write_or_print_json(d, json_out, as_json)
+        raise EstimationError("fit failed: " + "; ".join(quality.reasons), n_points=int(result.inliers.size),
+                              n_inliers=result.n_inliers)
+    report_verdict(quality, output, fail_on)
     if not write_or_print_json(d, output, as_json):
-        click.echo(_summary_fit(result) + f"\nverdict: {d['verdict']}"
+        click.echo(_summary_fit(result, quality) + f"\nverdict: {d['verdict']}"
                    + (f" ({'; '.join(d['reasons'])})" if d["reasons"] else ""))
+    raise_if_fails(quality, fail_on)
+
+
+def report_verdict(quality, output, fail_on) -> None:
+    """One stderr line for a suspect result, and a warning when its H goes to a file that cannot
+    hold the verdict (.txt, .npy)."""
+    if quality.verdict != "suspect":
+        return
+    log.warning("suspect: %s", "; ".join(quality.reasons))
+    if output and output != "-" and not output.lower().endswith(".json"):
+        log.warning("%s holds the matrix only: its verdict (suspect) is not in it; write .json to keep it", output)
+
+
+def raise_if_fails(quality, fail_on) -> None:
+    """Exit 1 (EstimationError) when the verdict is ``fail_on`` or worse (outputs are written)."""
+    from ..errors import EstimationError
+    from .options import fails
+
+    if quality.verdict != "failed" and fails(quality.verdict, fail_on):
+        raise EstimationError(f"verdict {quality.verdict} (--fail-on {fail_on}): " + "; ".join(quality.reasons))
 
 
 @main.command("match")

@@ -18,7 +18,8 @@ from ..config import (BLENDERS, DETECTORS, INTERPOLATIONS, METHODS, OVERLAY_MODE
 from ._common import handle_errors
 
 __all__ = ["CONFIG_FLAGS", "configured", "resolve_flags", "json_option", "workers_option", "scheduler_option",
-           "interpolation_option", "overlay_mode_option", "ROBUST", "FEATURES", "READING", "PIPELINE", "STITCH"]
+           "interpolation_option", "overlay_mode_option", "fail_on_option", "fails", "VERDICTS", "ROBUST", "FEATURES",
+           "READING", "PIPELINE", "STITCH", "VERDICT"]
 
 
 def _default(section: str, key: str) -> str:
@@ -69,6 +70,10 @@ PIPELINE = [
     _flag("escalate", "pipeline", "escalate", "--escalate/--no-escalate", help="Retry hard pairs with ASIFT."),
     _flag("track", "pipeline", "track", "--track/--no-track",
           help="Refine the verified H by tracking corners at full resolution."),
+]
+VERDICT = [
+    _flag("max_error_px", "quality", "max_error_px", "--max-error", type=float,
+          help="Largest 95% error bound (px of image b) of an ok result; above, suspect."),
 ]
 STITCH = [
     _flag("detect_scale", "stitch", "detect_scale", "--detect-scale", type=float,
@@ -131,6 +136,18 @@ def configured(*groups, seed: bool = True):
         return _add(wrapper, opts)
 
     return decorator
+
+
+#: Verdicts from best to worst; --fail-on V exits 1 on V or worse.
+VERDICTS = ("ok", "suspect", "failed")
+fail_on_option = click.option("--fail-on", type=click.Choice(["suspect", "failed"]), default="failed",
+                              show_default=True,
+                              help="Exit 1 on this verdict or worse: 'suspect' exits 1 unless the result is ok.")
+
+
+def fails(verdict: str, fail_on: str) -> bool:
+    """Whether ``verdict`` is ``fail_on`` or worse."""
+    return VERDICTS.index(verdict) >= VERDICTS.index(fail_on)
 
 
 json_option = click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")
