@@ -76,7 +76,8 @@ def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, s
                    reasons=d["reasons"], n_features_a=d["n_features_a"], n_features_b=d["n_features_b"],
                    n_matches=d["n_matches"], n_inliers=d["n_inliers"], corner_uncertainty=d["corner_uncertainty"],
                    detector=d["detector"], work_scale=d["work_scale"], timings=d["timings"], size_a=d["size_a"],
-                   size_b=d["size_b"])
+                   size_b=d["size_b"], error_bound_px=d["error_bound_px"],
+                   overlap_error_bound_px=d["overlap_error_bound_px"], photometric=d["photometric"])
         if pair.verdict == "failed":
             rec["error"] = "estimation failed: " + "; ".join(pair.quality.reasons)
         if save_overlays and out_dir is not None and pair.verdict != "failed":
@@ -111,6 +112,8 @@ class BatchSummary:
         it: the state of the results, which the exit code reports.
     missing_ids : list of str
         Pairs of the manifest with no record (only after an interruption).
+    suspect_ids : list of str
+        Pairs whose record is solved with the verdict ``suspect`` (``--fail-on suspect`` fails on them).
     """
 
     total: int
@@ -121,6 +124,7 @@ class BatchSummary:
     interrupted: bool = False
     failed_ids: list = field(default_factory=list)
     missing_ids: list = field(default_factory=list)
+    suspect_ids: list = field(default_factory=list)
 
 
 def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, workers: int = 1, resume: bool = False,
@@ -173,7 +177,7 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
     done_ids = {rec["id"] for rec in keep}
     # The status of each id as the results file holds it (what the exit code reports, not this
     # run): the lines kept, then every line appended.
-    status = {}
+    status, verdicts = {}, {}
     if resume:
         # Rewrite without stale or duplicate lines before appending.
         from .io import atomic_write_text
@@ -182,6 +186,7 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
         for rec in keep:
             if rec["id"] not in status:
                 status[rec["id"]] = rec.get("status")
+                verdicts[rec["id"]] = rec.get("verdict")
                 lines.append(json.dumps(rec, sort_keys=True))
         atomic_write_text(results, "".join(line + "\n" for line in lines))
     else:
@@ -199,6 +204,7 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
             raise HomogError(f"{results}: cannot write ({exc.strerror or exc}); every line before this pair is "
                              f"complete, and --resume goes on from there") from exc
         status[rec["id"]] = rec["status"]
+        verdicts[rec["id"]] = rec.get("verdict")
         summary.done += 1
         summary.failed += rec["status"] != "ok"
         if progress:
@@ -220,6 +226,7 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
     summary.seconds = time.perf_counter() - t0
     summary.failed_ids = [r["id"] for r in rows if r["id"] in status and status[r["id"]] != "ok"]
     summary.missing_ids = [r["id"] for r in rows if r["id"] not in status]
+    summary.suspect_ids = [r["id"] for r in rows if status.get(r["id"]) == "ok" and verdicts.get(r["id"]) == "suspect"]
     return summary
 
 

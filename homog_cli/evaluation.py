@@ -22,8 +22,9 @@ from .config import Config
 from .errors import InvalidInputError
 
 __all__ = ["PairScore", "Evaluation", "summarise", "auc", "compare", "junit_xml", "markdown_table",
-           "plot_curves", "per_pair_table", "evaluate_manifest", "some_ids", "true_errors", "PLOT_FORMATS", "SUCCESS_PX",
-           "AUC_PX", "OVERLAP_GRID"]
+           "plot_curves", "per_pair_table", "evaluate_manifest", "some_ids", "true_errors", "calibration",
+           "calibration_table", "plot_reliability", "PLOT_FORMATS", "SUCCESS_PX", "AUC_PX", "OVERLAP_GRID",
+           "VERDICT_BINS"]
 
 SUCCESS_PX = (1, 3, 5, 10)
 AUC_PX = (3, 5, 10)
@@ -39,6 +40,9 @@ class PairScore:
     message: str = ""
     point_error: float | None = None
     overlap_error: float | None = None  # px, RMS over the overlap; None when failed or no overlap
+    verdict: str = "failed"  # the result's own: ok | suspect | failed
+    error_bound: float | None = None  # px, the result's error_bound_px
+    overlap_error_bound: float | None = None  # px, the result's overlap_error_bound_px
 
 
 def auc(errors: np.ndarray, t: float) -> float:
@@ -142,8 +146,11 @@ class Evaluation:
             "summary": self.summaries,
             "pairs": {k: [{"id": s.id, "error": (None if not math.isfinite(s.error) else s.error),
                            "status": s.status, "seconds": s.seconds, "message": s.message,
-                           "point_error": s.point_error, "overlap_error": s.overlap_error} for s in v]
+                           "point_error": s.point_error, "overlap_error": s.overlap_error,
+                           "verdict": s.verdict, "error_bound_px": s.error_bound,
+                           "overlap_error_bound_px": s.overlap_error_bound} for s in v]
                       for k, v in self.scores.items()},
+            "calibration": {k: calibration(v) for k, v in self.scores.items()},
             "missing": list(self.missing),
             "schema_version": SCHEMA_VERSION, "version": __version__,
         }
@@ -155,6 +162,127 @@ class Evaluation:
                 "pairs": {s.id: (None if not math.isfinite(s.error) else round(s.error, 6))
                           for s in self.scores[estimator]},
                 "summary": self.summaries[estimator]}
+
+
+#: Error bins of the verdict-by-error table (px): <1, 1-3, 3-10, >10 (failed pairs: "none").
+VERDICT_BINS = (1.0, 3.0, 10.0)
+_BIN_NAMES = ("<1", "1-3", "3-10", ">10", "none")
+
+
+def calibration(scores: list[PairScore]) -> dict:
+    """How the results' own claims hold against the truth.
+
+    Returns
+    -------
+    dict
+        ``coverage``: fraction of the pairs with an H and a bound whose error is at most its
+        ``error_bound_px`` (None when none has one), ``overlap_coverage`` the same for
+        ``overlap_error_bound_px``, ``median_ratio``/``overlap_median_ratio``: median of
+        bound/error (1 = tight, much above 3 = uselessly wide), ``n_bounded``, ``n_unbounded``
+        (an H without a bound), ``verdicts``: per verdict the count of pairs in each error bin
+        (:data:`VERDICT_BINS`; ``none``: no H), ``ok_under_3px`` (fraction of the ok results
+        under 3 px) and ``under_1px_ok`` (fraction of the results under 1 px that are ok).
+    """
+    def cover(pairs):
+        if not pairs:
+            return None, None
+        e = np.array([p[0] for p in pairs])
+        b = np.array([p[1] for p in pairs])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(e > 0, b / np.maximum(e, 1e-12), np.inf)
+        return float(np.mean(e <= b)), float(np.median(ratio))
+
+    solved = [s for s in scores if math.isfinite(s.error)]
+    corner = [(s.error, s.error_bound) for s in solved if s.error_bound is not None]
+    overlap = [(s.overlap_error, s.overlap_error_bound) for s in solved
+               if s.overlap_error_bound is not None and s.overlap_error is not None]
+    cov, ratio = cover(corner)
+    ocov, oratio = cover(overlap)
+    table = {v: dict.fromkeys(_BIN_NAMES, 0) for v in ("ok", "suspect", "failed")}
+    for s in scores:
+        verdict = s.verdict if s.verdict in table else "failed"
+        name = "none" if not math.isfinite(s.error) else _BIN_NAMES[int(np.searchsorted(VERDICT_BINS, s.error,
+                                                                                         side="right"))]
+        table[verdict][name] += 1
+    oks = [s for s in solved if s.verdict == "ok"]
+    under1 = [s for s in solved if s.error < 1.0]
+    return {"coverage": cov, "median_ratio": ratio, "overlap_coverage": ocov, "overlap_median_ratio": oratio,
+            "n_bounded": len(corner), "n_unbounded": len(solved) - len(corner), "verdicts": table,
+            "ok_under_3px": float(np.mean([s.error < 3.0 for s in oks])) if oks else None,
+            "under_1px_ok": float(np.mean([s.verdict == "ok" for s in under1])) if under1 else None}
+
+
+def calibration_table(ev: "Evaluation") -> str:
+    """The calibration of every estimator as Markdown: coverage and tightness of the bounds, then
+    the verdict-by-error table."""
+    out = []
+    f = (lambda v, spec=".2f": "n/a" if v is None else format(v, spec))  # noqa: E731
+    out.append("| estimator | bound covers | median bound/error | overlap bound covers | median | "
+               "bounded | no bound | ok under 3 px | under 1 px ok |")
+    out.append("|---|---|---|---|---|---|---|---|---|")
+    for name, scores in ev.scores.items():
+        c = calibration(scores)
+        out.append(f"| {name} | {f(c['coverage'])} | {f(c['median_ratio'])} | {f(c['overlap_coverage'])} | "
+                   f"{f(c['overlap_median_ratio'])} | {c['n_bounded']} | {c['n_unbounded']} | "
+                   f"{f(c['ok_under_3px'])} | {f(c['under_1px_ok'])} |")
+    for name, scores in ev.scores.items():
+        t = calibration(scores)["verdicts"]
+        out.append("")
+        out.append(f"| {name}: verdict | " + " | ".join(f"{b} px" if b != "none" else "no H" for b in _BIN_NAMES)
+                   + " |")
+        out.append("|---|" + "---|" * len(_BIN_NAMES))
+        for v, row in t.items():
+            out.append(f"| {v} | " + " | ".join(str(row[b]) for b in _BIN_NAMES) + " |")
+    return "\n".join(out) + "\n"
+
+
+def plot_reliability(ev: "Evaluation", fmt: str = "png", title: str = "homog eval") -> bytes:
+    """Reliability of the error bound: each pair's true error against its 95% bound (log axes),
+    coloured by verdict, with the diagonal (a calibrated bound keeps 95% of the points on or
+    under it) and the coverage in the title. Needs matplotlib.
+
+    Raises
+    ------
+    InvalidInputError
+        matplotlib missing, or an unknown format.
+    """
+    if f".{fmt}" not in PLOT_FORMATS:
+        raise InvalidInputError(f"plot: unknown format {fmt!r}; expected one of {', '.join(PLOT_FORMATS)}")
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as exc:
+        raise InvalidInputError("--reliability needs matplotlib: pip install 'homog[plot]'") from exc
+    import io
+
+    fig, ax = plt.subplots(figsize=(6.4, 5.6), dpi=100)
+    colours = {"ok": "tab:green", "suspect": "tab:orange", "failed": "tab:red"}
+    lo, hi = 1e-3, 1e3
+    for name, scores in ev.scores.items():
+        pts = [(s.error_bound, s.error, s.verdict) for s in scores if math.isfinite(s.error) and s.error_bound]
+        for v, col in colours.items():
+            xy = np.array([(b, max(e, lo)) for b, e, vv in pts if vv == v])
+            if len(xy):
+                ax.scatter(xy[:, 0], xy[:, 1], s=14, c=col, alpha=0.7, label=f"{name}: {v} ({len(xy)})")
+    ax.plot([lo, hi], [lo, hi], color="0.3", lw=1, label="error = bound")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlim(lo, hi)
+    ax.set_ylim(lo, hi)
+    ax.set_xlabel("95% error bound, error_bound_px (px)")
+    ax.set_ylabel("true mean corner error (px)")
+    c = calibration(next(iter(ev.scores.values()), []))
+    cov = "n/a" if c["coverage"] is None else f"{100 * c['coverage']:.1f}%"
+    ax.set_title(f"{title}: bound covers {cov} of {c['n_bounded']} pairs")
+    ax.grid(True, which="major", alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format=fmt, metadata={"Software": None} if fmt == "png" else None)
+    plt.close(fig)
+    return buf.getvalue()
 
 
 def compare(scores: list[PairScore], baseline: dict, *, abs_tol: float = 0.1, rel_tol: float = 0.25,
@@ -206,6 +334,11 @@ def junit_xml(scores: list[PairScore], regressions: list[dict] | None, name: str
         err = "failed" if not math.isfinite(s.error) else f"{s.error:.6f}"
         limit = success_px if not judge_by_baseline else limits.get(s.id)
         props = (f'<properties><property name="error_px" value="{err}"/>'
+                 + f'<property name="verdict" value="{s.verdict}"/>'
+                 + (f'<property name="error_bound_px" value="{s.error_bound:.6f}"/>' if s.error_bound is not None
+                    else "")
+                 + (f'<property name="overlap_error_bound_px" value="{s.overlap_error_bound:.6f}"/>'
+                    if s.overlap_error_bound is not None else "")
                  + (f'<property name="threshold_px" value="{limit:.6f}"/>' if limit is not None else "")
                  + (f'<property name="baseline_px" value="{baselines[s.id]:.6f}"/>' if s.id in baselines else "")
                  + "</properties>")
@@ -300,11 +433,14 @@ def per_pair_table(ev: Evaluation, threshold: float = 3.0, all_pairs: bool = Fal
         for s in scores:
             if all_pairs or not s.error <= threshold:
                 err = "failed" if not math.isfinite(s.error) else f"{s.error:.3f}"
+                ov = "" if s.overlap_error is None else f"{s.overlap_error:.3f}"
+                bound = "" if s.error_bound is None else f"{s.error_bound:.3f}"
                 msg = (s.message or "").replace("|", "/")[:100]
-                rows.append(f"| {name} | {s.id} | {err} | {s.seconds:.2f} | {msg} |")
+                rows.append(f"| {name} | {s.id} | {err} | {ov} | {s.verdict} | {bound} | {s.seconds:.2f} | {msg} |")
     if not rows:
         return ""
-    return "| estimator | pair | error (px) | s | message |\n|---|---|---|---|---|\n" + "\n".join(rows) + "\n"
+    return ("| estimator | pair | error (px) | overlap (px) | verdict | bound (px) | s | message |\n"
+            "|---|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n")
 
 
 # ----------------------------------------------------------------------------- evaluation runs
@@ -320,7 +456,7 @@ def _score_record(rec: dict, row: dict, estimator: str):
     mapping = TrueMapping.from_truth(truth, H_true)
     secs = float(rec.get("seconds", 0.0))
     if rec.get("status") != "ok" or rec.get("H") is None:
-        return PairScore(row["id"], estimator, math.inf, secs, "failed", rec.get("error", ""))
+        return PairScore(row["id"], estimator, math.inf, secs, "failed", rec.get("error", ""), verdict="failed")
     H = np.asarray(rec["H"], float)
     sizes = []
     for key in ("a", "b"):
@@ -334,7 +470,10 @@ def _score_record(rec: dict, row: dict, estimator: str):
     if row.get("points"):
         src, dst, _ = read_matches(row["points"])
         point_err = float(np.mean(transfer_error(H, src, dst)))
-    return PairScore(row["id"], estimator, err, secs, "ok", "", point_err, overlap_err)
+    reasons = "; ".join(rec.get("reasons") or [])
+    return PairScore(row["id"], estimator, err, secs, "ok", reasons, point_err, overlap_err,
+                     verdict=rec.get("verdict") or "ok", error_bound=rec.get("error_bound_px"),
+                     overlap_error_bound=rec.get("overlap_error_bound_px"))
 
 
 def evaluate_manifest(rows: list[dict], config: Config, *, estimators=("homog",), seed: int = 0,

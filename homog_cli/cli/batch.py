@@ -7,7 +7,8 @@ import sys
 import click
 
 from ._common import EXIT_FAILED, _Progress, main
-from .options import FEATURES, PIPELINE, READING, ROBUST, configured, scheduler_option, workers_option
+from .options import (FEATURES, PIPELINE, READING, ROBUST, VERDICT, configured, fail_on_option, scheduler_option,
+                      workers_option)
 
 
 @main.command()
@@ -21,16 +22,18 @@ from .options import FEATURES, PIPELINE, READING, ROBUST, configured, scheduler_
 @click.option("--save-overlays", is_flag=True, help="Write OUTDIR/overlays/<id>.png for each solved pair.")
 @scheduler_option
 @click.option("--scheduler-file", default=None, type=click.Path(dir_okay=False), help="dask scheduler JSON file.")
-@configured(FEATURES, PIPELINE, READING, ROBUST)
-def batch(manifest, out_dir, workers, resume, retry_failed, overwrite, save_overlays, scheduler, scheduler_file, cfg,
-          seed):
+@fail_on_option
+@configured(FEATURES, PIPELINE, READING, ROBUST, VERDICT)
+def batch(manifest, out_dir, workers, resume, retry_failed, overwrite, save_overlays, scheduler, scheduler_file,
+          fail_on, cfg, seed):
     """Align every pair of MANIFEST (CSV id,a,b[,truth]); one JSON line per pair in OUTDIR/results.ndjson.
 
     Exit 0 when every pair of MANIFEST has a solved record in the results file, 1 when any is
     recorded as failed (by this run or an earlier one: the failed ids are named on stderr;
     --retry-failed reruns them), 2 when OUTDIR already holds results and neither --resume,
     --retry-failed nor --overwrite is given, 130 when interrupted (every line written is
-    complete; --resume goes on).
+    complete; --resume goes on). With --fail-on suspect, 1 also while any solved record is
+    suspect (named on stderr).
     """
     from ..batch import RESULTS_NAME, run_batch
     from ..io import read_manifest
@@ -53,4 +56,10 @@ def batch(manifest, out_dir, workers, resume, retry_failed, overwrite, save_over
         shown = ", ".join(ids[:20]) + (f" and {len(ids) - 20} more" if len(ids) > 20 else "")
         click.echo(f"homog: error: {len(ids)} of {summary.total} pair(s) failed in {out_dir}/{RESULTS_NAME}: "
                    f"{shown} (--retry-failed reruns them)", err=True)
+        sys.exit(EXIT_FAILED)
+    if fail_on == "suspect" and summary.suspect_ids:
+        ids = summary.suspect_ids
+        shown = ", ".join(ids[:20]) + (f" and {len(ids) - 20} more" if len(ids) > 20 else "")
+        click.echo(f"homog: error: {len(ids)} of {summary.total} pair(s) are suspect (--fail-on suspect): {shown}; "
+                   f"their reasons are in {out_dir}/{RESULTS_NAME}", err=True)
         sys.exit(EXIT_FAILED)

@@ -7,7 +7,7 @@ import sys
 import click
 
 from ._common import EXIT_FAILED, _check_outputs, _Progress, log, main
-from .options import FEATURES, PIPELINE, READING, ROBUST, configured, json_option
+from .options import FEATURES, PIPELINE, READING, ROBUST, VERDICT, configured, json_option
 
 
 @main.command("eval")
@@ -25,12 +25,15 @@ from .options import FEATURES, PIPELINE, READING, ROBUST, configured, json_optio
 @click.option("--markdown", default=None, type=click.Path(dir_okay=False), help="Markdown table of the summary.")
 @click.option("--plot", default=None, type=click.Path(dir_okay=False),
               help="Cumulative error curves, .png, .svg or .pdf (needs the plot extra: matplotlib).")
+@click.option("--reliability", default=None, type=click.Path(dir_okay=False),
+              help="Reliability diagram of the error bound (true error against bound), .png, .svg or .pdf "
+                   "(needs matplotlib).")
 @click.option("--per-pair", is_flag=True, help="List every pair (default: those off by more than 3 px or failed).")
 @json_option
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1), help="Worker processes.")
-@configured(FEATURES, PIPELINE, READING, ROBUST)
+@configured(FEATURES, PIPELINE, READING, ROBUST, VERDICT)
 def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, abs_tol, rel_tol, junit, markdown,
-             plot, per_pair, as_json, workers, cfg, seed):
+             plot, reliability, per_pair, as_json, workers, cfg, seed):
     """Score the pipeline against the ground truth of MANIFEST (CSV id,a,b,truth[,points])."""
     import json as _json
     from pathlib import Path
@@ -38,12 +41,14 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
     from ..errors import InvalidInputError
     from ..evaluation import (
         PLOT_FORMATS,
+        calibration_table,
         compare,
         evaluate_manifest,
         junit_xml,
         markdown_table,
         per_pair_table,
         plot_curves,
+        plot_reliability,
     )
     from ..io import (
         atomic_write_bytes,
@@ -54,14 +59,16 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
         write_json,
     )
 
-    _check_outputs(save_baseline, junit, markdown, plot)
-    if plot:
-        if Path(plot).suffix.lower() not in PLOT_FORMATS:
-            raise InvalidInputError(f"--plot {plot}: expected one of {', '.join(PLOT_FORMATS)}")
+    _check_outputs(save_baseline, junit, markdown, plot, reliability)
+    for flag, path in (("--plot", plot), ("--reliability", reliability)):
+        if not path:
+            continue
+        if Path(path).suffix.lower() not in PLOT_FORMATS:
+            raise InvalidInputError(f"{flag} {path}: expected one of {', '.join(PLOT_FORMATS)}")
         try:
             import matplotlib  # noqa: F401 - checked before the evaluation runs
         except ImportError as exc:
-            raise InvalidInputError("--plot needs matplotlib: pip install 'homog[plot]'") from exc
+            raise InvalidInputError(f"{flag} needs matplotlib: pip install 'homog[plot]'") from exc
     rows = read_manifest(manifest)
     names = tuple(e.strip() for e in estimators.split(",") if e.strip())
     results = None
@@ -92,12 +99,17 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
     if plot:
         atomic_write_bytes(plot, plot_curves(ev, Path(plot).suffix.lower().lstrip("."),
                                              title=f"homog eval {Path(manifest).name}"))
+    if reliability:
+        atomic_write_bytes(reliability, plot_reliability(ev, Path(reliability).suffix.lower().lstrip("."),
+                                                         title=f"homog eval {Path(manifest).name}"))
     d = ev.to_dict()
     d.update(config=cfg.to_dict(), seed=seed, regressions=regressions)
     if as_json:
         click.echo(_json.dumps(d, indent=2, sort_keys=True, default=str))
     else:
         click.echo(markdown_table(ev), nl=False)
+        click.echo("\ncalibration (95% error bound against the true error; verdicts by error):\n"
+                   + calibration_table(ev), nl=False)
         table = per_pair_table(ev, threshold=3.0, all_pairs=per_pair)
         if table:
             click.echo("\n" + ("every pair:" if per_pair else "pairs off by more than 3 px or failed:") + "\n" + table,
