@@ -24,12 +24,15 @@ three parts, each measured on the inliers' residuals ``r_i = x_b,i - H(x_a,i)``:
   added at each corner as an independent error.
 
 The bound is the 95th percentile of the mean corner error (and of the RMS over the overlap) over
-Monte-Carlo draws of the three parts. Two constants calibrate it, measured on synthetic pairs
-that break the model (``homog synth --preset photo``, seeds other than those the benchmark
-checks): the noise's sd is scaled by :data:`NOISE_INFLATION` (tracked points share windows and
-are not independent; the fitted covariance alone covered 62% of the clean pairs), and the
-fitted field is given a relative error of :data:`FIELD_MODEL_ERROR` (a cubic is an approximation
-of a lens beyond the inliers). :data:`FLOOR_PX` adds (in quadrature) the floor of localisation bias (sub-pixel
+Monte-Carlo draws of the three parts. The fitted field is given a relative error, measured by
+held-out validation: H and the field are fitted on half of the inliers (left, right, top, bottom
+of their medians) and predict the other half; what they miss there, beyond the noise, over what
+they predict, is how well the field extrapolates (the largest of the four splits, times
+:data:`HOLDOUT_SCALE`, at least :data:`FIELD_MODEL_ERROR`). Constants calibrate it, measured on
+synthetic pairs that break the model (seed 101 of ``benchmarks/bench_calibration.py``'s suites;
+the benchmark checks seed 202): the noise's sd is scaled by :data:`NOISE_INFLATION` (tracked
+points share windows and are not independent; the fitted covariance alone covered 62% of the
+clean pairs), and :data:`HOLDOUT_SCALE`. :data:`FLOOR_PX` adds (in quadrature) the floor of localisation bias (sub-pixel
 interpolation) that no residual shows. ``benchmarks/bench_calibration.py`` measures the coverage
 on pairs the constants were not chosen on.
 
@@ -49,7 +52,7 @@ from .errors import InvalidInputError
 from .geometry import apply_homography, image_corners
 
 __all__ = ["ErrorBound", "error_bound", "chance_support", "CONFIDENCE", "MIN_BOUND_POINTS", "FIELD_PRIOR_PX",
-           "NOISE_INFLATION", "FIELD_MODEL_ERROR", "FLOOR_PX"]
+           "NOISE_INFLATION", "FIELD_MODEL_ERROR", "HOLDOUT_SCALE", "FLOOR_PX"]
 
 #: The bound's confidence: a 95% upper bound.
 CONFIDENCE = 0.95
@@ -61,8 +64,10 @@ MIN_BOUND_POINTS = 12
 FIELD_PRIOR_PX = 5.0
 #: Scale of the noise's sd (calibrated, see the module's text).
 NOISE_INFLATION = 2.5
-#: Relative error of the fitted field's prediction (calibrated).
-FIELD_MODEL_ERROR = 0.4
+#: Relative error of the fitted field's prediction at least (calibrated) ...
+FIELD_MODEL_ERROR = 0.3
+#: ... and at least this times the error measured by holding out halves of the inliers (calibrated).
+HOLDOUT_SCALE = 0.75
 #: px added to the bound: localisation bias below what residuals show (interpolation, sampling).
 FLOOR_PX = 0.02
 #: Monte-Carlo draws; the bound's own sampling error is then ~1% of it.
@@ -151,21 +156,20 @@ def _field_basis(u: np.ndarray) -> np.ndarray:
 
 def _solve(A: np.ndarray, r: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Least squares ``A theta = r`` with a Gaussian prior of precision ``prior`` (per column, 0 for
-    none), by an SVD of the column-scaled, prior-augmented system. Returns ``theta``, the unscaled
-    posterior covariance (times sigma^2), the residuals and the rank."""
-    on = prior > 0
-    if on.any():
-        A = np.vstack([A, np.diag(np.sqrt(prior))[on]])
-        r = np.concatenate([r, np.zeros(int(on.sum()))])
-    sc = np.linalg.norm(A, axis=0)
+    none): the normal equations of the column-scaled system, solved by an eigendecomposition that
+    drops the directions the data and the prior leave undetermined (H's scale). Returns ``theta``,
+    the posterior covariance (times sigma^2), the residuals and the rank."""
+    sc = np.sqrt(np.einsum("ij,ij->j", A, A) + prior)
     sc[sc == 0] = 1.0
-    U, S, Vt = np.linalg.svd(A / sc, full_matrices=False)
-    keep = S > S[0] * 1e-9
-    V = Vt[keep].T / S[keep]
-    theta = (V @ (U[:, keep].T @ r)) / sc
-    cov = (V @ V.T) / np.outer(sc, sc)
-    n = A.shape[0] - int(on.sum())
-    return theta, cov, r[:n] - A[:n] @ theta, int(keep.sum())
+    As = A / sc
+    N = As.T @ As + np.diag(prior / sc**2)
+    w, V = np.linalg.eigh((N + N.T) / 2)
+    keep = w > w.max() * 1e-12
+    Vk = V[:, keep] / w[keep]
+    cov_s = Vk @ V[:, keep].T
+    theta = (cov_s @ (As.T @ r)) / sc
+    cov = cov_s / np.outer(sc, sc)
+    return theta, cov, r - A @ theta, int(keep.sum())
 
 
 def _structure(res: np.ndarray, u: np.ndarray) -> float:
@@ -193,6 +197,35 @@ def _structure(res: np.ndarray, u: np.ndarray) -> float:
     c = cell[m]
     others = np.stack([sx[c] - res[m, 0], sy[c] - res[m, 1]], axis=1) / (count[c] - 1)[:, None]
     return max(0.0, float(np.mean((res[m] * others).sum(axis=1))))
+
+
+
+
+def _holdout_error(Jh, Bf, r, u, prior, n) -> float:
+    """Relative error of the field's extrapolation, measured by holding out halves of the inliers.
+
+    For each of four splits (left/right and top/bottom of the inliers' medians), H and the field
+    are fitted on one half and predict the other half's residuals; the RMS of what they miss
+    (beyond the noise the full fit leaves) over the RMS of what they predict is the relative
+    error of a prediction made outside the data. The largest of the four is returned."""
+    R = r.reshape(n, 2)
+    A = np.concatenate([Jh, Bf], axis=2)
+    worst = 0.0
+    for axis in (0, 1):
+        med = np.median(u[:, axis])
+        for side in (u[:, axis] <= med, u[:, axis] > med):
+            fit, out = side, ~side
+            if fit.sum() < 2 * MIN_BOUND_POINTS or out.sum() < MIN_BOUND_POINTS:
+                continue
+            th, _, res_fit, _ = _solve(A[fit].reshape(-1, A.shape[2]), R[fit].reshape(-1), prior)
+            pred = np.einsum("nkp,p->nk", A[out], th)
+            miss = R[out] - pred
+            noise2 = float(res_fit @ res_fit) / max(len(res_fit) - A.shape[2], 1)
+            mean_miss2 = max(float((miss**2).sum(axis=1).mean()) - 2 * noise2, 0.0)
+            mean_pred2 = float((pred**2).sum(axis=1).mean())
+            if mean_pred2 > 0:
+                worst = max(worst, math.sqrt(mean_miss2 / mean_pred2))
+    return min(worst, 3.0)
 
 
 def error_bound(H, src, dst, size_a, size_b=None, *, rng=0) -> ErrorBound:
@@ -276,6 +309,10 @@ def error_bound(H, src, dst, size_a, size_b=None, *, rng=0) -> ErrorBound:
             return Jc
         return np.concatenate([Jc, np.einsum("nij,njk->nik", _point_jacobian(H, pts), _field_basis(uu))], axis=2)
 
+    kappa = FIELD_MODEL_ERROR
+    if field:
+        kappa = max(kappa, HOLDOUT_SCALE * _holdout_error(Jh, Bf, r, u, prior, n))
+
     # Draws of every parameter at once (the corners are correlated through them).
     evals, evecs = np.linalg.eigh((cov + cov.T) / 2)
     L = evecs * np.sqrt(np.clip(evals, 0.0, None))
@@ -283,7 +320,7 @@ def error_bound(H, src, dst, size_a, size_b=None, *, rng=0) -> ErrorBound:
     Ac = design(corners)
     mu_c = np.einsum("ckp,p->ck", Ac, theta)
     noise_c = np.einsum("ckp,sp->sck", Ac, z)
-    model_sd = FIELD_MODEL_ERROR * np.linalg.norm(mu_c, axis=1)[None, :, None] if field else 0.0
+    model_sd = kappa * np.linalg.norm(mu_c, axis=1)[None, :, None] if field else 0.0
     e_c = (mu_c[None] + noise_c + gen.standard_normal(noise_c.shape) * math.sqrt(structure / 2)
            + gen.standard_normal(noise_c.shape) * model_sd)
     corner = math.hypot(float(np.quantile(np.linalg.norm(e_c, axis=2).mean(axis=1), CONFIDENCE)), FLOOR_PX)
@@ -306,7 +343,7 @@ def error_bound(H, src, dst, size_a, size_b=None, *, rng=0) -> ErrorBound:
         M = np.einsum("ckp,ckq->pq", Ag, Ag) / len(Ag)
         q = mu_g.reshape(-1) @ Ag.reshape(-1, Ag.shape[2]) / len(Ag)
         ms = (mu_g**2).sum(axis=1).mean() + 2 * z @ q + np.einsum("sp,pq,sq->s", z, M, z)
-        model = (FIELD_MODEL_ERROR**2 * (mu_g**2).sum(axis=1).mean() * gen.chisquare(2, SAMPLES) / 2) if field else 0.0
+        model = (kappa**2 * (mu_g**2).sum(axis=1).mean() * gen.chisquare(2, SAMPLES) / 2) if field else 0.0
         overlap = float(np.sqrt(np.quantile(np.maximum(ms, 0.0) + structure + model, CONFIDENCE) + FLOOR_PX**2))
     return ErrorBound(corner, overlap, noise_px=noise, field_px=float(np.linalg.norm(mu_c, axis=1).mean()),
                       structure_px=math.sqrt(structure), sigma_px=math.sqrt(sigma2), field=bool(field), n_points=n)

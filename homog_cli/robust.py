@@ -432,7 +432,10 @@ def _rival(H, H_rival, src, dst, n_inl: int, region: tuple, cfg: RobustConfig) -
     support = int((K.transfer_errors(H_rival, src, dst) <= cfg.threshold).sum())
     if support < cfg.rival_support * n_inl:
         return None
-    dist = corner_error(H_rival, H, *region)
+    try:
+        dist = corner_error(H_rival, H, *region)
+    except InvalidInputError:  # the result's own H is singular: the verdict fails it; no rival to name
+        return None
     if not dist > cfg.rival_distance * cfg.threshold:
         return None
     return {"n_inliers": support, "corner_distance_px": float(dist), "H": H_rival.tolist()}

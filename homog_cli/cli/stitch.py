@@ -12,7 +12,8 @@ from ._common import (
     write_image_output,
     write_or_print_json,
 )
-from .options import FEATURES, PIPELINE, READING, ROBUST, STITCH, configured, json_option, scheduler_option, workers_option
+from .options import (FEATURES, PIPELINE, READING, ROBUST, STITCH, VERDICT, configured, fail_on_option, json_option,
+                      scheduler_option, workers_option)
 
 
 @main.command()
@@ -25,15 +26,18 @@ from .options import FEATURES, PIPELINE, READING, ROBUST, STITCH, configured, js
 @click.option("--report", type=click.Path(dir_okay=False), default=None, help="Write the JSON report here.")
 @workers_option
 @scheduler_option
-@configured(STITCH, FEATURES, PIPELINE, READING, ROBUST)
-def stitch(images, output, ref, partial, as_json, report, workers, scheduler, cfg, seed):
+@fail_on_option
+@configured(STITCH, FEATURES, PIPELINE, READING, ROBUST, VERDICT)
+def stitch(images, output, ref, partial, as_json, report, workers, scheduler, fail_on, cfg, seed):
     """Stitch two or more IMAGES of a plane into one mosaic.
 
     Pairwise homographies from the pipeline (every pair of up to 13 images; above, the pairs the
     images' features vote for, plus those the verified pairs place over each other), the
     reference chosen (--ref, default the best connected), the others chained to it along a
     maximum spanning tree of verified inlier counts, then every transform adjusted jointly over
-    every verified pair so that loops close.
+    every verified pair so that loops close. A pair joins the mosaic only with the verdict ok
+    (its error bound under --max-error). With --partial, images left out make the result suspect:
+    --fail-on suspect then exits 1 (after writing the mosaic and the report).
     """
     from .. import SCHEMA_VERSION, __version__
     from ..errors import EstimationError, InvalidInputError, StitchError
@@ -89,3 +93,6 @@ def stitch(images, output, ref, partial, as_json, report, workers, scheduler, cf
         click.echo(f"stitched {len(result.used)} of {len(images)} images into {output} "
                    f"({pano.shape[1]}x{pano.shape[0]}), reference {images[result.reference]}"
                    + (f"; skipped {', '.join(d['skipped'])}" if d["skipped"] else ""))
+    if fail_on == "suspect" and d["skipped"]:
+        raise EstimationError(f"suspect (--fail-on suspect): {len(d['skipped'])} of {len(images)} images left out: "
+                              + ", ".join(d["skipped"]))
