@@ -181,19 +181,24 @@ def _seeds(job):
                 continue
             q = assess(r, s, r.region, config=cfg.quality, points_b=d, rng=seed)
             answers.append((r.H, q.metrics.get("error_bound_px"), bool(r.rival), q.verdict, r.region))
+        # No H and a failed verdict are one outcome: no supported model.
+        answers = [None if a is None or a[3] == "failed" else a for a in answers]
         ref = answers[0]
         bad = 0
         for ans in answers[1:]:
             if ans is None or ref is None:
-                bad += (ans is None) != (ref is None)
+                # One seed finds no supported model, the other an ok one: they disagree; a suspect
+                # one says that it may be wrong.
+                other = ans if ans is not None else ref
+                bad += other is not None and other[3] == "ok"
                 continue
             H, bound, rival, verdict, region = ans
             dist = corner_error(H, ref[0], *ref[4])
             agreed = bound is not None and dist <= bound
-            if not agreed and not rival and not ref[2] and verdict != "failed" and ref[3] != "failed":
+            if not agreed and not rival and not ref[2]:
                 bad += 1
         out.append({"pair": pid, "subset": name, "n": len(idx), "disagreeing": bad, "seeds": n_seeds,
-                    "verdict0": None if ref is None else ref[3]})
+                    "verdict0": "failed" if ref is None else ref[3]})
     return out
 
 
