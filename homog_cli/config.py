@@ -261,8 +261,8 @@ class QualityConfig:
         an RMS above 0.7 means no concentration at the model.
     """
 
-    max_error_px: float = 3.0
-    min_photometric: float = 0.35
+    max_error_px: float = 5.0
+    min_photometric: float = 0.3
     max_nfa: float = 0.0
     min_inliers: int = 12
     suspect_inliers: int = 30
