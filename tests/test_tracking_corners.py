@@ -105,7 +105,7 @@ def _fit(H, rng, n=400, sigma=0.3):
     src = rng.uniform(0, [640, 480], (n, 2))
     dst = apply_homography(H, src) + rng.normal(0, sigma, (n, 2))
     r = find_homography(src, dst, image_size=(640, 480))
-    return r, assess(r, src, (640, 480), n_matches=n)
+    return r, assess(r, src, (640, 480), n_matches=n, final=False)  # as the pipeline judges its attempts
 
 
 def test_a_tracked_fit_far_beyond_the_feature_fits_uncertainty_replaces_it(rng):

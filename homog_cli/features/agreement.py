@@ -84,23 +84,26 @@ def photometric_agreement(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray)
         return np.sqrt(gx * gx + gy * gy)
 
     ga, gb = gradient(a), gradient(warped)
-    score = _zncc(ga[mask], gb[mask])
+    x, y = ga[mask].astype(np.float64), gb[mask].astype(np.float64)
+    score = _zncc(x, y)
     if score is None:
         return None
+    # The same statistic per block of a 4x4 grid over the overlap's bounding box, from sums.
     ys, xs = np.nonzero(mask)
-    y_edges = np.linspace(ys.min(), ys.max() + 1, _BLOCKS + 1).astype(int)
-    x_edges = np.linspace(xs.min(), xs.max() + 1, _BLOCKS + 1).astype(int)
-    blocks = []
-    for i in range(_BLOCKS):
-        for j in range(_BLOCKS):
-            m = mask[y_edges[i]:y_edges[i + 1], x_edges[j]:x_edges[j + 1]]
-            if m.sum() < 400:
-                continue
-            pa = ga[y_edges[i]:y_edges[i + 1], x_edges[j]:x_edges[j + 1]][m]
-            if pa.std() < 1.0:  # a flat block says nothing
-                continue
-            v = _zncc(pa, gb[y_edges[i]:y_edges[i + 1], x_edges[j]:x_edges[j + 1]][m])
-            if v is not None:
-                blocks.append(v)
-    return {"score": round(score, 6), "worst_block": round(min(blocks), 6) if len(blocks) >= 2 else None,
+    by = np.minimum((ys - ys.min()) * _BLOCKS // max(ys.max() - ys.min() + 1, 1), _BLOCKS - 1)
+    bx = np.minimum((xs - xs.min()) * _BLOCKS // max(xs.max() - xs.min() + 1, 1), _BLOCKS - 1)
+    blk = by * _BLOCKS + bx
+    k = _BLOCKS * _BLOCKS
+    n = np.bincount(blk, minlength=k).astype(np.float64)
+    sx, sy = np.bincount(blk, x, k), np.bincount(blk, y, k)
+    sxx, syy, sxy = np.bincount(blk, x * x, k), np.bincount(blk, y * y, k), np.bincount(blk, x * y, k)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        vx = sxx - sx * sx / n
+        vy = syy - sy * sy / n
+        cxy = sxy - sx * sy / n
+        z = cxy / np.sqrt(vx * vy)
+    # Blocks with enough pixels and texture (a flat block says nothing).
+    good = (n >= 400) & (vx / np.maximum(n, 1) >= 1.0) & np.isfinite(z)
+    blocks = z[good]
+    return {"score": round(score, 6), "worst_block": round(float(blocks.min()), 6) if len(blocks) >= 2 else None,
             "overlap": round(float(mask.mean()), 6)}
