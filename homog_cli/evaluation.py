@@ -169,6 +169,37 @@ VERDICT_BINS = (1.0, 3.0, 10.0)
 _BIN_NAMES = ("<1", "1-3", "3-10", ">10", "none")
 
 
+def _pyplot(fmt: str, flag: str):
+    """matplotlib's pyplot on the Agg backend, for a figure in ``fmt``.
+
+    Raises
+    ------
+    InvalidInputError
+        An unknown format, or matplotlib missing (naming ``flag``).
+    """
+    if f".{fmt}" not in PLOT_FORMATS:
+        raise InvalidInputError(f"plot: unknown format {fmt!r}; expected one of {', '.join(PLOT_FORMATS)}")
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as exc:
+        raise InvalidInputError(f"{flag} needs matplotlib: pip install 'homog[plot]'") from exc
+    return plt
+
+
+def _figure_bytes(plt, fig, fmt: str) -> bytes:
+    """The figure encoded as ``fmt`` (PNG without the software tag, so that bytes repeat)."""
+    import io
+
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format=fmt, metadata={"Software": None} if fmt == "png" else None)
+    plt.close(fig)
+    return buf.getvalue()
+
+
 def calibration(scores: list[PairScore]) -> dict:
     """How the results' own claims hold against the truth.
 
@@ -246,17 +277,7 @@ def plot_reliability(ev: "Evaluation", fmt: str = "png", title: str = "homog eva
     InvalidInputError
         matplotlib missing, or an unknown format.
     """
-    if f".{fmt}" not in PLOT_FORMATS:
-        raise InvalidInputError(f"plot: unknown format {fmt!r}; expected one of {', '.join(PLOT_FORMATS)}")
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError as exc:
-        raise InvalidInputError("--reliability needs matplotlib: pip install 'homog[plot]'") from exc
-    import io
-
+    plt = _pyplot(fmt, "--reliability")
     fig, ax = plt.subplots(figsize=(6.4, 5.6), dpi=100)
     colours = {"ok": "tab:green", "suspect": "tab:orange", "failed": "tab:red"}
     lo, hi = 1e-3, 1e3
@@ -278,11 +299,7 @@ def plot_reliability(ev: "Evaluation", fmt: str = "png", title: str = "homog eva
     ax.set_title(f"{title}: bound covers {cov} of {c['n_bounded']} pairs")
     ax.grid(True, which="major", alpha=0.3)
     ax.legend(loc="upper left", fontsize=8)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format=fmt, metadata={"Software": None} if fmt == "png" else None)
-    plt.close(fig)
-    return buf.getvalue()
+    return _figure_bytes(plt, fig, fmt)
 
 
 def compare(scores: list[PairScore], baseline: dict, *, abs_tol: float = 0.1, rel_tol: float = 0.25,
@@ -388,16 +405,7 @@ def plot_curves(ev: Evaluation, fmt: str = "png", title: str = "homog eval") -> 
     InvalidInputError
         matplotlib missing, or an unknown format.
     """
-    if f".{fmt}" not in PLOT_FORMATS:
-        raise InvalidInputError(f"plot: unknown format {fmt!r}; expected one of {', '.join(PLOT_FORMATS)}")
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError as exc:
-        raise InvalidInputError("--plot needs matplotlib: pip install 'homog[plot]'") from exc
-    import io
+    plt = _pyplot(fmt, "--plot")
 
     n = len(next(iter(ev.scores.values()), []))
     fig, ax = plt.subplots(figsize=(7.2, 4.8), dpi=100)
@@ -418,11 +426,7 @@ def plot_curves(ev: Evaluation, fmt: str = "png", title: str = "homog eval") -> 
     ax.set_title(f"{title}: cumulative error, {n} pair{'s' if n != 1 else ''}")
     ax.grid(True, which="major", alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format=fmt, metadata={"Software": None} if fmt == "png" else None)
-    plt.close(fig)
-    return buf.getvalue()
+    return _figure_bytes(plt, fig, fmt)
 
 
 def per_pair_table(ev: Evaluation, threshold: float = 3.0, all_pairs: bool = False) -> str:
