@@ -106,7 +106,9 @@ class BatchSummary:
     done, skipped, failed : int
         Pairs run by this call, reused from the results file, and failed among those run.
     seconds : float
-    interrupted : bool
+    interrupted : int
+        0, or the exit code of the interruption (130 for Ctrl-C, 128 + the signal's number for
+        SIGTERM and SIGHUP); truthy when interrupted.
     failed_ids : list of str
         Every pair of the manifest whose record in the results file is failed, whichever run wrote
         it: the state of the results, which the exit code reports.
@@ -121,7 +123,7 @@ class BatchSummary:
     skipped: int
     failed: int
     seconds: float
-    interrupted: bool = False
+    interrupted: int = 0  # the exit code of the interruption (130 for Ctrl-C), 0 when none
     failed_ids: list = field(default_factory=list)
     missing_ids: list = field(default_factory=list)
     suspect_ids: list = field(default_factory=list)
@@ -219,8 +221,9 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
                     emit(run_pair(*a))
         else:
             _run_pool(args, workers, emit)
-    except KeyboardInterrupt:
-        summary.interrupted = True
+    except KeyboardInterrupt as exc:
+        # Ctrl-C (130), or SIGTERM/SIGHUP raised by the command line (128 + its number).
+        summary.interrupted = 128 + exc.signum if hasattr(exc, "signum") else 130
     finally:
         log.close()
     summary.seconds = time.perf_counter() - t0

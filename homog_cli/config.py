@@ -129,7 +129,7 @@ class RobustConfig:
     rival_distance: float = 2.0
 
     def __post_init__(self):
-        _num(self, "threshold", 0.0, 1e6, lo_open=True)
+        _num(self, "threshold", 1e-3, 1e6)  # below a thousandth of a pixel nothing is an inlier
         _num(self, "confidence", 0.0, 1.0, lo_open=True, hi_open=True)
         _int(self, "max_iters", 1, MAX_ITERS)
         _int(self, "min_iters", 0, MAX_ITERS)

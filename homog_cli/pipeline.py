@@ -30,8 +30,8 @@ import numpy as np
 from . import SCHEMA_VERSION, __version__
 from .config import Config
 from .errors import EstimationError, InvalidInputError
-from .features import (Corners, Keypoints, Matches, corner_candidates, descriptor_distance, detect, guided_match,
-                       match, to_grey, track)
+from .features import (MIN_FEATURE_SIDE, Corners, Keypoints, Matches, corner_candidates, descriptor_distance,
+                       detect, guided_match, match, to_grey, track)
 from .geometry import corner_error
 from .quality import Quality, assess
 from .robust import RobustResult, find_homography, reweight
@@ -481,6 +481,10 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
     grey_b, mask_b = to_grey(image_b)
     size_a = (grey_a.shape[1], grey_a.shape[0])
     size_b = (grey_b.shape[1], grey_b.shape[0])
+    for name, (w, h) in (("a", size_a), ("b", size_b)):
+        if min(w, h) < MIN_FEATURE_SIDE:
+            raise EstimationError(f"image {name} is {w}x{h} px: too small to have features (at least "
+                                  f"{MIN_FEATURE_SIDE} px on each side)")
     seed = rng if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool) else None
 
     attempts = [_attempt(grey_a, grey_b, (mask_a, mask_b), size_a, cfg, cfg.features.detector, rng, keypoints)]

@@ -303,6 +303,10 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
                      rejected_models=int(n_rej), score=float(score))
         if not np.any(Mn):
             _check_degenerate(src, dst, m)  # a precise message for the usual causes
+            if iters > 0:
+                raise EstimationError(f"no model with support: {int(iters)} hypotheses from valid samples, none "
+                                      f"with points beyond its own sample within {cfg.threshold:g} px",
+                                      n_points=n, iterations=int(iters), degenerate_samples=int(n_degen))
             raise EstimationError("no valid minimal sample: every sample had a collinear triple or flipped "
                                   "orientation (degenerate or mirrored correspondences)", n_points=n,
                                   iterations=int(iters), degenerate_samples=int(n_degen))

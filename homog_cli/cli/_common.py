@@ -46,6 +46,34 @@ def _fail(message: str, code: int) -> None:
     sys.exit(code)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised where the process is so that every ``finally`` runs (temporary
+    files are removed, results files closed on a complete line), as Ctrl-C does."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def interrupted_exit(exc: BaseException) -> int:
+    """The exit code of an interruption: 130 for Ctrl-C, 128 + the signal's number otherwise."""
+    return 128 + exc.signum if isinstance(exc, Terminated) else 130
+
+
+def _on_signal(signum, frame):
+    raise Terminated(signum)
+
+
+def _os_error_line(exc: OSError) -> str:
+    """One line for an error the machine causes (disk full, quota, a file too large, no access)."""
+    where = exc.filename if exc.filename else "standard output or a file being written"
+    what = exc.strerror or str(exc)
+    hint = {28: "free some space or write elsewhere", 122: "the disk quota is full", 27: "the file size limit "
+            "(ulimit -f) was reached", 13: "check the permissions", 30: "the file system is read-only",
+            5: "the device reported an input/output error"}.get(exc.errno, "check the path and the device")
+    return f"{where}: {what} ({hint})"
+
+
 def handle_errors(func):
     """Turn library errors into one line on stderr and the documented exit code.
 
@@ -70,9 +98,23 @@ def handle_errors(func):
             if _Ctx.debug:
                 raise
             _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__, EXIT_FAILED)
-        except KeyboardInterrupt:
-            click.echo("homog: interrupted", err=True)
-            sys.exit(130)
+        except KeyboardInterrupt as exc:
+            click.echo("homog: interrupted" if not isinstance(exc, Terminated) else
+                       f"homog: terminated by signal {exc.signum}", err=True)
+            sys.exit(interrupted_exit(exc))
+        except MemoryError:
+            # A resource, not a bug: the input is larger than this machine can hold.
+            if _Ctx.debug:
+                raise
+            _fail("out of memory: the input is too large for this machine (lower --max-pixels or "
+                  "--work-megapixels, or use fewer --workers)", EXIT_FAILED)
+        except BrokenPipeError:
+            # The reader of stdout went away (``| head``): nothing more to say to it.
+            sys.exit(EXIT_OK)
+        except OSError as exc:  # the machine's: a full disk, a quota, a size limit, a lost device
+            if _Ctx.debug:
+                raise
+            _fail(_os_error_line(exc), EXIT_FAILED)
         except Exception as exc:  # a bug: its own exit code, never 1 ("no estimate")
             if _Ctx.debug:
                 raise
@@ -176,17 +218,32 @@ def run() -> None:
     clients); what the command printed is flushed first, and a reader that closed the pipe is
     not an error."""
     import os
+    import signal
 
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, _on_signal)
     code = 0
     try:
         main.main(prog_name="homog")
     except SystemExit as exc:
         code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (BrokenPipeError, ValueError, OSError):
-            pass
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:
+        pass
+    except (ValueError, OSError) as exc:
+        # What the command printed did not reach its destination (stdout on a full disk): the
+        # result is lost, which is not success.
+        if code == 0:
+            try:
+                sys.stderr.write(f"homog: error: {_os_error_line(exc) if isinstance(exc, OSError) else exc}\n")
+            except (ValueError, OSError):
+                pass
+            code = EXIT_FAILED
+    try:
+        sys.stderr.flush()
+    except (ValueError, OSError):
+        pass
     logging.shutdown()
     os._exit(code)
 

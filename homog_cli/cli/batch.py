@@ -50,7 +50,7 @@ def batch(manifest, out_dir, workers, resume, retry_failed, overwrite, save_over
                f"in {summary.seconds:.1f} s -> {out_dir}/{RESULTS_NAME}")
     if summary.interrupted:
         click.echo("homog: interrupted; every line written is complete (--resume goes on)", err=True)
-        sys.exit(130)
+        sys.exit(int(summary.interrupted))
     if summary.failed_ids:
         ids = summary.failed_ids
         shown = ", ".join(ids[:20]) + (f" and {len(ids) - 20} more" if len(ids) > 20 else "")

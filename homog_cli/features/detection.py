@@ -151,6 +151,17 @@ def detection_scale(width: int, height: int, config: FeatureConfig | None = None
     return scale
 
 
+#: Images narrower or lower than this (px) have no features: detectors need a border of a few
+#: pixels and a patch of 16 around each keypoint.
+MIN_FEATURE_SIDE = 16
+
+
+def _no_keypoints(name: str, w: int, h: int, cfg) -> Keypoints:
+    d = 61 if name == "akaze" else (32 if name in ("orb",) else (64 if name == "brisk" else 128))
+    empty = np.zeros((0, d), np.uint8 if name in _BINARY else np.float32)
+    return Keypoints(np.zeros((0, 2)), np.zeros(0), empty, name in _BINARY, registration_scale(w, h, cfg))
+
+
 def detect(grey: np.ndarray, config: FeatureConfig | None = None, mask: np.ndarray | None = None,
            detector: str | None = None, max_scale: float = 1.0) -> Keypoints:
     """Detect and describe features of an 8-bit grey image (see :func:`to_grey`).
@@ -164,8 +175,10 @@ def detect(grey: np.ndarray, config: FeatureConfig | None = None, mask: np.ndarr
 
     cfg = config or FeatureConfig()
     name = detector or cfg.detector
-    det = _detector(name, cfg.max_features)
     h, w = grey.shape[:2]
+    if min(h, w) < MIN_FEATURE_SIDE:  # no detector finds anything there (and resizing asserts)
+        return _no_keypoints(name, w, h, cfg)
+    det = _detector(name, cfg.max_features)
     scale = detection_scale(w, h, cfg, name, max_scale)
     img, m = grey, mask
     if scale < 1.0:
@@ -180,9 +193,7 @@ def detect(grey: np.ndarray, config: FeatureConfig | None = None, mask: np.ndarr
     # ASIFT pools ~40 simulated views: it keeps more than a single view would.
     cap = int(2.5 * cfg.max_features) if name == "asift" else cfg.max_features
     if desc is None or not kps:
-        d = 61 if name == "akaze" else (32 if name in ("orb",) else (64 if name == "brisk" else 128))
-        empty = np.zeros((0, d), np.uint8 if name in _BINARY else np.float32)
-        return Keypoints(np.zeros((0, 2)), np.zeros(0), empty, name in _BINARY, registration_scale(w, h, cfg))
+        return _no_keypoints(name, w, h, cfg)
     # Strongest first, ties broken by position and shape: detectors that run in parallel threads
     # (ASIFT's views) return their keypoints in varying order, and the result must not depend on it.
     attrs = np.array([(k.response, k.pt[0], k.pt[1], k.size, k.angle) for k in kps])

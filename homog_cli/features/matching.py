@@ -148,6 +148,8 @@ def match(a: Keypoints, b: Keypoints, config: MatchConfig | None = None) -> Matc
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(dist[:, 1] > 0, dist[:, 0] / dist[:, 1], 1.0)
     keep = (idx[:, 0] >= 0) & (ratio < cfg.ratio)
+    if not keep.any():  # nothing passes the ratio test (two unrelated images, noise)
+        return Matches(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
     ia = np.flatnonzero(keep)
     ib = idx[keep, 0]
     score = 1.0 - ratio[keep]

@@ -210,27 +210,44 @@ class AppendLog:
     def __init__(self, path):
         self.path = Path(path)
         try:
-            self._fh = open(self.path, "a", encoding="utf-8")  # noqa: SIM115 - closed by close()
+            # Unbuffered bytes: a line goes to the file in one write, and a failed one can be cut
+            # back (below) without a buffer that would try to write it again at close.
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         except OSError as exc:
             raise InvalidInputError(f"{self.path}: cannot open for writing ({exc.strerror or exc})") from exc
 
     def write(self, line: str) -> None:
-        """Append ``line`` (without its newline).
+        """Append ``line`` (without its newline), whole or not at all: when the disk refuses part
+        of it (full, a quota, ``ulimit -f``), what was written of it is cut off again.
 
         Raises
         ------
         OSError
-            From the disk (full, gone): the caller decides what it means.
+            From the disk (full, gone): the caller decides what it means; the file then ends on
+            the last complete line.
         """
-        self._fh.write(line + "\n")
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
+        data = (line + "\n").encode("utf-8")
+        start = os.lseek(self._fd, 0, os.SEEK_END)
+        try:
+            view = memoryview(data)
+            while view:
+                n = os.write(self._fd, view)
+                view = view[n:]
+            os.fsync(self._fd)
+        except OSError:
+            try:
+                os.ftruncate(self._fd, start)
+            except OSError:  # pragma: no cover - a device that refuses even that
+                pass
+            raise
 
     def close(self) -> None:
-        try:
-            self._fh.close()
-        except OSError:  # a last flush that fails: every line written before is already synced
-            pass
+        if self._fd is not None:
+            try:
+                os.close(self._fd)
+            except OSError:  # every line written before is already synced
+                pass
+            self._fd = None
 
     def __enter__(self):
         return self

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import io
 import logging
 import threading
@@ -173,6 +174,27 @@ _MAX_PAGES_CHECKED = 4096
 _EXIF_ORIENTATION = 0x0112
 
 
+#: The orientation that undoes each one (the quarter turns 6 and 8 undo each other; the rest are
+#: their own inverse).
+_INVERSE_ORIENTATION = {1: 1, 2: 2, 3: 3, 4: 4, 5: 5, 6: 8, 7: 7, 8: 6}
+
+
+@functools.lru_cache(maxsize=1)
+def _opencv_orients_tiff() -> bool:
+    """Whether this OpenCV turns a TIFF by its Orientation tag while decoding (libtiff's oriented
+    reading; OpenCV 4 and 5 do, whatever the flags): probed once on a 3x2 TIFF tagged 6."""
+    import cv2
+    from PIL import Image
+
+    exif = Image.Exif()
+    exif[_EXIF_ORIENTATION] = 6
+    buf = io.BytesIO()
+    Image.fromarray(np.arange(6, dtype=np.uint8).reshape(2, 3)).save(buf, format="TIFF", exif=exif.tobytes())
+    with quiet_opencv():
+        img = cv2.imdecode(np.frombuffer(buf.getvalue(), np.uint8), cv2.IMREAD_UNCHANGED)
+    return img is not None and img.shape[:2] == (3, 2)
+
+
 def apply_orientation(image: np.ndarray, orientation: int) -> np.ndarray:
     """The stored pixels turned into the displayed frame by an EXIF Orientation value (1-8).
 
@@ -318,6 +340,10 @@ def load_image(path, max_pixels: int = 100_000_000, *, ignore_orientation: bool 
         raise InvalidInputError(f"{path}: not an image that can be decoded")
     if img.shape[0] * img.shape[1] > max_pixels:  # belt and braces: the decoder disagreed with the header
         raise InvalidInputError(f"{path}: {img.shape[1]}x{img.shape[0]} pixels is more than the limit of {max_pixels}")
+    if orientation != 1 and fmt == "TIFF" and _opencv_orients_tiff():
+        # OpenCV's TIFF decoder (libtiff's oriented reading) turns the pixels itself, whatever the
+        # flags: take them back to the stored frame, so that the orientation is applied once.
+        img = np.ascontiguousarray(apply_orientation(img, _INVERSE_ORIENTATION[orientation]))
     stored = (int(img.shape[1]), int(img.shape[0]))
     applied = orientation != 1 and not ignore_orientation
     if applied:

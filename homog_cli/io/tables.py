@@ -17,6 +17,8 @@ from .files import _np_load, _npy_bytes, atomic_write_bytes, atomic_write_text, 
 
 # ----------------------------------------------------------------------------- manifests
 MANIFEST_COLUMNS = ("id", "a", "b", "truth")
+#: Longest manifest field accepted (characters): the longest path a file system takes.
+MAX_FIELD_CHARS = 4096
 
 
 def write_manifest(path, rows: list[dict]) -> Path:
@@ -58,10 +60,17 @@ def read_manifest(path) -> list[dict]:
     Raises
     ------
     InvalidInputError
-        If the file is missing, lacks the ``id,a,b`` columns, or repeats an id.
+        If the file is missing, holds a NUL byte, lacks the ``id,a,b`` columns, lists no pair, has a
+        row without ``a`` or ``b``, with more fields than the header or a field longer than
+        :data:`MAX_FIELD_CHARS`, or repeats an id. A byte-order mark is ignored.
     """
     path = Path(path)
     text = read_text(path, "manifest")
+    if text.startswith("\ufeff"):  # a byte-order mark (spreadsheets write one) is not part of "id"
+        text = text[1:]
+    if "\x00" in text:
+        line = text[:text.index("\x00")].count("\n") + 1
+        raise InvalidInputError(f"{path}:{line}: a NUL byte; expected a CSV text file (id,a,b[,truth])")
     reader = csv.DictReader(io.StringIO(text))
     missing = [c for c in ("id", "a", "b") if c not in (reader.fieldnames or [])]
     if missing:
@@ -72,6 +81,15 @@ def read_manifest(path) -> list[dict]:
         pid = (row.get("id") or "").strip()
         if not pid:
             raise InvalidInputError(f"{path}:{lineno}: empty id")
+        for key in ("a", "b"):
+            if not (row.get(key) or "").strip():
+                raise InvalidInputError(f"{path}:{lineno}: pair {pid!r} has no {key!r} (expected id,a,b[,truth])")
+        for key, val in row.items():
+            if isinstance(val, list) or key is None:
+                raise InvalidInputError(f"{path}:{lineno}: more fields than the header's {len(reader.fieldnames)}")
+            if val is not None and len(val) > MAX_FIELD_CHARS:
+                raise InvalidInputError(f"{path}:{lineno}: field {key!r} is {len(val)} characters long; at most "
+                                        f"{MAX_FIELD_CHARS} (a path)")
         if pid in seen:
             raise InvalidInputError(f"{path}:{lineno}: id {pid!r} appears twice")
         seen.add(pid)
@@ -81,6 +99,8 @@ def read_manifest(path) -> list[dict]:
             val = (row.get(key) or "").strip()
             out[key] = (base / val) if val else None
         rows.append(out)
+    if not rows:
+        raise InvalidInputError(f"{path}: the manifest lists no pairs (a header and no rows)")
     return rows
 
 
