@@ -83,8 +83,25 @@ def new_pool(workers: int, context=None):
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
+    _quiet_resource_tracker()
     return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                initializer=_init_pool_worker, initargs=(os.getpid(), context))
+
+
+def _quiet_resource_tracker() -> None:
+    """Start multiprocessing's resource tracker, if it is not running, with its warning about
+    leaked semaphores silenced: a worker killed mid-task (the batch retries and records it) leaves
+    its pool's locks behind, and the tracker's raw warning at exit is not homog's one line. The
+    option is passed to the tracker's process only; this process's warning filters are restored."""
+    import sys
+    from multiprocessing import resource_tracker
+
+    saved = list(sys.warnoptions)
+    sys.warnoptions.append("ignore::UserWarning:multiprocessing.resource_tracker")
+    try:
+        resource_tracker.ensure_running()
+    finally:
+        sys.warnoptions[:] = saved
 
 
 def dask_client(scheduler: str):
@@ -93,12 +110,35 @@ def dask_client(scheduler: str):
     Raises
     ------
     InvalidInputError
-        dask.distributed is not installed.
+        dask.distributed is not installed, the address is malformed or unreachable (within
+        :data:`DASK_CONNECT_S`), or no worker joins it within :data:`DASK_WORKERS_S`.
     """
     try:
         from distributed import Client
     except ImportError as exc:
         raise InvalidInputError("--scheduler needs dask.distributed: pip install 'homog[dask]'") from exc
-    if os.path.exists(scheduler):
-        return Client(scheduler_file=scheduler)
-    return Client(scheduler)
+    try:
+        if os.path.exists(scheduler):
+            client = Client(scheduler_file=scheduler, timeout=DASK_CONNECT_S)
+        elif "://" not in scheduler and ":" not in scheduler:
+            raise InvalidInputError(f"--scheduler {scheduler!r}: neither a scheduler file nor an address "
+                                    "(tcp://host:port)")
+        else:
+            client = Client(scheduler, timeout=DASK_CONNECT_S)
+    except InvalidInputError:
+        raise
+    except (OSError, TimeoutError, ValueError, TypeError, KeyError) as exc:
+        raise InvalidInputError(f"--scheduler {scheduler}: cannot reach a dask scheduler within {DASK_CONNECT_S} s "
+                                f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from exc
+    try:
+        client.wait_for_workers(1, timeout=DASK_WORKERS_S)
+    except (TimeoutError, OSError) as exc:
+        client.close()
+        raise InvalidInputError(f"--scheduler {scheduler}: the scheduler has no workers (none joined within "
+                                f"{DASK_WORKERS_S} s); start some with dask-worker") from exc
+    return client
+
+
+#: Seconds to reach a dask scheduler, and for its first worker to be there.
+DASK_CONNECT_S = 10
+DASK_WORKERS_S = 30

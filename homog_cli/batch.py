@@ -22,7 +22,7 @@ from . import SCHEMA_VERSION, __version__
 from ._workers import dask_client, init_worker, new_pool, opencv_threads
 from .config import Config
 from .errors import HomogError, InvalidInputError
-from .io import AppendLog, file_digest, load_results, remove_file
+from .io import AppendLog, FolderLock, file_digest, load_results, remove_file
 
 __all__ = ["sanitise_id", "pair_key", "run_pair", "run_batch", "load_results", "BatchSummary", "RESULTS_NAME"]
 
@@ -131,7 +131,7 @@ class BatchSummary:
 
 def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, workers: int = 1, resume: bool = False,
               retry_failed: bool = False, overwrite: bool = False, save_overlays: bool = False,
-              scheduler: str | None = None, progress=None) -> BatchSummary:
+              scheduler: str | None = None, progress=None, isolate: bool = True) -> BatchSummary:
     """Run every manifest row and append its record to ``out_dir/results.ndjson``.
 
     Parameters
@@ -139,7 +139,12 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
     rows : list of dict
         From :func:`homog_cli.io.read_manifest` (``id``, ``a``, ``b`` resolved).
     workers : int
-        Processes (spawned, one OpenCV thread each); 1 runs in this process.
+        Processes (spawned, one OpenCV thread each).
+    isolate : bool
+        With one worker, run the pairs in a worker process too (the default), so that a pair that
+        kills its process (out of memory, a crash in native code) is retried alone and recorded as
+        failed while the batch goes on; False runs them in this process (a second faster for a
+        short batch, but such a pair then stops it).
     resume : bool
         Skip pairs already recorded with the same key (:func:`pair_key`); records of other keys
         for the same ids are dropped, so the file never holds an id twice.
@@ -164,7 +169,22 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
 
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise InvalidInputError(f"workers: expected a positive integer, got {workers!r}")
-    out = check_output_dir(out_dir)
+    # A scheduler is reached (or refused) before anything is written.
+    client = dask_client(scheduler) if scheduler else None
+    try:
+        out = check_output_dir(out_dir)
+        with FolderLock(out, "another homog batch"):
+            return _run_with(rows, config, out, seed=seed, workers=workers, resume=resume, retry_failed=retry_failed,
+                             overwrite=overwrite, save_overlays=save_overlays, client=client, progress=progress,
+                             isolate=isolate)
+    finally:
+        if client is not None:
+            client.close()
+
+
+def _run_with(rows, config, out, *, seed, workers, resume, retry_failed, overwrite, save_overlays, client, progress,
+              isolate) -> BatchSummary:
+    """:func:`run_batch` once the folder is this process's (and the scheduler reached)."""
     results = out / RESULTS_NAME
     t0 = time.perf_counter()
     keys = {r["id"]: pair_key(r, config, seed) for r in rows}
@@ -174,6 +194,14 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
         raise InvalidInputError(f"{results}: holds {len(existing)} record(s) of an earlier batch; "
                                 f"--resume goes on from them, --retry-failed also reruns the failed ones, "
                                 f"--overwrite replaces them")
+    foreign = sorted({rec["id"] for rec in existing} - set(keys))
+    if resume and foreign:
+        # Resuming drops the lines of pairs the manifest does not list: another manifest's results
+        # would be lost without a word.
+        raise InvalidInputError(f"{results}: holds {len(foreign)} record(s) of pairs this manifest does not list "
+                                f"({', '.join(foreign[:5])}{' ...' if len(foreign) > 5 else ''}): the results of "
+                                f"another manifest? Write to another folder, "
+                                f"or --overwrite to replace them")
     keep = [rec for rec in existing if keys.get(rec["id"]) == rec.get("key")
             and not (retry_failed and rec.get("status") != "ok")]
     done_ids = {rec["id"] for rec in keep}
@@ -213,14 +241,14 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
             progress(rec)
 
     try:
-        if scheduler:
-            _run_dask(scheduler, args, emit)
-        elif workers == 1 or len(args) <= 1:
+        if client is not None:
+            _run_dask(client, args, emit)
+        elif workers == 1 and not isolate:
             with opencv_threads(1):  # as a pool worker runs (the same answers), restored after
                 for a in args:
                     emit(run_pair(*a))
-        else:
-            _run_pool(args, workers, emit)
+        elif args:
+            _run_pool(args, min(workers, len(args)), emit)
     except KeyboardInterrupt as exc:
         # Ctrl-C (130), or SIGTERM/SIGHUP raised by the command line (128 + its number).
         summary.interrupted = 128 + exc.signum if hasattr(exc, "signum") else 130
@@ -304,13 +332,17 @@ def _run_pair_single_threaded(*args):
     return run_pair(*args)
 
 
-def _run_dask(scheduler: str, args: list, emit) -> None:
-    client = dask_client(scheduler)
+def _run_dask(client, args: list, emit) -> None:
     from distributed import as_completed
 
-    try:
-        futures = [client.submit(_run_pair_single_threaded, *a, pure=False) for a in args]
-        for fut in as_completed(futures):
-            emit(fut.result())
-    finally:
-        client.close()
+    # A worker may run in another folder: paths go out absolute.
+    absolute = []
+    for row, *rest in args:
+        row = dict(row)
+        for key in ("a", "b", "truth", "points"):
+            if row.get(key):
+                row[key] = str(Path(row[key]).absolute())
+        absolute.append((row, *rest))
+    futures = [client.submit(_run_pair_single_threaded, *a, pure=False) for a in absolute]
+    for fut in as_completed(futures):
+        emit(fut.result())

@@ -277,3 +277,54 @@ def _npy_bytes(arr) -> bytes:
     buf = io.BytesIO()
     np.save(buf, arr, allow_pickle=False)
     return buf.getvalue()
+
+
+class FolderLock:
+    """An exclusive lock on a folder for the life of a job (``flock`` on ``folder/.homog.lock``,
+    which records the holder's pid): a second job on the same folder is refused at once, and the
+    lock goes with the process however it ends (the kernel releases it).
+
+    Raises
+    ------
+    InvalidInputError
+        On entry, when another process holds it (naming its pid) or the lock file cannot be made.
+    """
+
+    NAME = ".homog.lock"
+
+    def __init__(self, folder, what: str = "a homog job"):
+        self.path = Path(folder) / self.NAME
+        self.what = what
+        self._fd = None
+
+    def __enter__(self):
+        import fcntl
+
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise InvalidInputError(f"{self.path}: cannot create the lock file ({exc.strerror or exc})") from exc
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            try:
+                holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "unknown"
+            except OSError:
+                holder = "unknown"
+            os.close(fd)
+            raise InvalidInputError(f"{self.path.parent}: {self.what} (pid {holder}) is writing here; wait for it to "
+                                    "finish or use another folder") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        self._fd = fd
+        return self
+
+    def __exit__(self, *exc):
+        if self._fd is not None:
+            try:
+                os.ftruncate(self._fd, 0)
+                os.close(self._fd)
+            except OSError:
+                pass
+            self._fd = None
+
