@@ -14,7 +14,7 @@ import numpy as np
 from .config import BLENDERS, INTERPOLATIONS, OVERLAY_MODES
 from .errors import CanvasError, InvalidInputError
 from .features.detection import to_bgr8
-from .geometry import apply_homography, check_homography, pixel_scale, translation
+from .geometry import apply_homography, check_homography, orient_homography, pixel_scale, translation
 
 __all__ = ["warp_image", "warp_to_canvas", "overlay", "outline", "canvas_bounds", "plan_canvas", "compose_mosaic",
            "gain_compensation", "largest_covered_rectangle"]
@@ -78,7 +78,7 @@ def warp_image(image: np.ndarray, H, size: tuple[int, int], *, interpolation: st
     """
     import cv2
 
-    H = check_homography(H)
+    H = orient_homography(check_homography(H), image.shape[1], image.shape[0])
     if interpolation not in _INTERP:
         raise InvalidInputError(f"interpolation: expected one of {', '.join(_INTERP)}, got {interpolation!r}")
     w, h = int(size[0]), int(size[1])
@@ -128,8 +128,8 @@ def warp_to_canvas(image: np.ndarray, H, size: tuple[int, int] | None = None, *,
     """
     import cv2
 
-    H = check_homography(H)
     h_img, w_img = image.shape[:2]
+    H = orient_homography(check_homography(H), w_img, h_img)  # -H is H: the same image
     if size is None:
         x0, y0, x1, y1 = canvas_bounds(H, w_img, h_img)
         ox, oy = np.floor(x0 + 0.5), np.floor(y0 + 0.5)

@@ -39,12 +39,14 @@ from .errors import EstimationError, InvalidInputError
 
 __all__ = [
     "H33_TINY",
+    "MAX_COORDINATE",
     "check_points",
     "check_point_pairs",
     "check_homography",
     "to_homogeneous",
     "from_homogeneous",
     "normalize_homography",
+    "orient_homography",
     "apply_homography",
     "hartley_normalization",
     "translation",
@@ -64,6 +66,12 @@ H33_TINY = 1e-8
 
 
 # ----------------------------------------------------------------------------- validation
+#: Largest |coordinate| accepted (px): 100 times the side of the largest image homog reads; a
+#: point beyond is an error in the input (a unit, a column), and one far point alone would wreck
+#: the normalisation (at 1e12 a fit is 4.5 px off, at 1e15 "collinear").
+MAX_COORDINATE = 1e7
+
+
 def check_points(points, name: str = "points", *, min_count: int = 0) -> np.ndarray:
     """Return ``points`` as a C-contiguous ``(N, 2)`` float64 array, or raise.
 
@@ -71,7 +79,7 @@ def check_points(points, name: str = "points", *, min_count: int = 0) -> np.ndar
     ------
     InvalidInputError
         If the array is not ``(N, 2)``, not numeric, has fewer than ``min_count`` rows, or
-        holds NaN or inf (the offending rows are named).
+        holds NaN, inf or a coordinate beyond :data:`MAX_COORDINATE` (the offending rows are named).
     """
     if not (type(points) is np.ndarray and points.dtype == np.float64 and points.ndim == 2
             and points.shape[1] == 2 and points.flags.c_contiguous):  # else already what it must be
@@ -89,10 +97,16 @@ def check_points(points, name: str = "points", *, min_count: int = 0) -> np.ndar
     arr = points
     if arr.shape[0] < min_count:
         raise InvalidInputError(f"{name}: expected at least {min_count} points, got {arr.shape[0]}")
-    if not np.isfinite(arr).all():
-        rows = np.flatnonzero(~np.isfinite(arr).all(axis=1))
+    # One pass in the common case: NaN fails the comparison too.
+    if arr.size and not float(np.abs(arr).max()) <= MAX_COORDINATE:
+        if not np.isfinite(arr).all():
+            rows = np.flatnonzero(~np.isfinite(arr).all(axis=1))
+            shown = ", ".join(str(r) for r in rows[:10]) + (", ..." if rows.size > 10 else "")
+            raise InvalidInputError(f"{name}: {rows.size} row(s) hold NaN or inf (rows {shown})")
+        rows = np.flatnonzero((np.abs(arr) > MAX_COORDINATE).any(axis=1))
         shown = ", ".join(str(r) for r in rows[:10]) + (", ..." if rows.size > 10 else "")
-        raise InvalidInputError(f"{name}: {rows.size} row(s) hold NaN or inf (rows {shown})")
+        raise InvalidInputError(f"{name}: {rows.size} row(s) hold a coordinate beyond +-{MAX_COORDINATE:g} px "
+                                f"(rows {shown}, e.g. {arr[rows[0]].tolist()}): not a position in an image")
     return arr
 
 
@@ -142,6 +156,17 @@ def from_homogeneous(points_h: np.ndarray) -> np.ndarray:
     points_h = np.asarray(points_h, dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         return points_h[..., :2] / points_h[..., 2:3]
+
+
+def orient_homography(H: np.ndarray, width: float, height: float) -> np.ndarray:
+    """``H`` or ``-H`` (the same mapping), whichever puts most of an image of ``width x height`` in
+    front of the camera (``w = h3 . [x, y, 1] > 0`` at more of its corners and centre): a warp
+    masks what lies behind the horizon, so ``-H`` would otherwise warp nothing."""
+    H = np.asarray(H, dtype=np.float64)
+    pts = np.array([[0, 0, 1], [width - 1, 0, 1], [width - 1, height - 1, 1], [0, height - 1, 1],
+                    [(width - 1) / 2, (height - 1) / 2, 1]], dtype=np.float64)
+    w = pts @ H[2]
+    return -H if np.sum(w < 0) > np.sum(w > 0) else H
 
 
 def normalize_homography(H: np.ndarray) -> np.ndarray:

@@ -277,12 +277,14 @@ def main() -> None:
     """
 
 
-def _check_outputs(*paths) -> None:
-    """Before any work: every output file that was asked for can be written (``-`` is stdout)."""
-    from ..io import check_output_file
+def _check_outputs(*paths, inputs=()) -> None:
+    """Before any work: every output file that was asked for can be written (``-`` is stdout) and
+    none of them is one of ``inputs``."""
+    from ..io import check_not_an_input, check_output_file
 
     for path in paths:
         if path and path != "-":
+            check_not_an_input(path, inputs)
             check_output_file(path)
 
 

@@ -61,8 +61,8 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
     from ..io import check_result_path, load_images, write_image
     from ..pipeline import align_pair
 
+    _check_outputs(output, draw_matches, overlay_path, warped, inputs=(image_a, image_b))
     check_result_path(output)
-    _check_outputs(draw_matches, overlay_path, warped)
     la, lb = load_images([image_a, image_b], cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
     a, b = la.pixels, lb.pixels
     pair = align_pair(a, b, cfg, rng=seed)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from ._common import format_H, log, main, write_or_print_json
+from ._common import _check_outputs, format_H, log, main, write_or_print_json
 from .options import FEATURES, READING, ROBUST, VERDICT, configured, fail_on_option, json_option
 
 
@@ -55,6 +55,7 @@ def fit(matches, cfg, seed, as_json, output, fail_on):
     from ..quality import assess
     from ..robust import find_homography
 
+    _check_outputs(output, inputs=matches)
     check_result_path(output)
     if len(matches) == 1:
         src, dst, scores = read_matches(matches[0])
@@ -119,6 +120,7 @@ def match_cmd(image_a, image_b, output, cfg):
     from ..features import to_grey
     from ..io import (
         MATCH_FORMATS,
+        check_not_an_input,
         check_output_file,
         format_matches,
         read_image,
@@ -129,6 +131,7 @@ def match_cmd(image_a, image_b, output, cfg):
     if output and output != "-":
         from pathlib import Path
 
+        check_not_an_input(output, (image_a, image_b))
         if Path(output).suffix.lower() not in MATCH_FORMATS:
             raise InvalidInputError(f"{output}: unknown matches format; expected one of {', '.join(MATCH_FORMATS)}, "
                                     "or - for CSV on standard output")

@@ -40,7 +40,7 @@ def stitch(images, output, ref, partial, as_json, report, workers, scheduler, fa
     --fail-on suspect then exits 1 (after writing the mosaic and the report).
     """
     from .. import SCHEMA_VERSION, __version__
-    from ..errors import EstimationError, InvalidInputError, StitchError
+    from ..errors import CanvasError, EstimationError, InvalidInputError, StitchError
     from ..io import load_images
     from ..mosaic import stitch_images
 
@@ -49,7 +49,7 @@ def stitch(images, output, ref, partial, as_json, report, workers, scheduler, fa
     if output == "-" and (as_json or report == "-"):
         raise InvalidInputError("-o - writes the mosaic to stdout: the report then needs --report FILE, not "
                                 "--json or --report -")
-    _check_outputs(output, report)
+    _check_outputs(output, report, inputs=images)
     reference = None
     if ref is not None:
         if ref in images:
@@ -82,6 +82,14 @@ def stitch(images, output, ref, partial, as_json, report, workers, scheduler, fa
         raise EstimationError(f"{len(exc.unconnected)} of {len(images)} images connect to no other: "
                               + ", ".join(u["image"] for u in exc.unconnected)
                               + " (--partial stitches the rest)") from exc
+    except CanvasError as exc:
+        bar.close()
+        # The registration worked, the canvas cannot be made (too large, a horizon): the report
+        # says so, and no mosaic is written.
+        d = {"status": "failed", "error": str(exc), "unconnected": [], "pairs": [], "config": cfg.to_dict(),
+             "seed": seed, "output": None, "schema_version": SCHEMA_VERSION, "version": __version__}
+        write_or_print_json(d, report, as_json, json_only=True)
+        raise
     bar.close()
     pano = result.pano
     write_image_output(output, pano)

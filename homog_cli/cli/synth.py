@@ -97,6 +97,21 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
     if grid is not None and views != 2:
         raise InvalidInputError("--grid and --views: give one layout, not both")
     layout_views = grid is not None or views != 2
+    # Every value is checked before the folder is made: a refusal leaves nothing behind.
+    for name, v in (("--width", width), ("--height", height)):
+        if not 32 <= v <= 8192:
+            raise InvalidInputError(f"{name}: expected an integer from 32 to 8192, got {v}")
+    layout = parse_grid(grid) if grid is not None else (1, views)
+    if layout_views:
+        from ..synthetic import MAX_GRID_VIEWS
+
+        if not 0 < overlap < 1:
+            raise InvalidInputError(f"--overlap: expected a fraction in (0, 1), got {overlap!r}")
+        if grid is None and not 1 <= views <= 16:
+            raise InvalidInputError(f"--views: expected an integer from 1 to 16, got {views}")
+        if layout[0] * layout[1] > MAX_GRID_VIEWS:
+            raise InvalidInputError(f"--grid: {layout[0]}x{layout[1]} is {layout[0] * layout[1]} views; at most "
+                                    f"{MAX_GRID_VIEWS}")
     if ranges is not None:  # refused before anything is written
         for name in presets:
             ranges.check(PRESETS[name].max_tilt / (4 if layout_views else 1), width, height)
@@ -115,7 +130,6 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
     if grid is not None or views != 2:
         from ..synthetic import iter_views
 
-        layout = parse_grid(grid) if grid is not None else (1, views)
         rows = []
         with click.progressbar(length=count, label="rendering", file=sys.stderr,
                                hidden=not sys.stderr.isatty()) as bar:

@@ -43,7 +43,7 @@ def warp(image, h_path, output, ref, size, inverse, interpolation, cfg):
 
     if ref and size:
         raise InvalidInputError("--ref and --size: give one of them, not both")
-    _check_outputs(output)
+    _check_outputs(output, inputs=(image, ref, h_path))
     H = read_homography(h_path)
     if inverse:
         H = np.linalg.inv(H)

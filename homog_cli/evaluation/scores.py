@@ -309,6 +309,12 @@ def evaluate_manifest(rows: list[dict], config: Config, *, estimators=("homog",)
         # Checked before anything runs: a manifest without truth cannot be scored.
         raise InvalidInputError(f"manifest: {len(no_truth)} of {len(rows)} pair(s) have no truth (column 'truth'): "
                                 + some_ids(no_truth))
+    # The truth files are read before anything runs too: a bad one is found in a second, not
+    # after the last pair.
+    from ..io import read_truth
+
+    for row in rows:
+        read_truth(row["truth"])
     scores, missing = {}, []
     if results is not None:
         recorded = {r["id"] for r in results}

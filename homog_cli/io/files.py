@@ -62,6 +62,31 @@ def atomic_write_text(path, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def check_not_an_input(output, inputs) -> None:
+    """Refuse an output path that names one of the input files (the same file by another name
+    too): writing it would destroy the input before, or while, it is read.
+
+    Raises
+    ------
+    InvalidInputError
+        Naming both.
+    """
+    if not output or str(output) == "-":
+        return
+    out = Path(output)
+    for given in inputs:
+        if not given or str(given) == "-":
+            continue
+        src = Path(given)
+        try:
+            same = out.exists() and src.exists() and os.path.samefile(out, src)
+        except OSError:
+            same = False
+        if same or os.path.realpath(out) == os.path.realpath(src):
+            raise InvalidInputError(f"{output}: is the input {given}; writing it would destroy that input "
+                                    "(choose another output name)")
+
+
 def check_output_dir(path, *, create: bool = True) -> Path:
     """Make sure ``path`` is (or can be made) a writable folder.
 
@@ -256,10 +281,61 @@ class AppendLog:
         self.close()
 
 
+def read_stdin_text(what: str = "input") -> str:
+    """Standard input as UTF-8 text, read in chunks up to :data:`MAX_FILE_BYTES`, and refused as
+    soon as a chunk shows binary data (a NUL byte: ``< /dev/zero``, an image piped by mistake).
+
+    Raises
+    ------
+    InvalidInputError
+        More than the limit, binary data, or text that is not UTF-8.
+    """
+    import sys
+
+    chunks, total = [], 0
+    stream = sys.stdin.buffer
+    while True:
+        chunk = stream.read(1 << 20)
+        if not chunk:
+            break
+        nul = chunk.find(b"\x00")
+        if nul >= 0:
+            raise InvalidInputError(f"stdin: binary data (a NUL byte after {total + nul} bytes); "
+                                    f"expected the {what} as text")
+        total += len(chunk)
+        if total > MAX_FILE_BYTES:
+            raise InvalidInputError(f"stdin: more than the {MAX_FILE_BYTES} bytes homog reads at most")
+        chunks.append(chunk)
+    try:
+        return b"".join(chunks).decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InvalidInputError(f"stdin: the {what} is not UTF-8 text ({exc})") from exc
+
+
 def _np_load(path, what: str = "file"):
-    """``numpy.load`` without pickles, its failures as InvalidInputError naming the file."""
+    """``numpy.load`` without pickles, its failures as InvalidInputError naming the file; the
+    header's shape is checked against the file's size before anything is allocated."""
     import numpy as np
 
+    try:
+        with open(path, "rb") as fh:
+            version = np.lib.format.read_magic(fh)
+            if version == (1, 0):
+                shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+            elif version == (2, 0):
+                shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+            else:  # a later format: np.load checks it
+                shape, dtype = (), np.dtype(np.uint8)
+            offset = fh.tell()
+        size = os.path.getsize(path)
+    except FileNotFoundError as exc:
+        raise InvalidInputError(f"{path}: no such {what}") from exc
+    except (OSError, ValueError) as exc:
+        raise InvalidInputError(f"{path}: not a readable .npy array without pickles ({exc})") from exc
+    declared = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    if declared > size - offset:
+        raise InvalidInputError(f"{path}: the header declares an array of shape {tuple(shape)} ({declared} bytes) "
+                                f"but the file holds {size - offset} bytes after it: truncated or corrupt")
     try:
         return np.load(path, allow_pickle=False)
     except FileNotFoundError as exc:

@@ -11,6 +11,9 @@ import dataclasses
 import functools
 import io
 import logging
+import os
+import sys
+import tempfile
 import threading
 from pathlib import Path
 
@@ -108,6 +111,8 @@ def image_header(path) -> tuple[str, tuple[int, int], int, list[str]]:
 
 #: Held while Pillow's guard is lifted for one header (:func:`image_header`).
 _PILLOW_GUARD = threading.Lock()
+#: Held while one header is read (the warning filters it changes are the process's).
+_HEADER_LOCK = threading.RLock()
 
 
 def _read_header(path, name) -> tuple[str, tuple[int, int], int, list[str]]:
@@ -118,9 +123,12 @@ def _read_header(path, name) -> tuple[str, tuple[int, int], int, list[str]]:
     source = io.BytesIO(path) if isinstance(path, (bytes, bytearray)) else Path(path)
     notes = []
     try:
-        with warnings.catch_warnings():
-            # Pillow warns between its guard and twice it; the limit that matters is max_pixels.
-            warnings.simplefilter("ignore")
+        # Warning filters are the process's: one header at a time changes them (headers are read
+        # without decoding, in milliseconds), so that two threads do not restore each other's.
+        with _HEADER_LOCK, warnings.catch_warnings(record=True) as caught:
+            # Pillow warns between its guard and twice it (the limit that matters is max_pixels),
+            # and about corrupt EXIF data (reported below, in homog's words).
+            warnings.simplefilter("always")
             with Image.open(source) as im:
                 fmt = im.format or "unknown"
                 w, h = im.size
@@ -130,7 +138,14 @@ def _read_header(path, name) -> tuple[str, tuple[int, int], int, list[str]]:
                     w, h = max(w, im.size[0]), max(h, im.size[1])
                 orientation = 1
                 try:
-                    orientation = int(_exif(im, fmt).get(_EXIF_ORIENTATION, 1) or 1)
+                    exif = _exif(im, fmt)
+                    orientation = int(exif.get(_EXIF_ORIENTATION, 1) or 1)
+                    raw = im.info.get("exif") or b""
+                    corrupt = [w for w in caught if "EXIF" in str(w.message)]
+                    if corrupt or (len(raw) > 14 and not len(exif)):
+                        # Present but unreadable (random bytes, cut short): Pillow gives nothing.
+                        notes.append(f"{name}: unreadable EXIF block ({len(raw)} bytes) ignored; orientation "
+                                     "taken as stored")
                 except Exception as exc:  # noqa: BLE001 - any corrupt EXIF block is ignored
                     notes.append(f"{name}: unreadable EXIF block ignored ({type(exc).__name__})")
                 if orientation not in range(1, 9):
@@ -295,7 +310,6 @@ def load_image(path, max_pixels: int = 100_000_000, *, ignore_orientation: bool 
 
     data = None
     if str(path) == "-":  # standard input: read (at most the limit) first, then check as a file
-        import sys
 
         data = sys.stdin.buffer.read(MAX_FILE_BYTES + 1)
         if len(data) > MAX_FILE_BYTES:
@@ -333,9 +347,22 @@ def load_image(path, max_pixels: int = 100_000_000, *, ignore_orientation: bool 
         raise InvalidInputError(f"{path}: the file is cut short (truncated image)")
     for note in notes:  # only for a file that is read: a refusal is its one line
         _log.warning("%s", note)
+    if fmt == "JPEG" and len(data) * JPEG_MIN_PIXELS_PER_BYTE < dims[0] * dims[1]:
+        # No JPEG codes a pixel in less than a hundredth of a byte: a header that declares many
+        # more pixels than the data could hold is corrupt (and its decoding would take seconds
+        # and gigabytes for nothing).
+        raise InvalidInputError(f"{path}: the header declares {dims[0]}x{dims[1]} pixels but the file holds "
+                                f"{len(data)} bytes: corrupt JPEG")
     with quiet_opencv():
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        if fmt == "JPEG":
+            img, complaints = _decode_listening(data)
+        else:
+            img, complaints = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED), []
     del data
+    if complaints:
+        # libjpeg decodes what it can of corrupt data and fills the rest, saying so only on the
+        # process's stderr: an image with made-up pixels is refused.
+        raise InvalidInputError(f"{path}: corrupt JPEG data ({complaints[0]})")
     if img is None or img.size == 0:
         raise InvalidInputError(f"{path}: not an image that can be decoded")
     if img.shape[0] * img.shape[1] > max_pixels:  # belt and braces: the decoder disagreed with the header
@@ -349,6 +376,49 @@ def load_image(path, max_pixels: int = 100_000_000, *, ignore_orientation: bool 
     if applied:
         img = np.ascontiguousarray(apply_orientation(img, orientation))
     return LoadedImage(img, str(path), fmt, stored, orientation, applied)
+
+
+#: Pixels a JPEG's data may declare per byte at most (see :func:`load_image`): a flat image takes
+#: about 0.01 byte a pixel, so 2000 pixels a byte is twenty times beyond any real file.
+JPEG_MIN_PIXELS_PER_BYTE = 2000
+#: What libjpeg writes on stderr when it decodes corrupt data (it fills what is missing and goes on).
+_JPEG_COMPLAINTS = ("Corrupt JPEG data", "Premature end of JPEG file", "Bogus", "Invalid JPEG", "Unsupported marker")
+_STDERR_LOCK = threading.Lock()
+
+
+def _decode_listening(data: bytes):
+    """OpenCV's decode of a JPEG with libjpeg's stderr lines caught: ``(image, complaints)``.
+
+    libjpeg reports corrupt data (a file cut short and closed again, a damaged segment) only as a
+    line on file descriptor 2, and decodes the rest with invented pixels. The descriptor is pointed
+    at a temporary file for the decode (one decode at a time: the descriptor is the process's);
+    lines that are not libjpeg's go back to stderr."""
+    import cv2
+
+    with _STDERR_LOCK:
+        try:
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            pass
+        saved = os.dup(2)
+        with tempfile.TemporaryFile() as tmp:
+            os.dup2(tmp.fileno(), 2)
+            try:
+                img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+            finally:
+                os.dup2(saved, 2)
+                os.close(saved)
+            tmp.seek(0)
+            text = tmp.read(65536).decode("utf-8", "replace")
+    lines = [line for line in text.splitlines() if line.strip()]
+    complaints = [line.strip() for line in lines if line.strip().startswith(_JPEG_COMPLAINTS)]
+    others = [line for line in lines if line.strip() not in complaints]
+    if others:
+        try:
+            sys.stderr.write("\n".join(others) + "\n")
+        except (OSError, ValueError):
+            pass
+    return img, complaints
 
 
 def read_image(path, max_pixels: int = 100_000_000, *, ignore_orientation: bool = False) -> np.ndarray:

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InvalidInputError
-from .files import _np_load, _npy_bytes, atomic_write_bytes, atomic_write_text, read_text
+from .files import _np_load, _npy_bytes, atomic_write_bytes, atomic_write_text, read_stdin_text, read_text
 
 
 # ----------------------------------------------------------------------------- manifests
@@ -55,7 +55,8 @@ def append_manifest(path, rows: list[dict]) -> Path:
 
 
 def read_manifest(path) -> list[dict]:
-    """Read a manifest CSV into dicts whose ``a``, ``b`` (and ``truth``) are resolved paths.
+    """Read a manifest CSV into dicts whose ``a``, ``b`` (and ``truth``, ``points``) are paths
+    resolved against the manifest's folder.
 
     Raises
     ------
@@ -95,7 +96,9 @@ def read_manifest(path) -> list[dict]:
         seen.add(pid)
         out = dict(row)
         out["id"] = pid
-        for key in ("a", "b", "truth"):
+        for key in ("a", "b", "truth", "points"):
+            if key == "points" and key not in row:
+                continue
             val = (row.get(key) or "").strip()
             out[key] = (base / val) if val else None
         rows.append(out)
@@ -204,9 +207,7 @@ def read_points(path) -> np.ndarray:
     """
     lines = None
     if str(path) == "-":
-        import sys
-
-        arr, lines = parse_table(sys.stdin.read(), "stdin", (2,))
+        arr, lines = parse_table(read_stdin_text("points"), "stdin", (2,))
     elif Path(path).suffix.lower() == ".npy":
         arr = _load_npy(path, (2,))
     else:
@@ -243,9 +244,7 @@ def read_matches(path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Read correspondences: text (see :func:`parse_matches`) or ``.npy`` of shape (N, 4) or (N, 5)
     (loaded with ``allow_pickle=False``); ``-`` is standard input."""
     if str(path) == "-":
-        import sys
-
-        return parse_matches(sys.stdin.read(), "stdin")
+        return parse_matches(read_stdin_text("matches"), "stdin")
     path = Path(path)
     if path.suffix.lower() == ".npy":
         return _split_matches(_load_npy(path, (4, 5)), str(path))
