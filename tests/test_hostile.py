@@ -204,6 +204,17 @@ def test_stdout_on_a_full_disk_is_exit_1(work):
     assert code == 1 and "No space left" in one_line_error(err)
 
 
+def test_a_closed_pipe_is_exit_0_and_quiet(work):
+    # `homog estimate --json | head -c 0`: the reader wanted nothing more; no error, no traceback.
+    cmd = [sys.executable, "-m", "homog_cli.cli", "estimate", str(work / "a.png"), str(work / "b.png"), "--json",
+           "--no-escalate"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()  # the reader goes away before homog writes: its write meets EPIPE
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=240) == 0, err
+    assert "Traceback" not in err and "error" not in err, err
+
+
 def test_synth_refusals_leave_no_folder(tmp_path):
     for args in (["--width", "5"], ["--views", "40"], ["--grid", "30x30"], ["--distortion", "-0.9"]):
         out = tmp_path / "s"
