@@ -69,7 +69,7 @@ def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, s
         lb = load_image(row["b"], pc.max_pixels, ignore_orientation=pc.ignore_orientation)
         a, b = la.pixels, lb.pixels
         rec["images"] = {"a": la.to_dict(), "b": lb.to_dict()}
-        pair = align_pair(a, b, config, rng=seed)
+        pair = align_pair(a, b, config, rng=seed, label=f"pair {row['id']}")
         d = pair.to_dict()
         rec.update(status="ok" if pair.verdict != "failed" else "failed", H=d["H"], verdict=d["verdict"],
                    attempts=d["attempts"],
@@ -79,7 +79,7 @@ def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, s
                    size_b=d["size_b"], error_bound_px=d["error_bound_px"],
                    overlap_error_bound_px=d["overlap_error_bound_px"], photometric=d["photometric"])
         if pair.verdict == "failed":
-            rec["error"] = "estimation failed: " + "; ".join(pair.quality.reasons)
+            rec["error"] = pair.failure("a", "b")
         if save_overlays and out_dir is not None and pair.verdict != "failed":
             from .compose import overlay
 

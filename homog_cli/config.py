@@ -164,6 +164,10 @@ class FeatureConfig:
         keypoints are mapped back to full resolution.
     asift_max_size : int
         The same for ASIFT (affine view synthesis), which costs about 40 detections.
+    asift_max_tilt : int
+        ASIFT's simulated tilts are sqrt(2)^k for k = 0 .. this (0 to 8; 5, Morel and Yu's and
+        OpenCV's default, simulates tilts up to 5.7 in about 41 views per image), each at several
+        rotations.
     """
 
     detector: str = "sift"
@@ -171,6 +175,7 @@ class FeatureConfig:
     work_megapixels: float = 2.0
     max_size: int = 0
     asift_max_size: int = 640
+    asift_max_tilt: int = 5
 
     def __post_init__(self):
         _choice(self, "detector", DETECTORS)
@@ -178,6 +183,7 @@ class FeatureConfig:
         _num(self, "work_megapixels", 0.0, 1000.0)
         _int(self, "max_size", 0, 10**6)
         _int(self, "asift_max_size", 0, 10**6)
+        _int(self, "asift_max_tilt", 0, 8)
 
 
 @dataclass(frozen=True)
@@ -296,6 +302,12 @@ class PipelineConfig:
         verified result (MODS-style; Mishkin, Matas and Perdoch, CVIU 2015).
     escalation : tuple of str
         Detectors tried in order, stopping at the first ``ok``.
+    overlap_probe : bool
+        Escalate to ASIFT only on evidence that the images overlap: the first attempt's support is
+        meaningful (a-contrario, :func:`homog_cli.bounds.chance_support`), or a quick ASIFT probe
+        on 192 px copies finds a meaningful model. Unrelated images are then refused in about a
+        third of a second more than the first attempt, instead of the full ASIFT's 4-7 s. Off:
+        escalate whenever the first verdict is not ``ok``.
     max_pixels : int
         Refuse images whose header declares more pixels (checked before decoding).
     ignore_orientation : bool
@@ -333,6 +345,7 @@ class PipelineConfig:
 
     escalate: bool = True
     escalation: tuple = ("asift",)
+    overlap_probe: bool = True
     max_pixels: int = 100_000_000
     ignore_orientation: bool = False
     track: bool = True
@@ -353,7 +366,7 @@ class PipelineConfig:
         if bad:
             raise InvalidInputError(f"escalation: unknown detector {bad[0]!r}; expected {', '.join(DETECTORS)}")
         _int(self, "max_pixels", 1, 10**12)
-        _bool(self, "escalate", "ignore_orientation", "track", "track_reweight")
+        _bool(self, "escalate", "overlap_probe", "ignore_orientation", "track", "track_reweight")
         _int(self, "track_points", 8, 10**6)
         _num(self, "track_threshold", 0.0, 100.0, lo_open=True)
         _int(self, "track_reweight_steps", 1, 100)

@@ -44,6 +44,17 @@ _RANK = {"ok": 2, "suspect": 1, "failed": 0}
 #: An escalation that takes at least this long (s) says so at the default log level: a user
 #: waiting seconds for a result is told why; a quick one (nothing to detect) stays quiet, at -v.
 NOTICE_ESCALATION_S = 1.0
+
+#: Evidence of overlap (``pipeline.overlap_probe``): a model's support is evidence when its log10
+#: number of false alarms (:func:`homog_cli.bounds.chance_support`) is below this. Measured on the
+#: 20 real pairs and their cross-sequence pairs: the probe on related pairs <= -129 (graf 1-5 and
+#: 1-6, whose SIFT attempts fail at +1.9 and +3.3 like unrelated pairs do), on unrelated ones
+#: >= -0.4; -20 leaves a margin on both sides.
+EVIDENCE_LOG_NFA = -20.0
+
+#: The probe: ASIFT on copies with a 192 px long side, tilts up to 2.8 (17 views), 2000 features
+#: (5000 pooled): 0.2-0.4 s on the real pairs, against 4-7 s for the full ASIFT escalation.
+PROBE_SIZE, PROBE_MAX_TILT, PROBE_FEATURES = 192, 3, 2000
 #: Guided matching runs after a first fit with at least this many inliers: below, the fit is too
 #: weak to predict where the matches lie (a chance fit of 4-7 points).
 GUIDED_MIN_INLIERS = 8
@@ -66,10 +77,12 @@ class PairResult:
 
     Attributes
     ----------
-    H : (3, 3) array
-        Maps image a to image b (:mod:`homog_cli.geometry` conventions).
+    H : (3, 3) array or None
+        Maps image a to image b (:mod:`homog_cli.geometry` conventions); None when the verdict is
+        ``failed`` (as the CLI's ``"H": null``): a failure is never dressed as a result. The
+        rejected candidate stays in ``robust.H`` and ``attempts`` for a caller who wants to look.
     robust : RobustResult
-        The estimate on ``points_a``/``points_b``.
+        The estimate on ``points_a``/``points_b`` (for a failed result, the best candidate).
     quality : Quality
     points_a, points_b : (M, 2) arrays
         The final correspondences (``robust.inliers`` marks the inliers).
@@ -121,12 +134,21 @@ class PairResult:
     effective: dict = field(default_factory=dict)
 
     @property
-    def H(self) -> np.ndarray:
-        return self.robust.H
+    def H(self) -> np.ndarray | None:
+        return None if self.quality.verdict == "failed" else self.robust.H
 
     @property
     def verdict(self) -> str:
         return self.quality.verdict
+
+    def failure(self, name_a: str = "image a", name_b: str = "image b") -> str:
+        """One line saying why a failed result failed: ``no overlap found between A and B (best: N
+        matches, M inliers)`` when there was no evidence of an overlap, else its reasons."""
+        ev = self.quality.metrics.get("overlap")
+        if ev:
+            return (f"no overlap found between {name_a} and {name_b} (best: {ev['matches']} matches, "
+                    f"{ev['inliers']} inliers; an ASIFT probe: {ev['probe']['inliers']} inliers)")
+        return "estimation failed: " + "; ".join(self.quality.reasons)
 
     def to_dict(self) -> dict:
         """The JSON ``homog estimate --json`` prints."""
@@ -441,8 +463,66 @@ def _log_attempt(att: _Attempt) -> None:
              f": {s['error']}" if s.get("error") else "")
 
 
+def _log_nfa(att: _Attempt, size_b, cfg: Config) -> float:
+    """log10 NFA of an attempt's best model (inf without one), at the attempt's working threshold."""
+    from .bounds import chance_support
+
+    if att.robust is None:
+        return math.inf
+    threshold = working_config(cfg, *att.keypoints).robust.threshold
+    return chance_support(len(att.matches), att.robust.n_inliers, threshold, size_b[0] * size_b[1])
+
+
+def _overlap_evidence(first: _Attempt, grey_a, grey_b, masks, size_a, size_b, cfg: Config, rng,
+                      label: str | None = None) -> dict | None:
+    """None when the images show evidence of an overlap (escalation may find it), else what was
+    found: the first attempt's support and that of a quick ASIFT probe, both explainable by chance.
+
+    The first attempt is evidence when its support is meaningful (:data:`EVIDENCE_LOG_NFA`);
+    otherwise ASIFT runs on small copies (:data:`PROBE_SIZE`, :data:`PROBE_MAX_TILT`), which finds
+    hundreds of inliers on wide-baseline pairs whose SIFT attempt found 6 or 7, and as few as
+    unrelated images give on unrelated ones.
+    """
+    first_nfa = _log_nfa(first, size_b, cfg)
+    if first_nfa < EVIDENCE_LOG_NFA:
+        return None
+    probe_cfg = dataclasses.replace(cfg, features=dataclasses.replace(
+        cfg.features, asift_max_size=PROBE_SIZE, asift_max_tilt=PROBE_MAX_TILT,
+        max_features=min(cfg.features.max_features, PROBE_FEATURES)))
+    t0 = time.perf_counter()
+    ka, kb, m, _ = match_pair(grey_a, grey_b, probe_cfg, "asift", masks)
+    wcfg = working_config(probe_cfg, ka, kb)
+    try:
+        r = find_homography(ka.points[m.idx_a], kb.points[m.idx_b], scores=m.score, rng=rng, config=wcfg.robust,
+                            image_size=size_a)
+        k = r.n_inliers
+    except (EstimationError, InvalidInputError):
+        k = 0
+    from .bounds import chance_support
+
+    probe_nfa = chance_support(len(m), k, wcfg.robust.threshold, size_b[0] * size_b[1])
+    ms = (time.perf_counter() - t0) * 1e3
+    log.info("%soverlap probe (asift at %d px): %d matches, %d inliers, log10 NFA %.1f, %.0f ms", f"{label}: " if label else "", PROBE_SIZE,
+             len(m), k, probe_nfa, ms)
+    if probe_nfa < EVIDENCE_LOG_NFA:
+        return None
+    fr = first.robust
+    return {"found": False, "matches": len(first.matches), "inliers": 0 if fr is None else int(fr.n_inliers),
+            "log_nfa": _finite(first_nfa), "probe": {"matches": len(m), "inliers": int(k), "log_nfa": _finite(probe_nfa),
+                                                   "ms": round(ms, 3)}}
+
+
+def _finite(x: float):
+    return None if not math.isfinite(x) else round(float(x), 3)
+
+
+def _no_overlap_reason(ev: dict) -> str:
+    return (f"no overlap found (best: {ev['matches']} matches, {ev['inliers']} inliers, as many as chance gives; "
+            f"an ASIFT probe: {ev['probe']['matches']} matches, {ev['probe']['inliers']} inliers)")
+
+
 def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoints=None,
-               corners=None) -> PairResult:
+               corners=None, label: str | None = None) -> PairResult:
     """Estimate the homography mapping image a to image b.
 
     Parameters
@@ -460,12 +540,15 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
     corners : (Corners, Corners), optional
         Both images' corner candidates for tracking (:func:`~homog_cli.features.corner_candidates`
         at the keypoints' scale), when the caller tracks each image in several pairs.
+    label : str, optional
+        Names the pair in log lines (escalation, the overlap probe), for callers that align many.
 
     Returns
     -------
     PairResult
-        With ``quality.verdict`` ``ok`` or ``suspect``, or ``failed`` with its reasons (the best
-        estimate found is still returned, so that a caller can look at it).
+        With ``quality.verdict`` ``ok`` or ``suspect``, or ``failed`` with its reasons and
+        ``H = None`` (the best candidate found is still in ``robust``, so that a caller can look
+        at it; :meth:`PairResult.failure` says why in one line).
 
     Raises
     ------
@@ -491,7 +574,13 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
     _log_attempt(attempts[0])
     escalated = False
     t_esc = time.perf_counter()
-    if cfg.pipeline.escalate and attempts[0].rank()[0] < _RANK["ok"]:
+    no_overlap = None  # the evidence against an overlap, when the probe found none
+    if cfg.pipeline.escalate and attempts[0].rank()[0] < _RANK["ok"] and cfg.pipeline.overlap_probe \
+            and "asift" in cfg.pipeline.escalation:
+        no_overlap = _overlap_evidence(attempts[0], grey_a, grey_b, (mask_a, mask_b), size_a, size_b, cfg, rng,
+                                       label)
+    t_probe = time.perf_counter()
+    if cfg.pipeline.escalate and attempts[0].rank()[0] < _RANK["ok"] and no_overlap is None:
         escalated = True
         log.info("escalating: %s verdict %s; trying %s", attempts[0].detector, attempts[0].summary()["verdict"],
                  ", ".join(cfg.pipeline.escalation))
@@ -514,7 +603,8 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
 
         top = max(attempts[1:], key=lambda a: a.rank()) if len(attempts) > 1 else attempts[0]
         log.log(NOTICE if t_end - t_esc >= NOTICE_ESCALATION_S else logging.INFO,
-                "escalated (%s verdict %s) to %s: %.1f s, best %s verdict %s", attempts[0].detector,
+                "%sescalated (%s verdict %s) to %s: %.1f s, best %s verdict %s", f"{label}: " if label else "",
+                attempts[0].detector,
                 attempts[0].summary()["verdict"], ", ".join(cfg.pipeline.escalation), t_end - t_esc, top.detector,
                 top.summary()["verdict"])
     best = max(attempts, key=lambda a: a.rank())
@@ -542,8 +632,13 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
                      rng=seed if seed is not None else 0)
     if best.floor is not None and _RANK[quality.verdict] > _RANK[best.floor[0].verdict]:
         quality = _kept_verdict(quality, *best.floor)
+    if no_overlap is not None and quality.verdict == "failed":
+        # One plain reason instead of every check the chance model failed.
+        quality = dataclasses.replace(quality, reasons=(_no_overlap_reason(no_overlap),),
+                                      metrics={**quality.metrics, "overlap": no_overlap})
     timings = {k: float(attempts[0].timings.get(k, 0.0)) for k in ("features", "matching", "estimation", "guided")}
     timings["escalation"] = (t_end - t_esc) * 1e3 if escalated else 0.0
+    timings["probe"] = (t_probe - t_esc) * 1e3
     timings["track"] = t_track
     timings["verdict"] = (time.perf_counter() - t_verdict) * 1e3
     timings["total"] = (time.perf_counter() - t0) * 1e3

@@ -279,8 +279,12 @@ def main() -> None:
 
 def _check_outputs(*paths, inputs=()) -> None:
     """Before any work: every output file that was asked for can be written (``-`` is stdout) and
-    none of them is one of ``inputs``."""
+    none of them is one of ``inputs``; standard input (``-``) feeds one input at most."""
+    from ..errors import InvalidInputError
     from ..io import check_not_an_input, check_output_file
+
+    if sum(str(p) == "-" for p in inputs if p) > 1:
+        raise InvalidInputError("standard input (-) can feed one input only; give files for the others")
 
     for path in paths:
         if path and path != "-":
@@ -301,6 +305,16 @@ def write_or_print_json(obj, output, as_json: bool, *, json_only: bool = False) 
     if to_stdout:
         click.echo(to_json_text(obj), nl=False)
     return to_stdout
+
+
+def say(text: str, *, essential: str | None = None) -> None:
+    """A human summary on stdout, silenced by ``-q``. ``essential`` is what ``-q`` still prints
+    when stdout is the only place the result goes (the H of ``estimate A B -q`` without ``-o``)."""
+    if _Ctx.quiet:
+        if essential is not None:
+            click.echo(essential)
+        return
+    click.echo(text)
 
 
 def write_image_output(path, image) -> None:

@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from ._common import EXIT_FAILED, _Progress, main
+from ._common import EXIT_FAILED, _Progress, main, say
 from .options import (FEATURES, PIPELINE, READING, ROBUST, VERDICT, configured, fail_on_option, scheduler_option,
                       workers_option)
 
@@ -46,7 +46,7 @@ def batch(manifest, out_dir, workers, resume, retry_failed, overwrite, save_over
                             scheduler=scheduler or scheduler_file, progress=bar)
     finally:
         bar.close()
-    click.echo(f"{summary.done} pair(s) run, {summary.skipped} already recorded, {summary.failed} failed "
+    say(f"{summary.done} pair(s) run, {summary.skipped} already recorded, {summary.failed} failed "
                f"in {summary.seconds:.1f} s -> {out_dir}/{RESULTS_NAME}")
     if summary.interrupted:
         click.echo("homog: interrupted; every line written is complete (--resume goes on)", err=True)

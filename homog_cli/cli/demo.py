@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from ._common import _correspondences, handle_errors, main
+from ._common import _correspondences, handle_errors, main, say
 
 
 @main.command()
@@ -30,6 +30,10 @@ def demo(out_dir, preset, seed):
     out = check_output_dir(out_dir)
     scene = render_scene(preset, rng=scene_seed(seed, 0), seed=seed)
     pair = align_pair(scene.image_a, scene.image_b, Config(), rng=seed)
+    if pair.H is None:
+        from ..errors import EstimationError
+
+        raise EstimationError(pair.failure())
     err = corner_error(pair.H, scene.H, *scene.size)
     write_image(out / "a.png", scene.image_a)
     write_image(out / "b.png", scene.image_b)
@@ -40,7 +44,7 @@ def demo(out_dir, preset, seed):
     d["truth"] = scene.to_dict()
     d["corner_error"] = err
     write_json(out / "result.json", d)
-    click.echo(f"rendered a {preset} synthetic pair ({scene.texture}, seed {seed}) into {out}/a.png, b.png\n"
+    say(f"rendered a {preset} synthetic pair ({scene.texture}, seed {seed}) into {out}/a.png, b.png\n"
                f"estimated H: verdict {pair.verdict}, {pair.robust.n_inliers} inliers of {pair.n_matches} "
                f"{_correspondences(pair)} ({pair.detector})\n"
                f"error against the truth: {err:.3f} px mean corner error\n"

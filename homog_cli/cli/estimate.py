@@ -11,6 +11,7 @@ from ._common import (
     format_H,
     log,
     main,
+    say,
     write_or_print_json,
 )
 from .fit import bound_line, raise_if_fails, report_verdict
@@ -74,7 +75,7 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
         # a .txt or .npy output would be a matrix, so none is written.
         json_out = output if output == "-" or (output or "").lower().endswith(".json") else None
         write_or_print_json(d, json_out, as_json)
-        raise EstimationError("estimation failed: " + "; ".join(pair.quality.reasons),
+        raise EstimationError(pair.failure(image_a, image_b),
                               n_features_a=pair.n_features_a, n_features_b=pair.n_features_b,
                               n_matches=pair.n_matches, n_inliers=pair.robust.n_inliers)
     if draw_matches:
@@ -97,5 +98,5 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
             write_image(warped, rgba)
     report_verdict(pair.quality, output, fail_on)
     if not write_or_print_json(d, output, as_json):
-        click.echo(_summary_pair(pair))
+        say(_summary_pair(pair), essential=None if output else format_H(pair.H))
     raise_if_fails(pair.quality, fail_on)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from ._common import _check_outputs, format_H, log, main, write_or_print_json
+from ._common import _check_outputs, format_H, log, main, say, write_or_print_json
 from .options import FEATURES, READING, ROBUST, VERDICT, configured, fail_on_option, json_option
 
 
@@ -83,8 +83,9 @@ def fit(matches, cfg, seed, as_json, output, fail_on):
                               n_inliers=result.n_inliers)
     report_verdict(quality, output, fail_on)
     if not write_or_print_json(d, output, as_json):
-        click.echo(_summary_fit(result, quality) + f"\nverdict: {d['verdict']}"
-                   + (f" ({'; '.join(d['reasons'])})" if d["reasons"] else ""))
+        say(_summary_fit(result, quality) + f"\nverdict: {d['verdict']}"
+            + (f" ({'; '.join(d['reasons'])})" if d["reasons"] else ""),
+            essential=None if output else format_H(result.H))
     raise_if_fails(quality, fail_on)
 
 
@@ -121,6 +122,7 @@ def match_cmd(image_a, image_b, output, cfg):
     from ..io import (
         MATCH_FORMATS,
         check_not_an_input,
+        is_sink,
         check_output_file,
         format_matches,
         read_image,
@@ -132,7 +134,7 @@ def match_cmd(image_a, image_b, output, cfg):
         from pathlib import Path
 
         check_not_an_input(output, (image_a, image_b))
-        if Path(output).suffix.lower() not in MATCH_FORMATS:
+        if Path(output).suffix.lower() not in MATCH_FORMATS and not is_sink(output):
             raise InvalidInputError(f"{output}: unknown matches format; expected one of {', '.join(MATCH_FORMATS)}, "
                                     "or - for CSV on standard output")
         check_output_file(output)

@@ -9,6 +9,7 @@ from ._common import (
     _Progress,
     log,
     main,
+    say,
     write_image_output,
     write_or_print_json,
 )
@@ -79,9 +80,11 @@ def stitch(images, output, ref, partial, as_json, report, workers, scheduler, fa
                 + (": " + "; ".join(b.get("reasons") or []) if b.get("reasons") else "")
                 + (": " + b["error"] if b.get("error") else ""))
             click.echo(f"homog: {u['image']} connects to no other image ({why})", err=True)
+        every = len(exc.unconnected) == len(images)
         raise EstimationError(f"{len(exc.unconnected)} of {len(images)} images connect to no other: "
                               + ", ".join(u["image"] for u in exc.unconnected)
-                              + " (--partial stitches the rest)") from exc
+                              + (" (no two images connect: nothing to stitch)" if every
+                                 else " (--partial stitches the rest)")) from exc
     except CanvasError as exc:
         bar.close()
         # The registration worked, the canvas cannot be made (too large, a horizon): the report
@@ -98,7 +101,7 @@ def stitch(images, output, ref, partial, as_json, report, workers, scheduler, fa
     for name in d["skipped"]:
         log.warning("skipped %s: it connects to no other image", name)
     if not write_or_print_json(d, report, as_json, json_only=True) and output != "-":
-        click.echo(f"stitched {len(result.used)} of {len(images)} images into {output} "
+        say(f"stitched {len(result.used)} of {len(images)} images into {output} "
                    f"({pano.shape[1]}x{pano.shape[0]}), reference {images[result.reference]}"
                    + (f"; skipped {', '.join(d['skipped'])}" if d["skipped"] else ""))
     if fail_on == "suspect" and d["skipped"]:

@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from ._common import handle_errors, log, main
+from ._common import handle_errors, log, main, say
 
 
 def parse_grid(spec: str) -> tuple[int, int]:
@@ -139,7 +139,7 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
                 bar.update(1)
         save(out / "manifest.csv", rows)
         what = f"grid(s) of {layout[0]}x{layout[1]}" if grid is not None else f"strip(s) of {views}"
-        click.echo(f"wrote {count} {what} views to {out} (manifest {out / 'manifest.csv'})")
+        say(f"wrote {count} {what} views to {out} (manifest {out / 'manifest.csv'})")
         return
     rows = []
     with click.progressbar(length=count, label="rendering", file=sys.stderr,
@@ -150,4 +150,4 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
             bar.update(1)
     save(out / "manifest.csv", rows)
     log.info("wrote %d pair(s) and %s", len(rows), out / "manifest.csv")
-    click.echo(f"wrote {len(rows)} pair(s) to {out} (manifest {out / 'manifest.csv'})")
+    say(f"wrote {len(rows)} pair(s) to {out} (manifest {out / 'manifest.csv'})")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from ._common import _check_outputs, log, main, write_image_output
+from ._common import _check_outputs, log, main, say, write_image_output
 from .options import READING, configured, interpolation_option
 
 
@@ -57,4 +57,4 @@ def warp(image, h_path, output, ref, size, inverse, interpolation, cfg):
     write_image_output(output, rgba)
     log.info("wrote %s (%dx%d); H into the output: %s", output, rgba.shape[1], rgba.shape[0], H_out.tolist())
     if output != "-":  # stdout holds the image
-        click.echo(f"wrote {output} ({rgba.shape[1]}x{rgba.shape[0]})")
+        say(f"wrote {output} ({rgba.shape[1]}x{rgba.shape[0]})")

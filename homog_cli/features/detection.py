@@ -105,7 +105,7 @@ def to_grey(image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     return np.ascontiguousarray(grey), mask
 
 
-def _detector(name: str, max_features: int):
+def _detector(name: str, max_features: int, max_tilt: int = 5):
     import cv2
 
     if name in ("sift", "rootsift"):
@@ -118,7 +118,7 @@ def _detector(name: str, max_features: int):
         return factory()
     if name == "asift":
         # Fewer features per simulated view: ASIFT multiplies them by the number of views.
-        return cv2.AffineFeature_create(cv2.SIFT_create(nfeatures=max(500, max_features // 8)))
+        return cv2.AffineFeature_create(cv2.SIFT_create(nfeatures=max(500, max_features // 8)), maxTilt=max_tilt)
     raise InvalidInputError(f"detector: expected one of {', '.join(DETECTORS)}, got {name!r}")
 
 
@@ -178,7 +178,7 @@ def detect(grey: np.ndarray, config: FeatureConfig | None = None, mask: np.ndarr
     h, w = grey.shape[:2]
     if min(h, w) < MIN_FEATURE_SIDE:  # no detector finds anything there (and resizing asserts)
         return _no_keypoints(name, w, h, cfg)
-    det = _detector(name, cfg.max_features)
+    det = _detector(name, cfg.max_features, cfg.asift_max_tilt)
     scale = detection_scale(w, h, cfg, name, max_scale)
     img, m = grey, mask
     if scale < 1.0:

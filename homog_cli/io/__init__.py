@@ -9,7 +9,7 @@ from __future__ import annotations
 
 _NAMES = {
     "files": ("MAX_FILE_BYTES", "AppendLog", "FolderLock", "atomic_write_bytes", "atomic_write_text", "check_not_an_input", "check_output_dir",
-              "check_output_file", "file_digest", "make_dir", "read_bytes", "read_text", "remove_file"),
+              "check_output_file", "file_digest", "is_sink", "make_dir", "read_bytes", "read_text", "remove_file"),
     "images": ("CHECKED_FORMATS", "PNG_COMPRESSION", "SUITE_PNG_COMPRESSION", "LoadedImage", "apply_orientation",
                "encode_image", "image_header", "load_image", "load_images", "quiet_opencv", "read_image",
                "write_image"),

@@ -9,7 +9,9 @@ Every output is written to a temporary name in the destination folder and rename
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
+import stat
 import tempfile
 from pathlib import Path
 
@@ -19,16 +21,38 @@ from ..errors import InvalidInputError
 MAX_FILE_BYTES = 2 * 1024**3
 
 
+#: errno values that are the machine's (a full disk, a quota, a size limit, a failing device), not
+#: the command's: they pass as OSError, which the CLI reports as exit 1.
+_RESOURCE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO})
+
+
 # ----------------------------------------------------------------------------- atomic writes
+def is_sink(path) -> bool:
+    """Whether ``path`` is an existing character device or FIFO (``/dev/null``, ``/dev/stdout`` on
+    a pipe): an output that is written straight through, since it cannot be renamed into place."""
+    try:
+        mode = os.stat(path).st_mode
+    except (OSError, ValueError):
+        return False
+    return stat.S_ISCHR(mode) or stat.S_ISFIFO(mode)
+
+
 def atomic_write_bytes(path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename.
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename; a sink
+    (:func:`is_sink`: ``/dev/null``, a FIFO) is written straight through.
 
     Raises
     ------
     InvalidInputError
         If the folder does not exist or cannot be written (nothing is left behind).
+    OSError
+        A full disk, a quota or a file-size limit (the machine's, exit 1; nothing left behind).
     """
     path = Path(path)
+    if is_sink(path):
+        with open(path, "wb") as fh:
+            fh.write(data)
+        return path
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         raise InvalidInputError(f"{path}: the folder {folder} does not exist")
@@ -49,6 +73,8 @@ def atomic_write_bytes(path, data: bytes) -> Path:
     except OSError as exc:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
+        if exc.errno in _RESOURCE_ERRNOS:
+            raise
         raise InvalidInputError(f"{path}: cannot write ({exc.strerror or exc})") from exc
     except BaseException:
         with contextlib.suppress(OSError):
@@ -115,8 +141,11 @@ def check_output_dir(path, *, create: bool = True) -> Path:
 
 
 def check_output_file(path) -> Path:
-    """Check before any work that ``path`` can be written: its folder exists and is writable."""
+    """Check before any work that ``path`` can be written: its folder exists and is writable, or it
+    is a sink (:func:`is_sink`)."""
     path = Path(path)
+    if is_sink(path):
+        return path
     if path.is_dir():
         raise InvalidInputError(f"{path}: is a folder, expected a file name")
     folder = path.parent if str(path.parent) else Path(".")

@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InvalidInputError
-from .files import _np_load, _npy_bytes, atomic_write_bytes, atomic_write_text, check_output_file, read_text
+from .files import (_np_load, _npy_bytes, atomic_write_bytes, atomic_write_text, check_output_file, is_sink, read_stdin_text,
+                    read_text)
 
 
 # ----------------------------------------------------------------------------- JSON and homographies
@@ -44,39 +45,50 @@ def read_json(path):
 
 def read_homography(path) -> np.ndarray:
     """Read a homography: JSON with an ``"H"`` key (as homog writes), a plain 3x3 text file (as
-    ``numpy.savetxt``, OpenCV's samples and the Oxford/HPatches ground truth), or a ``.npy`` 3x3.
+    ``numpy.savetxt``, OpenCV's samples and the Oxford/HPatches ground truth), or a ``.npy`` 3x3;
+    ``-`` is standard input (JSON or text, told apart by the content:
+    ``homog estimate A B -o - | homog warp A --H - ...``).
 
     Raises
     ------
     InvalidInputError
-        If the file is missing or does not hold a finite, invertible 3x3 matrix.
+        If the file is missing or does not hold a finite, invertible 3x3 matrix, or holds a failed
+        result (``"H": null``, as a failed ``homog estimate`` writes), saying so with its verdict.
     """
     from ..geometry import check_homography
 
-    path = Path(path)
-    if path.suffix.lower() == ".npy":
-        return check_homography(_np_load(path, "homography file"), str(path))
-    text = read_text(path, "homography file")
+    if str(path) == "-":
+        text, name = read_stdin_text("homography"), "stdin"
+    else:
+        path = Path(path)
+        if path.suffix.lower() == ".npy":
+            return check_homography(_np_load(path, "homography file"), str(path))
+        text, name = read_text(path, "homography file"), str(path)
     stripped = text.lstrip()
     if stripped.startswith("{"):
         try:
             obj = json.loads(text)
         except json.JSONDecodeError as exc:
-            raise InvalidInputError(f"{path}: not valid JSON ({exc})") from exc
+            raise InvalidInputError(f"{name}: not valid JSON ({exc})") from exc
         if "H" not in obj:
-            raise InvalidInputError(f"{path}: JSON without an 'H' key")
+            raise InvalidInputError(f"{name}: JSON without an 'H' key")
         H = obj["H"]
+        if H is None:  # a failed result: say so, not "expected shape (3, 3)"
+            reasons = obj.get("reasons") or []
+            why = f" ({'; '.join(map(str, reasons[:3]))})" if reasons else ""
+            raise InvalidInputError(f"{name}: this estimate failed (verdict {obj.get('verdict', 'failed')}){why}; "
+                                    "it holds no homography")
     else:
         try:
             H = np.loadtxt(io.StringIO(text), dtype=np.float64, ndmin=2)
         except ValueError as exc:
-            raise InvalidInputError(f"{path}: expected 3 rows of 3 numbers") from exc
+            raise InvalidInputError(f"{name}: expected 3 rows of 3 numbers") from exc
     try:
-        return check_homography(H, str(path))
+        return check_homography(H, name)
     except InvalidInputError:
         raise
     except Exception as exc:  # ragged lists inside JSON
-        raise InvalidInputError(f"{path}: expected a 3x3 matrix") from exc
+        raise InvalidInputError(f"{name}: expected a 3x3 matrix") from exc
 
 
 def read_truth(path) -> tuple[np.ndarray, dict]:
@@ -117,8 +129,11 @@ def check_result_path(path) -> Path | None:
 
 
 def _result_format(path) -> str:
-    """The extension of a result path, one of :data:`RESULT_FORMATS`, or InvalidInputError."""
+    """The extension of a result path, one of :data:`RESULT_FORMATS` (a sink without one, such as
+    ``/dev/null``, takes JSON), or InvalidInputError."""
     ext = Path(path).suffix.lower()
+    if not ext and is_sink(path):
+        return ".json"
     if ext not in RESULT_FORMATS:
         raise InvalidInputError(f"{path}: unknown output format {ext or '(no extension)'!r}; expected .json (the "
                                 f"whole result), .txt (H as 3x3 text) or .npy (H as a 3x3 array), or - for JSON "

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InvalidInputError
-from .files import _np_load, _npy_bytes, atomic_write_bytes, atomic_write_text, read_stdin_text, read_text
+from .files import _np_load, _npy_bytes, atomic_write_bytes, atomic_write_text, is_sink, read_stdin_text, read_text
 
 
 # ----------------------------------------------------------------------------- manifests
@@ -262,8 +262,11 @@ def matches_array(src: np.ndarray, dst: np.ndarray, scores: np.ndarray | None = 
 
 
 def write_matches(path, src: np.ndarray, dst: np.ndarray, scores: np.ndarray | None = None) -> Path:
-    """Write correspondences by the extension: ``.csv``, ``.tsv`` (with header) or ``.npy``."""
+    """Write correspondences by the extension: ``.csv``, ``.tsv`` (with header) or ``.npy``; a sink
+    without one (``/dev/null``) takes CSV."""
     ext = Path(path).suffix.lower()
+    if not ext and is_sink(path):
+        ext = ".csv"
     if ext == ".npy":
         return atomic_write_bytes(path, _npy_bytes(matches_array(src, dst, scores)))
     if ext in (".csv", ".tsv"):

@@ -129,10 +129,28 @@ def _check_args(images, reference, workers) -> int:
     return n
 
 
+def _as_arrays(images: list, names, cfg: Config):
+    """Images given as paths (str or os.PathLike) are read as the CLI reads them (orientation,
+    pixel limit); arrays pass as they are. Names default to the paths, else ``image k``."""
+    import os
+
+    paths = [isinstance(im, (str, os.PathLike)) for im in images]
+    default = [os.fspath(im) if p else f"image {k}" for k, (im, p) in enumerate(zip(images, paths))]
+    if any(paths):
+        from ..io import load_image
+
+        images = [load_image(im, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation).pixels
+                  if p else im for im, p in zip(images, paths)]
+    return list(images), list(names) if names else default
+
+
 def register_views(images: list, config: Config | None = None, *, reference: int | None = None,
                    partial: bool = False, names: list[str] | None = None, rng=0, progress=None, workers: int = 1,
                    scheduler: str | None = None) -> Registration:
     """Register two or more images of a plane: every image's transform into one reference image.
+
+    ``images`` are arrays (grey, BGR or BGRA, as OpenCV reads them) or paths, read as the CLI
+    reads them (EXIF orientation applied, ``config.pipeline.max_pixels`` checked).
 
     1. Features once per image (:func:`~homog_cli.mosaic.verification.detect_all`).
     2. Candidate pairs (:func:`~homog_cli.mosaic.candidate_pairs`): every pair of up to
@@ -161,14 +179,15 @@ def register_views(images: list, config: Config | None = None, *, reference: int
         Fewer than two images, a reference out of range, ``workers < 1``.
     StitchError
         Images that connect to nothing (named, each with its best pair), unless ``partial``,
-        which leaves them out.
+        which leaves them out; with ``partial`` too when no two images connect (a one-image
+        "mosaic" is not a result).
     """
     from ..geometry import footprint_overlap
 
     cfg = config or Config()
     sc = cfg.stitch
     n = _check_args(images, reference, workers)
-    names = names or [f"image {i}" for i in range(n)]
+    images, names = _as_arrays(images, names, cfg)
     t0 = time.perf_counter()
     sizes = [(im.shape[1], im.shape[0]) for im in images]
     feats, corners = detect_all(images, cfg, workers)
@@ -195,7 +214,7 @@ def register_views(images: list, config: Config | None = None, *, reference: int
             ref = int(np.argmax(score))
         return ref, spanning_tree(n, weights, ref)
 
-    state = MosaicState(images, feats, small, corners, cfg, rng)
+    state = MosaicState(images, feats, small, corners, cfg, rng, names)
     with Verifier(state, workers, scheduler) as verifier:
         record(candidates, verifier.run(candidates, False, progress), why)
         ref, parent = tree()
@@ -215,11 +234,14 @@ def register_views(images: list, config: Config | None = None, *, reference: int
     edges = [edges[k] for k in sorted(edges)]
     t1 = time.perf_counter()
     skipped = tuple(k for k in range(n) if k not in parent)
-    if skipped and not partial:
+    if len(parent) < 2:  # the reference connects to nothing either: no two images make a mosaic
+        skipped = tuple(range(n))
+    if skipped and (not partial or len(skipped) == n):
         named = [dict(e, a=names[e["i"]], b=names[e["j"]]) for e in edges]
         unconnected = [{"image": names[k], "best": _best_pair(k, named, names)} for k in skipped]
+        tail = " (partial=True stitches the rest)" if len(skipped) < n else " (no two images connect)"
         raise StitchError("these images connect to no other: " + "; ".join(_describe(u) for u in unconnected)
-                          + " (partial=True stitches the rest)", unconnected=unconnected, pairs=named,
+                          + tail, unconnected=unconnected, pairs=named,
                           n_images=n, n_connected=n - len(skipped))
     T = chain(parent, ref, H_pair)
     in_tree = {(min(c, p), max(c, p)) for c, p in parent.items() if p is not None}
@@ -262,7 +284,7 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
     cfg = config or Config()
     sc = cfg.stitch
     n = _check_args(images, reference, workers)
-    names = names or [f"image {i}" for i in range(n)]
+    images, names = _as_arrays(images, names, cfg)
     t0 = time.perf_counter()
     reg = register_views(images, cfg, reference=reference, partial=partial, names=names, rng=rng, progress=progress,
                          workers=workers, scheduler=scheduler)

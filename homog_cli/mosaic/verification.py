@@ -33,6 +33,8 @@ class MosaicState:
         Each image's corner candidates for tracking (found once, tracked in every pair).
     config : Config
     seed : int
+    names : list of str
+        What log lines call each image (the paths given to ``homog stitch``).
     """
 
     images: list
@@ -41,6 +43,7 @@ class MosaicState:
     corners: list
     config: Config
     seed: object
+    names: list = dataclasses.field(default_factory=list)
 
 
 def evenly(n: int, most: int) -> np.ndarray:
@@ -74,7 +77,8 @@ def verify_pair(state: MosaicState, i: int, j: int, escalate: bool):
     try:
         pair = align_pair(state.images[i], state.images[j], cfg, rng=state.seed,
                           keypoints=(state.features[i], state.features[j]),
-                          corners=(state.corners[i], state.corners[j]))
+                          corners=(state.corners[i], state.corners[j]),
+                          label=f"{state.names[i]} -> {state.names[j]}" if state.names else None)
     except EstimationError as exc:
         return ({"i": i, "j": j, "verdict": "failed", "n_inliers": 0, "error": str(exc), "escalate": escalate},
                 None, None)
