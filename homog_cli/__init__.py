@@ -7,7 +7,7 @@ Conventions (direction of ``H``, pixel centres, scale) are written once in
 
 from __future__ import annotations
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 #: Version of the JSON and NDJSON that homog writes (``schema_version`` in each), whose JSON
 #: Schemas ship in ``homog_cli/schemas/``; raised when a key changes meaning or goes away.

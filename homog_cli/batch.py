@@ -18,13 +18,14 @@ from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import SCHEMA_VERSION, __version__
+from . import SCHEMA_VERSION
+from .io import code_version
 from ._workers import dask_client, init_worker, new_pool, opencv_threads
 from .config import Config
 from .errors import HomogError, InvalidInputError
 from .io import AppendLog, FolderLock, file_digest, load_results, remove_file
 
-__all__ = ["sanitise_id", "pair_key", "run_pair", "run_batch", "load_results", "BatchSummary", "RESULTS_NAME"]
+__all__ = ["sanitise_id", "pair_key", "provenance", "config_digest", "failure_reason", "check_inputs", "run_pair", "run_batch", "load_results", "BatchSummary", "RESULTS_NAME"]
 
 RESULTS_NAME = "results.ndjson"
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
@@ -43,15 +44,48 @@ def sanitise_id(pair_id: str) -> str:
     return safe
 
 
-def pair_key(row: dict, config: Config, seed: int) -> str:
-    """What makes a result reusable: the id, the bytes of both images, the config and the seed."""
-    payload = {"id": row["id"], "a": file_digest(row["a"]), "b": file_digest(row["b"]), "config": config.to_dict(),
-               "seed": seed, "version": __version__}
+def config_digest(config: Config) -> str:
+    """A short digest of the resolved config (every key, defaults included)."""
+    return hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def provenance(row: dict, config: Config, seed: int) -> dict:
+    """What made a record: the code (:func:`homog_cli.code_version`), the config's digest, the seed
+    and both input files' size and SHA-256. Batch records carry it; ``resume`` compares it."""
+    def file_id(path):
+        try:
+            size = os.stat(path).st_size
+        except OSError:
+            size = None
+        return {"size": size, "sha256": file_digest(path)}
+
+    return {"version": code_version(), "config_digest": config_digest(config), "seed": seed,
+            "inputs": {"a": file_id(row["a"]), "b": file_id(row["b"])}}
+
+
+def pair_key(row: dict, config: Config, seed: int, prov: dict | None = None) -> str:
+    """What makes a result reusable: the id and its :func:`provenance` (the code, the config, the
+    seed and the bytes of both images)."""
+    prov = prov or provenance(row, config, seed)
+    payload = {"id": row["id"], **prov}
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:32]
 
 
+def _why_stale(rec: dict, prov: dict) -> str:
+    """Why a record of the same id is not reused: what differs from the current provenance."""
+    if rec.get("version") != prov["version"]:
+        return "other code"
+    if rec.get("config_digest") != prov["config_digest"]:
+        return "another config"
+    if rec.get("seed") != prov["seed"]:
+        return "another seed"
+    if rec.get("inputs") != prov["inputs"]:
+        return "other input files"
+    return "another key"
+
+
 def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, save_overlays: bool = False,
-             key: str | None = None) -> dict:
+             key: str | None = None, prov: dict | None = None) -> dict:
     """Align one manifest row; never raises for a bad pair: the record says ``status: failed``."""
     from .io import load_image, make_dir, write_image
     from .pipeline import align_pair
@@ -62,7 +96,7 @@ def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, s
         # kill or a crash in native code would, without cleanup.
         os._exit(70)
     rec = {"id": row["id"], "a": str(row["a"]), "b": str(row["b"]), "key": key, "seed": seed,
-           "schema_version": SCHEMA_VERSION, "H": None}
+           "schema_version": SCHEMA_VERSION, "H": None, **(prov or {})}
     try:
         pc = config.pipeline
         la = load_image(row["a"], pc.max_pixels, ignore_orientation=pc.ignore_orientation)
@@ -88,9 +122,10 @@ def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, s
     except HomogError as exc:
         rec.update(status="failed", error=str(exc).splitlines()[0])
     except MemoryError:
-        rec.update(status="failed", error="out of memory")
+        # The machine's state, not the pair's: a retry (fewer workers, another machine) can pass.
+        rec.update(status="failed", error="out of memory", retryable=True)
     except Exception as exc:  # a bug must not stop the batch either; it is recorded
-        rec.update(status="failed", error=f"internal error: {type(exc).__name__}: {exc}")
+        rec.update(status="failed", error=f"internal error: {type(exc).__name__}: {exc}", retryable=True)
     rec["seconds"] = round(time.perf_counter() - t0, 4)
     return rec
 
@@ -116,6 +151,12 @@ class BatchSummary:
         Pairs of the manifest with no record (only after an interruption).
     suspect_ids : list of str
         Pairs whose record is solved with the verdict ``suspect`` (``--fail-on suspect`` fails on them).
+    failure_groups : dict
+        The failed pairs grouped by reason (:func:`failure_reason`): ``{reason: [ids]}``, the most
+        frequent first.
+    retryable_ids : list of str
+        Failed pairs that a rerun with the same inputs and config can change (the worker died,
+        out of memory, an internal error); a retry cannot change the others.
     """
 
     total: int
@@ -127,6 +168,36 @@ class BatchSummary:
     failed_ids: list = field(default_factory=list)
     missing_ids: list = field(default_factory=list)
     suspect_ids: list = field(default_factory=list)
+    failure_groups: dict = field(default_factory=dict)
+    retryable_ids: list = field(default_factory=list)
+
+
+def failure_reason(error: str | None) -> str:
+    """The kind of a failure, for grouping: its message without the file it names, its numbers
+    and its details (``"no overlap found between a and b"``, ``"only N inliers"``)."""
+    text = (error or "no error recorded").strip()
+    if text.startswith("estimation failed: "):
+        text = text[len("estimation failed: "):]
+    text = re.sub(r"^\S*[/\\.]\S*: ", "", text)  # a leading path: 'x/a.png: corrupt JPEG data'
+    text = re.split(r" \(|; ", text, maxsplit=1)[0]
+    text = re.sub(r"\d+(\.\d+)?", "N", text)
+    return text[:100]
+
+
+def check_inputs(rows: list[dict]) -> None:
+    """Before anything runs: every image of the manifest is a file.
+
+    Raises
+    ------
+    InvalidInputError
+        Naming every missing path (the first 10 and a count): paths are relative to the
+        manifest's folder, and a retry cannot make a missing file appear.
+    """
+    missing = [f"{row['id']}: {row[k]}" for row in rows for k in ("a", "b") if not os.path.isfile(row[k])]
+    if missing:
+        shown = "; ".join(missing[:10]) + (f" and {len(missing) - 10} more" if len(missing) > 10 else "")
+        raise InvalidInputError(f"manifest: {len(missing)} image path(s) are not files: {shown} (paths in a "
+                                "manifest are relative to the manifest's folder)")
 
 
 def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, workers: int = 1, resume: bool = False,
@@ -162,13 +233,15 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
     Raises
     ------
     InvalidInputError
-        ``workers < 1``, an unwritable ``out_dir``, dask missing for ``scheduler``, or results
-        already in ``out_dir`` without ``resume``, ``retry_failed`` or ``overwrite``.
+        ``workers < 1``, an image path of ``rows`` that is not a file (all named, nothing run:
+        :func:`check_inputs`), an unwritable ``out_dir``, dask missing for ``scheduler``, or
+        results already in ``out_dir`` without ``resume``, ``retry_failed`` or ``overwrite``.
     """
     from .io import check_output_dir
 
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise InvalidInputError(f"workers: expected a positive integer, got {workers!r}")
+    check_inputs(rows)
     # A scheduler is reached (or refused) before anything is written.
     client = dask_client(scheduler) if scheduler else None
     try:
@@ -187,7 +260,8 @@ def _run_with(rows, config, out, *, seed, workers, resume, retry_failed, overwri
     """:func:`run_batch` once the folder is this process's (and the scheduler reached)."""
     results = out / RESULTS_NAME
     t0 = time.perf_counter()
-    keys = {r["id"]: pair_key(r, config, seed) for r in rows}
+    provs = {r["id"]: provenance(r, config, seed) for r in rows}
+    keys = {r["id"]: pair_key(r, config, seed, provs[r["id"]]) for r in rows}
     resume = resume or retry_failed
     existing = load_results(results) if (resume or not overwrite) else []
     if existing and not resume:
@@ -205,9 +279,23 @@ def _run_with(rows, config, out, *, seed, workers, resume, retry_failed, overwri
     keep = [rec for rec in existing if keys.get(rec["id"]) == rec.get("key")
             and not (retry_failed and rec.get("status") != "ok")]
     done_ids = {rec["id"] for rec in keep}
+    if resume:
+        # Say what is rerun because its record was made by other code, config or inputs: a
+        # resume after an upgrade must not mix old and new results without a word.
+        stale = {}
+        for rec in existing:
+            if rec["id"] in keys and rec["id"] not in done_ids and keys[rec["id"]] != rec.get("key"):
+                stale.setdefault(_why_stale(rec, provs[rec["id"]]), set()).add(rec["id"])
+        if stale:
+            from . import NOTICE
+            import logging
+
+            logging.getLogger("homog").log(
+                NOTICE, "resume: rerunning %d pair(s) recorded by %s", sum(map(len, stale.values())),
+                ", ".join(f"{why} ({len(ids)})" for why, ids in sorted(stale.items())))
     # The status of each id as the results file holds it (what the exit code reports, not this
     # run): the lines kept, then every line appended.
-    status, verdicts = {}, {}
+    status, verdicts, errors = {}, {}, {}
     if resume:
         # Rewrite without stale or duplicate lines before appending.
         from .io import atomic_write_text
@@ -217,13 +305,14 @@ def _run_with(rows, config, out, *, seed, workers, resume, retry_failed, overwri
             if rec["id"] not in status:
                 status[rec["id"]] = rec.get("status")
                 verdicts[rec["id"]] = rec.get("verdict")
+                errors[rec["id"]] = (rec.get("error"), bool(rec.get("retryable")))
                 lines.append(json.dumps(rec, sort_keys=True))
         atomic_write_text(results, "".join(line + "\n" for line in lines))
     else:
         remove_file(results)
     todo = [r for r in rows if r["id"] not in done_ids]
     summary = BatchSummary(total=len(rows), done=0, skipped=len(rows) - len(todo), failed=0, seconds=0.0)
-    args = [(r, config, seed, str(out), save_overlays, keys[r["id"]]) for r in todo]
+    args = [(r, config, seed, str(out), save_overlays, keys[r["id"]], provs[r["id"]]) for r in todo]
 
     log = AppendLog(results)
 
@@ -235,6 +324,7 @@ def _run_with(rows, config, out, *, seed, workers, resume, retry_failed, overwri
                              f"complete, and --resume goes on from there") from exc
         status[rec["id"]] = rec["status"]
         verdicts[rec["id"]] = rec.get("verdict")
+        errors[rec["id"]] = (rec.get("error"), bool(rec.get("retryable")))
         summary.done += 1
         summary.failed += rec["status"] != "ok"
         if progress:
@@ -258,6 +348,11 @@ def _run_with(rows, config, out, *, seed, workers, resume, retry_failed, overwri
     summary.failed_ids = [r["id"] for r in rows if r["id"] in status and status[r["id"]] != "ok"]
     summary.missing_ids = [r["id"] for r in rows if r["id"] not in status]
     summary.suspect_ids = [r["id"] for r in rows if status.get(r["id"]) == "ok" and verdicts.get(r["id"]) == "suspect"]
+    groups = {}
+    for i in summary.failed_ids:
+        groups.setdefault(failure_reason(errors.get(i, (None, False))[0]), []).append(i)
+    summary.failure_groups = dict(sorted(groups.items(), key=lambda kv: (-len(kv[1]), kv[0])))
+    summary.retryable_ids = [i for i in summary.failed_ids if errors.get(i, (None, False))[1]]
     return summary
 
 
@@ -269,10 +364,10 @@ def _isolated(a) -> dict:
         try:
             return pool.submit(run_pair, *a).result()
         except BrokenProcessPool:
-            row, _, seed, _, _, key = a
+            row, _, seed, _, _, key, prov = a
             return {"id": row["id"], "a": str(row["a"]), "b": str(row["b"]), "key": key, "seed": seed,
-                    "schema_version": SCHEMA_VERSION, "H": None, "status": "failed",
-                    "error": "the worker process died on this pair twice", "seconds": 0.0}
+                    "schema_version": SCHEMA_VERSION, "H": None, **(prov or {}), "status": "failed",
+                    "error": "the worker process died on this pair twice", "retryable": True, "seconds": 0.0}
 
 
 def _run_pool(args: list, workers: int, emit) -> None:

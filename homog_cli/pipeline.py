@@ -27,7 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import SCHEMA_VERSION, __version__
+from . import SCHEMA_VERSION
+from .io import code_version
 from .config import Config
 from .errors import EstimationError, InvalidInputError
 from .features import (MIN_FEATURE_SIDE, Corners, Keypoints, Matches, corner_candidates, descriptor_distance,
@@ -181,7 +182,7 @@ class PairResult:
             "config": self.config.to_dict(),
             "effective": self.effective,
             "seed": self.seed,
-            "schema_version": SCHEMA_VERSION, "version": __version__,
+            "schema_version": SCHEMA_VERSION, "version": code_version(),
         }
 
 

@@ -11,6 +11,7 @@ from homog_cli.batch import RESULTS_NAME, run_batch, sanitise_id
 from homog_cli.cli import main
 from homog_cli.config import Config, PipelineConfig
 from homog_cli.io import read_manifest
+from homog_cli.errors import InvalidInputError
 
 from conftest import SUITE
 
@@ -54,14 +55,24 @@ def test_batch_writes_one_line_per_pair_and_resumes_without_loss_or_duplicates(t
 def test_failing_pairs_are_recorded_and_the_batch_goes_on(tmp_path):
     good = _rows(1)[0]
     (tmp_path / "bad.png").write_bytes(b"not an image")
-    rows = [good, {"id": "missing", "a": tmp_path / "nope.png", "b": good["b"], "truth": None},
-            {"id": "corrupt", "a": tmp_path / "bad.png", "b": good["b"], "truth": None}]
+    rows = [good, {"id": "corrupt", "a": tmp_path / "bad.png", "b": good["b"], "truth": None},
+            {"id": "noise", "a": tmp_path / "bad.png", "b": tmp_path / "bad.png", "truth": None}]
     s = run_batch(rows, FAST, tmp_path / "out")
     assert s.done == 3 and s.failed == 2
     recs = {r["id"]: r for r in _records(tmp_path / "out")}
     assert recs[good["id"]]["status"] == "ok"
-    assert recs["missing"]["status"] == "failed" and "no such file" in recs["missing"]["error"]
     assert "not an image" in recs["corrupt"]["error"]
+    # Grouped by reason (the path named in each message left out); a retry cannot change them.
+    assert list(s.failure_groups.values()) == [["corrupt", "noise"]] and s.retryable_ids == []
+
+
+def test_missing_images_are_named_before_anything_runs(tmp_path):
+    good = _rows(1)[0]
+    rows = [good, {"id": "missing", "a": tmp_path / "nope.png", "b": good["b"], "truth": None},
+            {"id": "gone", "a": good["a"], "b": tmp_path / "gone.png", "truth": None}]
+    with pytest.raises(InvalidInputError, match=r"2 image path\(s\) are not files: missing: .*nope.png; gone: .*gone.png"):
+        run_batch(rows, FAST, tmp_path / "out")
+    assert not (tmp_path / "out" / "results.ndjson").exists()
 
 
 def test_hostile_ids_stay_inside_outdir(tmp_path):
@@ -144,8 +155,12 @@ def test_eval_runs_estimators_side_by_side(tmp_path):
                                     "--no-escalate"])
     assert res.exit_code == 0, res.output
     d = json.loads(res.stdout)
-    assert set(d["summary"]) == {"homog", "opencv-magsac"}
-    assert d["summary"]["homog"]["success"]["3px"] == 1.0
+    # The pipeline as its own row, then each estimator without the tracked refit that would
+    # replace its answer (issue 28: with it, the rows differed by noise only).
+    assert d["estimators"] == ["pipeline", "homog (no refit)", "opencv-magsac (no refit)"]
+    assert d["summary"]["pipeline"]["success"]["3px"] == 1.0
+    assert d["summary"]["homog (no refit)"]["success"]["3px"] == 1.0
+    assert d["summary"]["pipeline"] != d["summary"]["homog (no refit)"]
     bad = CliRunner().invoke(main, ["eval", str(manifest), "--estimators", "homog,nope"])
     assert bad.exit_code == 2 and "nope" in bad.stderr
 

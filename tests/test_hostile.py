@@ -315,7 +315,8 @@ def test_a_pair_that_kills_the_single_worker_is_recorded(work, tmp_path):
     _manifest(work / "m3.csv", [["c1", "a.png", "b.png"], ["c2", "b.png", "a.png"], ["c3", "a.png", "b.png"]])
     env = dict(os.environ, HOMOG_FAULT_CRASH_ID="c2")
     code, _, err = homog("batch", work / "m3.csv", "-o", tmp_path / "out", "--no-escalate", env=env)
-    assert code == 1 and "c2" in one_line_error(err) and "resource_tracker" not in err
+    assert code == 1 and "--retry-failed reruns the 1" in one_line_error(err) and "resource_tracker" not in err
+    assert "1 pair(s): the worker process died on this pair twice: c2" in err
     recs = {json.loads(x)["id"]: json.loads(x) for x in (tmp_path / "out" / "results.ndjson").read_text().splitlines()}
     assert recs["c1"]["status"] == recs["c3"]["status"] == "ok" and recs["c2"]["status"] == "failed"
 

@@ -153,10 +153,11 @@ def test_eval_estimators_side_by_side_and_baseline_files(tmp_path):
                                     "--markdown", str(md), "--json", "--no-escalate"])
     assert res.exit_code == 0, res.output
     d = json.loads(res.stdout)
-    assert d["estimators"] == ["homog", "opencv-magsac"] and set(d["pairs"]) == {"homog", "opencv-magsac"}
-    assert "| homog |" in md.read_text() and "| opencv-magsac |" in md.read_text()
+    rows_ = ["pipeline", "homog (no refit)", "opencv-magsac (no refit)"]
+    assert d["estimators"] == rows_ and set(d["pairs"]) == set(rows_)
+    assert all(f"| {r} |" in md.read_text() for r in rows_)
     b = json.loads(base.read_text())
-    assert b["estimator"] == "homog" and set(b["pairs"]) == {r["id"] for r in rows}
+    assert b["estimator"] == "pipeline" and set(b["pairs"]) == {r["id"] for r in rows}
     # A baseline that claims 0 px makes every pair a regression: exit 1, each named.
     b["pairs"] = {k: 0.0 for k in b["pairs"]}
     strict = tmp_path / "strict.json"

@@ -55,7 +55,10 @@ def test_batch_exit_code_is_the_state_of_the_results_also_on_resume(failing_mani
     out = tmp_path / "out"
     res = CliRunner().invoke(main, ["batch", str(failing_manifest), "-o", str(out), "--no-escalate"])
     assert res.exit_code == 1
-    assert "flat-1" in res.stderr and "flat-2" in res.stderr and "--retry-failed" in res.stderr
+    assert "flat-1" in res.stderr and "flat-2" in res.stderr
+    # Failures grouped by reason; --retry-failed is not offered for what a rerun cannot change.
+    assert "homog: 2 pair(s): " in res.stderr and "--retry-failed" not in res.stderr, res.stderr
+    assert "a rerun with the same inputs and config gives the same answer" in res.stderr
     # Resuming runs nothing, but the file still holds two failed records: still exit 1, named.
     res = CliRunner().invoke(main, ["batch", str(failing_manifest), "-o", str(out), "--no-escalate", "--resume"])
     assert res.exit_code == 1, res.output

@@ -258,7 +258,10 @@ def _print_version(ctx, param, value):
     else:
         kernels = (f"compiled (Cython {BUILD['cython']}, {BUILD['compiler']}; {BUILD['instructions']}; "
                    f"from _kernels.pyx {BUILD['source_sha256'][:12]})")
-    click.echo(f"homog, version {__version__}\nkernels: {kernels}")
+    from ..io import code_version
+
+    click.echo(f"homog, version {__version__}\ncode: {code_version()} (a digest of the source: batch records carry it)"
+               f"\nkernels: {kernels}")
     ctx.exit()
 
 

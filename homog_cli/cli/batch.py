@@ -53,9 +53,16 @@ def batch(manifest, out_dir, workers, resume, retry_failed, overwrite, save_over
         sys.exit(int(summary.interrupted))
     if summary.failed_ids:
         ids = summary.failed_ids
-        shown = ", ".join(ids[:20]) + (f" and {len(ids) - 20} more" if len(ids) > 20 else "")
-        click.echo(f"homog: error: {len(ids)} of {summary.total} pair(s) failed in {out_dir}/{RESULTS_NAME}: "
-                   f"{shown} (--retry-failed reruns them)", err=True)
+        # Grouped by reason, where it is read: the cause, not only the ids.
+        for reason, group in summary.failure_groups.items():
+            shown = ", ".join(group[:10]) + (f" and {len(group) - 10} more" if len(group) > 10 else "")
+            click.echo(f"homog: {len(group)} pair(s): {reason}: {shown}", err=True)
+        retry = summary.retryable_ids
+        hint = (f"--retry-failed reruns the {len(retry)} that a rerun can change (the worker died, ran out of "
+                "memory or met a bug in homog)" if retry else
+                "a rerun with the same inputs and config gives the same answer; the reasons are in each record")
+        click.echo(f"homog: error: {len(ids)} of {summary.total} pair(s) failed in {out_dir}/{RESULTS_NAME} "
+                   f"({hint})", err=True)
         sys.exit(EXIT_FAILED)
     if fail_on == "suspect" and summary.suspect_ids:
         ids = summary.suspect_ids

@@ -77,7 +77,7 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
             raise InvalidInputError(f"{results_path}: no such results file")
         results = load_results(Path(results_path))
     baseline = read_json(baseline_path) if baseline_path else None
-    bar = _Progress(len(rows) * len(names), "eval")
+    bar = _Progress(len(rows) * (len(names) + (len(names) > 1)), "eval")
     try:
         ev = evaluate_manifest(rows, cfg, estimators=names, seed=seed, results=results, workers=workers,
                                progress=bar)
@@ -88,10 +88,11 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
 
         log.warning("%d of %d pair(s) have no record in %s and count as failed: %s", len(ev.missing), len(rows),
                     results_path, some_ids(ev.missing))
-    first = ev.scores[names[0]]
+    lead = next(iter(ev.scores))  # the pipeline's row: what the baseline and JUnit judge
+    first = ev.scores[lead]
     regressions = compare(first, baseline, abs_tol=abs_tol, rel_tol=rel_tol) if baseline is not None else None
     if save_baseline:
-        write_json(save_baseline, ev.baseline(names[0]))
+        write_json(save_baseline, ev.baseline(lead))
     if junit:
         atomic_write_text(junit, junit_xml(first, regressions, baseline=baseline, abs_tol=abs_tol, rel_tol=rel_tol))
     if markdown:

@@ -69,8 +69,11 @@ def fit(matches, cfg, seed, as_json, output, fail_on):
     src, dst = np.asarray(src, dtype=np.float64), np.asarray(dst, dtype=np.float64)
     result = find_homography(src, dst, scores=scores, rng=seed, config=cfg.robust)
     quality = assess(result, src, result.region, config=cfg.quality, points_b=dst, final=True, rng=seed)
+    from ..io import code_version
+
     d = result.to_dict()
     d["config"] = cfg.to_dict()
+    d["version"] = code_version()  # the code that made it (the solver layer knows only the release)
     d.update(verdict=quality.verdict, reasons=list(quality.reasons), quality=quality.metrics,
              error_bound_px=quality.metrics["error_bound_px"],
              overlap_error_bound_px=quality.metrics["overlap_error_bound_px"])

@@ -40,7 +40,8 @@ def stitch(images, output, ref, partial, as_json, report, workers, scheduler, fa
     (its error bound under --max-error). With --partial, images left out make the result suspect:
     --fail-on suspect then exits 1 (after writing the mosaic and the report).
     """
-    from .. import SCHEMA_VERSION, __version__
+    from .. import SCHEMA_VERSION
+    from ..io import code_version
     from ..errors import CanvasError, EstimationError, InvalidInputError, StitchError
     from ..io import load_images
     from ..mosaic import stitch_images
@@ -71,7 +72,7 @@ def stitch(images, output, ref, partial, as_json, report, workers, scheduler, fa
         # The report is what explains a failure: write it (every pair's verdict), no mosaic.
         d = {"status": "failed", "error": str(exc), "unconnected": exc.unconnected, "pairs": exc.pairs,
              "config": cfg.to_dict(), "seed": seed, "output": None, "schema_version": SCHEMA_VERSION,
-             "version": __version__}
+             "version": code_version()}
         write_or_print_json(d, report, as_json, json_only=True)
         for u in exc.unconnected:
             b = u["best"]
@@ -90,7 +91,7 @@ def stitch(images, output, ref, partial, as_json, report, workers, scheduler, fa
         # The registration worked, the canvas cannot be made (too large, a horizon): the report
         # says so, and no mosaic is written.
         d = {"status": "failed", "error": str(exc), "unconnected": [], "pairs": [], "config": cfg.to_dict(),
-             "seed": seed, "output": None, "schema_version": SCHEMA_VERSION, "version": __version__}
+             "seed": seed, "output": None, "schema_version": SCHEMA_VERSION, "version": code_version()}
         write_or_print_json(d, report, as_json, json_only=True)
         raise
     bar.close()

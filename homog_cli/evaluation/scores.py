@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import SCHEMA_VERSION, __version__
+from .. import SCHEMA_VERSION
+from ..io import code_version
 from ..config import Config
 from ..errors import InvalidInputError
 
@@ -155,13 +156,13 @@ class Evaluation:
                       for k, v in self.scores.items()},
             "calibration": {k: calibration(v) for k, v in self.scores.items()},
             "missing": list(self.missing),
-            "schema_version": SCHEMA_VERSION, "version": __version__,
+            "schema_version": SCHEMA_VERSION, "version": code_version(),
         }
 
     def baseline(self, estimator: str | None = None) -> dict:
         """The per-pair errors of one estimator, as ``--save-baseline`` writes them."""
         estimator = estimator or next(iter(self.scores))
-        return {"estimator": estimator, "schema_version": SCHEMA_VERSION, "version": __version__,
+        return {"estimator": estimator, "schema_version": SCHEMA_VERSION, "version": code_version(),
                 "pairs": {s.id: (None if not math.isfinite(s.error) else round(s.error, 6))
                           for s in self.scores[estimator]},
                 "summary": self.summaries[estimator]}
@@ -291,9 +292,13 @@ def evaluate_manifest(rows: list[dict], config: Config, *, estimators=("homog",)
         that hold no record of any pair of the manifest (those of another manifest). Pairs of the
         manifest missing from ``results`` are scored as failed and listed in ``missing``.
 
-    ``estimators`` are robust methods of :data:`homog_cli.config.METHODS` run inside the same
-    pipeline (``homog`` is the default configuration). Returns an
-    :class:`~homog_cli.evaluation.Evaluation`.
+    ``estimators`` are robust methods of :data:`homog_cli.config.METHODS`. One estimator runs the
+    whole pipeline with it (``homog``: the default configuration). Several are a comparison of
+    estimators: the full pipeline with ``config``'s own method is the first row (``pipeline``,
+    what ``results``, a baseline and JUnit judge), then each estimator as an estimator (row
+    ``EST (no refit)``): the same features, matching and escalation, without the tracked refit,
+    which would replace every estimator's answer with its own and leave rows that differ by noise.
+    Returns an :class:`~homog_cli.evaluation.Evaluation`.
     """
     import dataclasses
     import tempfile
@@ -323,20 +328,57 @@ def evaluate_manifest(rows: list[dict], config: Config, *, estimators=("homog",)
             raise InvalidInputError(f"results: no record matches a pair of the manifest (missing: "
                                     f"{some_ids(missing)}); "
                                     "are they the results of another manifest?")
-    for est in estimators:
-        if results is not None and est == estimators[0]:
+        # Same ids are not the same pairs: each record must have been made from the manifest
+        # row's own images, or it would be scored against another pair's truth.
+        by_id = {r["id"]: r for r in results}
+        wrong = [row["id"] for row in rows if row["id"] in by_id and not _same_inputs(by_id[row["id"]], row)]
+        if wrong:
+            raise InvalidInputError(f"results: {len(wrong)} record(s) were made from other images than the "
+                                    f"manifest's rows: {some_ids(wrong)} (results of another suite with the "
+                                    "same ids? rerun them with homog batch)")
+    if len(estimators) == 1:
+        runs = [(estimators[0], dataclasses.replace(config, robust=dataclasses.replace(config.robust,
+                                                                                       method=estimators[0])))]
+    else:
+        bare = dataclasses.replace(config.pipeline, track=False)
+        runs = [("pipeline", config)] + [
+            (f"{est} (no refit)", dataclasses.replace(config, pipeline=bare,
+                                                      robust=dataclasses.replace(config.robust, method=est)))
+            for est in estimators]
+    for n, (est, cfg) in enumerate(runs):
+        if results is not None and n == 0:
             by_id = {r["id"]: r for r in results}
             # A pair without a record counts as failed, never as skipped: a CI job must not pass
             # because half its results are missing.
             recs = [by_id.get(row["id"], {"status": "failed", "error": "no result recorded"}) for row in rows]
         else:
-            cfg = dataclasses.replace(config, robust=dataclasses.replace(config.robust, method=est))
             with tempfile.TemporaryDirectory(prefix="homog-eval-") as tmp:
                 run_batch(rows, cfg, tmp, seed=seed, workers=workers, progress=progress)
                 by_id = {r["id"]: r for r in load_results(Path(tmp) / RESULTS_NAME)}
             recs = [by_id[row["id"]] for row in rows]
         scores[est] = [_score_record(rec, row, est) for rec, row in zip(recs, rows)]
     return Evaluation(scores, missing=missing)
+
+
+def _same_inputs(rec: dict, row: dict) -> bool:
+    """Whether a batch record was made from the manifest row's images: by size and SHA-256 when
+    the record carries them (``inputs``), else (records of homog before 0.2) by resolved path."""
+    import os
+
+    from ..io import file_digest
+
+    inputs = rec.get("inputs")
+    if not inputs:
+        return all(os.path.realpath(str(rec.get(k, ""))) == os.path.realpath(str(row[k])) for k in ("a", "b"))
+    for k in ("a", "b"):
+        want = inputs.get(k) or {}
+        try:
+            size = os.stat(row[k]).st_size
+        except OSError:
+            return False
+        if want.get("size") != size or want.get("sha256") != file_digest(row[k]):
+            return False
+    return True
 
 
 def some_ids(ids: list, most: int = 10) -> str:

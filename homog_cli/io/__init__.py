@@ -9,11 +9,11 @@ from __future__ import annotations
 
 _NAMES = {
     "files": ("MAX_FILE_BYTES", "AppendLog", "FolderLock", "atomic_write_bytes", "atomic_write_text", "check_not_an_input", "check_output_dir",
-              "check_output_file", "file_digest", "is_sink", "make_dir", "read_bytes", "read_text", "remove_file"),
+              "check_output_file", "file_digest", "is_sink", "make_dir", "read_bytes", "read_text", "remove_file", "tree_digest"),
     "images": ("CHECKED_FORMATS", "PNG_COMPRESSION", "SUITE_PNG_COMPRESSION", "LoadedImage", "apply_orientation",
                "encode_image", "image_header", "load_image", "load_images", "quiet_opencv", "read_image",
                "write_image"),
-    "results": ("RESULT_FORMATS", "check_result_path", "format_homography", "load_results", "read_config",
+    "results": ("RESULT_FORMATS", "check_result_path", "code_version", "format_homography", "load_results", "read_config",
                 "read_homography", "read_json", "read_truth", "read_views", "to_json_text", "write_json", "write_result"),
     "tables": ("MANIFEST_COLUMNS", "MATCH_COLUMNS", "MATCH_FORMATS", "format_matches", "matches_array",
                "append_manifest", "parse_matches", "parse_table", "read_manifest", "read_matches", "read_points", "write_manifest",

@@ -237,6 +237,21 @@ def file_digest(path) -> str:
     return h.hexdigest()
 
 
+def tree_digest(folder, suffixes: tuple[str, ...]) -> str:
+    """SHA-256 over the relative paths and bytes of the files under ``folder`` whose names end in
+    one of ``suffixes``, in sorted order: a digest that changes when any of them does."""
+    import hashlib
+
+    root = Path(folder)
+    h = hashlib.sha256()
+    for p in sorted(q for q in root.rglob("*") if q.is_file() and q.name.endswith(suffixes)
+                    and "__pycache__" not in q.parts):
+        h.update(p.relative_to(root).as_posix().encode() + b"\0")
+        h.update(p.read_bytes())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
 def remove_file(path) -> None:
     """Delete a file if it exists.
 

@@ -17,6 +17,27 @@ from .files import (_np_load, _npy_bytes, atomic_write_bytes, atomic_write_text,
                     read_text)
 
 
+# ----------------------------------------------------------------------------- what made a result
+_CODE_VERSION = None
+
+
+def code_version() -> str:
+    """The package version with a digest of the code that runs: ``0.2.0+1a2b3c4d5e6f``.
+
+    The digest covers every source file of the package (Python, the Cython kernels' source, the
+    presets and schemas), so it moves with any change to the code, between releases too. Results
+    carry it as ``version``; ``homog batch --resume`` reruns the pairs that other code recorded.
+    """
+    global _CODE_VERSION
+    if _CODE_VERSION is None:
+        from .. import __version__
+        from .files import tree_digest
+
+        package = Path(__file__).resolve().parents[1]
+        _CODE_VERSION = f"{__version__}+{tree_digest(package, ('.py', '.pyx', '.toml', '.json'))[:12]}"
+    return _CODE_VERSION
+
+
 # ----------------------------------------------------------------------------- JSON and homographies
 def to_json_text(obj) -> str:
     """Stable, pretty JSON with a final newline (sorted keys: byte-identical reruns)."""

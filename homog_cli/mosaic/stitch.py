@@ -9,7 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import SCHEMA_VERSION, __version__
+from .. import SCHEMA_VERSION
+from ..io import code_version
 from ..config import Config
 from ..errors import InvalidInputError, StitchError
 from .adjustment import adjust_transforms
@@ -88,7 +89,7 @@ class StitchResult:
             "pairs": [dict(e, a=names[e["i"]], b=names[e["j"]]) for e in self.edges],
             "timings": {k: round(float(v), 3) for k, v in self.timings.items()},
             "adjustment": self.adjustment,
-            "schema_version": SCHEMA_VERSION, "version": __version__,
+            "schema_version": SCHEMA_VERSION, "version": code_version(),
         }
 
 
