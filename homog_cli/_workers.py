@@ -69,11 +69,33 @@ def exit_when_orphaned(parent_pid: int) -> None:
     threading.Thread(target=watch, name="homog-orphan-watch", daemon=True).start()
 
 
-def _init_pool_worker(parent_pid: int, context=None):
+def _parent_logging():
+    """The ``homog`` logger's level and format when this process shows its lines (the command
+    line set a handler), else None: a pool worker shows what its parent would have shown (an
+    escalation naming its pair), and a library caller's own logging is left alone."""
+    import logging
+
+    logger = logging.getLogger("homog")
+    for h in logger.handlers:
+        if isinstance(h, logging.StreamHandler) and h.formatter is not None:
+            return logger.level, h.formatter._fmt
+    return None
+
+
+def _init_pool_worker(parent_pid: int, context=None, log_setup=None):
     global _CONTEXT
     init_worker()
     exit_when_orphaned(parent_pid)
     _CONTEXT = context
+    if log_setup is not None:
+        import logging
+        import sys
+
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter(log_setup[1]))
+        logger = logging.getLogger("homog")
+        logger.handlers[:] = [handler]
+        logger.setLevel(log_setup[0])
 
 
 def new_pool(workers: int, context=None):
@@ -85,7 +107,7 @@ def new_pool(workers: int, context=None):
 
     _quiet_resource_tracker()
     return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                               initializer=_init_pool_worker, initargs=(os.getpid(), context))
+                               initializer=_init_pool_worker, initargs=(os.getpid(), context, _parent_logging()))
 
 
 def _quiet_resource_tracker() -> None:

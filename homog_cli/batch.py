@@ -120,7 +120,13 @@ def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, s
             folder = make_dir(Path(out_dir) / "overlays")
             write_image(folder / f"{sanitise_id(row['id'])}.png", overlay(a, b, pair.H))
     except HomogError as exc:
-        rec.update(status="failed", error=str(exc).splitlines()[0])
+        ev = getattr(exc, "overlap", None)
+        if ev:
+            from .pipeline import no_overlap_message
+
+            rec.update(status="failed", error=no_overlap_message(ev, "a", "b"))
+        else:
+            rec.update(status="failed", error=str(exc).splitlines()[0])
     except MemoryError:
         # The machine's state, not the pair's: a retry (fewer workers, another machine) can pass.
         rec.update(status="failed", error="out of memory", retryable=True)

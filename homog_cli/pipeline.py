@@ -147,8 +147,7 @@ class PairResult:
         matches, M inliers)`` when there was no evidence of an overlap, else its reasons."""
         ev = self.quality.metrics.get("overlap")
         if ev:
-            return (f"no overlap found between {name_a} and {name_b} (best: {ev['matches']} matches, "
-                    f"{ev['inliers']} inliers; an ASIFT probe: {ev['probe']['inliers']} inliers)")
+            return no_overlap_message(ev, name_a, name_b)
         return "estimation failed: " + "; ".join(self.quality.reasons)
 
     def to_dict(self) -> dict:
@@ -517,6 +516,14 @@ def _finite(x: float):
     return None if not math.isfinite(x) else round(float(x), 3)
 
 
+def no_overlap_message(ev: dict, name_a: str = "image a", name_b: str = "image b") -> str:
+    """``no overlap found between A and B (best: N matches, M inliers; ...)`` from the evidence
+    that :func:`align_pair` records under ``quality.metrics["overlap"]`` (or
+    ``EstimationError.overlap``)."""
+    return (f"no overlap found between {name_a} and {name_b} (best: {ev['matches']} matches, "
+            f"{ev['inliers']} inliers; an ASIFT probe: {ev['probe']['inliers']} inliers)")
+
+
 def _no_overlap_reason(ev: dict) -> str:
     return (f"no overlap found (best: {ev['matches']} matches, {ev['inliers']} inliers, as many as chance gives; "
             f"an ASIFT probe: {ev['probe']['matches']} matches, {ev['probe']['inliers']} inliers)")
@@ -622,6 +629,11 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
             best = tracked
     if best.robust is None:
         first = attempts[0]
+        if no_overlap is not None:
+            exc = EstimationError(_no_overlap_reason(no_overlap), n_features_a=len(first.keypoints[0]),
+                                  n_features_b=len(first.keypoints[1]), n_matches=len(first.matches))
+            exc.overlap = no_overlap  # for callers that name the images (no_overlap_message)
+            raise exc
         raise EstimationError(
             "no homography found: " + "; ".join(f"{a.detector}: {a.error}" for a in attempts),
             n_features_a=len(first.keypoints[0]), n_features_b=len(first.keypoints[1]),

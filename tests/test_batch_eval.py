@@ -160,7 +160,11 @@ def test_eval_runs_estimators_side_by_side(tmp_path):
     assert d["estimators"] == ["pipeline", "homog (no refit)", "opencv-magsac (no refit)"]
     assert d["summary"]["pipeline"]["success"]["3px"] == 1.0
     assert d["summary"]["homog (no refit)"]["success"]["3px"] == 1.0
-    assert d["summary"]["pipeline"] != d["summary"]["homog (no refit)"]
+    # Without the refit the estimator's own answer is scored: not the pipeline's tracked one
+    # (easy pairs, measured: the pipeline 0.009 px, homog alone 0.041, MAGSAC++ alone 0.097).
+    errors = {k: [p["error"] for p in v] for k, v in d["pairs"].items()}
+    assert errors["pipeline"] != errors["homog (no refit)"]
+    assert errors["homog (no refit)"] != errors["opencv-magsac (no refit)"]
     bad = CliRunner().invoke(main, ["eval", str(manifest), "--estimators", "homog,nope"])
     assert bad.exit_code == 2 and "nope" in bad.stderr
 

@@ -66,7 +66,14 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
     check_result_path(output)
     la, lb = load_images([image_a, image_b], cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
     a, b = la.pixels, lb.pixels
-    pair = align_pair(a, b, cfg, rng=seed)
+    try:
+        pair = align_pair(a, b, cfg, rng=seed)
+    except EstimationError as exc:
+        if getattr(exc, "overlap", None):
+            from ..pipeline import no_overlap_message
+
+            raise EstimationError(no_overlap_message(exc.overlap, image_a, image_b), **exc.counts) from exc
+        raise
     d = pair.to_dict()
     # H is in the frames the user sees: say what reading did to each image.
     d.update(image_a=image_a, image_b=image_b, images={"a": la.to_dict(), "b": lb.to_dict()})

@@ -56,7 +56,8 @@ def append_manifest(path, rows: list[dict]) -> Path:
 
 def read_manifest(path) -> list[dict]:
     """Read a manifest CSV into dicts whose ``a``, ``b`` (and ``truth``, ``points``) are paths
-    resolved against the manifest's folder.
+    resolved against the manifest's folder (``-``: standard input, paths against the current
+    folder).
 
     Raises
     ------
@@ -65,8 +66,13 @@ def read_manifest(path) -> list[dict]:
         row without ``a`` or ``b``, with more fields than the header or a field longer than
         :data:`MAX_FIELD_CHARS`, or repeats an id. A byte-order mark is ignored.
     """
-    path = Path(path)
-    text = read_text(path, "manifest")
+    if str(path) == "-":  # standard input: paths are relative to the current folder
+        text, path = read_stdin_text("manifest"), Path("stdin")
+        folder = Path(".")
+    else:
+        path = Path(path)
+        text = read_text(path, "manifest")
+        folder = path.parent
     if text.startswith("\ufeff"):  # a byte-order mark (spreadsheets write one) is not part of "id"
         text = text[1:]
     if "\x00" in text:
@@ -76,7 +82,7 @@ def read_manifest(path) -> list[dict]:
     missing = [c for c in ("id", "a", "b") if c not in (reader.fieldnames or [])]
     if missing:
         raise InvalidInputError(f"{path}: the manifest lacks the column(s) {', '.join(missing)} (header id,a,b[,truth])")
-    base = path.parent
+    base = folder
     rows, seen = [], set()
     for lineno, row in enumerate(reader, start=2):
         pid = (row.get("id") or "").strip()
