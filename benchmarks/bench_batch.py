@@ -2,8 +2,9 @@
 
 Run by hand (about a minute):
 
-    python benchmarks/bench_batch.py            # the 24 pairs of data/synthetic, twice over
+    python benchmarks/bench_batch.py            # the 28 pairs of data/synthetic, twice over
     python benchmarks/bench_batch.py --repeat 4
+    python benchmarks/bench_batch.py --real     # the 20 real pairs of ../shared/data/real, once
 
 Prints pairs/s for --workers 1, --workers 2 and a 2-worker dask LocalCluster (127.0.0.1, no
 dashboard), the speed-ups, and the peak memory (max RSS) of the worker processes; checks that the
@@ -42,14 +43,23 @@ def _children_max_rss_mb() -> float:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=2, help="copies of the suite in the manifest")
+    ap.add_argument("--repeat", type=int, default=None, help="copies of the suite in the manifest (2; real: 1)")
+    ap.add_argument("--real", action="store_true", help="the 20 real pairs instead of the synthetic suite")
     args = ap.parse_args(argv)
-    base = read_manifest(ROOT / "data" / "synthetic" / "manifest.csv")
-    rows = [dict(r, id=f"{r['id']}#{k}") for k in range(args.repeat) for r in base]
+    if args.real:
+        real = ROOT.parent / "shared" / "data" / "real"
+        pairs = json.loads((real / "manifest.json").read_text())["pairs"]
+        base = [{"id": f"{p['a']}>{p['b']}", "a": real / p["a"], "b": real / p["b"], "truth": None} for p in pairs]
+        what = "the real pairs"
+    else:
+        base = read_manifest(ROOT / "data" / "synthetic" / "manifest.csv")
+        what = "the synthetic suite"
+    repeat = args.repeat or (1 if args.real else 2)
+    rows = [dict(r, id=f"{r['id']}#{k}") for k in range(repeat) for r in base]
     cfg = Config()
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
-        # Warm the numba cache so that no run pays for compiling.
+        # One pair first, so that no timed run pays for first imports and page-ins.
         run_batch(rows[:1], cfg, Path(tmp) / "warm")
         for label, kw in (("workers=1", {"workers": 1}), ("workers=2", {"workers": 2})):
             t = time.perf_counter()
@@ -65,7 +75,7 @@ def main(argv=None):
             out["dask (2 workers)"] = len(rows) / (time.perf_counter() - t)
         Hs = [{json.loads(l)["id"]: json.loads(l)["H"] for l in (Path(tmp) / d / RESULTS_NAME).read_text().splitlines()}
               for d in ("workers=1", "workers=2", "dask")]
-    print(f"{len(rows)} pairs (the synthetic suite x {args.repeat}), default config")
+    print(f"{len(rows)} pairs ({what} x {repeat}), default config")
     for k, v in out.items():
         print(f"{k:<18} {v:6.2f} pairs/s  ({v / out['workers=1']:.2f}x workers=1)")
     print(f"peak RSS of a pool worker: {_children_max_rss_mb():.0f} MB")

@@ -25,9 +25,11 @@ from .config import Config
 from .errors import HomogError, InvalidInputError
 from .io import AppendLog, FolderLock, file_digest, load_results, remove_file
 
-__all__ = ["sanitise_id", "pair_key", "provenance", "config_digest", "failure_reason", "check_inputs", "run_pair", "run_batch", "load_results", "BatchSummary", "RESULTS_NAME"]
+__all__ = ["sanitise_id", "pair_key", "provenance", "config_digest", "failure_reason", "check_inputs", "run_pair", "run_batch", "load_results", "BatchSummary", "RESULTS_NAME", "META_NAME"]
 
 RESULTS_NAME = "results.ndjson"
+#: The batch's own record in OUTDIR: config, seed, version and start time of the last run.
+META_NAME = "batch.json"
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
 
@@ -316,6 +318,14 @@ def _run_with(rows, config, out, *, seed, workers, resume, retry_failed, overwri
         atomic_write_text(results, "".join(line + "\n" for line in lines))
     else:
         remove_file(results)
+    # What made this run, for the report (homog report): the records carry digests, this the whole.
+    import datetime
+
+    from .io import write_json
+
+    write_json(out / META_NAME, {"config": config.to_dict(), "seed": seed, "version": code_version(),
+                                 "workers": workers, "pairs": len(rows), "schema_version": SCHEMA_VERSION,
+                                 "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")})
     todo = [r for r in rows if r["id"] not in done_ids]
     summary = BatchSummary(total=len(rows), done=0, skipped=len(rows) - len(todo), failed=0, seconds=0.0)
     args = [(r, config, seed, str(out), save_overlays, keys[r["id"]], provs[r["id"]]) for r in todo]

@@ -159,9 +159,11 @@ def overlay(image_a: np.ndarray, image_b: np.ndarray, H, *, mode: str = "checker
     if mode == "blend":
         out[valid] = ((warped[valid].astype(np.uint16) + b[valid]) // 2).astype(np.uint8)
     else:
-        yy, xx = np.mgrid[0:b.shape[0], 0:b.shape[1]]
-        cells = ((yy // tile + xx // tile) % 2 == 0) & valid
-        out[cells] = warped[cells]
+        # The cells from one row and one column index (an outer sum), not a full index grid.
+        rows = np.arange(b.shape[0]) // tile
+        cols = np.arange(b.shape[1]) // tile
+        cells = ((rows[:, None] + cols[None, :]) % 2 == 0) & valid
+        np.copyto(out, warped, where=cells[..., None])
     return out
 
 

@@ -28,12 +28,14 @@ from .options import FEATURES, PIPELINE, READING, ROBUST, VERDICT, configured, j
 @click.option("--reliability", default=None, type=click.Path(dir_okay=False),
               help="Reliability diagram of the error bound (true error against bound), .png, .svg or .pdf "
                    "(needs matplotlib).")
+@click.option("--html", "html_path", default=None, type=click.Path(dir_okay=False),
+              help="An HTML report of the pipeline's row (as homog report writes; pictures in <name>_files/).")
 @click.option("--per-pair", is_flag=True, help="List every pair (default: those off by more than 3 px or failed).")
 @json_option
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1), help="Worker processes.")
 @configured(FEATURES, PIPELINE, READING, ROBUST, VERDICT)
 def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, abs_tol, rel_tol, junit, markdown,
-             plot, reliability, per_pair, as_json, workers, cfg, seed):
+             plot, reliability, html_path, per_pair, as_json, workers, cfg, seed):
     """Score the pipeline against the ground truth of MANIFEST (CSV id,a,b,truth[,points])."""
     import json as _json
     from pathlib import Path
@@ -59,7 +61,7 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
         write_json,
     )
 
-    _check_outputs(save_baseline, junit, markdown, plot, reliability)
+    _check_outputs(save_baseline, junit, markdown, plot, reliability, html_path, inputs=(manifest, results_path))
     for flag, path in (("--plot", plot), ("--reliability", reliability)):
         if not path:
             continue
@@ -103,6 +105,19 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
     if reliability:
         atomic_write_bytes(reliability, plot_reliability(ev, Path(reliability).suffix.lower().lstrip("."),
                                                          title=f"homog eval {Path(manifest).name}"))
+    if html_path:
+        import datetime
+
+        from ..io import code_version
+        from ..report import report_data, write_report
+
+        data = report_data(ev.records[lead], title=f"homog eval {Path(manifest).name}", scores=first,
+                           ids=[s.id for s in first],
+                           meta={"config": cfg.to_dict(), "seed": seed, "version": code_version(),
+                                 "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")},
+                           notes=[f"{len(ev.missing)} pair(s) have no record and count as failed"] if ev.missing else [])
+        done = write_report(data, html_path, max_pixels=cfg.pipeline.max_pixels)
+        log.info("wrote %s (%d pairs, %.1f MB)", html_path, done["pairs"], done["bytes"] / 1e6)
     d = ev.to_dict()
     d.update(config=cfg.to_dict(), seed=seed, regressions=regressions)
     if as_json:

@@ -140,6 +140,7 @@ class Evaluation:
     scores: dict  # estimator -> list[PairScore]
     summaries: dict = field(default_factory=dict)
     missing: list = field(default_factory=list)  # ids without a record in the results scored (as failed)
+    records: dict = field(default_factory=dict)  # estimator -> the batch records scored (for homog_cli.report)
 
     def __post_init__(self):
         self.summaries = {k: summarise(v) for k, v in self.scores.items()}
@@ -249,7 +250,7 @@ def compare(scores: list[PairScore], baseline: dict, *, abs_tol: float = 0.1, re
 
 
 # ----------------------------------------------------------------------------- evaluation runs
-def _score_record(rec: dict, row: dict, estimator: str):
+def score_record(rec: dict, row: dict, estimator: str):
     """A :class:`PairScore` from a batch record and its manifest row."""
     from ..geometry import transfer_error
     from ..io import read_image, read_matches, read_truth
@@ -320,7 +321,7 @@ def evaluate_manifest(rows: list[dict], config: Config, *, estimators=("homog",)
 
     for row in rows:
         read_truth(row["truth"])
-    scores, missing = {}, []
+    scores, missing, records = {}, [], {}
     if results is not None:
         recorded = {r["id"] for r in results}
         missing = [row["id"] for row in rows if row["id"] not in recorded]
@@ -331,7 +332,7 @@ def evaluate_manifest(rows: list[dict], config: Config, *, estimators=("homog",)
         # Same ids are not the same pairs: each record must have been made from the manifest
         # row's own images, or it would be scored against another pair's truth.
         by_id = {r["id"]: r for r in results}
-        wrong = [row["id"] for row in rows if row["id"] in by_id and not _same_inputs(by_id[row["id"]], row)]
+        wrong = [row["id"] for row in rows if row["id"] in by_id and not same_inputs(by_id[row["id"]], row)]
         if wrong:
             raise InvalidInputError(f"results: {len(wrong)} record(s) were made from other images than the "
                                     f"manifest's rows: {some_ids(wrong)} (results of another suite with the "
@@ -356,11 +357,12 @@ def evaluate_manifest(rows: list[dict], config: Config, *, estimators=("homog",)
                 run_batch(rows, cfg, tmp, seed=seed, workers=workers, progress=progress)
                 by_id = {r["id"]: r for r in load_results(Path(tmp) / RESULTS_NAME)}
             recs = [by_id[row["id"]] for row in rows]
-        scores[est] = [_score_record(rec, row, est) for rec, row in zip(recs, rows)]
-    return Evaluation(scores, missing=missing)
+        scores[est] = [score_record(rec, row, est) for rec, row in zip(recs, rows)]
+        records[est] = recs
+    return Evaluation(scores, missing=missing, records=records)
 
 
-def _same_inputs(rec: dict, row: dict) -> bool:
+def same_inputs(rec: dict, row: dict) -> bool:
     """Whether a batch record was made from the manifest row's images: by size and SHA-256 when
     the record carries them (``inputs``), else (records of homog before 0.2) by resolved path."""
     import os

@@ -237,9 +237,10 @@ def read_views(path) -> dict:
     return dict(d, reference=ref, views=views)
 
 
-def load_results(path) -> list[dict]:
+def load_results(path, *, count_unreadable: bool = False):
     """The records of a ``results.ndjson``: complete, parseable lines holding an ``id`` (a torn
-    last line is dropped); an empty list when the file does not exist.
+    last line is dropped); an empty list when the file does not exist. With ``count_unreadable``,
+    ``(records, number of non-empty lines left out)``.
 
     Raises
     ------
@@ -248,14 +249,19 @@ def load_results(path) -> list[dict]:
     """
     path = Path(path)
     if not path.exists():
-        return []
+        return ([], 0) if count_unreadable else []
     text = read_text(path, "results file", errors="replace")
-    out = []
+    out, bad = [], 0
     for line in text.splitlines():
+        if not line.strip():
+            continue
         try:
             rec = json.loads(line)
         except json.JSONDecodeError:
+            bad += 1
             continue
         if isinstance(rec, dict) and "id" in rec:
             out.append(rec)
-    return out
+        else:
+            bad += 1
+    return (out, bad) if count_unreadable else out
