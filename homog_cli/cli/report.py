@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from ._common import _Progress, _check_outputs, log, main, say
+from ._common import _Progress, _check_outputs, handle_errors, log, main, say
 
 
 @main.command()
@@ -16,6 +16,7 @@ from ._common import _Progress, _check_outputs, log, main, say
                    "results' (and the records' images its rows').")
 @click.option("--workers", default=None, type=click.IntRange(min=1),
               help="Threads drawing pictures [default: the CPUs].")
+@handle_errors
 def report(out_dir, output, manifest, workers):
     """Write an HTML report of the batch in OUT_DIR (its results.ndjson): counts, curves, and every
     pair with a picture drawn from its recorded H, sortable and filterable, the worst first.
@@ -59,7 +60,7 @@ def report(out_dir, output, manifest, workers):
         if not known:
             raise InvalidInputError(f"{results}: no record matches a pair of {manifest} (the results of another "
                                     "manifest?)")
-        wrong = [row["id"] for row in known if not same_inputs(by_id[row["id"]], row)]
+        wrong = [row["id"] for row in known if not same_inputs(by_id[row["id"]], row, missing_ok=True)]
         if wrong:
             raise InvalidInputError(f"{results}: {len(wrong)} record(s) were made from other images than "
                                     f"{manifest}'s rows: {some_ids(wrong)}")

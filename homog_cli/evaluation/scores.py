@@ -362,9 +362,11 @@ def evaluate_manifest(rows: list[dict], config: Config, *, estimators=("homog",)
     return Evaluation(scores, missing=missing, records=records)
 
 
-def same_inputs(rec: dict, row: dict) -> bool:
+def same_inputs(rec: dict, row: dict, *, missing_ok: bool = False) -> bool:
     """Whether a batch record was made from the manifest row's images: by size and SHA-256 when
-    the record carries them (``inputs``), else (records of homog before 0.2) by resolved path."""
+    the record carries them (``inputs``), else (records of homog before 0.2) by resolved path.
+    With ``missing_ok`` an image that no longer exists does not count against it (a report
+    shows it as missing)."""
     import os
 
     from ..io import file_digest
@@ -377,6 +379,8 @@ def same_inputs(rec: dict, row: dict) -> bool:
         try:
             size = os.stat(row[k]).st_size
         except OSError:
+            if missing_ok:
+                continue
             return False
         if want.get("size") != size or want.get("sha256") != file_digest(row[k]):
             return False

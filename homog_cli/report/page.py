@@ -12,6 +12,7 @@ import html
 import json
 import math
 import os
+import re
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -71,6 +72,7 @@ def _charts(data: ReportData) -> str:
         plt.close(fig)
         svg = buf.getvalue()
         svg = svg[svg.index("<svg"):]  # drop the XML prolog: inline SVG
+        svg = re.sub(r"<metadata>.*?</metadata>", "", svg, flags=re.S)  # RDF about the file, not the chart
         out.append(f'<figure role="img" aria-label="{name}">{svg}<figcaption>{html.escape(name)}</figcaption></figure>')
     return "".join(out)
 

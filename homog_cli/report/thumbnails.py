@@ -15,8 +15,6 @@ from ..errors import HomogError
 
 #: Long side of the table's thumbnails and of the picture a click opens, px.
 THUMB_SIDE, LARGE_SIDE = 256, 768
-#: Height of each input in a failed pair's side-by-side view, px (table, large).
-PAIR_HEIGHT, LARGE_PAIR_HEIGHT = 128, 384
 JPEG_QUALITY = 75
 
 
@@ -30,11 +28,14 @@ def _scaled(img: np.ndarray, side: int) -> tuple[np.ndarray, float]:
     return img, s
 
 
-def _side_by_side(a: np.ndarray, b: np.ndarray, height: int) -> np.ndarray:
+def _side_by_side(a: np.ndarray, b: np.ndarray, side: int) -> np.ndarray:
+    """a and b at one height, side by side, the whole at most ``side`` px wide and 3/4 of it high."""
     import cv2
 
     from ..features import to_bgr8
 
+    aspect = a.shape[1] / a.shape[0] + b.shape[1] / b.shape[0]  # width of the pair per unit of height
+    height = max(1, int(min(0.75 * side, (side - 6) / aspect)))
     parts = []
     for img in (to_bgr8(a), to_bgr8(b)):
         s = height / img.shape[0]
@@ -84,7 +85,7 @@ def draw_pictures(row: dict, max_pixels: int = 100_000_000) -> tuple[bytes | Non
     except HomogError as exc:
         return None, None, "missing", str(exc).splitlines()[0]
     if row.get("H") is None:
-        return (_jpeg(_side_by_side(a, b, PAIR_HEIGHT)), _jpeg(_side_by_side(a, b, LARGE_PAIR_HEIGHT)), "inputs",
+        return (_jpeg(_side_by_side(a, b, THUMB_SIDE)), _jpeg(_side_by_side(a, b, LARGE_SIDE)), "inputs",
                 "the two inputs (no H: the pair failed)")
     return (_jpeg(_overlay_small(a, b, row["H"], THUMB_SIDE)), _jpeg(_overlay_small(a, b, row["H"], LARGE_SIDE)),
             "overlay", "checkerboard of a warped into b by the recorded H")
