@@ -154,16 +154,20 @@ def overlay(image_a: np.ndarray, image_b: np.ndarray, H, *, mode: str = "checker
         raise InvalidInputError(f"overlay mode: expected one of {', '.join(OVERLAY_MODES)}, got {mode!r}")
     a, b = to_bgr8(image_a), to_bgr8(image_b)
     warped, mask = warp_image(a, H, (b.shape[1], b.shape[0]))
-    valid = mask > 0
-    out = b.copy()
     if mode == "blend":
+        valid = mask > 0
+        out = b.copy()
         out[valid] = ((warped[valid].astype(np.uint16) + b[valid]) // 2).astype(np.uint8)
-    else:
-        # The cells from one row and one column index (an outer sum), not a full index grid.
-        rows = np.arange(b.shape[0]) // tile
-        cols = np.arange(b.shape[1]) // tile
-        cells = ((rows[:, None] + cols[None, :]) % 2 == 0) & valid
-        np.copyto(out, warped, where=cells[..., None])
+        return out
+    import cv2
+
+    # The cells from one row and one column index (an outer sum), not a full index grid; the copy
+    # under the mask in OpenCV (which releases the GIL: the report draws pictures on threads).
+    rows = (np.arange(b.shape[0]) // tile) % 2
+    cols = (np.arange(b.shape[1]) // tile) % 2
+    cells = np.where((rows[:, None] ^ cols[None, :]) == 0, np.uint8(255), np.uint8(0))
+    out = b.copy()
+    cv2.copyTo(warped, cv2.bitwise_and(cells, mask), out)
     return out
 
 

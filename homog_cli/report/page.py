@@ -270,7 +270,11 @@ def write_report(data: ReportData, path, *, workers: int | None = None, max_pixe
             progress(r)
         return out
 
-    with ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1) as pool:
+    from .._workers import opencv_threads
+
+    # The threads are the parallelism: OpenCV's own threads inside each call would only contend
+    # (its count is restored after).
+    with opencv_threads(1), ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1) as pool:
         pictures = list(pool.map(one, rows))
     keep = {Path(p["thumb"]).name for p in pictures if p["thumb"]} | {Path(p["large"]).name for p in pictures
                                                                       if p["large"]}
