@@ -86,6 +86,16 @@ def _why_stale(rec: dict, prov: dict) -> str:
     return "another key"
 
 
+def _geo_reference(path):
+    """The RasterInfo of ``path`` when it is a georeferenced raster read through the geo extra."""
+    from .io import looks_geo, raster_info
+
+    if not looks_geo(path):
+        return None
+    info = raster_info(path)
+    return info if info.georeferenced else None
+
+
 def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, save_overlays: bool = False,
              key: str | None = None, prov: dict | None = None) -> dict:
     """Align one manifest row; never raises for a bad pair: the record says ``status: failed``."""
@@ -102,21 +112,33 @@ def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, s
     try:
         pc = config.pipeline
         la = load_image(row["a"], pc.max_pixels, ignore_orientation=pc.ignore_orientation)
-        lb = load_image(row["b"], pc.max_pixels, ignore_orientation=pc.ignore_orientation)
-        a, b = la.pixels, lb.pixels
-        rec["images"] = {"a": la.to_dict(), "b": lb.to_dict()}
-        pair = align_pair(a, b, config, rng=seed, label=f"pair {row['id']}")
-        d = pair.to_dict()
-        rec.update(status="ok" if pair.verdict != "failed" else "failed", H=d["H"], verdict=d["verdict"],
+        a = la.pixels
+        geo = _geo_reference(row["b"])
+        if geo is not None:
+            # A georeferenced reference: located, then registered by window (homog_cli.georef).
+            from .georef import align_to_reference, geo_result
+
+            g = align_to_reference(a, row["b"], config, rng=seed, label=f"pair {row['id']}")
+            pair, b = g.pair, None
+            rec["images"] = {"a": la.to_dict(), "b": geo.to_dict()}
+            rec["geo"] = g.to_dict()
+            d = geo_result(pair.to_dict(), g)
+        else:
+            lb = load_image(row["b"], pc.max_pixels, ignore_orientation=pc.ignore_orientation)
+            b = lb.pixels
+            rec["images"] = {"a": la.to_dict(), "b": lb.to_dict()}
+            pair = align_pair(a, b, config, rng=seed, label=f"pair {row['id']}")
+            d = pair.to_dict()
+        rec.update(status="ok" if d["verdict"] != "failed" else "failed", H=d["H"], verdict=d["verdict"],
                    attempts=d["attempts"],
                    reasons=d["reasons"], n_features_a=d["n_features_a"], n_features_b=d["n_features_b"],
                    n_matches=d["n_matches"], n_inliers=d["n_inliers"], corner_uncertainty=d["corner_uncertainty"],
                    detector=d["detector"], work_scale=d["work_scale"], timings=d["timings"], size_a=d["size_a"],
                    size_b=d["size_b"], error_bound_px=d["error_bound_px"],
                    overlap_error_bound_px=d["overlap_error_bound_px"], photometric=d["photometric"])
-        if pair.verdict == "failed":
-            rec["error"] = pair.failure("a", "b")
-        if save_overlays and out_dir is not None and pair.verdict != "failed":
+        if d["verdict"] == "failed":
+            rec["error"] = d.get("error") or pair.failure("a", "b")
+        if save_overlays and out_dir is not None and d["verdict"] != "failed" and b is not None:
             from .compose import overlay
 
             folder = make_dir(Path(out_dir) / "overlays")

@@ -14,7 +14,7 @@ PACKAGE = ROOT / "homog_cli"
 #: The layers, top to bottom (a package counts as one layer): what each holds, and whom it may import:
 #: only layers below it. The README's "Architecture" block lists the same names in the same order.
 LAYERS = [
-    "cli", "report", "evaluation", "batch", "mosaic", "pipeline", "compose", "quality", "bounds", "features", "robust",
+    "cli", "report", "evaluation", "batch", "mosaic", "georef", "pipeline", "compose", "quality", "bounds", "features", "robust",
     "solvers",
     "_kernels", "synthetic", "io", "_workers", "geometry", "config", "errors", "homog_cli",
 ]

@@ -49,23 +49,47 @@ def _summary_pair(pair) -> str:
               help="PNG of B with A warped into it.")
 @overlay_mode_option
 @click.option("--warped", type=click.Path(dir_okay=False), default=None, help="A warped into B's frame.")
+@click.option("--gcps", "gcps_path", type=click.Path(dir_okay=False), default=None,
+              help="With a georeferenced IMAGE_B: ground control points of IMAGE_A, .points (QGIS's "
+                   "georeferencer) or .txt (gdal_translate -gcp options). Needs homog[geo].")
+@click.option("--bands", default=None, metavar="R[,G,B]",
+              help="With a georeferenced IMAGE_B: the band (or three bands) registration renders, 1-based.")
 @fail_on_option
 def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_draw, overlay_path, overlay_mode,
-             warped, fail_on):
+             warped, gcps_path, bands, fail_on):
     """Estimate the homography mapping IMAGE_A to IMAGE_B.
 
     Exit 0 when H was found with verdict ok or suspect (1 for suspect with --fail-on suspect),
     1 when estimation failed, 2 for unreadable input or bad usage. A suspect result writes one
     line on stderr saying why.
     """
-    from ..errors import EstimationError
+    from ..errors import EstimationError, InvalidInputError
     from ..io import check_result_path, load_images, write_image
     from ..pipeline import align_pair
 
-    _check_outputs(output, draw_matches, overlay_path, warped, inputs=(image_a, image_b))
+    _check_outputs(output, draw_matches, overlay_path, warped, gcps_path, inputs=(image_a, image_b))
     check_result_path(output)
-    la, lb = load_images([image_a, image_b], cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
-    a, b = la.pixels, lb.pixels
+    geo = _georeferenced(image_b, gcps_path, bands)
+    if geo is not None:
+        if draw_matches or overlay_path or warped:
+            raise InvalidInputError(f"{image_b}: a georeferenced reference is not read whole; --overlay, --warped and "
+                                    "--draw-matches do not apply (homog warp IMAGE_A --H RESULT --ref "
+                                    f"{image_b} -o OUT.tif writes the photo in its grid)")
+        return _estimate_geo(image_a, image_b, geo, cfg, seed, as_json, output, gcps_path, bands, fail_on)
+    from ..io import looks_geo
+
+    if looks_geo(image_b):
+        # A raster without a CRS, read through GDAL (16-bit, multiband: what OpenCV may not decode),
+        # rendered to 8 bits, and aligned as pixels.
+        from ..io import load_image, raster_info, render
+
+        la = load_image(image_a, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
+        lb = raster_info(image_b)
+        a, b = la.pixels, render(image_b, max_pixels=cfg.pipeline.max_pixels)
+    else:
+        la, lb = load_images([image_a, image_b], cfg.pipeline.max_pixels,
+                             ignore_orientation=cfg.pipeline.ignore_orientation)
+        a, b = la.pixels, lb.pixels
     try:
         pair = align_pair(a, b, cfg, rng=seed)
     except EstimationError as exc:
@@ -107,3 +131,77 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
     if not write_or_print_json(d, output, as_json):
         say(_summary_pair(pair), essential=None if output else format_H(pair.H))
     raise_if_fails(pair.quality, fail_on)
+
+
+def _parse_bands(text):
+    from ..errors import InvalidInputError
+
+    try:
+        out = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        out = ()
+    if len(out) not in (1, 3) or min(out) < 1:
+        raise InvalidInputError(f"--bands: expected one band or three, 1-based, such as 1 or 4,3,2; got {text!r}")
+    return out
+
+
+def _georeferenced(image_b, gcps_path, bands):
+    """IMAGE_B's RasterInfo when it is a georeferenced raster read through the geo extra; the
+    flags that need one refused otherwise (one line each)."""
+    from ..errors import InvalidInputError
+    from ..io import geo_available, looks_geo, raster_info
+
+    info = raster_info(image_b) if looks_geo(image_b) else None
+    if info is not None and not info.georeferenced:
+        log.warning("%s: has no CRS (a plain TIFF): aligned as pixels", image_b)
+        info = None
+    if info is None and (gcps_path or bands):
+        flag = "--gcps" if gcps_path else "--bands"
+        if not geo_available():
+            raise InvalidInputError(f"{flag} needs homog[geo]: pip install 'homog[geo]'")
+        raise InvalidInputError(f"{flag}: IMAGE_B {image_b} is not a georeferenced raster (a GeoTIFF with a CRS)")
+    return info
+
+
+def _estimate_geo(image_a, image_b, info, cfg, seed, as_json, output, gcps_path, bands, fail_on):
+    """``homog estimate PHOTO REF.tif``: H onto the reference's pixels, and its CRS."""
+    from ..errors import EstimationError, InvalidInputError
+    from ..georef import align_to_reference, geo_result
+    from ..io import atomic_write_text, gcp_text, load_image, looks_geo, raster_info, render
+
+    band_list = _parse_bands(bands) if bands else None
+    if looks_geo(image_a):
+        ia = raster_info(image_a)
+        if ia.georeferenced and ia.crs != info.crs and (ia.epsg is None or ia.epsg != info.epsg):
+            raise InvalidInputError(f"{image_a} and {image_b}: different CRSs (EPSG {ia.epsg} and {info.epsg}); "
+                                    "reproject one first (gdalwarp -t_srs)")
+        photo, images_a = render(image_a, max_pixels=cfg.pipeline.max_pixels), ia.to_dict()
+    else:
+        la = load_image(image_a, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
+        photo, images_a = la.pixels, la.to_dict()
+    g = align_to_reference(photo, image_b, cfg, rng=seed, bands=band_list)
+    d = geo_result(g.pair.to_dict(), g)
+    d.update(image_a=image_a, image_b=image_b, images={"a": images_a, "b": info.to_dict()})
+    if d["verdict"] == "failed":
+        json_out = output if output == "-" or (output or "").lower().endswith(".json") else None
+        write_or_print_json(d, json_out, as_json)
+        raise EstimationError(d.get("error") or g.pair.failure(image_a, image_b))
+    if gcps_path:
+        from pathlib import Path
+
+        fmt = "points" if Path(gcps_path).suffix.lower() == ".points" else "gdal"
+        atomic_write_text(gcps_path, gcp_text(g.gcps(), fmt, info.crs))
+        log.info("wrote %d ground control points to %s", len(g.gcps()), gcps_path)
+    report_verdict(g.pair.quality, output, fail_on)
+    if not write_or_print_json(d, output, as_json):
+        b, ob = g.bounds_ground()
+        corners = "\n".join(f"  {x:.3f}, {y:.3f}" for x, y in d["geo"]["corners_crs"])
+        say(f"{format_H(g.H)}  # maps a to the reference's pixels\n"
+            f"verdict: {d['verdict']}\n"
+            f"reference: {info.width}x{info.height} px, {info.count} band(s) {info.dtype}, EPSG {info.epsg}, "
+            f"{info.ground_per_px:g} per px; registered on {d['geo']['window']} at scale {g.scale:.3g}\n"
+            f"corners of a in the CRS:\n{corners}\n"
+            + (f"error bound: {b:.3f} at the corners, {ob:.3f} over the overlap (95%, ground units)"
+               if b is not None else "error bound: n/a"),
+            essential=None if output else format_H(g.H))
+    raise_if_fails(g.pair.quality, fail_on)

@@ -71,10 +71,13 @@ def parse_violations(distortion: str | None, relief: str | None):
 @click.option("--first", default=0, show_default=True, type=int,
               help="Number (and seed) of the first pair: to add pairs to a suite.")
 @click.option("--append", is_flag=True, help="Add the pairs to OUT/manifest.csv instead of writing it anew.")
+@click.option("--geo", is_flag=True,
+              help="A georeferenced reference (OUT/reference.tif: 16-bit, 3 bands, UTM 33N, 0.5 m) and COUNT "
+                   "oblique photos of it with their truth (needs homog[geo]).")
 @handle_errors
 def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: int, grey: bool,
           views: int, grid: str | None, overlap: float, distortion: str | None, relief: str | None,
-          first: int, append: bool) -> None:
+          first: int, append: bool, geo: bool) -> None:
     """Render synthetic pairs of a textured plane with their ground-truth H.
 
     Writes OUT/ID/a.png, OUT/ID/b.png, OUT/ID/truth.json per pair and OUT/manifest.csv
@@ -102,6 +105,20 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
         if not 32 <= v <= 8192:
             raise InvalidInputError(f"{name}: expected an integer from 32 to 8192, got {v}")
     layout = parse_grid(grid) if grid is not None else (1, views)
+    if geo:
+        from ..io import _rasterio_or_refuse
+
+        if layout_views or ranges is not None or append or first:
+            raise InvalidInputError("--geo: photos of one reference; --views, --grid, --distortion, --relief, "
+                                    "--append and --first do not apply")
+        _rasterio_or_refuse("--geo")
+        from ..synthetic.suites import write_geo_suite
+
+        out = check_output_dir(out_dir)
+        rows = write_geo_suite(out, count, seed, width, height)
+        write_manifest(out / "manifest.csv", rows)
+        say(f"wrote a reference and {len(rows)} photo(s) of it to {out} (manifest {out / 'manifest.csv'})")
+        return
     if layout_views:
         from ..synthetic import MAX_GRID_VIEWS
 

@@ -35,6 +35,8 @@ def warp(image, h_path, output, ref, size, inverse, interpolation, cfg):
 
     The output has an alpha channel marking valid pixels when its format has one (PNG, TIFF, WebP).
     """
+    from pathlib import Path
+
     import numpy as np
 
     from ..errors import InvalidInputError
@@ -47,6 +49,12 @@ def warp(image, h_path, output, ref, size, inverse, interpolation, cfg):
     H = read_homography(h_path)
     if inverse:
         H = np.linalg.inv(H)
+    if ref and Path(output).suffix.lower() in (".tif", ".tiff"):
+        from ..io import looks_geo, raster_info
+
+        info = raster_info(ref) if looks_geo(ref) else None
+        if info is not None and info.georeferenced:
+            return _warp_geo(image, H, info, output, cfg)
     max_pixels, ignore_orientation = cfg.pipeline.max_pixels, cfg.pipeline.ignore_orientation
     img = read_image(image, max_pixels, ignore_orientation=ignore_orientation)
     out_size = _parse_size(size) if size else None
@@ -58,3 +66,26 @@ def warp(image, h_path, output, ref, size, inverse, interpolation, cfg):
     log.info("wrote %s (%dx%d); H into the output: %s", output, rgba.shape[1], rgba.shape[0], H_out.tolist())
     if output != "-":  # stdout holds the image
         say(f"wrote {output} ({rgba.shape[1]}x{rgba.shape[0]})")
+
+
+def _warp_geo(image, H, info, output, cfg):
+    """``homog warp PHOTO --H H --ref REF.tif -o OUT.tif``: a Cloud-Optimized GeoTIFF in the
+    reference's CRS and grid, the photo's bands and dtype kept, written block by block."""
+    import numpy as np
+
+    from ..georef import warp_to_reference
+    from ..io import load_image, looks_geo, raster_info, read_bands
+
+    if looks_geo(image) and raster_info(image).georeferenced:
+        bands = read_bands(image)
+    else:
+        pixels = load_image(image, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation).pixels
+        if pixels.ndim == 2:
+            bands = pixels[None]
+        else:  # OpenCV's BGR(A) -> the R, G, B(, A) band order of a GeoTIFF
+            order = [2, 1, 0] + ([3] if pixels.shape[2] == 4 else [])
+            bands = np.moveaxis(pixels[..., order], -1, 0)
+    done = warp_to_reference(np.ascontiguousarray(bands), H, info, output, max_pixels=cfg.pipeline.max_pixels)
+    log.info("wrote %s: %d blocks of the reference's grid (window %s)", output, done["blocks"], done["window"])
+    say(f"wrote {output} ({info.width}x{info.height}, EPSG {info.epsg}, {bands.shape[0]} band(s) "
+        f"{bands.dtype} + alpha; {done['blocks']} block(s) written)")

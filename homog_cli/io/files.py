@@ -83,6 +83,13 @@ def atomic_write_bytes(path, data: bytes) -> Path:
     return path
 
 
+def default_mode(path) -> None:
+    """Give a file made by ``mkstemp`` (0600) the mode a plain ``open()`` would (umask applies)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
+
+
 def atomic_write_text(path, text: str) -> Path:
     """:func:`atomic_write_bytes` for UTF-8 text."""
     return atomic_write_bytes(path, text.encode("utf-8"))

@@ -7,7 +7,34 @@ from pathlib import Path
 
 from ..io import SUITE_PNG_COMPRESSION, make_dir, write_image, write_json
 
-__all__ = ["write_synthetic_pair", "write_synthetic_views"]
+__all__ = ["write_synthetic_pair", "write_synthetic_views", "write_geo_suite"]
+
+
+def write_geo_suite(out_dir, count: int, seed: int = 0, width: int = 640, height: int = 480) -> list[dict]:
+    """Write a georeferenced reference ``out_dir/reference.tif`` (:mod:`homog_cli.synthetic.geo`)
+    and ``count`` photos of it, ``geo-{k:04d}.png`` with ``geo-{k:04d}.json`` (truth: H photo ->
+    reference pixels, and the grid); returns the manifest rows (``a`` = the photo, ``b`` = the
+    reference). Needs the geo extra.
+
+    Raises
+    ------
+    InvalidInputError
+        The geo extra missing, a folder or file that cannot be written.
+    """
+    from ..io import write_geotiff
+    from .geo import GEO_EPSG, geo_transform, geo_truth, render_geo_photo, render_geo_reference
+
+    folder = make_dir(Path(out_dir))
+    reference = render_geo_reference(seed)
+    write_geotiff(folder / "reference.tif", reference, f"EPSG:{GEO_EPSG}", geo_transform())
+    rows = []
+    for k in range(count):
+        photo, H = render_geo_photo(reference, k, seed, width, height)
+        name = f"geo-{k:04d}"
+        write_image(folder / f"{name}.png", photo, SUITE_PNG_COMPRESSION)
+        write_json(folder / f"{name}.json", geo_truth(H, "reference.tif"))
+        rows.append({"id": name, "a": f"{name}.png", "b": "reference.tif", "truth": f"{name}.json"})
+    return rows
 
 
 def write_synthetic_pair(out_dir, pair_id: str, scene) -> dict:

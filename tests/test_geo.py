@@ -1,0 +1,181 @@
+"""Georeferenced alignment (issue 27, the ``geo`` extra): synthetic references with a CRS, a photo
+registered onto one (whole, and by window for a large one), outputs in its CRS, ground control
+points, the warp into its grid as a Cloud-Optimized GeoTIFF, bad input, and life without the extra.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from homog_cli.cli import main
+from homog_cli.geometry import apply_homography, corner_error
+
+rasterio = pytest.importorskip("rasterio", reason="the geo extra (rasterio) is not installed: pip install '.[geo]'")
+
+
+@pytest.fixture(scope="module")
+def geo_suite(tmp_path_factory):
+    out = tmp_path_factory.mktemp("geo") / "suite"
+    res = CliRunner().invoke(main, ["synth", "--geo", "--count", "3", "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    return out
+
+
+def _truth(suite, k):
+    return np.array(json.loads((suite / f"geo-{k:04d}.json").read_text())["H"])
+
+
+def test_synth_geo_writes_a_georeferenced_reference(geo_suite):
+    with rasterio.open(geo_suite / "reference.tif") as ds:
+        assert ds.crs.to_epsg() == 32633 and ds.count == 3 and ds.dtypes[0] == "uint16"
+        assert tuple(ds.transform)[:6] == (0.5, 0.0, 500000.0, 0.0, -0.5, 5300000.0)
+    truth = json.loads((geo_suite / "geo-0000.json").read_text())
+    assert truth["geo"]["epsg"] == 32633 and truth["geo"]["ground_per_px"] == 0.5
+
+
+def test_estimate_onto_a_reference_gives_h_and_the_crs(geo_suite, tmp_path):
+    res = CliRunner().invoke(main, ["estimate", str(geo_suite / "geo-0000.png"), str(geo_suite / "reference.tif"),
+                                    "--json", "--gcps", str(tmp_path / "g.points")])
+    assert res.exit_code == 0, res.output
+    d = json.loads(res.stdout)
+    H, H_true = np.array(d["H"]), _truth(geo_suite, 0)
+    assert corner_error(H, H_true, 640, 480) < 0.05  # px of the reference; measured 0.011
+    g = d["geo"]
+    # The CRS mapping is the geotransform (pixel corners) after H: check one corner by hand.
+    a, b, c, dd, e, f = g["reference"]["transform"]
+    x, y = apply_homography(H_true, np.array([[-0.5, -0.5]]))[0]
+    X, Y = c + a * (x + 0.5) + b * (y + 0.5), f + dd * (x + 0.5) + e * (y + 0.5)
+    assert np.allclose(g["corners_crs"][0], [X, Y], atol=0.05)  # m; measured 0.006
+    assert g["error_bound_ground"] == pytest.approx(d["error_bound_px"] * 0.5)
+    # QGIS's georeferencer format: map coordinates of photo pixels (rows negative).
+    lines = (tmp_path / "g.points").read_text().splitlines()
+    assert lines[0].startswith("#CRS: ") and lines[1].startswith("mapX,mapY,sourceX,sourceY")
+    pts = np.array([[float(v) for v in line.split(",")[:4]] for line in lines[2:]])
+    assert len(pts) == 25
+    truth_xy = apply_homography(H_true, np.column_stack([pts[:, 2] - 0.5, -pts[:, 3] - 0.5]))
+    ground = np.column_stack([c + a * (truth_xy[:, 0] + 0.5), f + e * (truth_xy[:, 1] + 0.5)])
+    assert np.abs(ground - pts[:, :2]).max() < 0.1  # m
+
+
+def test_a_large_reference_is_read_by_window(geo_suite, monkeypatch):
+    # Make the 1536 x 1536 reference "large": located on a decimated whole, then read by window.
+    from homog_cli import georef
+    from homog_cli.io import read_image
+
+    monkeypatch.setattr(georef, "REF_WORK_PIXELS", 600_000)
+    monkeypatch.setattr(georef, "COARSE_PIXELS", 300_000)
+    errors = []
+    for k in range(3):
+        g = georef.align_to_reference(read_image(geo_suite / f"geo-{k:04d}.png"), geo_suite / "reference.tif", rng=0)
+        assert g.coarse is not None and g.window[2] * g.window[3] < 1536 * 1536
+        errors.append(corner_error(g.H, _truth(geo_suite, k), 640, 480))
+    assert max(errors) < 0.05, errors  # px of the full-resolution reference; measured 0.005-0.015
+
+
+def test_warp_into_the_reference_grid_as_a_cog(geo_suite, tmp_path):
+    h = tmp_path / "H.json"
+    assert CliRunner().invoke(main, ["estimate", str(geo_suite / "geo-0001.png"), str(geo_suite / "reference.tif"),
+                                     "-o", str(h)]).exit_code == 0
+    out = tmp_path / "out.tif"
+    res = CliRunner().invoke(main, ["warp", str(geo_suite / "geo-0001.png"), "--H", str(h), "--ref",
+                                    str(geo_suite / "reference.tif"), "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    with rasterio.open(out) as ds, rasterio.open(geo_suite / "reference.tif") as ref:
+        assert ds.crs == ref.crs and ds.transform == ref.transform and ds.shape == ref.shape
+        assert ds.tags(ns="IMAGE_STRUCTURE").get("LAYOUT") == "COG" and ds.overviews(1)
+        assert ds.profile["tiled"] and ds.count == 2  # grey photo + alpha
+        warped, alpha = ds.read(1).astype(float), ds.read(2) > 0
+        r = ref.read(1).astype(float)
+    m = alpha & (warped > 15) & (warped < 240)
+    assert m.sum() > 50_000 and np.corrcoef(warped[m], r[m])[0, 1] > 0.98  # measured 0.994
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["H.json", "out.tif"]  # no temporary left
+
+
+def test_a_georeferenced_uint16_photo_keeps_its_bands_and_dtype(geo_suite, tmp_path):
+    from homog_cli.io import write_geotiff
+
+    with rasterio.open(geo_suite / "reference.tif") as ref:
+        crop = ref.read(window=((400, 900), (300, 900)))
+        crs = ref.crs.to_wkt()
+    photo = tmp_path / "photo.tif"
+    write_geotiff(photo, crop, crs, (0.5, 0.0, 500150.0, 0.0, -0.5, 5299800.0))
+    H = np.array([[1.0, 0, 300], [0, 1, 400], [0, 0, 1]])
+    np.savetxt(tmp_path / "H.txt", H)
+    out = tmp_path / "w.tif"
+    res = CliRunner().invoke(main, ["warp", str(photo), "--H", str(tmp_path / "H.txt"), "--ref",
+                                    str(geo_suite / "reference.tif"), "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    with rasterio.open(out) as ds:
+        assert ds.count == 4 and ds.dtypes[0] == "uint16"
+        back = ds.read(window=((400, 900), (300, 900)))
+    assert np.array_equal(back[:3, 1:-1, 1:-1], crop[:, 1:-1, 1:-1])  # a shift by whole pixels: exact
+    assert back[3].max() == 65535
+
+
+def test_bad_references(geo_suite, tmp_path):
+    from homog_cli.errors import InvalidInputError
+    from homog_cli.io import render, write_geotiff
+
+    photo = str(geo_suite / "geo-0000.png")
+    # No CRS: aligned as pixels, with a note.
+    with rasterio.open(geo_suite / "reference.tif") as ref:
+        data = ref.read()
+    plain = tmp_path / "plain.tif"
+    with rasterio.open(plain, "w", driver="GTiff", width=data.shape[2], height=data.shape[1], count=3,
+                       dtype="uint16") as ds:
+        ds.write(data)
+    res = CliRunner().invoke(main, ["estimate", photo, str(plain), "--json", "--no-escalate"])
+    assert "has no CRS (a plain TIFF): aligned as pixels" in res.stderr and "geo" not in json.loads(res.stdout)
+    # Another CRS for a georeferenced photo: refused.
+    other = tmp_path / "other.tif"
+    write_geotiff(other, data[:, :400, :400], "EPSG:4326", (0.001, 0, 15.0, 0, -0.001, 47.8))
+    res = CliRunner().invoke(main, ["estimate", str(other), str(geo_suite / "reference.tif")])
+    assert res.exit_code == 2 and "different CRSs" in res.stderr
+    # A photo of somewhere else: failed, with one line.
+    rng = np.random.default_rng(3)
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "elsewhere.png"), rng.integers(0, 255, (480, 640), dtype=np.uint8))
+    res = CliRunner().invoke(main, ["estimate", str(tmp_path / "elsewhere.png"), str(geo_suite / "reference.tif"),
+                                    "-o", str(tmp_path / "r.txt")])
+    assert res.exit_code == 1 and not (tmp_path / "r.txt").exists(), res.output
+    # Nodata only.
+    empty = tmp_path / "empty.tif"
+    write_geotiff(empty, np.zeros((1, 64, 64), np.uint16), "EPSG:32633", (0.5, 0, 5e5, 0, -0.5, 5.3e6), nodata=0)
+    with pytest.raises(InvalidInputError, match="nodata only"):
+        render(empty)
+    # A footprint outside the grid: no output at all.
+    np.savetxt(tmp_path / "far.txt", np.array([[1.0, 0, 5000.0], [0, 1, 5000.0], [0, 0, 1]]))
+    res = CliRunner().invoke(main, ["warp", photo, "--H", str(tmp_path / "far.txt"), "--ref",
+                                    str(geo_suite / "reference.tif"), "-o", str(tmp_path / "far.tif")])
+    assert res.exit_code == 1 and "outside the reference" in res.stderr
+    assert not list(tmp_path.glob("*far.tif*"))
+
+
+def test_batch_and_eval_of_a_georeferenced_suite(geo_suite, tmp_path):
+    res = CliRunner().invoke(main, ["eval", str(geo_suite / "manifest.csv"), "--json", "--no-escalate"])
+    assert res.exit_code == 0, res.output
+    d = json.loads(res.stdout)
+    errs = [p["error"] for p in d["pairs"]["homog"]]
+    assert max(errs) < 0.05, errs  # px of the reference; measured 0.005-0.011
+
+
+def test_without_the_extra_every_geo_feature_says_so(geo_suite, tmp_path):
+    # rasterio hidden: GeoTIFFs read as pictures, and each geo feature refused in one line.
+    code = ("import sys; sys.modules['rasterio'] = None; from homog_cli.cli import run; "
+            "sys.argv = ['homog'] + sys.argv[1:]; run()")
+    for args, text in ((["synth", "--geo", "-o", str(tmp_path / "s")], "--geo needs homog[geo]"),
+                       (["estimate", str(geo_suite / "geo-0000.png"), str(geo_suite / "reference.tif"), "--gcps",
+                         str(tmp_path / "g.points")], "--gcps needs homog[geo]")):
+        r = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and text in r.stderr, r.stderr
+    pyproject = (Path(__file__).resolve().parents[1] / "pyproject.toml").read_text()
+    deps = pyproject.split("dependencies = [", 1)[1].split("]", 1)[0]
+    assert "rasterio" not in deps  # pip install . does not pull it
