@@ -64,14 +64,20 @@ def test_ctrl_c_leaves_complete_lines_and_resume_finishes(tmp_path):
 
 
 def _disk_fills_after_one_line(monkeypatch):
-    """The second fsync fails as a full disk would (ENOSPC)."""
+    """The second fsync of the results file fails as a full disk would (ENOSPC); other files (the
+    batch's batch.json) are written before it."""
     calls = {"n": 0}
     real_fsync = os.fsync
 
     def fsync(fd):
-        calls["n"] += 1
-        if calls["n"] >= 2:
-            raise OSError(28, "No space left on device")
+        try:
+            name = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:
+            name = ""
+        if name.endswith("results.ndjson"):
+            calls["n"] += 1
+            if calls["n"] >= 2:
+                raise OSError(28, "No space left on device")
         return real_fsync(fd)
 
     monkeypatch.setattr(os, "fsync", fsync)
