@@ -119,6 +119,7 @@ def test_a_georeferenced_uint16_photo_keeps_its_bands_and_dtype(geo_suite, tmp_p
     assert back[3].max() == 65535
 
 
+@pytest.mark.filterwarnings("ignore::rasterio.errors.NotGeoreferencedWarning")  # the test's own plain TIFF
 def test_bad_references(geo_suite, tmp_path):
     from homog_cli.errors import InvalidInputError
     from homog_cli.io import render, write_geotiff
@@ -132,7 +133,8 @@ def test_bad_references(geo_suite, tmp_path):
                        dtype="uint16") as ds:
         ds.write(data)
     res = CliRunner().invoke(main, ["estimate", photo, str(plain), "--json", "--no-escalate"])
-    assert "has no CRS (a plain TIFF): aligned as pixels" in res.stderr and "geo" not in json.loads(res.stdout)
+    assert "has no CRS (a plain TIFF): read through GDAL and aligned as pixels" in res.stderr, res.output
+    assert "geo" not in json.loads(res.stdout)
     # Another CRS for a georeferenced photo: refused.
     other = tmp_path / "other.tif"
     write_geotiff(other, data[:, :400, :400], "EPSG:4326", (0.001, 0, 15.0, 0, -0.001, 47.8))

@@ -51,7 +51,7 @@ def _summary_pair(pair) -> str:
 @click.option("--warped", type=click.Path(dir_okay=False), default=None, help="A warped into B's frame.")
 @click.option("--gcps", "gcps_path", type=click.Path(dir_okay=False), default=None,
               help="With a georeferenced IMAGE_B: ground control points of IMAGE_A, .points (QGIS's "
-                   "georeferencer) or .txt (gdal_translate -gcp options). Needs homog[geo].")
+                   "georeferencer) or .txt (gdal_translate -gcp options). Needs the geo extra.")
 @click.option("--bands", default=None, metavar="R[,G,B]",
               help="With a georeferenced IMAGE_B: the band (or three bands) registration renders, 1-based.")
 @fail_on_option
@@ -76,20 +76,23 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
                                     "--draw-matches do not apply (homog warp IMAGE_A --H RESULT --ref "
                                     f"{image_b} -o OUT.tif writes the photo in its grid)")
         return _estimate_geo(image_a, image_b, geo, cfg, seed, as_json, output, gcps_path, bands, fail_on)
-    from ..io import looks_geo
+    from ..io import load_image, looks_geo
 
-    if looks_geo(image_b):
-        # A raster without a CRS, read through GDAL (16-bit, multiband: what OpenCV may not decode),
-        # rendered to 8 bits, and aligned as pixels.
-        from ..io import load_image, raster_info, render
+    try:
+        la, lb = load_images([image_a, image_b], cfg.pipeline.max_pixels,
+                             ignore_orientation=cfg.pipeline.ignore_orientation)
+        a, b = la.pixels, lb.pixels
+    except InvalidInputError:
+        if not looks_geo(image_b):
+            raise
+        # A raster without a CRS that the picture decoders refuse (16-bit multiband, a GDAL-only
+        # layout): read through GDAL, rendered to 8 bits, and aligned as pixels.
+        from ..io import raster_info, render
 
         la = load_image(image_a, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
         lb = raster_info(image_b)
         a, b = la.pixels, render(image_b, max_pixels=cfg.pipeline.max_pixels)
-    else:
-        la, lb = load_images([image_a, image_b], cfg.pipeline.max_pixels,
-                             ignore_orientation=cfg.pipeline.ignore_orientation)
-        a, b = la.pixels, lb.pixels
+        log.warning("%s: has no CRS (a plain TIFF): read through GDAL and aligned as pixels", image_b)
     try:
         pair = align_pair(a, b, cfg, rng=seed)
     except EstimationError as exc:
@@ -153,7 +156,7 @@ def _georeferenced(image_b, gcps_path, bands):
 
     info = raster_info(image_b) if looks_geo(image_b) else None
     if info is not None and not info.georeferenced:
-        log.warning("%s: has no CRS (a plain TIFF): aligned as pixels", image_b)
+        log.info("%s: has no CRS (a plain TIFF): aligned as pixels", image_b)
         info = None
     if info is None and (gcps_path or bands):
         flag = "--gcps" if gcps_path else "--bands"

@@ -73,7 +73,7 @@ def parse_violations(distortion: str | None, relief: str | None):
 @click.option("--append", is_flag=True, help="Add the pairs to OUT/manifest.csv instead of writing it anew.")
 @click.option("--geo", is_flag=True,
               help="A georeferenced reference (OUT/reference.tif: 16-bit, 3 bands, UTM 33N, 0.5 m) and COUNT "
-                   "oblique photos of it with their truth (needs homog[geo]).")
+                   "oblique photos of it with their truth (needs the geo extra).")
 @handle_errors
 def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: int, grey: bool,
           views: int, grid: str | None, overlap: float, distortion: str | None, relief: str | None,
