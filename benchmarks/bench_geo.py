@@ -27,6 +27,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse
+import contextlib
 import json
 import subprocess
 import sys
@@ -64,8 +65,14 @@ PEER = textwrap.dedent('''
     corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
     out = {"ransac": cv2.perspectiveTransform(corners[None].astype(np.float64), H)[0].tolist()}
     # OpenCV's keypoints sit at pixel centres = integers, as homog's; GDAL's pixel/line at corners.
+    # SIFT repeats a keypoint at one place with two orientations, and two photo points may match one
+    # reference point: a thin-plate spline through two GCPs at one place is singular.
+    s_in, d_in = src[inl], dst[inl]
+    for side in (0, 1):  # one GCP per photo point and per reference point
+        _, first = np.unique(np.round((s_in, d_in)[side], 2), axis=0, return_index=True)
+        s_in, d_in = s_in[np.sort(first)], d_in[np.sort(first)]
     gcps = [GroundControlPoint(row=float(y + 0.5), col=float(x + 0.5), x=X, y=Y)
-            for (x, y), (X, Y) in zip(src[inl], [T * (float(u + 0.5), float(v + 0.5)) for u, v in dst[inl]])]
+            for (x, y), (X, Y) in zip(s_in, [T * (float(u + 0.5), float(v + 0.5)) for u, v in d_in])]
     for name, tps in (("gcp order 1", False), ("gcp tps", True)):
         with GCPTransformer(gcps, tps=tps) as t:
             xs, ys = t.xy(corners[:, 1] + 0.5, corners[:, 0] + 0.5, offset="ul")
@@ -137,7 +144,19 @@ def _to_px(d: dict):
 
 
 def large(size: int = 20000) -> None:
-    import cv2
+    homog = [sys.executable, "-m", "homog_cli.cli"]
+    keep = os.environ.get("HOMOG_BENCH_DIR")  # a folder to keep (and reuse) the 2.9 GB reference in
+    with (contextlib.nullcontext(keep) if keep else tempfile.TemporaryDirectory()) as tmp:
+        tmp = Path(tmp)
+        tmp.mkdir(parents=True, exist_ok=True)
+        ref = tmp / "reference.tif"
+        tile = 4000
+        if not ref.exists():
+            _build_reference(ref, size, tile)
+        _large_run(tmp, ref, homog)
+
+
+def _build_reference(ref, size, tile):
     import rasterio
     from rasterio.enums import Resampling
     from rasterio.windows import Window
@@ -146,72 +165,74 @@ def large(size: int = 20000) -> None:
     from homog_cli.synthetic.geo import geo_transform
     from homog_cli.synthetic.scenes import scene_seed
 
-    homog = [sys.executable, "-m", "homog_cli.cli"]
-    with tempfile.TemporaryDirectory(dir=os.environ.get("HOMOG_BENCH_TMP")) as tmp:
-        tmp = Path(tmp)
-        ref = tmp / "reference.tif"
-        tile = 4000
-        profile = dict(driver="GTiff", width=size, height=size, count=4, dtype="uint16", crs="EPSG:32633",
-                       transform=rasterio.transform.Affine(*geo_transform()[:6]), tiled=True, blockxsize=512,
-                       blockysize=512, compress="deflate", BIGTIFF="YES")
-        with rasterio.open(ref, "w", **profile) as ds:
-            for r in range(0, size, tile):
-                for c in range(0, size, tile):
-                    tex = procedural_texture(tile, tile, scene_seed(11, r * 7 + c)).astype(np.uint16) * 257
-                    nir = tex.mean(axis=2).astype(np.uint16)
-                    ds.write(np.stack([tex[..., 2], tex[..., 1], tex[..., 0], nir]), window=Window(c, r, tile, tile))
-            ds.build_overviews([2, 4, 8, 16, 32], Resampling.average)
-        print(f"reference: {size}x{size}, 4 bands uint16, {ref.stat().st_size / 1e9:.2f} GB on disk")
-        # The photo: an oblique 4000x3000 view of a 3700 x 2900 px area, rendered from that window.
-        W, Hh = 4000, 3000
-        x0, y0 = 9000, 11000
-        quad = np.array([[x0, y0], [x0 + 3700, y0 + 200], [x0 + 3500, y0 + 2900], [x0 + 150, y0 + 2700]], np.float64)
-        corners = np.array([[-0.5, -0.5], [W - 0.5, -0.5], [W - 0.5, Hh - 0.5], [-0.5, Hh - 0.5]])
-        win = (int(quad[:, 0].min()) - 8, int(quad[:, 1].min()) - 8, 3800, 3000)
-        with rasterio.open(ref) as ds:
-            rgb = ds.read([1, 2, 3], window=Window(*win))
-        local = quad - np.array(win[:2])
-        H_tv = cv2.getPerspectiveTransform(local.astype(np.float32), corners.astype(np.float32))
-        img = np.moveaxis((rgb // 257).astype(np.uint8), 0, -1)[..., ::-1]
-        photo = cv2.warpPerspective(np.ascontiguousarray(img), H_tv, (W, Hh), flags=cv2.INTER_AREA)
-        cv2.imwrite(str(tmp / "photo.jpg"), photo, [cv2.IMWRITE_JPEG_QUALITY, 92])
-        H_true = np.array([[1, 0, win[0]], [0, 1, win[1]], [0, 0, 1.0]]) @ np.linalg.inv(H_tv)
-        H_true /= H_true[2, 2]
-        # A crop of the reference around the photo, for the comparison.
-        crop = tmp / "crop.tif"
-        cw = (x0 - 150, y0 - 500, 4000, 4000)  # the photo's footprint (3700 x 2900) and a margin
-        with rasterio.open(ref) as ds:
-            data = ds.read(window=Window(*cw))
-            t = ds.window_transform(Window(*cw))
-        with rasterio.open(crop, "w", driver="GTiff", width=cw[2], height=cw[3], count=4, dtype="uint16",
-                           crs="EPSG:32633", transform=t, tiled=True, compress="deflate") as ds:
-            ds.write(data)
-        del data, rgb, img
-        wall_big, rss_big, out = _process([*homog, "estimate", str(tmp / "photo.jpg"), str(ref), "-o",
-                                           str(tmp / "H.json"), "-q"])
-        d = json.loads((tmp / "H.json").read_text())
-        from homog_cli.geometry import corner_error
+    profile = dict(driver="GTiff", width=size, height=size, count=4, dtype="uint16", crs="EPSG:32633",
+                   transform=rasterio.transform.Affine(*geo_transform()[:6]), tiled=True, blockxsize=512,
+                   blockysize=512, compress="deflate", BIGTIFF="YES")
+    with rasterio.open(ref, "w", **profile) as ds:
+        for r in range(0, size, tile):
+            for c in range(0, size, tile):
+                tex = procedural_texture(tile, tile, scene_seed(11, r * 7 + c)).astype(np.uint16) * 257
+                nir = tex.mean(axis=2).astype(np.uint16)
+                ds.write(np.stack([tex[..., 2], tex[..., 1], tex[..., 0], nir]), window=Window(c, r, tile, tile))
+        ds.build_overviews([2, 4, 8, 16, 32], Resampling.average)
+    print(f"reference: {size}x{size}, 4 bands uint16, {ref.stat().st_size / 1e9:.2f} GB on disk")
 
-        err = corner_error(np.array(d["H"]), H_true, W, Hh) if d.get("H") else float("inf")
-        wall_crop, rss_crop, _ = _process([*homog, "estimate", str(tmp / "photo.jpg"), str(crop), "-o",
-                                           str(tmp / "Hc.json"), "-q"])
-        dc = json.loads((tmp / "Hc.json").read_text())
-        Hc = np.array(dc["H"]) if dc.get("H") else None
-        err_c = corner_error(np.array([[1, 0, cw[0]], [0, 1, cw[1]], [0, 0, 1.0]]) @ Hc, H_true, W, Hh) \
-            if Hc is not None else float("inf")
-        print(f"estimate onto the whole reference: {wall_big:.1f} s, peak RSS {rss_big:.0f} MB, "
-              f"verdict {d['verdict']}, {err:.3f} px off the truth (window {d['geo']['window']}, scale "
-              f"{d['geo']['scale']})")
-        print(f"estimate onto a {cw[2]}x{cw[3]} crop:        {wall_crop:.1f} s, peak RSS {rss_crop:.0f} MB, "
-              f"{err_c:.3f} px off; whole/crop wall {wall_big / wall_crop:.2f}x")
-        wall_w, rss_w, _ = _process([*homog, "warp", str(tmp / "photo.jpg"), "--H", str(tmp / "H.json"), "--ref",
-                                     str(ref), "-o", str(tmp / "out.tif"), "-q"])
-        with rasterio.open(tmp / "out.tif") as o, rasterio.open(ref) as r:
-            ok = o.crs == r.crs and o.transform == r.transform and o.shape == r.shape
-            layout = o.tags(ns="IMAGE_STRUCTURE").get("LAYOUT")
-            print(f"warp into the reference's grid: {wall_w:.1f} s, peak RSS {rss_w:.0f} MB, "
-                  f"{(tmp / 'out.tif').stat().st_size / 1e6:.1f} MB, CRS and transform as the reference: {ok}, "
-                  f"layout {layout}, overviews {o.overviews(1)}")
+
+def _large_run(tmp, ref, homog):
+    import cv2
+    import rasterio
+    from rasterio.windows import Window
+
+    # The photo: an oblique 4000x3000 view of a 3700 x 2900 px area, rendered from that window.
+    W, Hh = 4000, 3000
+    x0, y0 = 9000, 11000
+    quad = np.array([[x0, y0], [x0 + 3700, y0 + 200], [x0 + 3500, y0 + 2900], [x0 + 150, y0 + 2700]], np.float64)
+    corners = np.array([[-0.5, -0.5], [W - 0.5, -0.5], [W - 0.5, Hh - 0.5], [-0.5, Hh - 0.5]])
+    win = (int(quad[:, 0].min()) - 8, int(quad[:, 1].min()) - 8, 3800, 3000)
+    with rasterio.open(ref) as ds:
+        rgb = ds.read([1, 2, 3], window=Window(*win))
+    local = quad - np.array(win[:2])
+    H_tv = cv2.getPerspectiveTransform(local.astype(np.float32), corners.astype(np.float32))
+    img = np.moveaxis((rgb // 257).astype(np.uint8), 0, -1)[..., ::-1]
+    photo = cv2.warpPerspective(np.ascontiguousarray(img), H_tv, (W, Hh), flags=cv2.INTER_AREA)
+    cv2.imwrite(str(tmp / "photo.jpg"), photo, [cv2.IMWRITE_JPEG_QUALITY, 92])
+    H_true = np.array([[1, 0, win[0]], [0, 1, win[1]], [0, 0, 1.0]]) @ np.linalg.inv(H_tv)
+    H_true /= H_true[2, 2]
+    # A crop of the reference around the photo, for the comparison.
+    crop = tmp / "crop.tif"
+    cw = (x0 - 150, y0 - 500, 4000, 4000)  # the photo's footprint (3700 x 2900) and a margin
+    with rasterio.open(ref) as ds:
+        data = ds.read(window=Window(*cw))
+        t = ds.window_transform(Window(*cw))
+    with rasterio.open(crop, "w", driver="GTiff", width=cw[2], height=cw[3], count=4, dtype="uint16",
+                       crs="EPSG:32633", transform=t, tiled=True, compress="deflate") as ds:
+        ds.write(data)
+    del data, rgb, img
+    wall_big, rss_big, out = _process([*homog, "estimate", str(tmp / "photo.jpg"), str(ref), "-o",
+                                       str(tmp / "H.json"), "-q"])
+    d = json.loads((tmp / "H.json").read_text())
+    from homog_cli.geometry import corner_error
+
+    err = corner_error(np.array(d["H"]), H_true, W, Hh) if d.get("H") else float("inf")
+    wall_crop, rss_crop, _ = _process([*homog, "estimate", str(tmp / "photo.jpg"), str(crop), "-o",
+                                       str(tmp / "Hc.json"), "-q"])
+    dc = json.loads((tmp / "Hc.json").read_text())
+    Hc = np.array(dc["H"]) if dc.get("H") else None
+    err_c = corner_error(np.array([[1, 0, cw[0]], [0, 1, cw[1]], [0, 0, 1.0]]) @ Hc, H_true, W, Hh) \
+        if Hc is not None else float("inf")
+    print(f"estimate onto the whole reference: {wall_big:.1f} s, peak RSS {rss_big:.0f} MB, "
+          f"verdict {d['verdict']}, {err:.3f} px off the truth (window {d['geo']['window']}, scale "
+          f"{d['geo']['scale']})")
+    print(f"estimate onto a {cw[2]}x{cw[3]} crop:        {wall_crop:.1f} s, peak RSS {rss_crop:.0f} MB, "
+          f"{err_c:.3f} px off; whole/crop wall {wall_big / wall_crop:.2f}x")
+    wall_w, rss_w, _ = _process([*homog, "warp", str(tmp / "photo.jpg"), "--H", str(tmp / "H.json"), "--ref",
+                                 str(ref), "-o", str(tmp / "out.tif"), "-q"])
+    with rasterio.open(tmp / "out.tif") as o, rasterio.open(ref) as r:
+        ok = o.crs == r.crs and o.transform == r.transform and o.shape == r.shape
+        layout = o.tags(ns="IMAGE_STRUCTURE").get("LAYOUT")
+        print(f"warp into the reference's grid: {wall_w:.1f} s, peak RSS {rss_w:.0f} MB, "
+              f"{(tmp / 'out.tif').stat().st_size / 1e6:.1f} MB, CRS and transform as the reference: {ok}, "
+              f"layout {layout}, overviews {o.overviews(1)}")
 
 
 def main(argv=None):

@@ -418,6 +418,62 @@ def compose_mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, bl
     return pano, T0
 
 
+def compose_blocks(images: list[np.ndarray], transforms: list[np.ndarray], write, *, size: tuple[int, int],
+                   block: int = 512, progress=None) -> int:
+    """Feather-blend images into a ``size = (W, H)`` canvas one ``block x block`` tile at a time,
+    handing each tile that any image covers to ``write((x, y, w, h), bgra)``: a mosaic larger than
+    memory (a tiled BigTIFF through :class:`homog_cli.io.GeoTiffWriter`). ``transforms[i]`` maps
+    image i into the canvas. Peak memory: the images, their feather weights and one tile.
+
+    The weights are the feather blender's (:func:`compose_mosaic`: distance to the image border),
+    warped per tile, so tiles join without seams; gain compensation, seam cutting and multi-band
+    blending, which need the whole canvas, are not available here.
+
+    Returns
+    -------
+    int
+        Tiles written.
+    """
+    import cv2
+
+    W, Hc = size
+    bgr = [to_bgr8(im) for im in images]
+    weights = [_border_distance(*b.shape[:2]) for b in bgr]
+    full = [np.full(b.shape[:2], 255, np.uint8) for b in bgr]
+    rois = [_footprint_roi(T, b.shape[1], b.shape[0], W, Hc) for T, b in zip(transforms, bgr)]
+    x0 = min((r[0] for r in rois if r[2] and r[3]), default=0)
+    y0 = min((r[1] for r in rois if r[2] and r[3]), default=0)
+    n = 0
+    for by in range(y0 // block * block, Hc, block):
+        for bx in range(x0 // block * block, W, block):
+            bw, bh = min(block, W - bx), min(block, Hc - by)
+            hits = [k for k, (x, y, w, h) in enumerate(rois)
+                    if w and h and x < bx + bw and bx < x + w and y < by + bh and by < y + h]
+            if not hits:
+                continue
+            tile = (bx, by, bw, bh)
+            acc = np.zeros((bh, bw, 3), np.float32)
+            wsum = np.zeros((bh, bw), np.float32)
+            covered = np.zeros((bh, bw), np.uint8)
+            for k in hits:
+                warped = _warp_roi(bgr[k], transforms[k], tile, cv2.INTER_LINEAR)
+                # The footprint as compose_mosaic draws it (nearest), the weights inside it only.
+                foot = _warp_roi(full[k], transforms[k], tile, cv2.INTER_NEAREST)
+                wmap = _warp_roi(weights[k], transforms[k], tile, cv2.INTER_LINEAR)
+                wmap *= foot > 0
+                covered |= foot
+                acc = cv2.blendLinear(acc, warped.astype(np.float32), wsum, wmap)
+                wsum += wmap
+            if not covered.any():
+                continue
+            colour = cv2.bitwise_and(cv2.convertScaleAbs(acc), cv2.convertScaleAbs(acc), mask=covered)
+            write(tile, cv2.merge([*cv2.split(colour), covered]))
+            n += 1
+            if progress:
+                progress(n)
+    return n
+
+
 def _seam_masks(images, Tc, size, work_pixels: int = 400_000):
     """Per-image masks cut along dynamic-programming seams in the overlaps (OpenCV's
     DpSeamFinder), on a downscaled canvas: ``(masks, S)``, each mask ``(uint8 array, (x, y))``

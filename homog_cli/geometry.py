@@ -125,7 +125,10 @@ def check_homography(H, name: str = "H") -> np.ndarray:
     Raises
     ------
     InvalidInputError
-        If ``H`` is not 3x3, not finite, or singular (``|det|`` negligible against ``||H||^3``).
+        If ``H`` is not 3x3, not finite, or singular: its smallest singular value below 1e-13 of
+        its largest (a rank-deficient matrix in float64 has about 1e-16). Scale-invariant by
+        design: the determinant against ``||H||^3`` refused a pure translation by 14 000 px (a
+        photo placed on a 20 000 px orthophoto), whose translation dominates the norm.
     """
     try:
         arr = np.asarray(H, dtype=np.float64)
@@ -135,8 +138,8 @@ def check_homography(H, name: str = "H") -> np.ndarray:
         raise InvalidInputError(f"{name}: expected shape (3, 3), got {arr.shape}")
     if not np.isfinite(arr).all():
         raise InvalidInputError(f"{name}: holds NaN or inf")
-    norm = np.linalg.norm(arr)
-    if norm == 0 or abs(np.linalg.det(arr)) <= 1e-12 * norm**3:
+    sv = np.linalg.svd(arr, compute_uv=False)
+    if sv[0] == 0 or sv[-1] <= 1e-13 * sv[0]:
         raise InvalidInputError(f"{name}: is singular (a homography must be invertible)")
     return arr
 

@@ -182,7 +182,16 @@ def align_to_reference(photo: np.ndarray, ref_path, config: Config | None = None
         pair, H = _register(photo, ref_path, full, 1.0, cfg, rng, bands, label)
         return GeoAlignment(pair, H, info, full, 1.0, photo_size=size)
     s0 = math.sqrt(COARSE_PIXELS / npx)
-    pair0, H0 = _register(photo, ref_path, full, s0, cfg, rng, bands, label)
+    # Locating needs a rough H only: no tracked refit (the fine registration does it), and a
+    # suspect verdict is enough to know where to read; ASIFT only when SIFT cannot place it at
+    # all (on the 20 000 px benchmark reference, escalating a suspect locate cost 4.8 s of 11).
+    import dataclasses
+
+    locate = dataclasses.replace(cfg, pipeline=dataclasses.replace(cfg.pipeline, track=False, escalate=False))
+    pair0, H0 = _register(photo, ref_path, full, s0, locate, rng, bands, label)
+    if H0 is None and cfg.pipeline.escalate:
+        pair0, H0 = _register(photo, ref_path, full, s0, dataclasses.replace(
+            cfg, pipeline=dataclasses.replace(cfg.pipeline, track=False)), rng, bands, label)
     coarse = {"scale": round(s0, 6), "verdict": pair0.verdict}
     if H0 is None:
         return GeoAlignment(pair0, None, info, full, s0, coarse, "the photo could not be located on the decimated "

@@ -181,3 +181,58 @@ def test_without_the_extra_every_geo_feature_says_so(geo_suite, tmp_path):
     pyproject = (Path(__file__).resolve().parents[1] / "pyproject.toml").read_text()
     deps = pyproject.split("dependencies = [", 1)[1].split("]", 1)[0]
     assert "rasterio" not in deps  # pip install . does not pull it
+
+
+def _crops(geo_suite, tmp_path):
+    """Two overlapping 640x480 crops of the reference as plain photos, and where they lie."""
+    import cv2
+
+    with rasterio.open(geo_suite / "reference.tif") as ref:
+        band = (ref.read(1) // 257).astype(np.uint8)
+    spots = [(300, 400), (620, 520)]  # (col, row) of each crop's top-left pixel
+    for k, (c, r) in enumerate(spots):
+        cv2.imwrite(str(tmp_path / f"crop{k}.png"), band[r:r + 480, c:c + 640])
+    return band, spots
+
+
+def test_stitch_above_the_canvas_guard_is_written_block_by_block(geo_suite, tmp_path):
+    band, spots = _crops(geo_suite, tmp_path)
+    imgs = [str(tmp_path / f"crop{k}.png") for k in range(2)]
+    # In memory (PNG) and block by block (a .tif whose canvas is above --max-pixels): the same mosaic.
+    res = CliRunner().invoke(main, ["stitch", *imgs, "-o", str(tmp_path / "m.png"), "--json", "--no-escalate"])
+    assert res.exit_code == 0, res.output
+    res = CliRunner().invoke(main, ["stitch", *imgs, "-o", str(tmp_path / "m.tif"), "--json", "--no-escalate",
+                                    "--max-pixels", "400000"])
+    assert res.exit_code == 0, res.output
+    d = json.loads(res.stdout)
+    assert d["raster"]["tiles"] > 0 and d["raster"]["georeferenced"] is False
+    import cv2
+
+    mem = cv2.imread(str(tmp_path / "m.png"), cv2.IMREAD_UNCHANGED)
+    with rasterio.open(tmp_path / "m.tif") as ds:
+        assert ds.profile["tiled"] and ds.count == 4 and ds.crs is None
+        blk = np.moveaxis(ds.read(), 0, -1)
+    assert blk.shape[:2] == mem.shape[:2] == (d["canvas"]["height"], d["canvas"]["width"])
+    assert np.array_equal(blk[..., 3] > 0, mem[..., 3] > 0)
+    both = (blk[..., 3] > 0) & (mem[..., 3] > 0)
+    diff = np.abs(blk[..., 0].astype(int) - mem[..., 2].astype(int))[both]  # R band vs the PNG's R (BGRA)
+    assert diff.mean() < 0.5 and diff.max() <= 2, (diff.mean(), diff.max())  # measured: identical but rounding
+
+
+def test_stitch_onto_a_georeferenced_reference(geo_suite, tmp_path):
+    band, spots = _crops(geo_suite, tmp_path)
+    imgs = [str(tmp_path / f"crop{k}.png") for k in range(2)]
+    out = tmp_path / "geo.tif"
+    res = CliRunner().invoke(main, ["stitch", *imgs, "-o", str(out), "--georef", str(geo_suite / "reference.tif"),
+                                    "--json", "--no-escalate"])
+    assert res.exit_code == 0, res.output
+    with rasterio.open(out) as ds, rasterio.open(geo_suite / "reference.tif") as ref:
+        assert ds.crs == ref.crs and ds.transform == ref.transform
+        assert ds.tags(ns="IMAGE_STRUCTURE").get("LAYOUT") == "COG"
+        mosaic, alpha = ds.read(1).astype(float), ds.read(4) > 0
+    # Each crop lands where it was cut from: the mosaic is the reference there.
+    inside = np.zeros_like(alpha)
+    for c, r in spots:
+        inside[r + 2:r + 478, c + 2:c + 638] = True
+    assert alpha[inside].all() and alpha.sum() < inside.sum() * 1.1
+    assert np.abs(mosaic[inside] - band[inside]).mean() < 1.0  # grey levels; measured 0.3

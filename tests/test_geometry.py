@@ -119,3 +119,14 @@ def test_corner_error():
 def test_check_points_rejects(bad, msg):
     with pytest.raises(InvalidInputError, match=msg):
         check_points(bad)
+
+
+def test_large_translations_are_homographies_and_rank_deficient_matrices_are_not():
+    # A photo placed on a 20 000 px orthophoto: translations of 10^4 px dominate ||H||; the old
+    # |det| <= 1e-12 ||H||^3 test refused them (issue 27). Rank 2 stays refused.
+    from homog_cli.errors import InvalidInputError
+    from homog_cli.geometry import check_homography
+
+    check_homography([[0.93, 0.02, 14000.0], [-0.01, 0.95, 11000.0], [1e-6, 2e-6, 1.0]])
+    with pytest.raises(InvalidInputError, match="singular"):
+        check_homography([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.0, 0.0, 1.0]])

@@ -23,13 +23,16 @@ from .options import (FEATURES, PIPELINE, READING, ROBUST, STITCH, VERDICT, conf
 @click.option("--ref", type=str, default=None,
               help="Reference image (a path given above, or its index); default the best connected.")
 @click.option("--partial", is_flag=True, help="Stitch the connected images and skip the others.")
+@click.option("--georef", "georef_path", type=str, default=None,
+              help="A georeferenced raster (GeoTIFF with a CRS): the mosaic is placed on it and written in its "
+                   "grid and CRS, block by block, to a .tif -o (a COG). Needs the geo extra.")
 @json_option
 @click.option("--report", type=click.Path(dir_okay=False), default=None, help="Write the JSON report here.")
 @workers_option
 @scheduler_option
 @fail_on_option
 @configured(STITCH, FEATURES, PIPELINE, READING, ROBUST, VERDICT)
-def stitch(images, output, ref, partial, as_json, report, workers, scheduler, fail_on, cfg, seed):
+def stitch(images, output, ref, partial, georef_path, as_json, report, workers, scheduler, fail_on, cfg, seed):
     """Stitch two or more IMAGES of a plane into one mosaic.
 
     Pairwise homographies from the pipeline (every pair of up to 13 images; above, the pairs the
@@ -51,7 +54,18 @@ def stitch(images, output, ref, partial, as_json, report, workers, scheduler, fa
     if output == "-" and (as_json or report == "-"):
         raise InvalidInputError("-o - writes the mosaic to stdout: the report then needs --report FILE, not "
                                 "--json or --report -")
-    _check_outputs(output, report, inputs=images)
+    _check_outputs(output, report, inputs=(*images, georef_path))
+    from pathlib import Path
+
+    from ..io import geo_available
+
+    tif = Path(output).suffix.lower() in (".tif", ".tiff")
+    if georef_path and not tif:
+        raise InvalidInputError(f"--georef: the mosaic goes to a GeoTIFF (-o MOSAIC.tif), not {output}")
+    if georef_path and not geo_available():
+        raise InvalidInputError("--georef needs homog[geo]: pip install 'homog[geo]'")
+    # A .tif mosaic above the canvas guard is written block by block (with the geo extra).
+    raster = output if tif and geo_available() else None
     reference = None
     if ref is not None:
         if ref in images:
@@ -66,7 +80,8 @@ def stitch(images, output, ref, partial, as_json, report, workers, scheduler, fa
     bar = _Progress(n * (n - 1) // 2, "stitch", unit="pairs", every=50, count="verified")
     try:
         result = stitch_images(pics, cfg, reference=reference, partial=partial, names=list(images), rng=seed,
-                               progress=bar, workers=workers, scheduler=scheduler)
+                               progress=bar, workers=workers, scheduler=scheduler, raster=raster,
+                               ref_raster=georef_path)
     except StitchError as exc:
         bar.close()
         # The report is what explains a failure: write it (every pair's verdict), no mosaic.
@@ -96,14 +111,16 @@ def stitch(images, output, ref, partial, as_json, report, workers, scheduler, fa
         raise
     bar.close()
     pano = result.pano
-    write_image_output(output, pano)
+    if pano is not None:
+        write_image_output(output, pano)
     d = result.to_dict(list(images))
     d.update(status="ok", config=cfg.to_dict(), seed=seed, output=output, images=[li.to_dict() for li in loaded])
     for name in d["skipped"]:
         log.warning("skipped %s: it connects to no other image", name)
     if not write_or_print_json(d, report, as_json, json_only=True) and output != "-":
         say(f"stitched {len(result.used)} of {len(images)} images into {output} "
-                   f"({pano.shape[1]}x{pano.shape[0]}), reference {images[result.reference]}"
+                   f"({d['canvas']['width']}x{d['canvas']['height']}"
+                   + (", written block by block" if pano is None else "") + f"), reference {images[result.reference]}"
                    + (f"; skipped {', '.join(d['skipped'])}" if d["skipped"] else ""))
     if fail_on == "suspect" and d["skipped"]:
         raise EstimationError(f"suspect (--fail-on suspect): {len(d['skipped'])} of {len(images)} images left out: "

@@ -26,6 +26,8 @@ from .files import default_mode
 GEO_SUFFIXES = (".tif", ".tiff", ".vrt", ".jp2", ".img")
 #: Block size of the GeoTIFFs homog writes (px, tiled).
 BLOCK = 512
+#: GDAL's block cache while a GeoTIFF is written (MB).
+GDAL_CACHE_MB = 256
 #: Percentiles of the per-band stretch to 8 bits (valid pixels only).
 STRETCH = (2.0, 98.0)
 
@@ -196,12 +198,20 @@ def render(path, *, window: tuple[int, int, int, int] | None = None, scale: floa
     valid = ~np.ma.getmaskarray(data).any(axis=0)
     if not valid.any():
         raise InvalidInputError(f"{path}: the window {col},{row} {w}x{h} holds nodata only")
+    # The percentiles from about a million valid pixels (a regular subsample): the same stretch
+    # to a grey level, in a fraction of a sort of 16 MP.
+    step = max(1, int((valid.size / 1_000_000) ** 0.5))
+    sub_valid = valid[::step, ::step]
     out = []
     for k in range(data.shape[0]):
-        band = np.ma.getdata(data[k]).astype(np.float32)
-        lo, hi = np.percentile(band[valid], STRETCH)
+        band = np.ma.getdata(data[k])
+        lo, hi = np.percentile(band[::step, ::step][sub_valid], STRETCH)
         hi = hi if hi > lo else lo + 1.0
-        out.append(np.clip((band - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8))
+        x = band.astype(np.float32)
+        x -= np.float32(lo)
+        x *= np.float32(255.0 / (hi - lo))
+        np.clip(x, 0, 255, out=x)
+        out.append(x.astype(np.uint8))
     alpha = np.where(valid, np.uint8(255), np.uint8(0))
     if len(out) == 3:
         return np.dstack([out[2], out[1], out[0], alpha])  # R, G, B bands -> BGR
@@ -225,13 +235,19 @@ class GeoTiffWriter:
     """
 
     def __init__(self, path, ref: RasterInfo, count: int, dtype: str, *, alpha: bool = True,
-                 nodata: float | None = None):
+                 nodata: float | None = None, cog: bool = True):
         self.path, self.ref, self.count, self.dtype, self.alpha, self.nodata = Path(path), ref, count, dtype, alpha, nodata
+        self.cog = cog
         self._tmp = self._ds = None
 
     def __enter__(self):
         rasterio = _rasterio(f"{self.path}: writing a GeoTIFF")
         from rasterio.transform import Affine
+
+        # GDAL's block cache defaults to 5% of RAM (1.2 GB here), which overviews and the COG copy
+        # of a 20 000 px grid fill: bounded, so that memory is the photo and a few blocks.
+        self._env = rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB)
+        self._env.__enter__()
 
         folder = self.path.parent if str(self.path.parent) else Path(".")
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp.tif", dir=folder)
@@ -239,13 +255,20 @@ class GeoTiffWriter:
         self._tmp = tmp
         a, b, c, d, e, f = self.ref.transform
         profile = {"driver": "GTiff", "width": self.ref.width, "height": self.ref.height,
-                   "count": self.count + (1 if self.alpha else 0), "dtype": self.dtype,
-                   "crs": self.ref.crs, "transform": Affine(a, b, c, d, e, f), "tiled": True,
+                   "count": self.count + (1 if self.alpha else 0), "dtype": self.dtype, "tiled": True,
                    "blockxsize": BLOCK, "blockysize": BLOCK, "compress": "deflate", "BIGTIFF": "IF_SAFER",
                    "SPARSE_OK": "TRUE"}
+        if self.ref.crs is not None:  # a plain mosaic has neither
+            profile.update(crs=self.ref.crs, transform=Affine(a, b, c, d, e, f))
         if self.nodata is not None and not self.alpha:
             profile["nodata"] = self.nodata
-        self._ds = rasterio.open(tmp, "w", **profile)
+        import warnings
+
+        from rasterio.errors import NotGeoreferencedWarning
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NotGeoreferencedWarning)
+            self._ds = rasterio.open(tmp, "w", **profile)
         if self.alpha:
             from rasterio.enums import ColorInterp
 
@@ -263,7 +286,14 @@ class GeoTiffWriter:
     def __exit__(self, exc_type, exc, tb):
         cog = None
         try:
-            if exc_type is None:
+            if exc_type is None and not self.cog:
+                # A plain tiled BigTIFF (a mosaic of its own canvas): renamed as it is.
+                self._ds.close()
+                self._ds = None
+                default_mode(self._tmp)
+                os.replace(self._tmp, self.path)
+                self._tmp = None
+            elif exc_type is None:
                 from rasterio.enums import Resampling
                 from rasterio.shutil import copy
 
@@ -288,6 +318,7 @@ class GeoTiffWriter:
                 if p:
                     with contextlib.suppress(OSError):
                         os.unlink(p)
+            self._env.__exit__(None, None, None)
         return False
 
 

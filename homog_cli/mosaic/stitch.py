@@ -57,8 +57,9 @@ class StitchResult:
 
     Attributes
     ----------
-    pano : (h, w, 4) uint8 BGRA array
-        Alpha = union of the footprints.
+    pano : (h, w, 4) uint8 BGRA array or None
+        Alpha = union of the footprints; None when the mosaic was written block by block
+        (``raster``).
     transforms : list of (3, 3) arrays or None
         ``transforms[i]`` maps image i into ``pano``; None for an image left out.
     reference : int
@@ -78,11 +79,15 @@ class StitchResult:
     edges: tuple
     timings: dict
     adjustment: dict | None = None
+    canvas: tuple | None = None  # (width, height) of a mosaic written block by block
+    raster: dict | None = None  # how it was written: path, tiles, georeferenced, crs
 
     def to_dict(self, names: list[str] | None = None) -> dict:
         names = names or [str(i) for i in range(len(self.transforms))]
+        w, h = (self.pano.shape[1], self.pano.shape[0]) if self.pano is not None else self.canvas
         return {
-            "canvas": {"width": int(self.pano.shape[1]), "height": int(self.pano.shape[0])},
+            "canvas": {"width": int(w), "height": int(h)},
+            "raster": self.raster,
             "reference": names[self.reference],
             "transforms": [{"image": names[i], "H": self.transforms[i].tolist()} for i in self.used],
             "skipped": [names[i] for i in self.skipped],
@@ -267,20 +272,72 @@ def register_views(images: list, config: Config | None = None, *, reference: int
                                  "adjust": (t2 - t1) * 1e3})
 
 
+#: Largest canvas written block by block (px): bounded by disk and time, not memory (a BigTIFF).
+STREAM_MAX_PIXELS = 50_000_000_000
+
+
+def _stream(images, reg, used, cfg, raster, ref_raster, rng, names):
+    """Write the registered mosaic to ``raster`` block by block: into ``ref_raster``'s grid and CRS
+    (the reference image registered onto it), or a canvas of its own. Returns ``(transforms into
+    the canvas, (W, H), how)``."""
+    from ..compose import compose_blocks, plan_canvas
+    from ..io import GeoTiffWriter, RasterInfo
+
+    sizes = [(images[k].shape[1], images[k].shape[0]) for k in used]
+    if ref_raster is not None:
+        from ..errors import EstimationError
+        from ..georef import align_to_reference
+
+        g = align_to_reference(images[reg.reference], ref_raster, cfg, rng=rng,
+                               label=f"{names[reg.reference]} -> {ref_raster}")
+        if g.H is None:
+            raise EstimationError(f"the mosaic's reference image {names[reg.reference]} could not be placed on "
+                                  f"{ref_raster}: " + (g.reason or g.pair.failure(names[reg.reference], str(ref_raster))))
+        info, T0 = g.ref, g.H
+        W, Hc = info.width, info.height
+        how = {"georeferenced": True, "crs": info.crs, "epsg": info.epsg, "reference_H": g.H.tolist(),
+               "reference_verdict": g.pair.verdict}
+    else:
+        W, Hc, T0 = plan_canvas(sizes, [reg.transforms[k] for k in used], STREAM_MAX_PIXELS,
+                                [names[k] for k in used])
+        info = RasterInfo(str(raster), W, Hc, 3, "uint8", None, (1.0, 0.0, 0.0, 0.0, 1.0, 0.0), None)
+        how = {"georeferenced": False}
+    Tc = [T0 @ reg.transforms[k] for k in used]
+    with GeoTiffWriter(raster, info, 3, "uint8", alpha=True, cog=ref_raster is not None) as out:
+        # BGRA tiles -> bands R, G, B, alpha
+        tiles = compose_blocks([images[k] for k in used], Tc, lambda win, t: out.write(
+            win, np.moveaxis(t[..., [2, 1, 0, 3]], -1, 0)), size=(W, Hc))
+    how.update(path=str(raster), tiles=tiles)
+    return {k: T for k, T in zip(used, Tc)}, (W, Hc), how
+
+
 def stitch_images(images: list, config: Config | None = None, *, reference: int | None = None,
                   partial: bool = False, names: list[str] | None = None, rng=0, progress=None, workers: int = 1,
-                  scheduler: str | None = None) -> StitchResult:
+                  scheduler: str | None = None, raster=None, ref_raster=None) -> StitchResult:
     """Stitch two or more images of a plane into one mosaic: :func:`register_views`, then
     :func:`homog_cli.compose.compose_mosaic` with ``config.stitch``'s blender, gain, seams and crop.
 
     Parameters and errors as :func:`register_views`, plus:
 
+    raster : path, optional
+        A GeoTIFF to write the mosaic to block by block (:func:`homog_cli.compose.compose_blocks`,
+        feather blending) when its canvas is above ``config.pipeline.max_pixels`` or
+        ``ref_raster`` is given: a tiled BigTIFF, never held in memory (``pano`` is then None).
+        Below the guard and without ``ref_raster`` the mosaic is composed in memory as usual.
+        Needs the geo extra.
+    ref_raster : path, optional
+        A georeferenced raster: the mosaic's reference image is registered onto it
+        (:func:`homog_cli.georef.align_to_reference`) and the mosaic is written in its grid and CRS,
+        as a Cloud-Optimized GeoTIFF.
+
     Raises
     ------
     CanvasError
-        A horizon through an image or a canvas above ``config.pipeline.max_pixels``.
+        A horizon through an image or a canvas above ``config.pipeline.max_pixels`` (without
+        ``raster``).
     """
-    from ..compose import compose_mosaic
+    from ..compose import compose_mosaic, plan_canvas
+    from ..errors import CanvasError
 
     cfg = config or Config()
     sc = cfg.stitch
@@ -291,6 +348,24 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
                          workers=workers, scheduler=scheduler)
     t1 = time.perf_counter()
     used = tuple(sorted(reg.transforms))
+    if raster is not None:
+        big = ref_raster is not None
+        if not big:
+            try:
+                plan_canvas([(images[k].shape[1], images[k].shape[0]) for k in used],
+                            [reg.transforms[k] for k in used], cfg.pipeline.max_pixels, [names[k] for k in used])
+            except CanvasError as exc:
+                big = "max_pixels" in str(exc)
+                if not big:
+                    raise
+        if big:
+            Tk, canvas, how = _stream(images, reg, used, cfg, raster, ref_raster, rng, names)
+            transforms = [Tk.get(k) for k in range(n)]
+            t2 = time.perf_counter()
+            return StitchResult(pano=None, transforms=transforms, reference=reg.reference, used=used,
+                                skipped=reg.skipped, edges=reg.edges,
+                                timings=dict(reg.timings, compose=(t2 - t1) * 1e3, total=(t2 - t0) * 1e3),
+                                adjustment=reg.adjustment, canvas=canvas, raster=how)
     pano, T0 = compose_mosaic([images[k] for k in used], [reg.transforms[k] for k in used], blend=sc.blend,
                               gain=sc.gain, crop=sc.crop, seams=sc.seams, max_pixels=cfg.pipeline.max_pixels,
                               names=[names[k] for k in used])
