@@ -195,6 +195,7 @@ def _crops(geo_suite, tmp_path):
     return band, spots
 
 
+@pytest.mark.filterwarnings("ignore::rasterio.errors.NotGeoreferencedWarning")  # reading the plain mosaic
 def test_stitch_above_the_canvas_guard_is_written_block_by_block(geo_suite, tmp_path):
     band, spots = _crops(geo_suite, tmp_path)
     imgs = [str(tmp_path / f"crop{k}.png") for k in range(2)]
