@@ -15,13 +15,23 @@ from .errors import InvalidInputError
 ORPHAN_POLL_S = 0.5
 
 
+#: OpenCV threads in each worker process homog starts (pool workers, dask tasks, a single-worker
+#: batch's isolated worker). Two, whatever the number of workers, so that a pair gives the same
+#: answer with any executor: the pipeline's serial stretches (Python, numpy) leave OpenCV's threads
+#: idle, so two per worker fill the cores better than one even when the workers do. Measured on
+#: these 2-core machines (benchmarks/bench_batch.py, pairs/s, one thread -> two): the 20 real
+#: pairs 0.51 -> 0.86 with one worker and 0.71 -> 1.02 with two; the synthetic suite x2 1.36 ->
+#: 2.52 and 2.45 -> 3.12.
+WORKER_OPENCV_THREADS = 2
+
+
 def init_worker() -> None:
-    """One OpenCV thread per worker process: the pool is the parallelism. Only ever called in a
+    """:data:`WORKER_OPENCV_THREADS` OpenCV threads in a worker process. Only ever called in a
     process homog started (a pool worker, a dask task): a library call leaves its caller's
     threads alone."""
     import cv2
 
-    cv2.setNumThreads(1)
+    cv2.setNumThreads(WORKER_OPENCV_THREADS)
 
 
 @contextlib.contextmanager
@@ -100,7 +110,7 @@ def _init_pool_worker(parent_pid: int, context=None, log_setup=None):
 
 def new_pool(workers: int, context=None):
     """A spawned :class:`~concurrent.futures.ProcessPoolExecutor` of ``workers`` processes, each
-    with one OpenCV thread, exiting with its parent, and holding ``context`` (sent once per
+    with WORKER_OPENCV_THREADS OpenCV threads, exiting with its parent, and holding ``context`` (sent once per
     worker; tasks reach it through :func:`call_with_context`)."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from . import SCHEMA_VERSION
 from .io import code_version
-from ._workers import dask_client, init_worker, new_pool, opencv_threads
+from ._workers import WORKER_OPENCV_THREADS, dask_client, init_worker, new_pool, opencv_threads
 from .config import Config
 from .errors import HomogError, InvalidInputError
 from .io import AppendLog, FolderLock, file_digest, load_results, remove_file
@@ -240,7 +240,7 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
     rows : list of dict
         From :func:`homog_cli.io.read_manifest` (``id``, ``a``, ``b`` resolved).
     workers : int
-        Processes (spawned, one OpenCV thread each).
+        Processes (spawned, two OpenCV threads each: :data:`homog_cli._workers.WORKER_OPENCV_THREADS`).
     isolate : bool
         With one worker, run the pairs in a worker process too (the default), so that a pair that
         kills its process (out of memory, a crash in native code) is retried alone and recorded as
@@ -372,7 +372,7 @@ def _run_with(rows, config, out, *, seed, workers, resume, retry_failed, overwri
         if client is not None:
             _run_dask(client, args, emit)
         elif workers == 1 and not isolate:
-            with opencv_threads(1):  # as a pool worker runs (the same answers), restored after
+            with opencv_threads(WORKER_OPENCV_THREADS):  # as a pool worker runs (the same answers)
                 for a in args:
                     emit(run_pair(*a))
         elif args:
@@ -460,7 +460,7 @@ def _run_pool(args: list, workers: int, emit) -> None:
 
 
 def _run_pair_single_threaded(*args):
-    """:func:`run_pair` in a dask worker, with one OpenCV thread like a pool worker."""
+    """:func:`run_pair` in a dask worker, with OpenCV's threads as in a pool worker."""
     init_worker()
     return run_pair(*args)
 

@@ -117,7 +117,7 @@ def _prescreen(a: Keypoints, b: Keypoints, cfg: Config, rng) -> str | None:
 def _dask_verify(state, i, j, escalate):
     from .._workers import init_worker
 
-    init_worker()  # a task on a dask worker: one OpenCV thread, like a pool worker
+    init_worker()  # a task on a dask worker: OpenCV's threads as in a pool worker
     return verify_pair(state, i, j, escalate)
 
 
