@@ -167,6 +167,9 @@ def test_batch_and_eval_of_a_georeferenced_suite(geo_suite, tmp_path):
     d = json.loads(res.stdout)
     errs = [p["error"] for p in d["pairs"]["homog"]]
     assert max(errs) < 0.05, errs  # px of the reference; measured 0.005-0.011
+    assert [p["error_ground"] for p in d["pairs"]["homog"]] == pytest.approx([0.5 * e for e in errs])
+    res = CliRunner().invoke(main, ["eval", str(geo_suite / "manifest.csv"), "--no-escalate"])
+    assert "median error" in res.stdout and "ground units (m)" in res.stdout, res.stdout
 
 
 def test_without_the_extra_every_geo_feature_says_so(geo_suite, tmp_path):

@@ -158,7 +158,13 @@ def markdown_table(ev: Evaluation) -> str:
         rows.append(f"| {name} | " + " | ".join(f"{s['success'][f'{t}px']:.2f}" for t in SUCCESS_PX) + " | "
                     + " | ".join(f"{s['auc'][f'{t}px']:.3f}" for t in AUC_PX)
                     + f" | {med} | {s['failures']} | {s['median_seconds']:.2f} |")
-    return "\n".join([head, sep, *rows]) + "\n"
+    ground = []
+    for name, scores in ev.scores.items():
+        g = [s.error * s.ground_per_px for s in scores if s.ground_per_px and math.isfinite(s.error)]
+        if g:
+            ground.append(f"{name}: median error {float(np.median(g)):.4g} ground units (m), max "
+                          f"{max(g):.4g}, over the {len(g)} pair(s) whose truth is georeferenced")
+    return "\n".join([head, sep, *rows]) + "\n" + "".join(f"\n{line}\n" for line in ground)
 
 
 #: Figure formats of :func:`plot_curves`, by the extension of ``--plot``.

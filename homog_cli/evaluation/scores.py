@@ -47,6 +47,7 @@ class PairScore:
     verdict: str = "failed"  # the result's own: ok | suspect | failed
     error_bound: float | None = None  # px, the result's error_bound_px
     overlap_error_bound: float | None = None  # px, the result's overlap_error_bound_px
+    ground_per_px: float | None = None  # ground units (m) per px of b, for a georeferenced truth
 
 
 def auc(errors: np.ndarray, t: float) -> float:
@@ -153,7 +154,9 @@ class Evaluation:
                            "status": s.status, "seconds": s.seconds, "message": s.message,
                            "point_error": s.point_error, "overlap_error": s.overlap_error,
                            "verdict": s.verdict, "error_bound_px": s.error_bound,
-                           "overlap_error_bound_px": s.overlap_error_bound} for s in v]
+                           "overlap_error_bound_px": s.overlap_error_bound,
+                           "error_ground": (s.error * s.ground_per_px if s.ground_per_px and math.isfinite(s.error)
+                                            else None)} for s in v]
                       for k, v in self.scores.items()},
             "calibration": {k: calibration(v) for k, v in self.scores.items()},
             "missing": list(self.missing),
@@ -279,7 +282,8 @@ def score_record(rec: dict, row: dict, estimator: str):
     reasons = "; ".join(rec.get("reasons") or [])
     return PairScore(row["id"], estimator, err, secs, "ok", reasons, point_err, overlap_err,
                      verdict=rec.get("verdict") or "ok", error_bound=rec.get("error_bound_px"),
-                     overlap_error_bound=rec.get("overlap_error_bound_px"))
+                     overlap_error_bound=rec.get("overlap_error_bound_px"),
+                     ground_per_px=(truth.get("geo") or {}).get("ground_per_px"))
 
 
 def evaluate_manifest(rows: list[dict], config: Config, *, estimators=("homog",), seed: int = 0,
