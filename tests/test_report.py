@@ -80,7 +80,7 @@ def test_report_writes_a_page_with_a_picture_per_pair(batch_dir, tmp_path):
         if r["thumb"]:
             pic = cv2.imread(str(tmp_path / r["thumb"]))
             assert pic is not None and max(pic.shape[:2]) <= 256
-            assert (tmp_path / r["thumb"]).stat().st_size <= 30_000  # measured 9-22 KB
+            assert (tmp_path / r["thumb"]).stat().st_size <= 30_000  # the cap; the suite's measure 6.9-15.3 KB
             assert cv2.imread(str(tmp_path / r["large"])) is not None
     # Errors against the truth are in the rows; the header counts them.
     assert all(by_id[i]["error"] is not None for i in by_id if i not in ("noise",))

@@ -4,7 +4,7 @@ nothing, and the reason, for images that cannot be read any more.
 
 The warp runs at thumbnail size: with ``S_a``, ``S_b`` the scalings of a and b to their thumbnails,
 ``S_b H S_a^-1`` maps the small a into the small b, so a 27 MP pair costs its decoding, not a full
-size warp. JPEG at quality 75: 5-20 KB a thumbnail at 256 px, 30-70 KB at 768 px.
+size warp. JPEG at quality 75: 6.9-15.3 KB a thumbnail at 256 px, 24-68 KB at 768 px (the synthetic suite).
 """
 
 from __future__ import annotations
