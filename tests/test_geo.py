@@ -186,21 +186,24 @@ def test_without_the_extra_every_geo_feature_says_so(geo_suite, tmp_path):
     assert "rasterio" not in deps  # pip install . does not pull it
 
 
-def _crops(geo_suite, tmp_path):
-    """Two overlapping 640x480 crops of the reference as plain photos, and where they lie."""
+def _crops(geo_suite, tmp_path, gain: float = 1.0):
+    """Two overlapping 640x480 crops of the reference as plain photos (the second one's grey
+    levels times ``gain``), and where they lie."""
     import cv2
 
     with rasterio.open(geo_suite / "reference.tif") as ref:
         band = (ref.read(1) // 257).astype(np.uint8)
     spots = [(300, 400), (620, 520)]  # (col, row) of each crop's top-left pixel
     for k, (c, r) in enumerate(spots):
-        cv2.imwrite(str(tmp_path / f"crop{k}.png"), band[r:r + 480, c:c + 640])
+        crop = band[r:r + 480, c:c + 640].astype(float) * (gain if k == 1 else 1.0)
+        cv2.imwrite(str(tmp_path / f"crop{k}.png"), np.clip(crop, 0, 255).astype(np.uint8))
     return band, spots
 
 
 @pytest.mark.filterwarnings("ignore::rasterio.errors.NotGeoreferencedWarning")  # reading the plain mosaic
 def test_stitch_above_the_canvas_guard_is_written_block_by_block(geo_suite, tmp_path):
-    band, spots = _crops(geo_suite, tmp_path)
+    # The second crop darker: in the overlap the feather weights decide every grey level.
+    band, spots = _crops(geo_suite, tmp_path, gain=0.7)
     imgs = [str(tmp_path / f"crop{k}.png") for k in range(2)]
     # In memory (PNG) and block by block (a .tif whose canvas is above --max-pixels): the same mosaic.
     res = CliRunner().invoke(main, ["stitch", *imgs, "-o", str(tmp_path / "m.png"), "--json", "--no-escalate"])
