@@ -419,15 +419,17 @@ def compose_mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, bl
 
 
 def compose_blocks(images: list[np.ndarray], transforms: list[np.ndarray], write, *, size: tuple[int, int],
-                   block: int = 512, progress=None) -> int:
+                   block: int = 512, gain: bool = False, progress=None) -> int:
     """Feather-blend images into a ``size = (W, H)`` canvas one ``block x block`` tile at a time,
     handing each tile that any image covers to ``write((x, y, w, h), bgra)``: a mosaic larger than
     memory (a tiled BigTIFF through :class:`homog_cli.io.GeoTiffWriter`). ``transforms[i]`` maps
     image i into the canvas. Peak memory: the images, their feather weights and one tile.
 
     The weights are the feather blender's (:func:`compose_mosaic`: distance to the image border),
-    warped per tile, so tiles join without seams; gain compensation, seam cutting and multi-band
-    blending, which need the whole canvas, are not available here.
+    warped per tile, so tiles join without seams; ``gain`` equalises exposure first, as
+    :func:`compose_mosaic` does (:func:`gain_compensation` works on a downscaled canvas, so the
+    same gains); seam cutting and multi-band blending, which need the whole canvas, are not
+    available here.
 
     Returns
     -------
@@ -438,6 +440,10 @@ def compose_blocks(images: list[np.ndarray], transforms: list[np.ndarray], write
 
     W, Hc = size
     bgr = [to_bgr8(im) for im in images]
+    if gain and len(images) > 1:
+        gains = gain_compensation(images, transforms, (W, Hc))
+        bgr = [b if g == 1.0 else np.clip(b.astype(np.float32) * g, 0, 255).astype(np.uint8)
+               for b, g in zip(bgr, gains)]
     weights = [_border_distance(*b.shape[:2]) for b in bgr]
     full = [np.full(b.shape[:2], 255, np.uint8) for b in bgr]
     rois = [_footprint_roi(T, b.shape[1], b.shape[0], W, Hc) for T, b in zip(transforms, bgr)]

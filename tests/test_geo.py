@@ -224,6 +224,15 @@ def test_stitch_above_the_canvas_guard_is_written_block_by_block(geo_suite, tmp_
     both = (blk[..., 3] > 0) & (mem[..., 3] > 0)
     diff = np.abs(blk[..., 0].astype(int) - mem[..., 2].astype(int))[both]  # R band vs the PNG's R (BGRA)
     assert diff.mean() < 0.5 and diff.max() <= 2, (diff.mean(), diff.max())  # measured: identical but rounding
+    # With gain compensation too: the same gains (both from one downscaled canvas), the same mosaic.
+    for out, extra in ((tmp_path / "g.png", []), (tmp_path / "g.tif", ["--max-pixels", "400000"])):
+        res = CliRunner().invoke(main, ["stitch", *imgs, "-o", str(out), "--gain", "--no-escalate", *extra])
+        assert res.exit_code == 0, res.output
+    with rasterio.open(tmp_path / "g.tif") as ds:
+        gblk = ds.read(1).astype(int)
+    gmem = cv2.imread(str(tmp_path / "g.png"), cv2.IMREAD_UNCHANGED)[..., 2].astype(int)
+    assert np.abs(gblk - gmem)[both].max() <= 2
+    assert np.abs(gblk - blk[..., 0].astype(int))[both].mean() > 1  # the gains changed it (crop 1 at 0.7)
 
 
 def test_stitch_onto_a_georeferenced_reference(geo_suite, tmp_path):

@@ -306,7 +306,7 @@ def _stream(images, reg, used, cfg, raster, ref_raster, rng, names):
     with GeoTiffWriter(raster, info, 3, "uint8", alpha=True, cog=ref_raster is not None) as out:
         # BGRA tiles -> bands R, G, B, alpha
         tiles = compose_blocks([images[k] for k in used], Tc, lambda win, t: out.write(
-            win, np.moveaxis(t[..., [2, 1, 0, 3]], -1, 0)), size=(W, Hc))
+            win, np.moveaxis(t[..., [2, 1, 0, 3]], -1, 0)), size=(W, Hc), gain=cfg.stitch.gain)
     how.update(path=str(raster), tiles=tiles)
     return {k: T for k, T in zip(used, Tc)}, (W, Hc), how
 
@@ -321,7 +321,7 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
 
     raster : path, optional
         A GeoTIFF to write the mosaic to block by block (:func:`homog_cli.compose.compose_blocks`,
-        feather blending) when its canvas is above ``config.pipeline.max_pixels`` or
+        feather blending, ``stitch.gain`` applied) when its canvas is above ``config.pipeline.max_pixels`` or
         ``ref_raster`` is given: a tiled BigTIFF, never held in memory (``pano`` is then None).
         Below the guard and without ``ref_raster`` the mosaic is composed in memory as usual.
         Needs the geo extra.
