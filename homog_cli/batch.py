@@ -86,20 +86,10 @@ def _why_stale(rec: dict, prov: dict) -> str:
     return "another key"
 
 
-def _geo_reference(path):
-    """The RasterInfo of ``path`` when it is a georeferenced raster read through the geo extra."""
-    from .io import looks_geo, raster_info
-
-    if not looks_geo(path):
-        return None
-    info = raster_info(path)
-    return info if info.georeferenced else None
-
-
 def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, save_overlays: bool = False,
              key: str | None = None, prov: dict | None = None) -> dict:
     """Align one manifest row; never raises for a bad pair: the record says ``status: failed``."""
-    from .io import load_image, make_dir, write_image
+    from .io import georeferenced_info, load_image, make_dir, write_image
     from .pipeline import align_pair
 
     t0 = time.perf_counter()
@@ -113,7 +103,7 @@ def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, s
         pc = config.pipeline
         la = load_image(row["a"], pc.max_pixels, ignore_orientation=pc.ignore_orientation)
         a = la.pixels
-        geo = _geo_reference(row["b"])
+        geo = georeferenced_info(row["b"])
         if geo is not None:
             # A georeferenced reference: located, then registered by window (homog_cli.georef).
             from .georef import align_to_reference, geo_result

@@ -472,7 +472,8 @@ def compose_blocks(images: list[np.ndarray], transforms: list[np.ndarray], write
                 wsum += wmap
             if not covered.any():
                 continue
-            colour = cv2.bitwise_and(cv2.convertScaleAbs(acc), cv2.convertScaleAbs(acc), mask=covered)
+            colour = cv2.convertScaleAbs(acc)  # rounded and saturated to uint8
+            colour = cv2.bitwise_and(colour, colour, mask=covered)
             write(tile, cv2.merge([*cv2.split(colour), covered]))
             n += 1
             if progress:

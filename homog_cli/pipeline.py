@@ -100,8 +100,8 @@ class PairResult:
     attempts : tuple of dict
         One summary per attempt (detector, counts, verdict, ms).
     timings : dict
-        Milliseconds: ``features``, ``matching``, ``estimation``, ``guided``, ``escalation``, ``track``, ``verdict``,
-        ``total``.
+        Milliseconds: ``features``, ``matching``, ``estimation``, ``guided``, ``probe`` (the overlap
+        probe), ``escalation``, ``track``, ``verdict``, ``total``.
     config : Config
     seed : int or None
     work_scale : (float, float)
@@ -516,17 +516,13 @@ def _finite(x: float):
     return None if not math.isfinite(x) else round(float(x), 3)
 
 
-def no_overlap_message(ev: dict, name_a: str = "image a", name_b: str = "image b") -> str:
-    """``no overlap found between A and B (best: N matches, M inliers; ...)`` from the evidence
-    that :func:`align_pair` records under ``quality.metrics["overlap"]`` (or
-    ``EstimationError.overlap``)."""
-    return (f"no overlap found between {name_a} and {name_b} (best: {ev['matches']} matches, "
-            f"{ev['inliers']} inliers; an ASIFT probe: {ev['probe']['inliers']} inliers)")
-
-
-def _no_overlap_reason(ev: dict) -> str:
-    return (f"no overlap found (best: {ev['matches']} matches, {ev['inliers']} inliers, as many as chance gives; "
-            f"an ASIFT probe: {ev['probe']['matches']} matches, {ev['probe']['inliers']} inliers)")
+def no_overlap_message(ev: dict, name_a: str | None = None, name_b: str | None = None) -> str:
+    """``no overlap found [between A and B] (best: N matches, M inliers; an ASIFT probe: ...)``
+    from the evidence that :func:`align_pair` records under ``quality.metrics["overlap"]`` (or
+    ``EstimationError.overlap``): the reason itself, and with names the CLI's one line."""
+    where = f" between {name_a} and {name_b}" if name_a and name_b else ""
+    return (f"no overlap found{where} (best: {ev['matches']} matches, {ev['inliers']} inliers, as many as "
+            f"chance gives; an ASIFT probe: {ev['probe']['matches']} matches, {ev['probe']['inliers']} inliers)")
 
 
 def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoints=None,
@@ -581,7 +577,7 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
     attempts = [_attempt(grey_a, grey_b, (mask_a, mask_b), size_a, cfg, cfg.features.detector, rng, keypoints)]
     _log_attempt(attempts[0])
     escalated = False
-    t_esc = time.perf_counter()
+    t_first = time.perf_counter()
     no_overlap = None  # the evidence against an overlap, when the probe found none
     if cfg.pipeline.escalate and attempts[0].rank()[0] < _RANK["ok"] and cfg.pipeline.overlap_probe \
             and "asift" in cfg.pipeline.escalation:
@@ -610,10 +606,10 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
         from . import NOTICE
 
         top = max(attempts[1:], key=lambda a: a.rank()) if len(attempts) > 1 else attempts[0]
-        log.log(NOTICE if t_end - t_esc >= NOTICE_ESCALATION_S else logging.INFO,
+        log.log(NOTICE if t_end - t_probe >= NOTICE_ESCALATION_S else logging.INFO,
                 "%sescalated (%s verdict %s) to %s: %.1f s, best %s verdict %s", f"{label}: " if label else "",
                 attempts[0].detector,
-                attempts[0].summary()["verdict"], ", ".join(cfg.pipeline.escalation), t_end - t_esc, top.detector,
+                attempts[0].summary()["verdict"], ", ".join(cfg.pipeline.escalation), t_end - t_probe, top.detector,
                 top.summary()["verdict"])
     best = max(attempts, key=lambda a: a.rank())
     t_track = 0.0
@@ -630,7 +626,7 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
     if best.robust is None:
         first = attempts[0]
         if no_overlap is not None:
-            exc = EstimationError(_no_overlap_reason(no_overlap), n_features_a=len(first.keypoints[0]),
+            exc = EstimationError(no_overlap_message(no_overlap), n_features_a=len(first.keypoints[0]),
                                   n_features_b=len(first.keypoints[1]), n_matches=len(first.matches))
             exc.overlap = no_overlap  # for callers that name the images (no_overlap_message)
             raise exc
@@ -647,11 +643,11 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
         quality = _kept_verdict(quality, *best.floor)
     if no_overlap is not None and quality.verdict == "failed":
         # One plain reason instead of every check the chance model failed.
-        quality = dataclasses.replace(quality, reasons=(_no_overlap_reason(no_overlap),),
+        quality = dataclasses.replace(quality, reasons=(no_overlap_message(no_overlap),),
                                       metrics={**quality.metrics, "overlap": no_overlap})
     timings = {k: float(attempts[0].timings.get(k, 0.0)) for k in ("features", "matching", "estimation", "guided")}
-    timings["escalation"] = (t_end - t_esc) * 1e3 if escalated else 0.0
-    timings["probe"] = (t_probe - t_esc) * 1e3
+    timings["escalation"] = (t_end - t_probe) * 1e3 if escalated else 0.0  # the probe apart
+    timings["probe"] = (t_probe - t_first) * 1e3
     timings["track"] = t_track
     timings["verdict"] = (time.perf_counter() - t_verdict) * 1e3
     timings["total"] = (time.perf_counter() - t0) * 1e3

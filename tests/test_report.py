@@ -199,9 +199,12 @@ def test_the_page_in_chromium(batch_dir, tmp_path):
         assert widths and all(w > 0 for w in widths), widths
         assert page.locator(".placeholder").count() == 1  # the pair whose image is gone
         # A click opens the larger picture.
+        first_id = page.get_attribute("img.thumb", "alt").split()[-1]  # "... of pair ID"
         page.locator("img.thumb").first.click()
-        assert page.locator("dialog#large[open] img").evaluate("i => i.complete && i.naturalWidth > 0") in (True, False)
-        page.wait_for_function("document.querySelector('dialog#large img').naturalWidth > 0")
+        assert page.locator("dialog#large[open]").count() == 1
+        page.wait_for_function("document.querySelector('dialog#large img').naturalWidth > 0", timeout=10_000)
+        large = page.get_attribute("dialog#large img", "src")
+        assert large.endswith(".large.jpg") and first_id in page.inner_text("dialog#large p")
         fcp = page.evaluate("performance.getEntriesByName('first-contentful-paint').map(e => e.startTime)")
         shot = Path(os.environ.get("HOMOG_ARTIFACTS", tmp_path)) / "report.png"
         page.screenshot(path=str(shot))

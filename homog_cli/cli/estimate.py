@@ -152,12 +152,11 @@ def _georeferenced(image_b, gcps_path, bands):
     """IMAGE_B's RasterInfo when it is a georeferenced raster read through the geo extra; the
     flags that need one refused otherwise (one line each)."""
     from ..errors import InvalidInputError
-    from ..io import geo_available, looks_geo, raster_info
+    from ..io import geo_available, georeferenced_info, looks_geo
 
-    info = raster_info(image_b) if looks_geo(image_b) else None
-    if info is not None and not info.georeferenced:
+    info = georeferenced_info(image_b)
+    if info is None and looks_geo(image_b):
         log.info("%s: has no CRS (a plain TIFF): aligned as pixels", image_b)
-        info = None
     if info is None and (gcps_path or bands):
         flag = "--gcps" if gcps_path else "--bands"
         if not geo_available():

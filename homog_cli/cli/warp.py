@@ -50,10 +50,10 @@ def warp(image, h_path, output, ref, size, inverse, interpolation, cfg):
     if inverse:
         H = np.linalg.inv(H)
     if ref and Path(output).suffix.lower() in (".tif", ".tiff"):
-        from ..io import looks_geo, raster_info
+        from ..io import georeferenced_info
 
-        info = raster_info(ref) if looks_geo(ref) else None
-        if info is not None and info.georeferenced:
+        info = georeferenced_info(ref)
+        if info is not None:
             return _warp_geo(image, H, info, output, cfg)
     max_pixels, ignore_orientation = cfg.pipeline.max_pixels, cfg.pipeline.ignore_orientation
     img = read_image(image, max_pixels, ignore_orientation=ignore_orientation)
@@ -74,9 +74,9 @@ def _warp_geo(image, H, info, output, cfg):
     import numpy as np
 
     from ..georef import warp_to_reference
-    from ..io import load_image, looks_geo, raster_info, read_bands
+    from ..io import georeferenced_info, load_image, read_bands
 
-    if looks_geo(image) and raster_info(image).georeferenced:
+    if georeferenced_info(image) is not None:
         bands = read_bands(image)
     else:
         pixels = load_image(image, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation).pixels

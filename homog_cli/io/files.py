@@ -61,10 +61,7 @@ def atomic_write_bytes(path, data: bytes) -> Path:
     except OSError as exc:
         raise InvalidInputError(f"{path}: cannot write in {folder} ({exc.strerror or exc})") from exc
     try:
-        # mkstemp creates 0600; give the file the mode a plain open() would (umask applies).
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+        default_mode(tmp)  # mkstemp creates 0600
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()

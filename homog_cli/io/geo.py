@@ -46,6 +46,19 @@ def _rasterio_or_refuse(what: str) -> None:
     _rasterio(what)
 
 
+def _open(path, *args, **kwargs):
+    """``rasterio.open`` with GDAL's "no geotransform" warning silenced: a plain TIFF is said once,
+    in homog's words, by whoever needs to say it."""
+    import warnings
+
+    rasterio = _rasterio(f"{path}: reading a georeferenced raster")
+    from rasterio.errors import NotGeoreferencedWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NotGeoreferencedWarning)
+        return rasterio.open(path, *args, **kwargs)
+
+
 def geo_available() -> bool:
     """Whether the geo extra (rasterio) is installed."""
     try:
@@ -115,20 +128,13 @@ def raster_info(path) -> RasterInfo:
     InvalidInputError
         Missing, or not a raster GDAL reads.
     """
-    rasterio = _rasterio(f"{path}: reading a georeferenced raster")
+    _rasterio(f"{path}: reading a georeferenced raster")
     from rasterio.errors import RasterioIOError
-
-    import warnings
-
-    from rasterio.errors import NotGeoreferencedWarning
 
     if not Path(str(path)).is_file():
         raise InvalidInputError(f"{path}: no such file")
     try:
-        with warnings.catch_warnings():  # a plain TIFF: said once, in homog's words, by the caller
-            warnings.simplefilter("ignore", NotGeoreferencedWarning)
-            ds = rasterio.open(path)
-        with ds:
+        with _open(path) as ds:
             crs = ds.crs
             t = ds.transform
             epsg = None
@@ -140,6 +146,15 @@ def raster_info(path) -> RasterInfo:
                               ds.nodata, epsg)
     except RasterioIOError as exc:
         raise InvalidInputError(f"{path}: not a raster GDAL can read ({str(exc).splitlines()[0]})") from exc
+
+
+def georeferenced_info(path) -> RasterInfo | None:
+    """``path``'s :class:`RasterInfo` when it is a raster with a CRS read through the geo extra
+    (:func:`looks_geo`), else None: what decides that a command takes its georeferenced path."""
+    if not looks_geo(path):
+        return None
+    info = raster_info(path)
+    return info if info.georeferenced else None
 
 
 def crs_matrix(info: RasterInfo) -> np.ndarray:
@@ -174,14 +189,7 @@ def render(path, *, window: tuple[int, int, int, int] | None = None, scale: floa
     from rasterio.enums import Resampling
     from rasterio.windows import Window
 
-    import warnings
-
-    from rasterio.errors import NotGeoreferencedWarning
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", NotGeoreferencedWarning)
-        ds = rasterio.open(path)
-    with ds:
+    with _open(path) as ds:
         if bands is None:
             bands = (1, 2, 3) if ds.count >= 3 else (1,)
         bad = [b for b in bands if not 1 <= b <= ds.count]
@@ -249,10 +257,6 @@ class GeoTiffWriter:
         self._env = rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB)
         self._env.__enter__()
 
-        folder = self.path.parent if str(self.path.parent) else Path(".")
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp.tif", dir=folder)
-        os.close(fd)
-        self._tmp = tmp
         a, b, c, d, e, f = self.ref.transform
         profile = {"driver": "GTiff", "width": self.ref.width, "height": self.ref.height,
                    "count": self.count + (1 if self.alpha else 0), "dtype": self.dtype, "tiled": True,
@@ -262,13 +266,17 @@ class GeoTiffWriter:
             profile.update(crs=self.ref.crs, transform=Affine(a, b, c, d, e, f))
         if self.nodata is not None and not self.alpha:
             profile["nodata"] = self.nodata
-        import warnings
-
-        from rasterio.errors import NotGeoreferencedWarning
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", NotGeoreferencedWarning)
-            self._ds = rasterio.open(tmp, "w", **profile)
+        folder = self.path.parent if str(self.path.parent) else Path(".")
+        try:
+            fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp.tif", dir=folder)
+            os.close(fd)
+            self._ds = _open(self._tmp, "w", **profile)
+        except BaseException:  # nothing left behind, the cache setting restored
+            if self._tmp:
+                with contextlib.suppress(OSError):
+                    os.unlink(self._tmp)
+            self._env.__exit__(None, None, None)
+            raise
         if self.alpha:
             from rasterio.enums import ColorInterp
 

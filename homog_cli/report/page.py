@@ -177,7 +177,7 @@ function draw(){
 }
 function openLarge(r){
   const dlg=document.getElementById('large');
-  const img=dlg.querySelector('img'); img.src=r.large; img.alt=img.alt=(r.kind==='inputs'?'the two inputs of pair ':'overlay of pair ')+r.id+', large';
+  const img=dlg.querySelector('img'); img.src=r.large; img.alt=(r.kind==='inputs'?'the two inputs of pair ':'overlay of pair ')+r.id+', large';
   dlg.querySelector('p').textContent=r.id+': '+r.verdict+(r.reasons?' ('+r.reasons+')':'')+'. '+r.note;
   dlg.showModal();
 }
