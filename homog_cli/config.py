@@ -416,8 +416,11 @@ class StitchConfig:
         loops close, when the verified pairs contain a loop.
     adjust_points : int
         Most inlier correspondences of one pair that the adjustment uses (evenly chosen).
-    adjust_loss_scale : float
-        px: the soft-L1 loss of the adjustment is quadratic below it and linear above.
+    adjust_loss_scale : float or "auto"
+        px: the soft-L1 loss of the adjustment is quadratic below it and linear above; ``"auto"``:
+        half the correspondences' robust noise scale, nearly an L1 cost (see
+        :func:`homog_cli.mosaic.adjust_transforms`; on 10x10 grids it took the worst view from
+        1.2 px to 0.43 px over seeds 0-11).
     adjust_max_residual : float
         px: a pair whose median residual stays above this after the adjustment disagrees with the
         others and is left out (unless it is an image's only link).
@@ -443,7 +446,7 @@ class StitchConfig:
     min_overlap: float = 0.1
     adjust: bool = True
     adjust_points: int = 200
-    adjust_loss_scale: float = 1.0
+    adjust_loss_scale: float | str = "auto"
     adjust_max_residual: float = 3.0
     adjust_max_evaluations: int = 100
     blend: str = "feather"
@@ -460,7 +463,12 @@ class StitchConfig:
         _num(self, "vote_ratio", 0.0, 1.0, lo_open=True)
         _num(self, "min_overlap", 0.0, 1.0, lo_open=True)
         _bool(self, "adjust", "gain", "crop", "seams")
-        _num(self, "adjust_loss_scale", 0.0, 1e6, lo_open=True)
+        if self.adjust_loss_scale != "auto":
+            try:
+                _num(self, "adjust_loss_scale", 0.0, 1e6, lo_open=True)
+            except InvalidInputError:
+                raise InvalidInputError(f"adjust_loss_scale: expected \"auto\" or a number in (0, 1e+06], "
+                                        f"got {self.adjust_loss_scale!r}") from None
         _num(self, "adjust_max_residual", 0.0, 1e6, lo_open=True)
         _int(self, "adjust_max_evaluations", 1, 10**6)
         _choice(self, "blend", BLENDERS)

@@ -47,3 +47,11 @@ def test_merge_order():
     base = load_config("[robust]\nthreshold = 5.0\nmax_iters = 100\n")
     cfg = config_from_dict({"robust": {"max_iters": 7}}, base=base)
     assert cfg.robust.threshold == 5.0 and cfg.robust.max_iters == 7
+
+
+def test_adjust_loss_scale_is_auto_or_a_positive_number():
+    assert Config().stitch.adjust_loss_scale == "auto"
+    assert load_config("[stitch]\nadjust_loss_scale = 0.5\n").stitch.adjust_loss_scale == 0.5
+    for bad in ("'l1'", "0", "-2.0", "true"):
+        with pytest.raises(InvalidInputError, match='adjust_loss_scale: expected "auto" or a number'):
+            load_config(f"[stitch]\nadjust_loss_scale = {bad}\n")

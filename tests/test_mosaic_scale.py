@@ -160,6 +160,67 @@ def test_adjustment_closes_the_loops_a_chain_leaves_open():
     assert np.allclose(adj.transforms[ref], np.eye(3))
 
 
+def _tailed_pairs(T, rows, cols, rng, bulk, tail, fraction, n_points=200):
+    """As :func:`_noisy_pairs`, errors in image j only: a Gaussian bulk of ``bulk`` px, and a
+    ``fraction`` of each pair's points ``tail`` px off in one direction of the pair's own (the
+    tracks of a region that blur or clipping biases)."""
+    corr = {}
+    for (i, j), (pa, _) in _noisy_pairs(T, rows, cols, rng, n_points=n_points, sigma=0.0).items():
+        pb = apply_homography(np.linalg.inv(T[j]) @ T[i], pa)
+        d = rng.normal(0, 1, 2)
+        off = (rng.random(len(pb)) < fraction)[:, None] * (tail * d / np.linalg.norm(d))
+        corr[(i, j)] = (pa, pb + rng.normal(0, bulk, pb.shape) + off)
+    return corr
+
+
+def test_correspondence_noise_is_the_bulk_scale():
+    from homog_cli.mosaic.adjustment import correspondence_noise
+
+    rng = np.random.default_rng(0)
+    T = _grid_of_transforms(3, 3, rng)
+    assert correspondence_noise(_tailed_pairs(T, 3, 3, rng, 0.1, 0.0, 0.0)) == pytest.approx(0.1, rel=0.1)  # 0.102
+    assert correspondence_noise({}) == 0.0
+
+
+@pytest.mark.parametrize("seed", [1, 3])
+def test_auto_loss_scale_outweighs_a_heavy_tail(seed):
+    # Tracked correspondences are heavy-tailed (on the 10x10 grids: MAD scale 0.03 px, RMS 0.08
+    # px); a loss quadratic to 1 px lets the tail place the views.
+    rng = np.random.default_rng(seed)
+    rows = cols = 7
+    ref = 24
+    T_true = _grid_of_transforms(rows, cols, rng)
+    truth = [np.linalg.inv(T_true[ref]) @ T_true[k] for k in range(rows * cols)]
+    corr = _tailed_pairs(T_true, rows, cols, rng, 0.03, 0.3, 0.2)
+    H_pair = {p: dlt(a, b) for p, (a, b) in corr.items()}
+    T_chain = chain(spanning_tree(rows * cols, {p: 1 for p in corr}, ref), ref, H_pair)
+    worst = {}
+    for scale in (1.0, "auto"):
+        adj = adjust_transforms(T_chain, ref, corr, [SIZE] * len(truth), loss_scale=scale)
+        worst[scale] = max(view_errors([adj.transforms[k] for k in range(rows * cols)], truth, [SIZE] * len(truth),
+                                       ref))
+    # measured: seed 1 0.71 -> 0.17 px, seed 3 0.50 -> 0.20 px (noise 0.069 px, scale 0.035 px)
+    assert worst["auto"] < 0.5 * worst[1.0] and worst["auto"] < 0.5
+    assert adj.noise == pytest.approx(0.069, abs=0.01) and adj.loss_scale == pytest.approx(0.5 * adj.noise)
+    assert adj.to_dict()["loss_scale_px"] == round(adj.loss_scale, 4)
+    for bad in ("l1", 0.0, -1.0, float("nan")):
+        with pytest.raises(InvalidInputError, match="loss_scale"):
+            adjust_transforms(T_chain, ref, corr, [SIZE] * len(truth), loss_scale=bad)
+
+
+@pytest.mark.parametrize("seed", [2, 4])
+def test_every_view_of_a_10x10_grid_within_a_pixel(seed):
+    # The seeds whose worst view was 0.99 and 1.20 px with the loss at 1 px (issue 27's target:
+    # every view within 1 px of its truth); measured 0.35 and 0.33 px. The error had been one
+    # homography of the whole grid relative to the reference view (0.1 px left once it is
+    # removed), the tail of the reference's own pairs carried out to the far corners.
+    g = render_grid(10, 10, "medium", rng=seed)
+    r = stitch_images(g.images, rng=0)
+    err = view_errors(r.transforms, g.H_to_ref, [SIZE] * 100, g.reference)
+    assert max(err) < 1.0
+    assert r.adjustment["loss_scale_px"] < 0.05 and not r.skipped
+
+
 def test_adjustment_drops_a_pair_that_disagrees_with_the_loops():
     rng = np.random.default_rng(8)
     rows = cols = 4

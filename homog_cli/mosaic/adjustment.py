@@ -17,10 +17,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InvalidInputError
+from ..errors import HomogError, InvalidInputError
 from .graph import still_connected
 
-__all__ = ["Adjustment", "adjust_transforms"]
+__all__ = ["Adjustment", "adjust_transforms", "correspondence_noise", "AUTO_LOSS_FACTOR", "MIN_LOSS_SCALE"]
+
+#: ``loss_scale="auto"``: the soft-L1 scale as a multiple of :func:`correspondence_noise`. Tracked
+#: correspondences are heavy-tailed (on the 10x10 medium grids: a MAD scale of 0.03 px, an RMS of
+#: 0.08 px), and a loss that stays quadratic out to 1 px gives the tail full weight; the tail is
+#: what placed one view relative to the rest 0.02 px off over its own frame, which the grid
+#: carries projectively to 1.2 px at its far corner. Over seeds 0-11, the worst view of each grid:
+#: 0.18-1.20 px at 1 px, 0.11-0.43 px at 0.5 x the noise (0.10-0.40 px at 0.25 x, for more
+#: evaluations).
+AUTO_LOSS_FACTOR = 0.5
+#: px: the smallest automatic loss scale (exact correspondences have no noise to scale by).
+MIN_LOSS_SCALE = 1e-3
 
 # The 8 parameters of an image are its A's entries (a, b) in row-major order, A[2, 2] = 1 excluded.
 _A_ROW = np.array([0, 0, 0, 1, 1, 1, 2, 2])
@@ -43,6 +54,11 @@ class Adjustment:
         ``max_residual`` that is not the only link of an image).
     rms_before, rms_after : float
         RMS residual (px) of all correspondences kept, chained and adjusted.
+    noise : float or None
+        px: :func:`correspondence_noise` of the correspondences (None when a fixed loss scale was
+        given).
+    loss_scale : float
+        px: the soft-L1 scale the adjustment ran with.
     evaluations : int
     n_points : int
         Residual rows (both directions of every correspondence kept).
@@ -55,10 +71,14 @@ class Adjustment:
     rms_after: float
     evaluations: int
     n_points: int
+    noise: float | None = None
+    loss_scale: float = 1.0
 
     def to_dict(self) -> dict:
         return {"pairs": len(self.residuals), "points": self.n_points, "rms_before_px": round(self.rms_before, 4),
-                "rms_after_px": round(self.rms_after, 4), "evaluations": self.evaluations,
+                "rms_after_px": round(self.rms_after, 4),
+                "noise_px": None if self.noise is None else round(self.noise, 4),
+                "loss_scale_px": round(self.loss_scale, 4), "evaluations": self.evaluations,
                 "dropped": [list(p) for p in self.dropped]}
 
 
@@ -218,8 +238,44 @@ class _Problem:
         return med
 
 
+def correspondence_noise(correspondences: dict) -> float:
+    """Robust noise scale (px) of a mosaic's correspondences: ``1.4826`` times the median absolute
+    residual component of every correspondence under its own pair's homography (a normalised DLT
+    of the pair's points), pooled over the pairs; the standard deviation of each coordinate if
+    the bulk were Gaussian, whatever the tail. Pairs with fewer than 8 points, or degenerate ones,
+    are left out; 0.0 when none is left.
+
+    Parameters
+    ----------
+    correspondences : dict
+        ``{(i, j): ((M, 2) points of image i, (M, 2) points of image j)}``.
+
+    References
+    ----------
+    F. Hampel, "The influence curve and its role in robust estimation", JASA 69, 1974 (the MAD).
+    """
+    from ..geometry import apply_homography
+    from ..solvers import dlt
+
+    parts = []
+    for pa, pb in correspondences.values():  # one small fit per pair, not per point
+        if len(pa) < 8:
+            continue
+        try:
+            H = dlt(pa, pb)
+        except HomogError:
+            continue
+        parts.append(np.abs(apply_homography(H, pa) - pb).ravel())
+    if not parts:
+        return 0.0
+    r = np.concatenate(parts)
+    r = r[np.isfinite(r)]
+    return float(1.4826 * np.median(r)) if len(r) else 0.0
+
+
 def adjust_transforms(transforms: dict, reference: int, correspondences: dict, sizes: list, *,
-                      loss_scale: float = 1.0, max_residual: float = 3.0, max_evaluations: int = 100) -> Adjustment:
+                      loss_scale: float | str = "auto", max_residual: float = 3.0,
+                      max_evaluations: int = 100) -> Adjustment:
     """Adjust every image's transform into the reference jointly over every verified pair.
 
     Minimises, over the transforms of all images but the reference (8 parameters each, in
@@ -240,6 +296,11 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
     the others (a wrong verification, or a second plane): it is dropped and the adjustment rerun,
     unless it is the only link of an image.
 
+    ``loss_scale="auto"`` scales the loss to the data: ``f = AUTO_LOSS_FACTOR`` times
+    :func:`correspondence_noise` (at least :data:`MIN_LOSS_SCALE`), which makes the cost nearly
+    the sum of distances (an L1 cost) for tracked correspondences, whose errors are heavy-tailed
+    (see :data:`AUTO_LOSS_FACTOR` for what that bought on the 10x10 grids).
+
     Parameters
     ----------
     transforms : dict
@@ -250,8 +311,10 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
         ``{(i, j): ((M, 2) points of image i, (M, 2) points of image j)}`` for verified pairs of
         images in ``transforms``.
     sizes : list of (width, height)
-    loss_scale, max_residual : float
-        px (``StitchConfig.adjust_loss_scale``, ``adjust_max_residual``).
+    loss_scale : float or "auto"
+        px, or scaled to the correspondences' noise (``StitchConfig.adjust_loss_scale``).
+    max_residual : float
+        px (``StitchConfig.adjust_max_residual``).
     max_evaluations : int
         Residual evaluations at most, per solve.
 
@@ -262,8 +325,14 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
     Raises
     ------
     InvalidInputError
-        The reference not among the transforms, or a pair naming an image that is not.
+        The reference not among the transforms, a pair naming an image that is not, or a
+        ``loss_scale`` that is neither a positive number nor ``"auto"``.
     """
+    if isinstance(loss_scale, str):
+        if loss_scale != "auto":
+            raise InvalidInputError(f"adjust_transforms: loss_scale: expected a positive number or 'auto', got {loss_scale!r}")
+    elif not (isinstance(loss_scale, (int, float)) and np.isfinite(loss_scale) and loss_scale > 0):
+        raise InvalidInputError(f"adjust_transforms: loss_scale: expected a positive number or 'auto', got {loss_scale!r}")
     if reference not in transforms:
         raise InvalidInputError(f"adjust_transforms: the reference {reference} has no transform")
     for (i, j) in correspondences:
@@ -272,9 +341,15 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
     pairs = sorted(correspondences)
     if not pairs:
         return Adjustment(transforms={k: np.asarray(T, float) for k, T in transforms.items()}, residuals={},
-                          dropped=(), rms_before=0.0, rms_after=0.0, evaluations=0, n_points=0)
+                          dropped=(), rms_before=0.0, rms_after=0.0, evaluations=0, n_points=0,
+                          loss_scale=0.0 if isinstance(loss_scale, str) else float(loss_scale))
     params = _Parameters(transforms, reference, sizes)
     x0 = params.vector(transforms)
+    noise = None
+    if loss_scale == "auto":
+        noise = correspondence_noise({q: correspondences[q] for q in pairs})
+        loss_scale = max(MIN_LOSS_SCALE, AUTO_LOSS_FACTOR * noise)
+    loss_scale = float(loss_scale)
 
     def solve(problem, x_start):
         if len(x_start) == 0:
@@ -304,7 +379,7 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
 
     return Adjustment(transforms=params.transforms(x), residuals={q: float(med[p]) for p, q in enumerate(pairs)},
                       dropped=tuple(dropped), rms_before=rms(r0), rms_after=rms(r1), evaluations=evaluations,
-                      n_points=int(len(problem.pair)))
+                      n_points=int(len(problem.pair)), noise=noise, loss_scale=loss_scale)
 
 
 def _robust_gauss_newton(problem: _Problem, x: np.ndarray, loss_scale: float, max_evaluations: int):
