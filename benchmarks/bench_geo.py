@@ -4,6 +4,7 @@ Run by hand:
 
     python benchmarks/bench_geo.py --accuracy        # 12 synthetic photos onto their reference (about a minute)
     python benchmarks/bench_geo.py --large           # a 12 MP photo onto a 20 000 x 20 000 reference (~10 min)
+    python benchmarks/bench_geo.py --mosaic          # a mosaic whose canvas is 3.4x the pixel guard (~15 min)
 
 ``--accuracy``: ``homog synth --geo`` photos (oblique views of a 16-bit UTM reference with known H).
 homog (``homog estimate PHOTO REF.tif``) against the plain OpenCV pipeline (SIFT, ratio test,
@@ -17,6 +18,13 @@ overviews, as orthophotos ship) is built, and a 4000 x 3000 oblique photo of a 3
 ``homog estimate`` of the photo on the whole reference and on a 4000 x 4000 crop of it (wall time
 and peak RSS, each as a process), then ``homog warp`` into the reference's grid, whose output is
 checked (CRS, transform, COG layout) and whose H is compared with the truth.
+
+``--mosaic``: 20 views of 3000 x 2000 px (6 MP, PNG) of one procedural plane, each a third of a
+view right of and a third below the last (a diagonal flight line: a view shares 44% of itself
+with the next and 11% with the one after, so the verified pairs hold loops), so that the canvas in
+the middle view's frame (the reference) is 22 000 x 14 666 = 323 MP, 3.2x the default ``--max-pixels`` (10^8). ``homog stitch ... -o mosaic.tif`` writes it block by block as a
+tiled BigTIFF (wall time, peak RSS; the file's layout and every view's transform against its
+truth checked), beside cv2.Stitcher (SCANS) on the same PNGs, each as its own process.
 """
 
 from __future__ import annotations
@@ -235,17 +243,97 @@ def _large_run(tmp, ref, homog):
               f"layout {layout}, overviews {o.overviews(1)}")
 
 
+MOSAIC_STITCHER = textwrap.dedent('''
+    import sys
+    import cv2
+    images = [cv2.imread(p) for p in sys.argv[2:]]
+    status, pano = cv2.Stitcher_create(cv2.Stitcher_SCANS).stitch(images)
+    if status != cv2.Stitcher_OK:
+        print(f"status {status}")
+        sys.exit(1)
+    cv2.imwrite(sys.argv[1], pano)
+    print(f"{pano.shape[1]}x{pano.shape[0]}")
+''')
+
+
+def mosaic(views: int = 20, width: int = 3000, height: int = 2000, seed: int = 0, stitcher: bool = True,
+           step: float = 1 / 3) -> None:
+    """The block-by-block mosaic above the pixel guard (see the module's docstring)."""
+    import cv2
+    import rasterio
+
+    from homog_cli.evaluation import view_errors
+    from homog_cli.geometry import translation
+    from homog_cli.synthetic import procedural_texture
+    from homog_cli.synthetic.render import render_view
+
+    homog = [sys.executable, "-m", "homog_cli.cli"]
+    gen = np.random.default_rng(seed)
+    dx, dy = width * step, height * step
+    W, H = int(width + dx * (views - 1)), int(height + dy * (views - 1))
+    margin = 200
+    tex = procedural_texture(W + 2 * margin, H + 2 * margin, gen)
+    H_tv = []
+    centre = translation(width / 2, height / 2)
+    for k in range(views):
+        a, sc = np.radians(gen.uniform(-2, 2)), gen.uniform(0.97, 1.03)
+        J = np.array([[sc * np.cos(a), -sc * np.sin(a), 0], [sc * np.sin(a), sc * np.cos(a), 0],
+                      [gen.normal(0, 1e-6), gen.normal(0, 1e-6), 1]])
+        # texture -> view: the view's centre over the plane point (margin + k * (dx, dy) + half a view)
+        H_tv.append(centre @ J @ translation(-(margin + k * dx + width / 2), -(margin + k * dy + height / 2)))
+    with tempfile.TemporaryDirectory(prefix="homog-bench-mosaic-") as tmp:
+        tmp = Path(tmp)
+        paths = []
+        for k in range(views):
+            img = np.clip(render_view(tex, H_tv[k], width, height, crop=True) + 0.5, 0, 255).astype(np.uint8)
+            paths.append(tmp / f"v{k:02d}.png")
+            cv2.imwrite(str(paths[-1]), img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        del tex
+        ref = views // 2
+        truth = [H_tv[ref] @ np.linalg.inv(T) for T in H_tv]
+        out, rep = tmp / "mosaic.tif", tmp / "report.json"
+        wall, rss, _ = _process(homog + ["stitch", *map(str, paths), "--ref", str(paths[ref]), "-o", str(out),
+                                         "--report", str(rep), "-q"])
+        if not out.exists():
+            print(f"homog stitch: no mosaic ({wall:.1f} s)")
+            return
+        d = json.loads(rep.read_text())
+        by_name = {Path(t["image"]).name: np.array(t["H"]) for t in d["transforms"]}
+        err = view_errors([by_name.get(p.name) for p in paths], truth, [(width, height)] * views, ref)
+        with open(out, "rb") as f:
+            big = f.read(4) in (b"II+\x00", b"MM\x00+")
+        with rasterio.open(out) as ds:
+            shape, tiles, blocks = (ds.width, ds.height), ds.block_shapes[0], ds.count
+        print(f"homog stitch -o mosaic.tif: {wall:.1f} s, peak RSS {rss:.0f} MB; {shape[0]} x {shape[1]} = "
+              f"{shape[0] * shape[1] / 1e6:.0f} MP ({shape[0] * shape[1] / 1e8:.1f}x the default --max-pixels), "
+              f"BigTIFF {big}, tiles {tiles}, {blocks} bands, {out.stat().st_size / 1e6:.0f} MB; "
+              f"worst view {max(err):.3f} px, median {np.median(err):.3f} px off its truth", flush=True)
+        if stitcher:
+            (tmp / "stitcher.py").write_text(MOSAIC_STITCHER)
+            try:
+                wall_s, rss_s, msg = _process([sys.executable, str(tmp / "stitcher.py"), str(tmp / "stitcher.tif"),
+                                               *map(str, paths)])
+                print(f"cv2.Stitcher (SCANS): {wall_s:.1f} s, peak RSS {rss_s:.0f} MB, {msg.strip() or 'failed'}; "
+                      f"homog / cv2.Stitcher time {wall / wall_s:.2f}x, memory {rss / rss_s:.2f}x")
+            except RuntimeError as exc:
+                print(f"cv2.Stitcher (SCANS): {exc}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--accuracy", action="store_true")
     ap.add_argument("--large", action="store_true")
+    ap.add_argument("--mosaic", action="store_true")
+    ap.add_argument("--no-stitcher", action="store_true", help="--mosaic without cv2.Stitcher")
     ap.add_argument("-n", type=int, default=12, help="photos for --accuracy")
     ap.add_argument("--size", type=int, default=20000, help="reference side for --large")
     args = ap.parse_args(argv)
-    if args.accuracy or not args.large:
+    if args.accuracy or not (args.large or args.mosaic):
         accuracy(args.n)
     if args.large:
         large(args.size)
+    if args.mosaic:
+        mosaic(stitcher=not args.no_stitcher)
 
 
 if __name__ == "__main__":

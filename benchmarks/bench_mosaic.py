@@ -6,6 +6,9 @@ Run by hand (10x10 takes a few minutes, most of it cv2.Stitcher):
     python benchmarks/bench_mosaic.py --grids 3x3 --quick # smoke run
     python benchmarks/bench_mosaic.py --workers 2         # homog also with 2 worker processes
     python benchmarks/bench_mosaic.py --all-pairs         # homog also verifying every pair
+    python benchmarks/bench_mosaic.py --grids 10x10 --seeds 0-11 --loss-scale 1.0
+                                        # every view within 1 px for any seed? homog also with the
+                                        # adjustment's loss at a fixed 1 px (before issue 27)
 
 Each grid (``render_grid``: views of one plane with the truth of each view to the centre view,
 written as PNGs) is stitched by each tool as its own process (imports, compiled-code loading and
@@ -92,6 +95,15 @@ def run_stitcher(paths, grid, tmp: Path) -> dict:
     return out
 
 
+def parse_seeds(spec: str) -> list[int]:
+    """``0-11`` or ``0,2,4`` (or both: ``0-3,7``)."""
+    out = []
+    for part in spec.split(","):
+        a, _, b = part.partition("-")
+        out.extend(range(int(a), int(b) + 1) if b else [int(a)])
+    return out
+
+
 def fmt(v, spec=".2f"):
     return "-" if v is None else format(v, spec)
 
@@ -104,6 +116,9 @@ def main(argv=None) -> None:
     ap.add_argument("--grids", default="5x5,10x10")
     ap.add_argument("--preset", default="medium")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", default=None, help="several grids per size: 0-11 or 0,2,4 (overrides --seed)")
+    ap.add_argument("--loss-scale", type=float, default=None,
+                    help="also run homog with stitch.adjust_loss_scale fixed at this many px")
     ap.add_argument("--workers", type=int, default=1, help="also run homog with this many workers (> 1)")
     ap.add_argument("--all-pairs", action="store_true", help="also run homog verifying every pair")
     ap.add_argument("--no-stitcher", action="store_true", help="skip cv2.Stitcher (it takes minutes on 10x10)")
@@ -114,11 +129,16 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory(prefix="homog-bench-mosaic-") as td:
         tmp = Path(td)
         (tmp / "stitcher_script.py").write_text(STITCHER_SCRIPT)
-        for spec in args.grids.split(","):
+        seeds = parse_seeds(args.seeds) if args.seeds else [args.seed]
+        for spec, seed in [(g, s) for g in args.grids.split(",") for s in seeds]:
             R, C = parse_grid(spec)
-            grid = render_grid(R, C, args.preset, rng=args.seed)
-            paths = write_grid(tmp / spec, grid)
+            grid = render_grid(R, C, args.preset, rng=seed)
+            paths = write_grid(tmp / f"{spec}-{seed}", grid)
             runs = [run_homog(paths, grid, tmp, "", [])]
+            if args.loss_scale is not None:
+                cfg = tmp / "loss.toml"
+                cfg.write_text(f"[stitch]\nadjust_loss_scale = {args.loss_scale}\n")
+                runs.append(run_homog(paths, grid, tmp, f"loss {args.loss_scale:g} px", ["--config", str(cfg)]))
             if args.workers > 1:
                 runs.append(run_homog(paths, grid, tmp, f"--workers {args.workers}", ["--workers", str(args.workers)]))
             if args.all_pairs:
@@ -128,24 +148,38 @@ def main(argv=None) -> None:
             if not args.no_stitcher:
                 runs.append(run_stitcher(paths, grid, tmp))
             for r in runs:
-                r.update(grid=spec, views=R * C)
+                r.update(grid=spec, views=R * C, seed=seed)
                 print(json.dumps({k: v for k, v in r.items() if k not in ("timings", "adjustment")}), flush=True)
             rows.extend(runs)
-    print("\n| grid | tool | s | MB | mosaic | worst view px | median view px | pairs verified / tried "
+    print("\n| grid | seed | tool | s | MB | mosaic | worst view px | median view px | pairs verified / tried "
           "| registration px | PSNR dB |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['grid']} | {r['tool']} | {r['s']:.2f} | {r['mb']:.0f} | {'ok' if r['ok'] else 'failed'} "
+        print(f"| {r['grid']} | {r['seed']} | {r['tool']} | {r['s']:.2f} | {r['mb']:.0f} | {'ok' if r['ok'] else 'failed'} "
               f"| {fmt(r.get('max_view_px'))} | {fmt(r.get('median_view_px'), '.3f')} "
               f"| {r.get('pairs_verified', '-')} / {r.get('pairs_tried', '-')} "
               f"| {fmt(r.get('registration_px'), '.3f')} | {fmt(r.get('psnr'), '.1f')} |")
     for spec in args.grids.split(","):
-        h = next(r for r in rows if r["grid"] == spec and r["tool"] == "homog")
-        st = next((r for r in rows if r["grid"] == spec and r["tool"] == "cv2.Stitcher"), None)
-        if st is not None:
-            print(f"{spec}: homog / cv2.Stitcher time {h['s'] / st['s']:.2f}x, memory {h['mb'] / st['mb']:.2f}x"
-                  + ("" if st["ok"] else " (cv2.Stitcher failed)"))
-    homog = {r["grid"]: r for r in rows if r["tool"] == "homog"}
+        for seed in seeds:
+            h = next(r for r in rows if r["grid"] == spec and r["seed"] == seed and r["tool"] == "homog")
+            st = next((r for r in rows if r["grid"] == spec and r["seed"] == seed and r["tool"] == "cv2.Stitcher"),
+                      None)
+            if st is not None:
+                print(f"{spec} seed {seed}: homog / cv2.Stitcher time {h['s'] / st['s']:.2f}x, memory "
+                      f"{h['mb'] / st['mb']:.2f}x" + ("" if st["ok"] else " (cv2.Stitcher failed)"))
+        if len(seeds) > 1:
+            for tool in dict.fromkeys(r["tool"] for r in rows if r["grid"] == spec):
+                mine = [r for r in rows if r["grid"] == spec and r["tool"] == tool]
+                worst = [r.get("max_view_px") for r in mine if r.get("max_view_px") is not None]
+                reg = [r.get("registration_px") for r in mine if r.get("registration_px") is not None]
+                line = f"{spec} {tool} over {len(mine)} seeds:"
+                if worst:
+                    line += (f" worst view {min(worst):.2f}-{max(worst):.2f} px, within 1 px on "
+                             f"{sum(w < 1 for w in worst)} of {len(mine)};")
+                if reg:
+                    line += f" registration {min(reg):.3f}-{max(reg):.3f} px;"
+                print(line + f" median time {np.median([r['s'] for r in mine]):.2f} s")
+    homog = {r["grid"]: r for r in rows if r["tool"] == "homog" and r["seed"] == seeds[0]}
     specs = args.grids.split(",")
     if len(specs) > 1:
         a, b = homog[specs[0]], homog[specs[-1]]

@@ -291,6 +291,18 @@ def largest_covered_rectangle(mask: np.ndarray, work_side: int = 400) -> tuple[i
     small = mask if s == 1.0 else cv2.resize(mask, (max(1, int(W * s)), max(1, int(H * s))),
                                              interpolation=cv2.INTER_AREA)
     full = small >= (255 if small.dtype == np.uint8 else 1)
+    x, y, bw, bh = _largest_rectangle(full)
+    if bw == 0:
+        return 0, 0, 0, 0
+    inv = 1.0 / s
+    x0, y0 = int(np.ceil((x + 1) * inv)) if s < 1 else x, int(np.ceil((y + 1) * inv)) if s < 1 else y
+    x1, y1 = int(np.floor((x + bw - 1) * inv)) if s < 1 else x + bw, int(np.floor((y + bh - 1) * inv)) if s < 1 else y + bh
+    return x0, y0, max(0, x1 - x0), max(0, y1 - y0)
+
+
+def _largest_rectangle(full: np.ndarray) -> tuple[int, int, int, int]:
+    """``(x, y, w, h)`` of the largest rectangle of True cells (largest rectangle under a
+    histogram, row by row: O(h w))."""
     h, w = full.shape
     heights = np.zeros(w, np.int64)
     best = (0, 0, 0, 0, 0)
@@ -307,12 +319,7 @@ def largest_covered_rectangle(mask: np.ndarray, work_side: int = 400) -> tuple[i
                     best = (area, start, r - hgt + 1, c - start, hgt)
             stack.append((start, cur))
     _, x, y, bw, bh = best
-    if bw == 0:
-        return 0, 0, 0, 0
-    inv = 1.0 / s
-    x0, y0 = int(np.ceil((x + 1) * inv)) if s < 1 else x, int(np.ceil((y + 1) * inv)) if s < 1 else y
-    x1, y1 = int(np.floor((x + bw - 1) * inv)) if s < 1 else x + bw, int(np.floor((y + bh - 1) * inv)) if s < 1 else y + bh
-    return x0, y0, max(0, x1 - x0), max(0, y1 - y0)
+    return x, y, bw, bh
 
 
 def compose_mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, blend: str = "feather",
@@ -418,67 +425,155 @@ def compose_mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, bl
     return pano, T0
 
 
-def compose_blocks(images: list[np.ndarray], transforms: list[np.ndarray], write, *, size: tuple[int, int],
-                   block: int = 512, gain: bool = False, progress=None) -> int:
-    """Feather-blend images into a ``size = (W, H)`` canvas one ``block x block`` tile at a time,
-    handing each tile that any image covers to ``write((x, y, w, h), bgra)``: a mosaic larger than
-    memory (a tiled BigTIFF through :class:`homog_cli.io.GeoTiffWriter`). ``transforms[i]`` maps
-    image i into the canvas. Peak memory: the images, their feather weights and one tile.
+#: px of context around each tile for multi-band blending block by block: the support of a
+#: 5-band Laplacian pyramid (5x5 kernels down and up, 2^5 px at the coarsest band). With 256 px
+#: tiles match the whole-canvas blend to within 1 grey level.
+MULTIBAND_MARGIN = 256
 
-    The weights are the feather blender's (:func:`compose_mosaic`: distance to the image border),
-    warped per tile, so tiles join without seams; ``gain`` equalises exposure first, as
-    :func:`compose_mosaic` does (:func:`gain_compensation` works on a downscaled canvas, so the
-    same gains); seam cutting and multi-band blending, which need the whole canvas, are not
-    available here.
+
+def compose_blocks(images: list[np.ndarray], transforms: list[np.ndarray], write, *, size: tuple[int, int],
+                   block: int = 512, gain: bool = False, blend: str = "feather", seams: bool = False,
+                   progress=None) -> int:
+    """Blend images into a ``size = (W, H)`` canvas one ``block x block`` tile at a time, handing
+    each tile that any image covers to ``write((x, y, w, h), bgra)``: a mosaic larger than memory
+    (a tiled BigTIFF through :class:`homog_cli.io.GeoTiffWriter`). ``transforms[i]`` maps image i
+    into the canvas. Peak memory: the images, their feather weights and one tile (with multi-band
+    blending, one tile and :data:`MULTIBAND_MARGIN` around it).
+
+    Everything :func:`compose_mosaic` does is done here tile by tile and joins without seams:
+    ``blend`` (``feather``: the feather weights warped per tile; ``multiband``: OpenCV's 5-band
+    blender on the tile and its margin, which the tile's bands then see as the whole canvas's do;
+    ``none``), ``gain`` and ``seams`` (both found on a downscaled canvas, as in memory, so the
+    same gains and cuts).
 
     Returns
     -------
     int
         Tiles written.
+
+    Raises
+    ------
+    InvalidInputError
+        An unknown blender.
     """
     import cv2
 
+    if blend not in BLENDERS:
+        raise InvalidInputError(f"blend: expected one of {', '.join(BLENDERS)}, got {blend!r}")
     W, Hc = size
     bgr = [to_bgr8(im) for im in images]
     if gain and len(images) > 1:
         gains = gain_compensation(images, transforms, (W, Hc))
         bgr = [b if g == 1.0 else np.clip(b.astype(np.float32) * g, 0, 255).astype(np.uint8)
                for b, g in zip(bgr, gains)]
-    weights = [_border_distance(*b.shape[:2]) for b in bgr]
+    # Seams from the images as they came, as compose_mosaic finds them (before the gains).
+    seam_masks = _seam_masks(images, transforms, (W, Hc)) if seams and len(images) > 1 else None
+    weights = [_border_distance(*b.shape[:2]) for b in bgr] if blend == "feather" else None
     full = [np.full(b.shape[:2], 255, np.uint8) for b in bgr]
     rois = [_footprint_roi(T, b.shape[1], b.shape[0], W, Hc) for T, b in zip(transforms, bgr)]
     x0 = min((r[0] for r in rois if r[2] and r[3]), default=0)
     y0 = min((r[1] for r in rois if r[2] and r[3]), default=0)
+    margin = MULTIBAND_MARGIN if blend == "multiband" else 0
+
+    def use_of(k, rect):
+        foot = _warp_roi(full[k], transforms[k], rect, cv2.INTER_NEAREST)
+        if seam_masks is None:
+            return foot, foot
+        # The seam mask is dilated (_seam_roi): drawn with a rim around the rectangle, so that its
+        # edge pixels are dilated from their neighbours outside it as on the whole canvas.
+        x, y, w, h = rect
+        cut = _seam_roi(seam_masks[0][k], seam_masks[1], (x - 2, y - 2, w + 4, h + 4))[2:-2, 2:-2]
+        return foot, cv2.bitwise_and(foot, cut)
+
     n = 0
     for by in range(y0 // block * block, Hc, block):
         for bx in range(x0 // block * block, W, block):
             bw, bh = min(block, W - bx), min(block, Hc - by)
+            # The tile with its context (block-aligned, so that a pyramid's grid is the canvas's).
+            px, py = max(0, bx - margin), max(0, by - margin)
+            pw, ph = min(W, bx + bw + margin) - px, min(Hc, by + bh + margin) - py
             hits = [k for k, (x, y, w, h) in enumerate(rois)
-                    if w and h and x < bx + bw and bx < x + w and y < by + bh and by < y + h]
+                    if w and h and x < px + pw and px < x + w and y < py + ph and py < y + h]
             if not hits:
                 continue
             tile = (bx, by, bw, bh)
-            acc = np.zeros((bh, bw, 3), np.float32)
-            wsum = np.zeros((bh, bw), np.float32)
             covered = np.zeros((bh, bw), np.uint8)
-            for k in hits:
-                warped = _warp_roi(bgr[k], transforms[k], tile, cv2.INTER_LINEAR)
-                # The footprint as compose_mosaic draws it (nearest), the weights inside it only.
-                foot = _warp_roi(full[k], transforms[k], tile, cv2.INTER_NEAREST)
-                wmap = _warp_roi(weights[k], transforms[k], tile, cv2.INTER_LINEAR)
-                wmap *= foot > 0
-                covered |= foot
-                acc = cv2.blendLinear(acc, warped.astype(np.float32), wsum, wmap)
-                wsum += wmap
-            if not covered.any():
-                continue
-            colour = cv2.convertScaleAbs(acc)  # rounded and saturated to uint8
+            if blend == "multiband":
+                blender = cv2.detail.MultiBandBlender(0, 5)
+                blender.prepare((px, py, pw, ph))
+                for k in hits:
+                    x, y, w, h = rois[k]
+                    xa, ya = max(x, px), max(y, py)
+                    rect = (xa, ya, min(x + w, px + pw) - xa, min(y + h, py + ph) - ya)
+                    foot, use = use_of(k, rect)
+                    blender.feed(_warp_roi(bgr[k], transforms[k], rect, cv2.INTER_LINEAR).astype(np.int16), use,
+                                 (rect[0], rect[1]))
+                    # The part of the footprint inside the tile proper.
+                    tx0, ty0 = max(bx, rect[0]), max(by, rect[1])
+                    tx1, ty1 = min(bx + bw, rect[0] + rect[2]), min(by + bh, rect[1] + rect[3])
+                    if tx1 > tx0 and ty1 > ty0:
+                        covered[ty0 - by:ty1 - by, tx0 - bx:tx1 - bx] |= \
+                            foot[ty0 - rect[1]:ty1 - rect[1], tx0 - rect[0]:tx1 - rect[0]]
+                if not covered.any():
+                    continue
+                res, _ = blender.blend(None, None)
+                res = res[by - py:by - py + bh, bx - px:bx - px + bw]
+                colour = cv2.convertScaleAbs(np.maximum(res, 0))  # as compose_mosaic: no abs of ringing
+            elif blend == "none":
+                colour = np.zeros((bh, bw, 3), np.uint8)
+                for k in hits:  # later images overwrite earlier ones, as in memory
+                    foot, use = use_of(k, tile)
+                    covered |= foot
+                    cv2.copyTo(_warp_roi(bgr[k], transforms[k], tile, cv2.INTER_LINEAR), use, colour)
+                if not covered.any():
+                    continue
+            else:
+                acc = np.zeros((bh, bw, 3), np.float32)
+                wsum = np.zeros((bh, bw), np.float32)
+                for k in hits:
+                    warped = _warp_roi(bgr[k], transforms[k], tile, cv2.INTER_LINEAR)
+                    # The footprint as compose_mosaic draws it (nearest), the weights inside it only.
+                    foot, use = use_of(k, tile)
+                    wmap = _warp_roi(weights[k], transforms[k], tile, cv2.INTER_LINEAR)
+                    wmap *= use > 0
+                    covered |= foot
+                    acc = cv2.blendLinear(acc, warped.astype(np.float32), wsum, wmap)
+                    wsum += wmap
+                if not covered.any():
+                    continue
+                colour = cv2.convertScaleAbs(acc)  # rounded and saturated to uint8
             colour = cv2.bitwise_and(colour, colour, mask=covered)
             write(tile, cv2.merge([*cv2.split(colour), covered]))
             n += 1
             if progress:
                 progress(n)
     return n
+
+
+def covered_rectangle(sizes: list, transforms: list, size: tuple[int, int], work_side: int = 400):
+    """``(x, y, w, h)``: the largest axis-aligned rectangle of a ``size = (W, H)`` canvas that the
+    images (``sizes`` of ``(width, height)``, ``transforms`` into the canvas) cover, found on a
+    coverage map of ``work_side`` px at most (nothing of canvas size is allocated), and shrunk by
+    one cell of it, as :func:`largest_covered_rectangle` does for a mask in memory."""
+    import cv2
+
+    W, Hc = size
+    s = min(1.0, work_side / max(W, Hc))
+    w, h = max(1, int(W * s)), max(1, int(Hc * s))
+    # The work cell (c, r) spans canvas edges [c / s, (c + 1) / s); its centre is tested, and the
+    # erosion by one cell keeps only cells whose neighbours are covered too, so all of it is.
+    S = pixel_scale(s)
+    small = np.zeros((h, w), np.uint8)
+    for (iw, ih), T in zip(sizes, transforms):
+        small |= cv2.warpPerspective(np.full((ih, iw), 255, np.uint8), S @ T, (w, h), flags=cv2.INTER_NEAREST,
+                                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    small = cv2.erode(small, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    x, y, bw, bh = _largest_rectangle(small > 0)
+    if bw == 0:
+        return 0, 0, 0, 0
+    x0, y0 = int(np.ceil(x / s)), int(np.ceil(y / s))
+    x1, y1 = min(W, int(np.floor((x + bw) / s))), min(Hc, int(np.floor((y + bh) / s)))
+    return x0, y0, max(0, x1 - x0), max(0, y1 - y0)
 
 
 def _seam_masks(images, Tc, size, work_pixels: int = 400_000):

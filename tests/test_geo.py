@@ -235,6 +235,32 @@ def test_stitch_above_the_canvas_guard_is_written_block_by_block(geo_suite, tmp_
     assert np.abs(gblk - blk[..., 0].astype(int))[both].mean() > 1  # the gains changed it (crop 1 at 0.7)
 
 
+@pytest.mark.filterwarnings("ignore::rasterio.errors.NotGeoreferencedWarning")
+def test_block_by_block_crops_blends_and_cuts_seams_as_asked(geo_suite, tmp_path):
+    # --crop, --blend multiband and --seams above the canvas guard: done, not dropped in silence.
+    import cv2
+
+    _crops(geo_suite, tmp_path, gain=0.7)
+    imgs = [str(tmp_path / f"crop{k}.png") for k in range(2)]
+    opts = ["--crop", "--blend", "multiband", "--seams", "--no-escalate"]
+    res = CliRunner().invoke(main, ["stitch", *imgs, "-o", str(tmp_path / "c.png"), *opts])
+    assert res.exit_code == 0, res.output
+    res = CliRunner().invoke(main, ["stitch", *imgs, "-o", str(tmp_path / "c.tif"), "--json", "--max-pixels", "400000",
+                                    *opts])
+    assert res.exit_code == 0, res.output
+    mem = cv2.imread(str(tmp_path / "c.png"), cv2.IMREAD_UNCHANGED)
+    with rasterio.open(tmp_path / "c.tif") as ds:
+        blk = np.moveaxis(ds.read(), 0, -1)
+    # Cropped: every pixel covered, nearly the in-memory rectangle (found on a 400 px map instead
+    # of the mask; measured 955 x 355 against 953 x 352).
+    assert blk[..., 3].min() == 255 and mem[..., 3].min() == 255
+    assert blk.shape[0] * blk.shape[1] >= 0.97 * mem.shape[0] * mem.shape[1]
+    assert abs(blk.shape[0] - mem.shape[0]) <= 6 and abs(blk.shape[1] - mem.shape[1]) <= 6
+    res = CliRunner().invoke(main, ["stitch", *imgs, "-o", str(tmp_path / "g.tif"), "--crop",
+                                    "--georef", str(geo_suite / "reference.tif")])
+    assert res.exit_code == 2 and "--crop with --georef" in res.output and not (tmp_path / "g.tif").exists()
+
+
 def test_stitch_onto_a_georeferenced_reference(geo_suite, tmp_path):
     band, spots = _crops(geo_suite, tmp_path)
     imgs = [str(tmp_path / f"crop{k}.png") for k in range(2)]

@@ -196,3 +196,35 @@ def test_grey_images_compose_in_one_channel_to_the_same_bytes(blend, gain, seams
     assert grey.shape == colour.shape and grey.shape[2] == 4
     assert np.array_equal(grey, colour) and np.array_equal(Tg, Tc)
     assert (grey[..., 3] > 0).mean() > 0.5  # a real mosaic, not an empty canvas
+
+
+@pytest.fixture(scope="module")
+def grid3():
+    from homog_cli.synthetic import render_grid
+
+    return render_grid(3, 3, "medium", rng=1)
+
+
+@pytest.mark.parametrize("blend", ["feather", "multiband", "none"])
+@pytest.mark.parametrize("seams,gain", [(False, False), (True, False), (True, True)])
+def test_block_by_block_composes_the_mosaic_in_memory(grid3, blend, seams, gain):
+    # 128 px tiles on a 1509 x 1140 canvas: tiles far smaller than the multi-band margin's reach
+    # would be, and seams crossing tile edges. Measured: identical but for rounding (feather: 1
+    # level at a few pixels); with MULTIBAND_MARGIN at 64 px multi-band differs by 3 levels.
+    from homog_cli.compose import compose_blocks
+
+    pano, T0 = compose_mosaic(grid3.images, grid3.H_to_ref, blend=blend, seams=seams, gain=gain)
+    H, W = pano.shape[:2]
+    out = np.zeros((H, W, 4), np.uint8)
+
+    def write(win, tile):
+        x, y, w, h = win
+        out[y:y + h, x:x + w] = tile
+
+    n = compose_blocks(grid3.images, [T0 @ T for T in grid3.H_to_ref], write, size=(W, H), block=128, blend=blend,
+                       seams=seams, gain=gain)
+    assert n > 40
+    assert np.array_equal(out[..., 3] > 0, pano[..., 3] > 0)
+    both = (out[..., 3] > 0) & (pano[..., 3] > 0)
+    diff = np.abs(out[..., :3].astype(int) - pano[..., :3].astype(int))[both]
+    assert diff.max() <= 1 and diff.mean() < 0.01, (diff.max(), diff.mean())

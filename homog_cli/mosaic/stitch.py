@@ -300,13 +300,23 @@ def _stream(images, reg, used, cfg, raster, ref_raster, rng, names):
     else:
         W, Hc, T0 = plan_canvas(sizes, [reg.transforms[k] for k in used], STREAM_MAX_PIXELS,
                                 [names[k] for k in used])
-        info = RasterInfo(str(raster), W, Hc, 3, "uint8", None, (1.0, 0.0, 0.0, 0.0, 1.0, 0.0), None)
         how = {"georeferenced": False}
+        if cfg.stitch.crop:
+            from ..compose import covered_rectangle
+            from ..errors import CanvasError
+            from ..geometry import translation
+
+            x, y, w, h = covered_rectangle(sizes, [T0 @ reg.transforms[k] for k in used], (W, Hc))
+            if w == 0 or h == 0:
+                raise CanvasError("crop: no rectangle is fully covered")
+            W, Hc, T0 = w, h, translation(-x, -y) @ T0
+        info = RasterInfo(str(raster), W, Hc, 3, "uint8", None, (1.0, 0.0, 0.0, 0.0, 1.0, 0.0), None)
     Tc = [T0 @ reg.transforms[k] for k in used]
     with GeoTiffWriter(raster, info, 3, "uint8", alpha=True, cog=ref_raster is not None) as out:
         # BGRA tiles -> bands R, G, B, alpha
         tiles = compose_blocks([images[k] for k in used], Tc, lambda win, t: out.write(
-            win, np.moveaxis(t[..., [2, 1, 0, 3]], -1, 0)), size=(W, Hc), gain=cfg.stitch.gain)
+            win, np.moveaxis(t[..., [2, 1, 0, 3]], -1, 0)), size=(W, Hc), gain=cfg.stitch.gain,
+            blend=cfg.stitch.blend, seams=cfg.stitch.seams)
     how.update(path=str(raster), tiles=tiles)
     return {k: T for k, T in zip(used, Tc)}, (W, Hc), how
 
