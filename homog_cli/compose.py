@@ -468,8 +468,14 @@ def compose_blocks(images: list[np.ndarray], transforms: list[np.ndarray], write
                for b, g in zip(bgr, gains)]
     # Seams from the images as they came, as compose_mosaic finds them (before the gains).
     seam_masks = _seam_masks(images, transforms, (W, Hc)) if seams and len(images) > 1 else None
-    weights = [_border_distance(*b.shape[:2]) for b in bgr] if blend == "feather" else None
-    full = [np.full(b.shape[:2], 255, np.uint8) for b in bgr]
+    # Feather weights and footprints depend on an image's size only: one of each per size (a
+    # survey's images share one), not one per image (4 and 1 bytes a pixel of every image).
+    by_size = {b.shape[:2] for b in bgr}
+    if blend == "feather":
+        dist = {hw: _border_distance(*hw) for hw in by_size}
+        weights = [dist[b.shape[:2]] for b in bgr]
+    masks = {hw: np.full(hw, 255, np.uint8) for hw in by_size}
+    full = [masks[b.shape[:2]] for b in bgr]
     rois = [_footprint_roi(T, b.shape[1], b.shape[0], W, Hc) for T, b in zip(transforms, bgr)]
     x0 = min((r[0] for r in rois if r[2] and r[3]), default=0)
     y0 = min((r[1] for r in rois if r[2] and r[3]), default=0)
