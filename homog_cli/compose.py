@@ -436,7 +436,7 @@ def compose_blocks(images: list[np.ndarray], transforms: list[np.ndarray], write
                    progress=None) -> int:
     """Blend images into a ``size = (W, H)`` canvas one ``block x block`` tile at a time, handing
     each tile that any image covers to ``write((x, y, w, h), bgra)``: a mosaic larger than memory
-    (a tiled BigTIFF through :class:`homog_cli.io.GeoTiffWriter`). ``transforms[i]`` maps image i
+    (a tiled TIFF, BigTIFF when it may pass 4 GB, through :class:`homog_cli.io.GeoTiffWriter`). ``transforms[i]`` maps image i
     into the canvas. Peak memory: the images, their feather weights and one tile (with multi-band
     blending, one tile and :data:`MULTIBAND_MARGIN` around it).
 
