@@ -257,7 +257,7 @@ MOSAIC_STITCHER = textwrap.dedent('''
 
 
 def mosaic(views: int = 20, width: int = 3000, height: int = 2000, seed: int = 0, stitcher: bool = True,
-           step: float = 1 / 3) -> None:
+           step: float = 1 / 3, extra: tuple = ()) -> None:
     """The block-by-block mosaic above the pixel guard (see the module's docstring)."""
     import cv2
     import rasterio
@@ -293,7 +293,7 @@ def mosaic(views: int = 20, width: int = 3000, height: int = 2000, seed: int = 0
         truth = [H_tv[ref] @ np.linalg.inv(T) for T in H_tv]
         out, rep = tmp / "mosaic.tif", tmp / "report.json"
         wall, rss, _ = _process(homog + ["stitch", *map(str, paths), "--ref", str(paths[ref]), "-o", str(out),
-                                         "--report", str(rep), "-q"])
+                                         "--report", str(rep), "-q", *extra])
         if not out.exists():
             print(f"homog stitch: no mosaic ({wall:.1f} s)")
             return
@@ -304,7 +304,7 @@ def mosaic(views: int = 20, width: int = 3000, height: int = 2000, seed: int = 0
             big = f.read(4) in (b"II+\x00", b"MM\x00+")
         with rasterio.open(out) as ds:
             shape, tiles, blocks = (ds.width, ds.height), ds.block_shapes[0], ds.count
-        print(f"homog stitch -o mosaic.tif: {wall:.1f} s, peak RSS {rss:.0f} MB; {shape[0]} x {shape[1]} = "
+        print(f"homog stitch -o mosaic.tif {' '.join(extra)}: {wall:.1f} s, peak RSS {rss:.0f} MB; {shape[0]} x {shape[1]} = "
               f"{shape[0] * shape[1] / 1e6:.0f} MP ({shape[0] * shape[1] / 1e8:.1f}x the default --max-pixels), "
               f"BigTIFF {big}, tiles {tiles}, {blocks} bands, {out.stat().st_size / 1e6:.0f} MB; "
               f"worst view {max(err):.3f} px, median {np.median(err):.3f} px off its truth", flush=True)
@@ -325,6 +325,7 @@ def main(argv=None):
     ap.add_argument("--large", action="store_true")
     ap.add_argument("--mosaic", action="store_true")
     ap.add_argument("--no-stitcher", action="store_true", help="--mosaic without cv2.Stitcher")
+    ap.add_argument("--stitch-args", default="", help="--mosaic: more options for homog stitch, e.g. '--blend multiband'")
     ap.add_argument("-n", type=int, default=12, help="photos for --accuracy")
     ap.add_argument("--size", type=int, default=20000, help="reference side for --large")
     args = ap.parse_args(argv)
@@ -333,7 +334,7 @@ def main(argv=None):
     if args.large:
         large(args.size)
     if args.mosaic:
-        mosaic(stitcher=not args.no_stitcher)
+        mosaic(stitcher=not args.no_stitcher, extra=tuple(args.stitch_args.split()))
 
 
 if __name__ == "__main__":
