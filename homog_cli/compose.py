@@ -437,8 +437,8 @@ def compose_blocks(images: list[np.ndarray], transforms: list[np.ndarray], write
     """Blend images into a ``size = (W, H)`` canvas one ``block x block`` tile at a time, handing
     each tile that any image covers to ``write((x, y, w, h), bgra)``: a mosaic larger than memory
     (a tiled TIFF, BigTIFF when it may pass 4 GB, through :class:`homog_cli.io.GeoTiffWriter`). ``transforms[i]`` maps image i
-    into the canvas. Peak memory: the images, their feather weights and one tile (with multi-band
-    blending, one tile and :data:`MULTIBAND_MARGIN` around it).
+    into the canvas. Peak memory: the images, one feather map and footprint per image size, and one
+    tile (with multi-band blending, one tile and :data:`MULTIBAND_MARGIN` around it).
 
     Everything :func:`compose_mosaic` does is done here tile by tile and joins without seams:
     ``blend`` (``feather``: the feather weights warped per tile; ``multiband``: OpenCV's 5-band

@@ -363,6 +363,12 @@ def symmetric_transfer_error(H, src, dst) -> np.ndarray:
     return np.sqrt((fwd**2 + bwd**2) / 2)
 
 
+def outer_corners(width: float, height: float) -> np.ndarray:
+    """The image's outer corners (the pixel edges), ``(4, 2)``: (-0.5, -0.5), (w-0.5, -0.5),
+    (w-0.5, h-0.5), (-0.5, h-0.5): what a footprint or a GIS pixel-corner convention uses."""
+    return np.array([[-0.5, -0.5], [width - 0.5, -0.5], [width - 0.5, height - 0.5], [-0.5, height - 0.5]])
+
+
 def image_corners(width: float, height: float) -> np.ndarray:
     """The centres of the four corner pixels, ``(4, 2)``: (0, 0), (w-1, 0), (w-1, h-1), (0, h-1)."""
     return np.array([[0.0, 0.0], [width - 1.0, 0.0], [width - 1.0, height - 1.0], [0.0, height - 1.0]])
@@ -431,8 +437,7 @@ def footprint_overlap(transforms: list, sizes: list) -> np.ndarray:
     for k, (T, (w, h)) in enumerate(zip(transforms, sizes)):
         if T is None:
             continue
-        c = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
-        hom = np.c_[c, np.ones(4)] @ np.asarray(T, np.float64).T
+        hom = np.c_[outer_corners(w, h), np.ones(4)] @ np.asarray(T, np.float64).T
         if np.any(hom[:, 2] <= 0):
             continue
         q = hom[:, :2] / hom[:, 2:]

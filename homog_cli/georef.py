@@ -22,7 +22,7 @@ import numpy as np
 
 from .config import Config
 from .errors import EstimationError, InvalidInputError
-from .geometry import apply_homography, check_homography
+from .geometry import apply_homography, check_homography, outer_corners, pixel_scale, translation
 
 #: Largest rendering of the reference registered at once (px): a reference up to this size is
 #: registered whole at full resolution, a window of a larger one at most at this size.
@@ -33,22 +33,6 @@ COARSE_PIXELS = 4_000_000
 WINDOW_MARGIN = 0.15
 #: Ground control points written by ``--gcps``: a GCP_GRID x GCP_GRID grid over the photo.
 GCP_GRID = 5
-
-
-def scale_matrix(sx: float, sy: float | None = None) -> np.ndarray:
-    """Full-resolution pixels -> pixels of a copy scaled by ``sx``, ``sy`` (pixel centres at
-    integers: ``x_s = s (x + 0.5) - 0.5``)."""
-    sy = sx if sy is None else sy
-    return np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
-
-
-def _shift(col: float, row: float) -> np.ndarray:
-    return np.array([[1.0, 0.0, col], [0.0, 1.0, row], [0.0, 0.0, 1.0]])
-
-
-def photo_corners(width: int, height: int) -> np.ndarray:
-    """The photo's outer corners in homog's pixel coordinates (4, 2)."""
-    return np.array([[-0.5, -0.5], [width - 0.5, -0.5], [width - 0.5, height - 0.5], [-0.5, height - 0.5]])
 
 
 @dataclass
@@ -110,7 +94,7 @@ class GeoAlignment:
         if self.H is not None:
             M = self.to_crs
             d["H_to_crs"] = (M / M[2, 2]).tolist()
-            d["corners_crs"] = apply_homography(M, photo_corners(*self.photo_size)).tolist()
+            d["corners_crs"] = apply_homography(M, outer_corners(*self.photo_size)).tolist()
         if self.reason:
             d["reason"] = self.reason
         return d
@@ -147,7 +131,7 @@ def _register(photo, ref_path, window, scale, cfg, rng, bands, label):
         # was rounded to whole pixels: 0.956 asked, 0.95611 and 0.95629 got, is 0.08 px over 800),
         # then the window's offset
         sx, sy = img.shape[1] / window[2], img.shape[0] / window[3]
-        H = _shift(window[0], window[1]) @ np.linalg.inv(scale_matrix(sx, sy)) @ pair.H
+        H = translation(window[0], window[1]) @ np.linalg.inv(pixel_scale(sx, sy)) @ pair.H
         H = H / H[2, 2] if abs(H[2, 2]) > 1e-12 else H
     return pair, H
 
@@ -196,7 +180,7 @@ def align_to_reference(photo: np.ndarray, ref_path, config: Config | None = None
     if H0 is None:
         return GeoAlignment(pair0, None, info, full, s0, coarse, "the photo could not be located on the decimated "
                             "reference: " + pair0.failure("the photo", "the reference"), photo_size=size)
-    corners = apply_homography(H0, photo_corners(*size))
+    corners = apply_homography(H0, outer_corners(*size))
     if not np.isfinite(corners).all():
         return GeoAlignment(pair0, None, info, full, s0, coarse, "the photo's footprint crosses its horizon",
                             photo_size=size)
@@ -243,7 +227,7 @@ def warp_to_reference(photo_bands: np.ndarray, H, ref, path, *, max_pixels: int 
 
     H = check_homography(H, "H")
     bands, h, w = photo_bands.shape
-    corners = apply_homography(H, photo_corners(w, h))
+    corners = apply_homography(H, outer_corners(w, h))
     finite = np.isfinite(corners).all()
     lo = np.floor(corners.min(axis=0)) if finite else np.array([0.0, 0.0])
     hi = np.ceil(corners.max(axis=0)) if finite else np.array([ref.width, ref.height], float)
@@ -261,7 +245,7 @@ def warp_to_reference(photo_bands: np.ndarray, H, ref, path, *, max_pixels: int 
         for row in range(r0 // BLOCK * BLOCK, r1, BLOCK):
             for col in range(c0 // BLOCK * BLOCK, c1, BLOCK):
                 bw, bh = min(BLOCK, ref.width - col), min(BLOCK, ref.height - row)
-                Hb = _shift(-col, -row) @ H
+                Hb = translation(-col, -row) @ H
                 parts, mask = [], None
                 for k in range(0, bands, 3):  # 3 at a time: a 4th channel would be taken for alpha
                     chunk = np.ascontiguousarray(hwc[..., k:k + 3])

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InvalidInputError
+from ..geometry import translation
 from .files import default_mode
 
 #: Extensions tried as georeferenced rasters (when the geo extra is installed).
@@ -161,8 +162,7 @@ def crs_matrix(info: RasterInfo) -> np.ndarray:
     """3x3 matrix from homog's pixel coordinates of the raster (centres at integers) to its CRS."""
     a, b, c, d, e, f = info.transform
     A = np.array([[a, b, c], [d, e, f], [0.0, 0.0, 1.0]])
-    half = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
-    return A @ half
+    return A @ translation(0.5, 0.5)  # centres at integers -> GDAL's pixel-corner convention
 
 
 def render(path, *, window: tuple[int, int, int, int] | None = None, scale: float = 1.0,

@@ -26,9 +26,10 @@ __all__ = ["Adjustment", "adjust_transforms", "correspondence_noise", "AUTO_LOSS
 #: correspondences are heavy-tailed (on the 10x10 medium grids: a MAD scale of 0.03 px, an RMS of
 #: 0.08 px), and a loss that stays quadratic out to 1 px gives the tail full weight; the tail is
 #: what placed one view relative to the rest 0.02 px off over its own frame, which the grid
-#: carries projectively to 1.2 px at its far corner. Over seeds 0-11, the worst view of each grid:
-#: 0.18-1.20 px at 1 px, 0.11-0.43 px at 0.5 x the noise (0.10-0.40 px at 0.25 x, for more
-#: evaluations).
+#: carries projectively to 1.2 px at its far corner. Over seeds 0-11, the worst view of each grid
+#: (``benchmarks/bench_mosaic.py --grids 10x10 --seeds 0-11 --loss-scale 1``): 0.18-1.20 px at
+#: 1 px, 0.11-0.43 px at 0.5 x the noise; 0.25 x did no better on the same correspondences (worst
+#: 0.40 px, adjusted offline) for more evaluations.
 AUTO_LOSS_FACTOR = 0.5
 #: px: the smallest automatic loss scale (exact correspondences have no noise to scale by).
 MIN_LOSS_SCALE = 1e-3
@@ -328,10 +329,8 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
         The reference not among the transforms, a pair naming an image that is not, or a
         ``loss_scale`` that is neither a positive number nor ``"auto"``.
     """
-    if isinstance(loss_scale, str):
-        if loss_scale != "auto":
-            raise InvalidInputError(f"adjust_transforms: loss_scale: expected a positive number or 'auto', got {loss_scale!r}")
-    elif not (isinstance(loss_scale, (int, float)) and np.isfinite(loss_scale) and loss_scale > 0):
+    number = isinstance(loss_scale, (int, float)) and not isinstance(loss_scale, bool)
+    if not (loss_scale == "auto" if isinstance(loss_scale, str) else number and np.isfinite(loss_scale) and loss_scale > 0):
         raise InvalidInputError(f"adjust_transforms: loss_scale: expected a positive number or 'auto', got {loss_scale!r}")
     if reference not in transforms:
         raise InvalidInputError(f"adjust_transforms: the reference {reference} has no transform")

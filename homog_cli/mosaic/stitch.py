@@ -331,7 +331,7 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
 
     raster : path, optional
         A GeoTIFF to write the mosaic to block by block (:func:`homog_cli.compose.compose_blocks`,
-        feather blending, ``stitch.gain`` applied) when its canvas is above ``config.pipeline.max_pixels`` or
+        with ``config.stitch``'s blender, gain, seams and crop) when its canvas is above ``config.pipeline.max_pixels`` or
         ``ref_raster`` is given: a tiled TIFF (BigTIFF when it may pass 4 GB), never held in memory (``pano`` is then None).
         Below the guard and without ``ref_raster`` the mosaic is composed in memory as usual.
         Needs the geo extra.

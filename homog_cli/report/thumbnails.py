@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import HomogError
+from ..geometry import pixel_scale
 
 #: Long side of the table's thumbnails and of the picture a click opens, px.
 THUMB_SIDE, LARGE_SIDE = 256, 768
@@ -49,10 +50,7 @@ def _overlay_small(a: np.ndarray, b: np.ndarray, H, side: int) -> np.ndarray:
 
     b_s, sb = _scaled(b, side)
     a_s, sa = _scaled(a, 2 * side)  # finer than b's copy, so that the warp does not alias
-    S_a, S_b = np.diag([sa, sa, 1.0]), np.diag([sb, sb, 1.0])
-    # Pixel centres at integer coordinates: scaling by s maps x to s (x + 0.5) - 0.5.
-    S_a[:2, 2] = 0.5 * sa - 0.5
-    S_b[:2, 2] = 0.5 * sb - 0.5
+    S_a, S_b = pixel_scale(sa), pixel_scale(sb)
     H_s = S_b @ np.asarray(H, np.float64) @ np.linalg.inv(S_a)
     return overlay(a_s, b_s, H_s, tile=max(8, side // 12))
 

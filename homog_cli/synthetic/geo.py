@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import outer_corners
 from .render import TEXTURES, plane_texture, render_view
 from .scenes import scene_seed
 
@@ -51,7 +52,7 @@ def render_geo_photo(reference: np.ndarray, index: int, seed: int = 0, width: in
     rot = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
     box = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half
     quad = centre + (box + gen.uniform(-0.12, 0.12, (4, 2)) * size) @ rot.T
-    corners = np.array([[-0.5, -0.5], [width - 0.5, -0.5], [width - 0.5, height - 0.5], [-0.5, height - 0.5]])
+    corners = outer_corners(width, height)
     H_tv = cv2.getPerspectiveTransform(quad.astype(np.float32), corners.astype(np.float32)).astype(np.float64)
     grey = reference[0].astype(np.float32) / BAND_GAINS[0]
     view = render_view(grey, H_tv, width, height)
