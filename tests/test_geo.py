@@ -48,11 +48,14 @@ def test_estimate_onto_a_reference_gives_h_and_the_crs(geo_suite, tmp_path):
     H, H_true = np.array(d["H"]), _truth(geo_suite, 0)
     assert corner_error(H, H_true, 640, 480) < 0.05  # px of the reference; measured 0.011
     g = d["geo"]
-    # The CRS mapping is the geotransform (pixel corners) after H: check one corner by hand.
+    # The CRS mapping is the geotransform (pixel corners) after H: the photo's four outer corners
+    # (pixel edges) by hand.
     a, b, c, dd, e, f = g["reference"]["transform"]
-    x, y = apply_homography(H_true, np.array([[-0.5, -0.5]]))[0]
-    X, Y = c + a * (x + 0.5) + b * (y + 0.5), f + dd * (x + 0.5) + e * (y + 0.5)
-    assert np.allclose(g["corners_crs"][0], [X, Y], atol=0.05)  # m; measured 0.006
+    outer = np.array([[-0.5, -0.5], [639.5, -0.5], [639.5, 479.5], [-0.5, 479.5]])
+    x, y = apply_homography(H_true, outer).T
+    XY = np.column_stack([c + a * (x + 0.5) + b * (y + 0.5), f + dd * (x + 0.5) + e * (y + 0.5)])
+    # rtol=0: at UTM northings of 5.3e6 m the default rtol alone would allow 53 m.
+    assert np.allclose(g["corners_crs"], XY, rtol=0, atol=0.05)  # m; measured 0.001-0.005
     assert g["error_bound_ground"] == pytest.approx(d["error_bound_px"] * 0.5)
     # QGIS's georeferencer format: map coordinates of photo pixels (rows negative).
     lines = (tmp_path / "g.points").read_text().splitlines()
