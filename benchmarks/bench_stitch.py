@@ -89,7 +89,8 @@ def _score(strip, pano):
     from homog_cli.errors import HomogError
     from homog_cli.compose import plan_canvas
 
-    W, H, T = plan_canvas([(640, 480)] * len(strip.images), strip.H_to_ref, 10**9)
+    canvas = plan_canvas([(640, 480)] * len(strip.images), strip.H_to_ref)
+    W, H, T = canvas.width, canvas.height, canvas.T
     gt = np.clip(strip.render_mosaic(T, W, H), 0, 255).astype(np.uint8)
     sift = cv2.SIFT_create(8000)
     g1 = cv2.cvtColor(pano[..., :3], cv2.COLOR_BGR2GRAY)

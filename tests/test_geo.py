@@ -254,14 +254,13 @@ def test_block_by_block_crops_blends_and_cuts_seams_as_asked(geo_suite, tmp_path
     mem = cv2.imread(str(tmp_path / "c.png"), cv2.IMREAD_UNCHANGED)
     with rasterio.open(tmp_path / "c.tif") as ds:
         blk = np.moveaxis(ds.read(), 0, -1)
-    # Cropped: every pixel covered, nearly the in-memory rectangle (found on a 400 px map instead
-    # of the mask; measured 955 x 355 against 953 x 352).
+    # Cropped: every pixel covered, the in-memory rectangle (one crop, from the footprints).
     assert blk[..., 3].min() == 255 and mem[..., 3].min() == 255
-    assert blk.shape[0] * blk.shape[1] >= 0.97 * mem.shape[0] * mem.shape[1]
-    assert abs(blk.shape[0] - mem.shape[0]) <= 6 and abs(blk.shape[1] - mem.shape[1]) <= 6
+    assert blk.shape == mem.shape, (blk.shape, mem.shape)
     res = CliRunner().invoke(main, ["stitch", *imgs, "-o", str(tmp_path / "g.tif"), "--crop",
                                     "--georef", str(geo_suite / "reference.tif")])
-    assert res.exit_code == 2 and "--crop with --georef" in res.output and not (tmp_path / "g.tif").exists()
+    assert res.exit_code == 2 and "crop with a georeferenced reference" in res.output
+    assert not (tmp_path / "g.tif").exists()
 
 
 def test_stitch_onto_a_georeferenced_reference(geo_suite, tmp_path):

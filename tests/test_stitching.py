@@ -210,19 +210,19 @@ def grid3():
 def test_block_by_block_composes_the_mosaic_in_memory(grid3, blend, seams, gain):
     # 128 px tiles on a 1509 x 1140 canvas: tiles far smaller than the multi-band margin's reach
     # would be, and seams crossing tile edges. Measured: identical but for rounding (feather: 1
-    # level at a few pixels); with MULTIBAND_MARGIN at 64 px multi-band differs by 3 levels.
-    from homog_cli.compose import compose_blocks
+    # level at a few pixels); with the multi-band margin at 64 px multi-band differs by 3 levels.
+    from homog_cli.compose import bgra, compose_tiles
 
     pano, T0 = compose_mosaic(grid3.images, grid3.H_to_ref, blend=blend, seams=seams, gain=gain)
     H, W = pano.shape[:2]
     out = np.zeros((H, W, 4), np.uint8)
 
-    def write(win, tile):
+    def write(win, colour, covered):
         x, y, w, h = win
-        out[y:y + h, x:x + w] = tile
+        out[y:y + h, x:x + w] = bgra(colour, covered)
 
-    n = compose_blocks(grid3.images, [T0 @ T for T in grid3.H_to_ref], write, size=(W, H), block=128, blend=blend,
-                       seams=seams, gain=gain)
+    n = compose_tiles(grid3.images, [T0 @ T for T in grid3.H_to_ref], (W, H), write, block=128, blend=blend,
+                      seams=seams, gain=gain)
     assert n > 40
     assert np.array_equal(out[..., 3] > 0, pano[..., 3] > 0)
     both = (out[..., 3] > 0) & (pano[..., 3] > 0)

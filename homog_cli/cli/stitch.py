@@ -64,9 +64,6 @@ def stitch(images, output, ref, partial, georef_path, as_json, report, workers, 
         raise InvalidInputError(f"--georef: the mosaic goes to a GeoTIFF (-o MOSAIC.tif), not {output}")
     if georef_path and not geo_available():
         raise InvalidInputError("--georef needs homog[geo]: pip install 'homog[geo]'")
-    if georef_path and cfg.stitch.crop:
-        raise InvalidInputError("--crop with --georef: the mosaic takes the reference's grid; crop it in your GIS "
-                                "(gdal_translate -projwin), or leave out --georef")
     # A .tif mosaic above the canvas guard is written block by block (with the geo extra).
     raster = output if tif and geo_available() else None
     reference = None

@@ -276,113 +276,113 @@ def register_views(images: list, config: Config | None = None, *, reference: int
 STREAM_MAX_PIXELS = 50_000_000_000
 
 
-def _stream(images, reg, used, cfg, raster, ref_raster, rng, names):
-    """Write the registered mosaic to ``raster`` block by block: into ``ref_raster``'s grid and CRS
-    (the reference image registered onto it), or a canvas of its own. Returns ``(transforms into
-    the canvas, (W, H), how)``."""
-    from ..compose import compose_blocks, plan_canvas
-    from ..io import GeoTiffWriter, RasterInfo
+def _on_reference(images, reg, cfg, ref_raster, rng, names):
+    """The mosaic's canvas in ``ref_raster``'s grid and CRS, its reference image registered onto
+    it: ``(Canvas, raster info, how)``.
 
-    sizes = [(images[k].shape[1], images[k].shape[0]) for k in used]
-    if ref_raster is not None:
-        from ..errors import EstimationError
-        from ..georef import align_to_reference
+    Raises
+    ------
+    EstimationError
+        The reference image could not be placed on the raster.
+    """
+    from ..compose import Canvas
+    from ..errors import EstimationError
+    from ..georef import align_to_reference
 
-        g = align_to_reference(images[reg.reference], ref_raster, cfg, rng=rng,
-                               label=f"{names[reg.reference]} -> {ref_raster}")
-        if g.H is None:
-            raise EstimationError(f"the mosaic's reference image {names[reg.reference]} could not be placed on "
-                                  f"{ref_raster}: " + (g.reason or g.pair.failure(names[reg.reference], str(ref_raster))))
-        info, T0 = g.ref, g.H
-        W, Hc = info.width, info.height
-        how = {"georeferenced": True, "crs": info.crs, "epsg": info.epsg, "reference_H": g.H.tolist(),
-               "reference_verdict": g.pair.verdict}
-    else:
-        W, Hc, T0 = plan_canvas(sizes, [reg.transforms[k] for k in used], STREAM_MAX_PIXELS,
-                                [names[k] for k in used])
-        how = {"georeferenced": False}
-        if cfg.stitch.crop:
-            from ..compose import covered_rectangle
-            from ..errors import CanvasError
-            from ..geometry import translation
+    g = align_to_reference(images[reg.reference], ref_raster, cfg, rng=rng,
+                           label=f"{names[reg.reference]} -> {ref_raster}")
+    if g.H is None:
+        raise EstimationError(f"the mosaic's reference image {names[reg.reference]} could not be placed on "
+                              f"{ref_raster}: " + (g.reason or g.pair.failure(names[reg.reference], str(ref_raster))))
+    how = {"georeferenced": True, "crs": g.ref.crs, "epsg": g.ref.epsg, "reference_H": g.H.tolist(),
+           "reference_verdict": g.pair.verdict}
+    return Canvas(g.ref.width, g.ref.height, g.H), g.ref, how
 
-            x, y, w, h = covered_rectangle(sizes, [T0 @ reg.transforms[k] for k in used], (W, Hc))
-            if w == 0 or h == 0:
-                raise CanvasError("crop: no rectangle is fully covered")
-            W, Hc, T0 = w, h, translation(-x, -y) @ T0
-        info = RasterInfo(str(raster), W, Hc, 3, "uint8", None, (1.0, 0.0, 0.0, 0.0, 1.0, 0.0), None)
-    Tc = [T0 @ reg.transforms[k] for k in used]
-    with GeoTiffWriter(raster, info, 3, "uint8", alpha=True, cog=ref_raster is not None) as out:
-        # BGRA tiles -> bands R, G, B, alpha
-        tiles = compose_blocks([images[k] for k in used], Tc, lambda win, t: out.write(
-            win, np.moveaxis(t[..., [2, 1, 0, 3]], -1, 0)), size=(W, Hc), gain=cfg.stitch.gain,
-            blend=cfg.stitch.blend, seams=cfg.stitch.seams)
-    how.update(path=str(raster), tiles=tiles)
-    return {k: T for k, T in zip(used, Tc)}, (W, Hc), how
+
+def _write_tiles(images, transforms, canvas, cfg, raster, info, cog: bool) -> int:
+    """Compose onto ``canvas`` block by block into the GeoTIFF ``raster`` (``info``'s grid):
+    tiles written."""
+    from ..compose import bgra, compose_tiles
+    from ..io import BLOCK, GeoTiffWriter
+
+    sc = cfg.stitch
+    with GeoTiffWriter(raster, info, 3, "uint8", alpha=True, cog=cog) as out:
+        def sink(win, colour, covered):  # BGRA -> bands R, G, B, alpha
+            out.write(win, np.moveaxis(bgra(colour, covered)[..., [2, 1, 0, 3]], -1, 0))
+
+        return compose_tiles(images, [canvas.T @ T for T in transforms], canvas.size, sink, blend=sc.blend,
+                             gain=sc.gain, seams=sc.seams, block=BLOCK)
 
 
 def stitch_images(images: list, config: Config | None = None, *, reference: int | None = None,
                   partial: bool = False, names: list[str] | None = None, rng=0, progress=None, workers: int = 1,
                   scheduler: str | None = None, raster=None, ref_raster=None) -> StitchResult:
     """Stitch two or more images of a plane into one mosaic: :func:`register_views`, then
-    :func:`homog_cli.compose.compose_mosaic` with ``config.stitch``'s blender, gain, seams and crop.
+    :func:`homog_cli.compose.compose_tiles` with ``config.stitch``'s blender, gain, seams and crop.
 
     Parameters and errors as :func:`register_views`, plus:
 
     raster : path, optional
-        A GeoTIFF to write the mosaic to block by block (:func:`homog_cli.compose.compose_blocks`,
-        with ``config.stitch``'s blender, gain, seams and crop) when its canvas is above ``config.pipeline.max_pixels`` or
-        ``ref_raster`` is given: a tiled TIFF (BigTIFF when it may pass 4 GB), never held in memory (``pano`` is then None).
-        Below the guard and without ``ref_raster`` the mosaic is composed in memory as usual.
-        Needs the geo extra.
+        A GeoTIFF to write the mosaic to block by block when its canvas is above
+        ``config.pipeline.max_pixels`` or ``ref_raster`` is given: a tiled TIFF (BigTIFF when it
+        may pass 4 GB), never held in memory (``pano`` is then None). Below the guard and without
+        ``ref_raster`` the mosaic is composed in memory as usual. Needs the geo extra.
     ref_raster : path, optional
         A georeferenced raster: the mosaic's reference image is registered onto it
         (:func:`homog_cli.georef.align_to_reference`) and the mosaic is written in its grid and CRS,
-        as a Cloud-Optimized GeoTIFF.
+        as a Cloud-Optimized GeoTIFF. Needs ``raster``; ``config.stitch.crop`` cannot apply (the
+        output takes the reference's grid).
 
     Raises
     ------
+    InvalidInputError
+        ``ref_raster`` without ``raster``, or with ``config.stitch.crop``.
     CanvasError
-        A horizon through an image or a canvas above ``config.pipeline.max_pixels`` (without
-        ``raster``).
+        A horizon through an image, nothing covered to crop to, or a canvas above
+        ``config.pipeline.max_pixels`` (without ``raster``; with it, above
+        :data:`STREAM_MAX_PIXELS`).
     """
-    from ..compose import compose_mosaic, plan_canvas
-    from ..errors import CanvasError
+    from ..compose import compose_array, plan_mosaic
+    from ..io import RasterInfo
 
     cfg = config or Config()
     sc = cfg.stitch
     n = _check_args(images, reference, workers)
+    if ref_raster is not None and raster is None:
+        raise InvalidInputError("stitch: a georeferenced reference (ref_raster) writes the mosaic to a GeoTIFF: "
+                                "give raster too")
+    if ref_raster is not None and sc.crop:
+        raise InvalidInputError("crop with a georeferenced reference: the mosaic takes the reference's grid; crop "
+                                "it in your GIS (gdal_translate -projwin), or leave out the reference")
     images, names = _as_arrays(images, names, cfg)
     t0 = time.perf_counter()
     reg = register_views(images, cfg, reference=reference, partial=partial, names=names, rng=rng, progress=progress,
                          workers=workers, scheduler=scheduler)
     t1 = time.perf_counter()
     used = tuple(sorted(reg.transforms))
-    if raster is not None:
-        big = ref_raster is not None
-        if not big:
-            try:
-                plan_canvas([(images[k].shape[1], images[k].shape[0]) for k in used],
-                            [reg.transforms[k] for k in used], cfg.pipeline.max_pixels, [names[k] for k in used])
-            except CanvasError as exc:
-                big = "max_pixels" in str(exc)
-                if not big:
-                    raise
-        if big:
-            Tk, canvas, how = _stream(images, reg, used, cfg, raster, ref_raster, rng, names)
-            transforms = [Tk.get(k) for k in range(n)]
-            t2 = time.perf_counter()
-            return StitchResult(pano=None, transforms=transforms, reference=reg.reference, used=used,
-                                skipped=reg.skipped, edges=reg.edges,
-                                timings=dict(reg.timings, compose=(t2 - t1) * 1e3, total=(t2 - t0) * 1e3),
-                                adjustment=reg.adjustment, canvas=canvas, raster=how)
-    pano, T0 = compose_mosaic([images[k] for k in used], [reg.transforms[k] for k in used], blend=sc.blend,
-                              gain=sc.gain, crop=sc.crop, seams=sc.seams, max_pixels=cfg.pipeline.max_pixels,
-                              names=[names[k] for k in used])
+    pics = [images[k] for k in used]
+    Tr = [reg.transforms[k] for k in used]
+    pano = how = None
+    if ref_raster is not None:
+        canvas, info, how = _on_reference(images, reg, cfg, ref_raster, rng, names)
+    else:
+        canvas = plan_mosaic([(im.shape[1], im.shape[0]) for im in pics], Tr, crop=sc.crop,
+                             names=[names[k] for k in used])
+        info = RasterInfo(str(raster), canvas.width, canvas.height, 3, "uint8", None,
+                          (1.0, 0.0, 0.0, 0.0, 1.0, 0.0), None)
+        if raster is not None and canvas.pixels > cfg.pipeline.max_pixels:
+            canvas.check(STREAM_MAX_PIXELS)
+            how = {"georeferenced": False}
+    if how is not None:
+        how.update(path=str(raster), tiles=_write_tiles(pics, Tr, canvas, cfg, raster, info, ref_raster is not None))
+    else:
+        pano = compose_array(pics, Tr, canvas.check(cfg.pipeline.max_pixels), blend=sc.blend, gain=sc.gain,
+                             seams=sc.seams)
     transforms = [None] * n
     for k in used:
-        transforms[k] = T0 @ reg.transforms[k]
+        transforms[k] = canvas.T @ reg.transforms[k]
     t2 = time.perf_counter()
     timings = dict(reg.timings, compose=(t2 - t1) * 1e3, total=(t2 - t0) * 1e3)
     return StitchResult(pano=pano, transforms=transforms, reference=reg.reference, used=used, skipped=reg.skipped,
-                        edges=reg.edges, timings=timings, adjustment=reg.adjustment)
+                        edges=reg.edges, timings=timings, adjustment=reg.adjustment,
+                        canvas=canvas.size if pano is None else None, raster=how)
