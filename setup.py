@@ -1,5 +1,6 @@
-"""Builds the estimator's compiled kernels (``homog_cli/_kernels.pyx``, Cython); everything else is
-in pyproject.toml.
+"""Builds the estimator's compiled kernels (``homog_cli/_kernels/``: the core and its includes, the
+argument boundary; ``homog_cli/features/_spacing.pyx``; Cython); everything else is in
+pyproject.toml.
 
 Portable by default: the compiler's baseline for the target (x86-64 without AVX), so that a wheel
 or pip's cache reused on another machine runs there. ``HOMOG_NATIVE=1`` tunes the build for the
@@ -7,8 +8,8 @@ building machine (``-march=native``; measured gain in README "Compiled kernels")
 compiler the build stops at once with one line saying what to install.
 """
 
-import hashlib
 import os
+import runpy
 import shlex
 import shutil
 import sys
@@ -18,7 +19,10 @@ from pathlib import Path
 from setuptools import Extension, setup
 
 HERE = Path(__file__).resolve().parent
-SOURCE = HERE / "homog_cli" / "_kernels.pyx"
+#: The compiled modules and their sources (the core's includes are in its digest, not its sources).
+MODULES = {"homog_cli._kernels._core": "homog_cli/_kernels/_core.pyx",
+           "homog_cli._kernels._boundary": "homog_cli/_kernels/_boundary.pyx",
+           "homog_cli.features._spacing": "homog_cli/features/_spacing.pyx"}
 
 
 def _compiler() -> str:
@@ -36,15 +40,15 @@ def _compiler() -> str:
 def extensions() -> list:
     from Cython.Build import cythonize
 
-    digest = hashlib.sha256(SOURCE.read_bytes()).hexdigest()
+    # Every module embeds the digest of all the kernels' sources (homog_cli/_kernels/sources.py).
+    digest = runpy.run_path(str(HERE / "homog_cli" / "_kernels" / "sources.py"))["digest"](HERE / "homog_cli")
     flags = ["-O3"]
     if os.environ.get("HOMOG_NATIVE") == "1":
         flags.append("-march=native")
-    ext = Extension("homog_cli._kernels", [str(SOURCE.relative_to(HERE))],
-                    define_macros=[("HOMOG_SOURCE_DIGEST", f'"{digest}"'),
-                                   ("NPY_NO_DEPRECATED_API", "NPY_1_7_API_VERSION")],
-                    extra_compile_args=flags)
-    return cythonize([ext], language_level=3, quiet=True)
+    exts = [Extension(name, [src], define_macros=[("HOMOG_SOURCE_DIGEST", f'"{digest}"'),
+                                                  ("NPY_NO_DEPRECATED_API", "NPY_1_7_API_VERSION")],
+                      extra_compile_args=flags) for name, src in MODULES.items()]
+    return cythonize(exts, language_level=3, quiet=True)
 
 
 if __name__ == "__main__":  # as setuptools runs it

@@ -18,13 +18,17 @@ inlier ratio are not reasons by themselves: where they make the corners uncertai
 so (and its reason says that the corners extrapolate).
 
 The pipeline also triages its attempts (which to escalate to a stronger detector, which to keep)
-with the cheaper checks of ``final=False``: support, coverage, conditioning, uncertainty. That
-triage never reaches a user: every reported verdict is a ``final`` one.
+with :func:`triage`'s cheaper checks: support, coverage, conditioning, uncertainty. That triage
+never reaches a user: every reported verdict is :func:`assess`'s.
+
+Verdicts are ordered (:class:`Verdict`: ``failed < suspect < ok``), written here once.
 Conventions are those of :mod:`homog_cli.geometry`.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import enum
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,7 +37,64 @@ from .bounds import chance_support, error_bound
 from .config import QualityConfig
 from .errors import InvalidInputError
 
-__all__ = ["Quality", "assess", "local_scales"]
+__all__ = ["Verdict", "Quality", "assess", "triage", "local_scales"]
+
+
+@enum.unique
+class Verdict(enum.StrEnum):
+    """A verdict, ordered from worst to best: ``failed < suspect < ok``. A member is its string
+    (``Verdict.OK == "ok"``, and JSON writes ``"ok"``); comparisons with a plain string order it
+    as its member.
+
+    Examples
+    --------
+    >>> Verdict.SUSPECT < "ok" and Verdict.OK.cap("suspect") == "suspect"
+    True
+    """
+
+    FAILED = "failed"
+    SUSPECT = "suspect"
+    OK = "ok"
+
+    @classmethod
+    def parse(cls, value) -> "Verdict":
+        """``value`` as a Verdict.
+
+        Raises
+        ------
+        InvalidInputError
+            Anything but ``ok``, ``suspect`` or ``failed``.
+        """
+        try:
+            return cls(value)
+        except ValueError:
+            raise InvalidInputError(f"verdict: expected one of ok, suspect, failed, got {value!r}") from None
+
+    @property
+    def rank(self) -> int:
+        """0 for failed, 1 for suspect, 2 for ok."""
+        return _RANKS[self]
+
+    def cap(self, other) -> "Verdict":
+        """The worse of this verdict and ``other``: what a result may not rise above."""
+        return min(self, Verdict.parse(other))
+
+    def __lt__(self, other):
+        return self.rank < Verdict.parse(other).rank
+
+    def __le__(self, other):
+        return self.rank <= Verdict.parse(other).rank
+
+    def __gt__(self, other):
+        return self.rank > Verdict.parse(other).rank
+
+    def __ge__(self, other):
+        return self.rank >= Verdict.parse(other).rank
+
+    __hash__ = str.__hash__
+
+
+_RANKS = {Verdict.FAILED: 0, Verdict.SUSPECT: 1, Verdict.OK: 2}
 
 
 @dataclass(frozen=True)
@@ -42,7 +103,7 @@ class Quality:
 
     Attributes
     ----------
-    verdict : {"ok", "suspect", "failed"}
+    verdict : Verdict
     reasons : tuple of str
         One short sentence per failed check (empty when ok).
     metrics : dict
@@ -53,12 +114,24 @@ class Quality:
         without images).
     """
 
-    verdict: str
+    verdict: Verdict
     reasons: tuple = field(default_factory=tuple)
     metrics: dict = field(default_factory=dict)
 
+    def __post_init__(self):
+        object.__setattr__(self, "verdict", Verdict.parse(self.verdict))
+
     def to_dict(self) -> dict:
-        return {"verdict": self.verdict, "reasons": list(self.reasons), "metrics": self.metrics}
+        return {"verdict": str(self.verdict), "reasons": list(self.reasons), "metrics": self.metrics}
+
+    def capped(self, base: "Quality", label: str, why: str) -> "Quality":
+        """This quality (a refinement's) held at ``base``'s verdict when that is worse: the
+        reasons name this one's own numbers first (those the result reports), then ``base``'s that
+        set the verdict, labelled, then why it was held. Itself when ``base`` is no worse."""
+        if self.verdict <= base.verdict:
+            return self
+        return dataclasses.replace(self, verdict=base.verdict, reasons=tuple(self.reasons) + tuple(
+            f"{label}: {r}" for r in base.reasons) + (f"verdict of the {label} kept: {why}",))
 
 
 def local_scales(H: np.ndarray, width: int, height: int, n: int = 9):
@@ -75,62 +148,17 @@ def local_scales(H: np.ndarray, width: int, height: int, n: int = 9):
     return det, w
 
 
-def assess(result, points_a: np.ndarray, size_a: tuple[int, int], n_matches: int | None = None,
-           config: QualityConfig | None = None, *, points_b: np.ndarray | None = None, size_b=None,
-           images=None, final: bool = True, rng=0) -> Quality:
-    """Judge a :class:`~homog_cli.robust.RobustResult` fitted on ``points_a``/``points_b``.
-
-    Parameters
-    ----------
-    result : RobustResult
-    points_a, points_b : (N, 2) arrays
-        The correspondences the result was fitted on (``result.inliers`` marks its inliers);
-        ``points_b`` is needed for a final verdict.
-    size_a : (width, height)
-        Image a (``homog fit``: the inliers' region, ``result.region``).
-    n_matches : int, optional
-        Putative matches the estimate came from (default: the result's point count).
-    config : QualityConfig, optional
-    size_b : (width, height), optional
-        Image b: the overlap the bound and the photometric check cover, and the area of the
-        chance-support test (default: the inliers' bounding box in b).
-    images : (grey_a, grey_b), optional
-        For the photometric agreement of the overlap.
-    final : bool
-        The verdict reported (evidence above); False: the pipeline's triage of an attempt.
-    rng : int
-        Seed of the bound's Monte-Carlo draws.
-
-    Returns
-    -------
-    Quality
-
-    Raises
-    ------
-    InvalidInputError
-        A final verdict asked for without ``points_b``.
-    """
-    cfg = config or QualityConfig()
-    if final and points_b is None:
-        raise InvalidInputError("assess: a final verdict needs points_b (the error bound is measured on the "
-                                "inliers' residuals); final=False gives the pipeline's triage")
+def _geometry(result, points_a, size_a, cfg: QualityConfig, failed: list, suspect: list) -> dict:
+    """The checks every verdict makes (support, rival, conditioning, mirror, horizon, RMSE),
+    appended to ``failed``/``suspect``; the metrics, ``coverage`` and the local scales included."""
     H = result.H
     w_a, h_a = size_a
     n_in = result.n_inliers
-    n_all = int(n_matches if n_matches is not None else result.inliers.size)
-    ratio = n_in / n_all if n_all else 0.0
-    failed, suspect = [], []
-
     if n_in < cfg.min_inliers:
         failed.append(f"only {n_in} inliers (at least {cfg.min_inliers} needed)")
-    elif not final and n_in < cfg.suspect_inliers:
-        suspect.append(f"few inliers: {n_in} (< {cfg.suspect_inliers})")
-    if not final and ratio < cfg.min_inlier_ratio:
-        suspect.append(f"low inlier ratio: {ratio:.2f} (< {cfg.min_inlier_ratio})")
     rival = getattr(result, "rival", None)
     if rival:
         suspect.append(_ambiguous(rival, n_in))
-
     # Spatial coverage: fraction of an 8x8 grid over image a holding at least one inlier.
     src_in = np.asarray(points_a)[result.inliers]
     coverage = 0.0
@@ -138,9 +166,6 @@ def assess(result, points_a: np.ndarray, size_a: tuple[int, int], n_matches: int
         cx = np.clip((src_in[:, 0] / max(w_a, 1) * 8).astype(int), 0, 7)
         cy = np.clip((src_in[:, 1] / max(h_a, 1) * 8).astype(int), 0, 7)
         coverage = float(np.unique(cy * 8 + cx).size / 64.0)
-        if not final and coverage < cfg.min_coverage:
-            suspect.append(f"inliers cover {100 * coverage:.0f}% of image a (< {100 * cfg.min_coverage:.0f}%)")
-
     Hn = H / np.linalg.norm(H)
     if abs(np.linalg.det(Hn)) < 1e-12:
         failed.append("H is singular (degenerate estimate)")
@@ -154,29 +179,118 @@ def assess(result, points_a: np.ndarray, size_a: tuple[int, int], n_matches: int
     if mirrored:
         failed.append("H mirrors the image (impossible between two views of one side of a plane)")
     front = det[(w > 0) & np.isfinite(det)]
-    scale_min = float(np.sqrt(np.abs(front).min())) if front.size else None
-    scale_max = float(np.sqrt(np.abs(front).max())) if front.size else None
-    if not final and front.size:
-        change = max(scale_max / max(scale_min, 1e-300), scale_max, 1.0 / max(scale_min, 1e-300))
-        if change > cfg.max_scale_change:
-            suspect.append(f"implausible scale change across image a: {change:.1f}x (> {cfg.max_scale_change:g}x)")
     rmse = float(np.sqrt(np.mean(result.residuals[result.inliers] ** 2))) if n_in else None
     if rmse is not None and rmse > cfg.max_rmse * result.config.threshold:
         suspect.append(f"high reprojection RMSE: {rmse:.2f} px")
-    unc = result.corner_uncertainty
-    if not final and unc is not None and unc > cfg.max_uncertainty:
-        suspect.append(f"corner uncertainty {unc:.1f} px (> {cfg.max_uncertainty:g} px)")
+    return {"coverage": coverage, "rmse": rmse, "corner_uncertainty": result.corner_uncertainty,
+            "scale_min": float(np.sqrt(np.abs(front).min())) if front.size else None,
+            "scale_max": float(np.sqrt(np.abs(front).max())) if front.size else None,
+            "mirrored": mirrored, "horizon": horizon}
 
-    metrics = {
-        "n_inliers": n_in, "n_matches": n_all, "inlier_ratio": round(ratio, 6), "coverage": coverage,
-        "rmse": rmse, "corner_uncertainty": unc, "scale_min": scale_min, "scale_max": scale_max,
-        "mirrored": mirrored, "horizon": horizon,
-    }
-    if final:
-        _final_evidence(result, src_in, points_b, size_a, size_b, n_all, coverage, images, cfg, rng, failed,
-                        suspect, metrics)
-    verdict = "failed" if failed else ("suspect" if suspect else "ok")
+
+def _quality(failed: list, suspect: list, metrics: dict) -> Quality:
+    verdict = Verdict.FAILED if failed else (Verdict.SUSPECT if suspect else Verdict.OK)
     return Quality(verdict=verdict, reasons=tuple(failed + suspect), metrics=metrics)
+
+
+def _counts(result, n_matches) -> dict:
+    n_all = int(n_matches if n_matches is not None else result.inliers.size)
+    return {"n_inliers": result.n_inliers, "n_matches": n_all,
+            "inlier_ratio": round(result.n_inliers / n_all if n_all else 0.0, 6)}
+
+
+def triage(result, points_a: np.ndarray, size_a: tuple[int, int], n_matches: int | None = None,
+           config: QualityConfig | None = None) -> Quality:
+    """The pipeline's quick judgement of one attempt (which to escalate, which to keep): the
+    checks of :func:`assess` that need neither image b's points nor pixels, and the cheap proxies
+    of an uncertain estimate in their place: few inliers, a low inlier ratio, a small coverage of
+    image a, an implausible scale change, a corner uncertainty over ``max_uncertainty``. Never
+    reported to a user.
+
+    Parameters
+    ----------
+    result : RobustResult
+    points_a : (N, 2) array
+        The correspondences' points in image a (``result.inliers`` marks the inliers).
+    size_a : (width, height)
+    n_matches : int, optional
+        Putative matches the estimate came from (default: the result's point count).
+    config : QualityConfig, optional
+
+    Returns
+    -------
+    Quality
+    """
+    cfg = config or QualityConfig()
+    failed, found = [], []
+    counts = _counts(result, n_matches)
+    n_in = counts["n_inliers"]
+    ratio = n_in / counts["n_matches"] if counts["n_matches"] else 0.0
+    metrics = dict(counts, **_geometry(result, points_a, size_a, cfg, failed, found))
+    suspect = []
+    if cfg.min_inliers <= n_in < cfg.suspect_inliers:
+        suspect.append(f"few inliers: {n_in} (< {cfg.suspect_inliers})")
+    if ratio < cfg.min_inlier_ratio:
+        suspect.append(f"low inlier ratio: {ratio:.2f} (< {cfg.min_inlier_ratio})")
+    suspect += found
+    coverage = metrics["coverage"]
+    if n_in and coverage < cfg.min_coverage:
+        suspect.append(f"inliers cover {100 * coverage:.0f}% of image a (< {100 * cfg.min_coverage:.0f}%)")
+    if metrics["scale_min"] is not None:
+        lo, hi = metrics["scale_min"], metrics["scale_max"]
+        change = max(hi / max(lo, 1e-300), hi, 1.0 / max(lo, 1e-300))
+        if change > cfg.max_scale_change:
+            suspect.append(f"implausible scale change across image a: {change:.1f}x (> {cfg.max_scale_change:g}x)")
+    unc = metrics["corner_uncertainty"]
+    if unc is not None and unc > cfg.max_uncertainty:
+        suspect.append(f"corner uncertainty {unc:.1f} px (> {cfg.max_uncertainty:g} px)")
+    return _quality(failed, suspect, metrics)
+
+
+def assess(result, points_a: np.ndarray, size_a: tuple[int, int], n_matches: int | None = None,
+           config: QualityConfig | None = None, *, points_b: np.ndarray | None = None, size_b=None,
+           images=None, rng=0) -> Quality:
+    """The verdict on a :class:`~homog_cli.robust.RobustResult` fitted on ``points_a``/``points_b``:
+    the evidence of the module's docstring, in its order.
+
+    Parameters
+    ----------
+    result : RobustResult
+    points_a, points_b : (N, 2) arrays
+        The correspondences the result was fitted on (``result.inliers`` marks its inliers).
+    size_a : (width, height)
+        Image a (``homog fit``: the inliers' region, ``result.region``).
+    n_matches : int, optional
+        Putative matches the estimate came from (default: the result's point count).
+    config : QualityConfig, optional
+    size_b : (width, height), optional
+        Image b: the overlap the bound and the photometric check cover, and the area of the
+        chance-support test (default: the inliers' bounding box in b).
+    images : (grey_a, grey_b), optional
+        For the photometric agreement of the overlap.
+    rng : int
+        Seed of the bound's Monte-Carlo draws.
+
+    Returns
+    -------
+    Quality
+
+    Raises
+    ------
+    InvalidInputError
+        Without ``points_b`` (the error bound is measured on the inliers' residuals; the
+        pipeline's quick judgement is :func:`triage`).
+    """
+    cfg = config or QualityConfig()
+    if points_b is None:
+        raise InvalidInputError("assess: a verdict needs points_b (the error bound is measured on the inliers' "
+                                "residuals); triage() is the pipeline's quick judgement")
+    failed, suspect = [], []
+    metrics = dict(_counts(result, n_matches), **_geometry(result, points_a, size_a, cfg, failed, suspect))
+    src_in = np.asarray(points_a)[result.inliers]
+    _final_evidence(result, src_in, points_b, size_a, size_b, metrics["n_matches"], metrics["coverage"], images, cfg,
+                    rng, failed, suspect, metrics)
+    return _quality(failed, suspect, metrics)
 
 
 def _final_evidence(result, src_in, points_b, size_a, size_b, n_all, coverage, images, cfg, rng, failed, suspect,

@@ -32,11 +32,6 @@ from .geometry import check_point_pairs, hartley_normalization, invert_similarit
 
 __all__ = ["RobustResult", "find_homography", "find_affine", "adaptive_iterations", "reweight"]
 
-# The compiled loop's model and score kinds (homog_cli/_kernels.pyx).
-MODEL_HOMOGRAPHY, MODEL_AFFINE = 0, 1
-SCORE_MSAC, SCORE_MAGSAC = 0, 1
-
-
 @dataclass(frozen=True)
 class RobustResult:
     """The outcome of a robust fit.
@@ -224,12 +219,12 @@ def find_homography(src, dst, *, threshold: float | None = None, confidence: flo
     Raises
     ------
     InvalidInputError
-        Fewer than 4 points, mismatched shapes, a width other than 2, NaN or inf (rows named),
+        Mismatched shapes, a width other than 2, NaN or inf (rows named),
         ``threshold <= 0``, ``confidence`` outside (0, 1), ``max_iters < 1``, an unknown method,
         or ``scores`` of the wrong shape.
     EstimationError
-        All points identical, collinear or fewer than 4 distinct; no model supported by more
-        than its own minimal sample. The message carries the counts.
+        Fewer than 4 correspondences; all points identical, collinear or fewer than 4 distinct; no
+        model supported by more than its own minimal sample. The message carries the counts.
 
     Examples
     --------
@@ -242,7 +237,7 @@ def find_homography(src, dst, *, threshold: float | None = None, confidence: flo
     True
     """
     cfg = _config_from(config, threshold=threshold, confidence=confidence, max_iters=max_iters, method=method)
-    return _estimate(src, dst, cfg, scores=scores, rng=rng, image_size=image_size, kind="homography")
+    return _estimate(src, dst, cfg, scores=scores, rng=rng, image_size=image_size, model=K.Model.HOMOGRAPHY)
 
 
 def find_affine(src, dst, *, threshold: float | None = None, confidence: float | None = None,
@@ -254,16 +249,25 @@ def find_affine(src, dst, *, threshold: float | None = None, confidence: float |
     cfg = _config_from(config, threshold=threshold, confidence=confidence, max_iters=max_iters)
     if cfg.method != "homog":
         raise InvalidInputError("find_affine: only method='homog' is available")
-    return _estimate(src, dst, cfg, scores=scores, rng=rng, image_size=None, kind="affine")
+    return _estimate(src, dst, cfg, scores=scores, rng=rng, image_size=None, model=K.Model.AFFINE)
 
 
-def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str) -> RobustResult:
-    t0 = time.perf_counter()
+def _checked(src, dst, scores, image_size, m: int):
+    """The inputs of an estimate, checked: ``(src, dst, scores)`` as float64 arrays.
+
+    Raises
+    ------
+    InvalidInputError
+        Bad arrays, scores or image size.
+    EstimationError
+        Fewer than ``m`` correspondences: valid input that no model can be fitted to (an
+        unrelated pair's 3 matches), a failed estimate, not bad input.
+    """
     src, dst = check_point_pairs(src, dst)
-    m = 4 if kind == "homography" else 3
-    if src.shape[0] < m:
-        raise InvalidInputError(f"expected at least {m} correspondences, got {src.shape[0]}")
     n = src.shape[0]
+    if n < m:
+        raise EstimationError(f"too few correspondences: {n} (a {'homography' if m == 4 else 'affine map'} "
+                              f"needs {m})", n_points=int(n))
     if scores is not None:
         scores = np.asarray(scores, dtype=np.float64)
         if scores.shape != (n,):
@@ -273,64 +277,82 @@ def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, kind: str
     if image_size is not None:
         if len(image_size) != 2 or not all(float(v) > 0 for v in image_size):
             raise InvalidInputError(f"image_size: expected (width, height) > 0, got {image_size!r}")
-    seed32, seed_int = _seed_from(rng)
+    return src, dst, scores
 
-    normalised = None
-    H_rival = None
+
+def _ours(src, dst, cfg: RobustConfig, scores, seed32: int, model) -> tuple:
+    """Our loop and final fit: ``(H, H_rival or None, stats, normalisation, ms of the loop)``.
+
+    Raises
+    ------
+    EstimationError
+        Degenerate data, or no model with support.
+    """
+    t0 = time.perf_counter()
+    n, m = src.shape[0], 3 if model == K.Model.AFFINE else 4
+    Ta, xs, Tb, xd = K.normalise_pair(src, dst)  # one compiled pass over both sets
+    if not (Ta[2, 2] and Tb[2, 2]):
+        hartley_normalization(src if not Ta[2, 2] else dst)  # raises, naming the cause
+        raise EstimationError("all points coincide", n_points=n, n_distinct=1)
+    normalised = (Ta, xs, Tb, xd)  # in the input's order, for the uncertainty
+    if scores is not None:
+        order = np.argsort(-scores, kind="stable")
+        xs, xd = xs[order], xd[order]
+    thr_n = cfg.threshold * Tb[0, 0]
+    Mn, rival_n, st = K.ransac_loop(model, xs, xd, {
+        "thr": float(thr_n), "score_thr": float(thr_n * cfg.score_radius),
+        "score": K.Score.MAGSAC if cfg.score == "magsac" else K.Score.MSAC, "confidence": cfg.confidence,
+        "max_iters": cfg.max_iters, "min_iters": min(cfg.min_iters, cfg.max_iters), "prosac": scores is not None,
+        "seed": seed32, "lo_iters": cfg.local_optimisation, "sprt": cfg.sprt,
+        "rival_max_inliers": cfg.rival_max_inliers, "rival_fraction": cfg.rival_fraction})
+    ms = (time.perf_counter() - t0) * 1e3
+    iters = int(st["iterations"])
+    stats = dict(iterations=iters, local_optimisations=int(st["n_lo"]), degenerate_samples=int(st["n_degenerate"]),
+                 rejected_models=int(st["n_rejected"]), score=float(st["score"]))
+    if not np.any(Mn):
+        _check_degenerate(src, dst, m)  # a precise message for the usual causes
+        if iters > 0:
+            raise EstimationError(f"no model with support: {iters} hypotheses from valid samples, none with points "
+                                  f"beyond its own sample within {cfg.threshold:g} px", n_points=n, iterations=iters,
+                                  degenerate_samples=stats["degenerate_samples"])
+        raise EstimationError("no valid minimal sample: every sample had a collinear triple or flipped orientation "
+                              "(degenerate or mirrored correspondences)", n_points=n, iterations=iters,
+                              degenerate_samples=stats["degenerate_samples"])
+    Tb_inv = invert_similarity(Tb)
+    H = Tb_inv @ _polish(Mn, xs, xd, thr_n, cfg, model) @ Ta
+    H_rival = Tb_inv @ _polish(rival_n, xs, xd, thr_n, cfg, model) @ Ta if st["rival_score"] > 0 else None
+    return H, H_rival, stats, normalised, ms
+
+
+def _estimate(src, dst, cfg: RobustConfig, *, scores, rng, image_size, model) -> RobustResult:
+    """:func:`find_homography` (``model`` :attr:`~homog_cli._kernels.Model.HOMOGRAPHY`) or
+    :func:`find_affine`: inputs checked, the estimator run, the inlier mask recomputed from the
+    returned ``H``."""
+    t0 = time.perf_counter()
+    m = 3 if model == K.Model.AFFINE else 4
+    src, dst, scores = _checked(src, dst, scores, image_size, m)
+    n = src.shape[0]
+    seed32, seed_int = _seed_from(rng)
+    normalised, H_rival, detail = None, None, {}
     if cfg.method != "homog":
         H, detail, stats = _opencv(src, dst, cfg)
-        t_loop = time.perf_counter()
-        t_refine = t_loop
+        t_loop = t_refine = time.perf_counter()
     else:
-        Ta, xs, Tb, xd = K.normalise_pair(src, dst)  # one compiled pass over both sets
-        if not (Ta[2, 2] and Tb[2, 2]):
-            hartley_normalization(src if not Ta[2, 2] else dst)  # raises, naming the cause
-            raise EstimationError("all points coincide", n_points=n, n_distinct=1)
-        normalised = (Ta, xs, Tb, xd)  # in the input's order, for the uncertainty
-        order = np.arange(n)
-        if scores is not None:
-            order = np.argsort(-scores, kind="stable")
-            xs, xd = xs[order], xd[order]
-        thr_n = cfg.threshold * Tb[0, 0]
-        model = MODEL_HOMOGRAPHY if kind == "homography" else MODEL_AFFINE
-        score_kind = SCORE_MAGSAC if cfg.score == "magsac" else SCORE_MSAC
-        Mn, score, n_inl, iters, n_lo, n_degen, n_rej, rival_n, rival_score = K.ransac_loop(
-            model, xs, xd, float(thr_n), float(thr_n * cfg.score_radius), score_kind, cfg.confidence, cfg.max_iters,
-            min(cfg.min_iters, cfg.max_iters), scores is not None, seed32, cfg.local_optimisation, cfg.sprt,
-            cfg.rival_max_inliers, cfg.rival_fraction)
-        t_loop = time.perf_counter()
-        stats = dict(iterations=int(iters), local_optimisations=int(n_lo), degenerate_samples=int(n_degen),
-                     rejected_models=int(n_rej), score=float(score))
-        if not np.any(Mn):
-            _check_degenerate(src, dst, m)  # a precise message for the usual causes
-            if iters > 0:
-                raise EstimationError(f"no model with support: {int(iters)} hypotheses from valid samples, none "
-                                      f"with points beyond its own sample within {cfg.threshold:g} px",
-                                      n_points=n, iterations=int(iters), degenerate_samples=int(n_degen))
-            raise EstimationError("no valid minimal sample: every sample had a collinear triple or flipped "
-                                  "orientation (degenerate or mirrored correspondences)", n_points=n,
-                                  iterations=int(iters), degenerate_samples=int(n_degen))
-        Mn = _polish(Mn, xs, xd, thr_n, cfg, kind)
-        Tb_inv = invert_similarity(Tb)
-        H = Tb_inv @ Mn @ Ta
-        if rival_score > 0:
-            H_rival = Tb_inv @ _polish(rival_n, xs, xd, thr_n, cfg, kind) @ Ta
+        H, H_rival, stats, normalised, loop_ms = _ours(src, dst, cfg, scores, seed32, model)
         t_refine = time.perf_counter()
-        detail = {}
-
+        t_loop = t0 + loop_ms / 1e3
     H = normalize_homography(H)
-    if kind == "affine":
+    if model == K.Model.AFFINE:
         H = H / H[2, 2]
     residuals = K.transfer_errors(H, src, dst)
     inliers = residuals <= cfg.threshold
     n_inl = int(inliers.sum())
-    need = min(n, m + 1)
-    if n_inl < need:
+    if n_inl < min(n, m + 1):
         _check_degenerate(src, dst, m)
         raise EstimationError("no model is supported by more than its minimal sample", n_points=n,
                               best_support=n_inl, iterations=stats.get("iterations", 0))
     region = _region(src, inliers, image_size)
-    unc = _LazyUncertainty(H, src, dst, inliers, region, kind, normalised)
+    unc = _LazyUncertainty(H, src, dst, inliers, region, model == K.Model.HOMOGRAPHY, normalised)
     rival = _rival(H, H_rival, src, dst, n_inl, region, cfg) if H_rival is not None else None
     t_end = time.perf_counter()
     timings = {"loop": (t_loop - t0) * 1e3, "refine": (t_refine - t_loop) * 1e3, "total": (t_end - t0) * 1e3}
@@ -415,7 +437,7 @@ def reweight(result: RobustResult, src, dst, cutoff: float, *, steps: int = 3) -
     inliers = residuals <= result.config.threshold
     if inliers.sum() < 5:
         return result
-    unc = _LazyUncertainty(H, src, dst, inliers, result.region, "homography", (Ta, xs, Tb, xd))
+    unc = _LazyUncertainty(H, src, dst, inliers, result.region, True, (Ta, xs, Tb, xd))
     timings = dict(result.timings)
     timings["reweight"] = (time.perf_counter() - t0) * 1e3
     timings["total"] = timings.get("total", 0.0) + timings["reweight"]
@@ -456,7 +478,7 @@ _WIDE_KEEPS = 0.85
 _WIDE_SLACK = 10
 
 
-def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: RobustConfig, kind: str) -> np.ndarray:
+def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: RobustConfig, model) -> np.ndarray:
     """Final refinement in normalised coordinates (:func:`homog_cli._kernels.final_fit`): two fits
     from the loop's model, out to a noise-adaptive radius (the accurate one when the noise is
     large: it trades a few points at the threshold for the many beyond it, keeping >= 86% of the
@@ -464,7 +486,7 @@ def _polish(Mn: np.ndarray, xs: np.ndarray, xd: np.ndarray, thr_n: float, cfg: R
     climbs to the largest consensus. When the wide fit keeps less than :data:`_WIDE_KEEPS` of the
     best consensus, near-model outliers have pulled it off (a foreshortened real pair: 80%); a
     loss of :data:`_WIDE_SLACK` points or fewer is noise on small sets, not a pull."""
-    if not cfg.refine or kind != "homography":
+    if not cfg.refine or model != K.Model.HOMOGRAPHY:
         return Mn
     return K.final_fit(xs, xd, Mn, thr_n, thr_n * cfg.score_radius, POLISH_ROUNDS, POLISH_ITERS, _WIDE_KEEPS,
                        _WIDE_SLACK)
@@ -482,20 +504,20 @@ def _region(src, inliers, image_size) -> tuple:
 class _LazyUncertainty:
     """The corner uncertainty of a result, computed when first asked for (picklable)."""
 
-    def __init__(self, H, src, dst, inliers, region, kind, normalised):
-        self.args = (H, src, dst, inliers, region, kind, normalised)
+    def __init__(self, H, src, dst, inliers, region, homography: bool, normalised):
+        self.args = (H, src, dst, inliers, region, homography, normalised)
 
     def __call__(self):
         return _uncertainty(*self.args)
 
 
-def _uncertainty(H, src, dst, inliers, region, kind, normalised=None):
+def _uncertainty(H, src, dst, inliers, region, homography: bool, normalised=None):
     """Largest 1-sigma corner semi-axis (px) of ``region`` mapped by H, from the inliers' covariance.
 
     ``normalised`` = ``(Ta, xs, Tb, xd)``: a Hartley normalisation of all the points already made
     (the loop's). First-order propagation to the corners does not depend on which similarity
     normalises the problem, so reusing it saves normalising the inliers again."""
-    if kind != "homography" or inliers.sum() < 5:
+    if not homography or inliers.sum() < 5:
         return None
     from .solvers import normalised_corner_covariance
 

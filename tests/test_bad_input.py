@@ -70,7 +70,7 @@ CASES = [
     (["estimate", "{d}/a.png", "{d}/b.png", "-o", "{d}/nowhere/r.json"], 2, "does not exist"),
     (["estimate", "{d}/a.png", "{d}/b.png", "-o", "/proc/homog-x/r.json"], 2, "does not exist"),
     (["fit", "{d}/nan.csv"], 2, "NaN or inf"),
-    (["fit", "{d}/short.csv"], 2, "at least 4"),
+    (["fit", "{d}/short.csv"], 1, "too few correspondences: 1"),  # an estimate that cannot be made
     (["fit", "{d}/head.csv"], 2, "header"),
     (["warp", "{d}/a.png", "--H", "{d}/h2x2.txt", "-o", "{d}/w.png"], 2, "(3, 3)"),
     (["warp", "{d}/a.png", "--H", "{d}/hsing.txt", "-o", "{d}/w.png"], 2, "singular"),

@@ -81,7 +81,6 @@ def test_fit_bad_input(tmp_path, matches):
     r = CliRunner()
     for name, text, needle in (
         ("nan", "x_a,y_a,x_b,y_b\n1,2,3,4\n1,nan,3,4\n5,6,inf,8\n", "lines 3, 4"),
-        ("short", "x_a,y_a,x_b,y_b\n1,2,3,4\n5,6,7,8\n", "at least 4"),
         ("header", "a,b,c,d\n1,2,3,4\n", "header"),
         ("ragged", "x_a,y_a,x_b,y_b\n1,2,3\n", ":2:"),
     ):
@@ -101,6 +100,11 @@ def test_fit_estimation_failure_is_exit_1(tmp_path):
     out = tmp_path / "r.json"
     res = CliRunner().invoke(main, ["fit", str(line), "-o", str(out)])
     _one_line_error(res, 1, "collinear")
+    assert not out.exists()
+    # Two matches: an estimate that cannot be made (exit 1), not unreadable input.
+    short = tmp_path / "short.csv"
+    short.write_text("x_a,y_a,x_b,y_b\n1,2,3,4\n5,6,7,8\n")
+    _one_line_error(CliRunner().invoke(main, ["fit", str(short), "-o", str(out)]), 1, "too few correspondences: 2")
     assert not out.exists()
 
 

@@ -1,4 +1,4 @@
-"""The compiled kernels (homog_cli/_kernels.pyx, Cython): every entry point converts its arguments
+"""The compiled kernels (homog_cli/_kernels/, Cython): every entry point converts its arguments
 or refuses them with InvalidInputError (no input crashes the interpreter), the GIL is released
 while they run, a stale build is refused, the install stops at once without a C compiler, and no
 process imports numba."""
@@ -13,7 +13,9 @@ import numpy as np
 import pytest
 
 from homog_cli import _kernels as K
+from homog_cli._kernels import _boundary
 from homog_cli.errors import InvalidInputError
+from homog_cli.features._spacing import spaced_subset
 from homog_cli.geometry import apply_homography
 
 from conftest import random_homography
@@ -31,21 +33,28 @@ def _problem(n=200, outliers=0.3, seed=5):
     return H, src, dst
 
 
+def _options(**kw):
+    """The loop's options (the fields of _core.pxd's RansacOptions), with ``kw`` changed."""
+    o = dict(thr=0.02, score_thr=0.05, score=K.Score.MSAC, confidence=0.99, max_iters=200, min_iters=5, prosac=False,
+             seed=3, lo_iters=2, sprt=True, rival_max_inliers=50, rival_fraction=0.7)
+    o.update(kw)
+    return o
+
+
 def _calls(src, dst):
     """One call of every entry point on ``src``/``dst`` (any array-like); each returns its output."""
     M = np.eye(3)
     return {
         "normalise_pair": lambda s=src, d=dst: K.normalise_pair(s, d),
         "transfer_errors": lambda s=src, d=dst: K.transfer_errors(M, s, d),
-        "ransac_loop": lambda s=src, d=dst: K.ransac_loop(0, s, d, 0.02, 0.05, 0, 0.99, 200, 5, False, 3, 2, True,
-                                                          50, 0.7),
+        "ransac_loop": lambda s=src, d=dst: K.ransac_loop(K.Model.HOMOGRAPHY, s, d, _options()),
         "support": lambda s=src, d=dst: K.support(s, d, M, 0.05),
         "polish": lambda s=src, d=dst: K.polish(s, d, M, 0.02, 0.05, 2, 5),
         "corner_covariance": lambda s=src, d=dst: K.corner_covariance(s, d, np.ones(len(s)), M, s[:4], -1.0),
         "dlt_fit": lambda s=src, d=dst: K.dlt_fit(s, d, np.ones(len(s))),
         "refine_transfer": lambda s=src, d=dst: K.refine_transfer(s, d, np.ones(len(s)), M, 5),
         "final_fit": lambda s=src, d=dst: K.final_fit(s, d, M, 0.02, 0.05, 2, 5, 0.85, 10),
-        "spaced_subset": lambda s=src, d=dst: K.spaced_subset(s, 3.0, 50),
+        "spaced_subset": lambda s=src, d=dst: spaced_subset(s, 3.0, 50),
         "screen_4pt_batch": lambda s=src, d=dst: K.screen_4pt_batch(np.reshape(s[:8], (2, 4, 2)),
                                                                     np.reshape(d[:8], (2, 4, 2))),
         "solve_4pt_batch": lambda s=src, d=dst: K.solve_4pt_batch(np.reshape(s[:8], (2, 4, 2)),
@@ -58,13 +67,37 @@ ENTRY_POINTS = ("normalise_pair", "transfer_errors", "ransac_loop", "support", "
 
 
 def test_every_entry_point_is_tested():
-    public = {n for n in dir(K) if not n.startswith("_") and type(getattr(K, n)).__name__.startswith("cython_function")}
+    public = {n for mod in (K, _boundary) for n in dir(mod)
+              if not n.startswith("_") and type(getattr(mod, n)).__name__.startswith("cython_function")}
+    public.add("spaced_subset")  # the features' kernel, behind the same boundary
     assert public == set(ENTRY_POINTS), public ^ set(ENTRY_POINTS)
+
+
+@pytest.mark.parametrize("bad, needle", [
+    ({"thr": 0.02}, "missing"), (dict(_options(), extra=1), "unknown extra"), ([1, 2], "expected"),
+    (_options(thr=-1.0), "thr"), (_options(score=7), "score"), (_options(confidence=1.0), "confidence"),
+    (_options(max_iters=0), "max_iters"), (_options(seed=-1), "seed"), (_options(rival_fraction=2.0), "rival"),
+])
+def test_the_loops_options_are_checked(bad, needle):
+    _, src, dst = _problem()
+    with pytest.raises(InvalidInputError, match=needle):
+        K.ransac_loop(K.Model.HOMOGRAPHY, src, dst, bad)
+
+
+def test_the_loop_reports_its_statistics_by_name():
+    H, src, dst = _problem(outliers=0.3)
+    Ta, xs, Tb, xd = K.normalise_pair(src, dst)
+    M, rival, stats = K.ransac_loop(K.Model.HOMOGRAPHY, xs, xd, _options(thr=3.0 * Tb[0, 0], score_thr=7.5 * Tb[0, 0]))
+    assert set(stats) == {"score", "inliers", "iterations", "n_lo", "n_degenerate", "n_rejected", "rival_score"}
+    assert 120 <= stats["inliers"] <= 145 and stats["iterations"] >= 5  # 140 inliers planted (70%)
+    assert int(K.Model.AFFINE) == 1 and int(K.Score.MAGSAC) == 1  # the numbers the core uses
 
 
 def _same(a, b):
     if isinstance(a, tuple):
         return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
     if isinstance(a, np.ndarray):
         return a.shape == b.shape and np.allclose(a, b, rtol=1e-5, atol=1e-6, equal_nan=True)
     if a is None or b is None:
@@ -142,21 +175,20 @@ def test_empty_and_mismatched_inputs():
     assert K.normalise_pair(empty, empty)[1].shape == (0, 2)
     assert K.transfer_errors(np.eye(3), empty, empty).shape == (0,)
     assert K.support(empty, empty, np.eye(3), 1.0) == 0
-    assert K.spaced_subset(empty, 1.0, 5).shape == (0,)
+    assert spaced_subset(empty, 1.0, 5).shape == (0,)
     assert K.dlt_fit(empty, empty, np.zeros(0)) is None
     with pytest.raises(InvalidInputError, match="at least 4"):
-        K.ransac_loop(0, empty, empty, 0.1, 0.2, 0, 0.99, 10, 1, False, 0, 1, True, 50, 0.7)
+        K.ransac_loop(K.Model.HOMOGRAPHY, empty, empty, _options(thr=0.1, score_thr=0.2, max_iters=10, min_iters=1, seed=0, lo_iters=1))
     with pytest.raises(InvalidInputError, match="same number"):
         K.transfer_errors(np.eye(3), np.zeros((5, 2)), np.zeros((4, 2)))
     with pytest.raises(InvalidInputError, match=r"\(3, 3\)"):
         K.support(np.zeros((5, 2)), np.zeros((5, 2)), np.eye(4), 1.0)
     with pytest.raises(InvalidInputError, match="max_iters"):
-        K.ransac_loop(0, np.zeros((5, 2)), np.zeros((5, 2)), 0.1, 0.2, 0, 0.99, 2**63 - 1, 1, False, 0, 1, True, 50,
-                      0.7)
+        K.ransac_loop(K.Model.HOMOGRAPHY, np.zeros((5, 2)), np.zeros((5, 2)), _options(max_iters=2**63 - 1))
     with pytest.raises(InvalidInputError, match="confidence"):
         K.adaptive_iterations(0.5, 4, 1.0, 0.0, 100)
     with pytest.raises(InvalidInputError, match="seed"):
-        K.ransac_loop(0, np.zeros((5, 2)), np.zeros((5, 2)), 0.1, 0.2, 0, 0.99, 10, 1, False, -1, 1, True, 50, 0.7)
+        K.ransac_loop(K.Model.HOMOGRAPHY, np.zeros((5, 2)), np.zeros((5, 2)), _options(seed=-1))
 
 
 def test_the_battery_does_not_crash_a_fresh_interpreter():
@@ -179,7 +211,9 @@ def test_the_gil_is_released_while_the_loop_runs():
     done = threading.Event()
 
     def work():
-        K.ransac_loop(0, xs, xd, 1e-3, 2.5e-3, 0, 0.999, 200_000, 10, False, 1, 5, False, 50, 0.7)
+        K.ransac_loop(K.Model.HOMOGRAPHY, xs, xd, _options(thr=1e-3, score_thr=2.5e-3, confidence=0.999,
+                                                             max_iters=200_000, min_iters=10, seed=1, lo_iters=5,
+                                                             sprt=False))
         done.set()
 
     t = threading.Thread(target=work)
@@ -194,14 +228,13 @@ def test_the_gil_is_released_while_the_loop_runs():
 def test_a_stale_build_is_refused(monkeypatch):
     monkeypatch.setitem(K.BUILD, "source_sha256", "0" * 64)
     with pytest.raises(ImportError, match="rebuild"):
-        K._refuse_if_stale()
+        _boundary._refuse_if_stale()
 
 
 def test_the_build_in_use_is_this_checkouts():
-    import hashlib
+    from homog_cli._kernels.sources import digest
 
-    src = ROOT / "homog_cli" / "_kernels.pyx"
-    assert K.BUILD["source_sha256"] == hashlib.sha256(src.read_bytes()).hexdigest()
+    assert K.BUILD["source_sha256"] == digest(ROOT / "homog_cli")
     # Portable unless asked otherwise (HOMOG_NATIVE=1 at build time).
     assert "portable" in K.BUILD["instructions"] or os.environ.get("HOMOG_NATIVE") == "1", K.BUILD
 

@@ -69,7 +69,7 @@ def _cython_imports(path: Path) -> set[str]:
     lines: ast cannot parse Cython."""
     out = set()
     for line in path.read_text().splitlines():
-        m = re.match(r"\s*from\s+(\.+)(\w*)\s+c?import\s+(\w+)", line)
+        m = re.match(r"\s*from\s+(\.+)([\w.]*)\s+c?import\s+(\w+)", line)
         if m:
             base = _module_name(path).split(".")[:-len(m.group(1))] or ["homog_cli"]
             target = ".".join(base + ([m.group(2)] if m.group(2) else []))
@@ -129,7 +129,9 @@ def test_the_layer_test_sees_lazy_imports_and_cython():
     # A function-level import is an import: the test must not be blind to it, nor to the kernels.
     deps = imports_of(PACKAGE / "cli" / "estimate.py")
     assert "homog_cli.pipeline" in deps and "homog_cli.compose" in deps
-    assert _cython_imports(PACKAGE / "_kernels.pyx") == {"homog_cli.errors"}
+    assert _cython_imports(PACKAGE / "_kernels" / "_boundary.pyx") == {"homog_cli.errors", "homog_cli._kernels._core",
+                                                                       "homog_cli._kernels.sources"}
+    assert _cython_imports(PACKAGE / "features" / "_spacing.pyx") == {"homog_cli._kernels._boundary"}
 
 
 def test_the_readme_architecture_is_the_layer_list():
@@ -171,9 +173,9 @@ def test_only_io_touches_files():
     # No module outside io/ opens, creates, renames or deletes a file.
     calls = re.compile(r"(\bopen\(|\.unlink\(|\.mkdir\(|\bos\.replace|\bos\.remove|\.write_text\(|\.write_bytes\(|"
                        r"\.read_text\(|\.read_bytes\(|\bshutil\.)")
-    # (The compiled kernels read their own source, in a checkout, to refuse a stale build: see
-    # _kernels.pyx, which this scan of .py files does not read.)
-    allowed: set = set()
+    # The compiled kernels' sources digest reads them, in a checkout, to refuse a stale build; setup.py
+    # runs it before the package (and io) can be imported.
+    allowed = {"sources.py"}
     bad = []
     for p in PACKAGE.rglob("*.py"):
         if "io" in p.relative_to(PACKAGE).parts[:1] or "__pycache__" in p.parts or p.name in allowed:

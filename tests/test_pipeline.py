@@ -9,7 +9,7 @@ from homog_cli.errors import EstimationError, InvalidInputError
 from homog_cli.features import detect, match, to_grey
 from homog_cli.geometry import corner_error
 from homog_cli.pipeline import align_pair
-from homog_cli.quality import assess
+from homog_cli.quality import assess, triage
 from homog_cli.robust import find_homography
 from homog_cli.synthetic import render_scene, scene_seed
 
@@ -184,7 +184,7 @@ def test_quality_verdicts(rng):
     fit = find_homography(corner, moved)
     # The pipeline's triage names the coverage; the reported verdict names the bound it makes
     # (the far corners extrapolate from one cell: measured 125 px).
-    assert any("cover" in s for s in assess(fit, corner, (640, 480), final=False).reasons)
+    assert any("cover" in s for s in triage(fit, corner, (640, 480)).reasons)
     q = assess(fit, corner, (640, 480), points_b=moved)
     assert q.verdict == "suspect" and q.metrics["error_bound_px"] > 10
     assert any("error bound" in s and "extrapolate" in s for s in q.reasons)
@@ -240,35 +240,31 @@ def test_tracking_refines_a_coarse_estimate():
 def test_tracking_raises_a_verdict_only_on_strong_evidence():
     # Tracks start at the prediction of the H they refine: a handful of them agreeing leaves a
     # suspect estimate suspect; hundreds agreeing to a pixel (photometric evidence) make it ok.
-    from homog_cli.pipeline import _attempt, _track_attempt
+    from homog_cli.pipeline.attempt import PairImages, features_attempt, track_attempt
 
     scene = render_scene("easy", rng=scene_seed(8, 0))
-    ga, _ = to_grey(scene.image_a)
-    gb, _ = to_grey(scene.image_b)
-    base = _attempt(ga, gb, (None, None), scene.size, Config(), "sift", 0)
+    pair = PairImages.of(scene.image_a, scene.image_b)
+    base = features_attempt(pair, Config(), "sift", 0)
     assert base.quality.verdict == "ok"
     base.quality = dataclasses.replace(base.quality, verdict="suspect", reasons=("made suspect by the test",))
     few = Config(pipeline=PipelineConfig(track_points=60))
-    weak = _track_attempt(base, ga, gb, (None, None), scene.size, few, 0)
+    weak = track_attempt(base, pair, few, 0)
     assert weak.robust.n_inliers < 100
     # The base's reasons are carried, labelled as the feature matches' (the numbers the result
     # reports are the tracked fit's own).
     assert weak.quality.verdict == "suspect" and "feature matches: made suspect by the test" in weak.quality.reasons
-    strong = _track_attempt(base, ga, gb, (None, None), scene.size, Config(), 0)
+    strong = track_attempt(base, pair, Config(), 0)
     assert strong.robust.n_inliers >= 100 and strong.quality.verdict == "ok"
     assert corner_error(strong.robust.H, scene.H, *scene.size) < 0.1
 
 
 def test_tracks_under_a_wrong_homography_do_not_verify_it():
     # Views of two different scenes, "aligned" by one scene's H: the tracks must not make it ok.
-    from homog_cli.pipeline import _attempt, _track_attempt
+    from homog_cli.pipeline.attempt import PairImages, features_attempt, track_attempt
 
     s1, s2 = render_scene("easy", rng=scene_seed(0, 0)), render_scene("easy", rng=scene_seed(10, 0))
-    ga, _ = to_grey(s1.image_a)
-    gb_true, _ = to_grey(s1.image_b)
-    gb, _ = to_grey(s2.image_b)
-    base = _attempt(ga, gb_true, (None, None), s1.size, Config(), "sift", 0)
+    base = features_attempt(PairImages.of(s1.image_a, s1.image_b), Config(), "sift", 0)
     assert base.quality.verdict == "ok"
     base.quality = dataclasses.replace(base.quality, verdict="suspect")
-    wrong = _track_attempt(base, ga, gb, (None, None), s1.size, Config(), 0)
+    wrong = track_attempt(base, PairImages.of(s1.image_a, s2.image_b), Config(), 0)
     assert wrong.robust is None or wrong.quality.verdict != "ok"

@@ -130,7 +130,6 @@ def test_opencv_ek_case_matches_opencv_ransac(opencv_fixtures):
 
 
 @pytest.mark.parametrize("kwargs, msg", [
-    (dict(src=np.zeros((3, 2)), dst=np.zeros((3, 2))), "at least 4"),
     (dict(src=np.zeros((5, 2)), dst=np.zeros((6, 2))), "same number"),
     (dict(src=np.zeros((5, 3)), dst=np.zeros((5, 3))), r"shape \(N, 2\)"),
     (dict(src=np.r_[np.zeros((4, 2)), [[np.nan, 1]]], dst=np.zeros((5, 2))), "rows 4"),
@@ -152,6 +151,10 @@ def test_bad_input_raises_invalid_input(rng, kwargs, msg):
 
 
 def test_degenerate_data_raises_estimation_error(rng):
+    # Too few correspondences is a failed estimate (DESIGN.md), not bad input: exit 1, not 2.
+    with pytest.raises(EstimationError, match="too few correspondences: 3") as e:
+        find_homography(np.zeros((3, 2)), np.zeros((3, 2)))
+    assert e.value.counts["n_points"] == 3 and not isinstance(e.value, InvalidInputError)
     same = np.ones((10, 2))
     with pytest.raises(EstimationError, match="coincide") as e:
         find_homography(same, same)

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from homog_cli import _kernels
+from homog_cli.features._spacing import spaced_subset
 from homog_cli.config import Config, FeatureConfig, PipelineConfig
 from homog_cli.features import corner_candidates, pick_corners, to_grey
 from homog_cli.geometry import corner_error
@@ -23,7 +23,7 @@ def scene():
 def test_spaced_subset_is_the_greedy_rule(rng):
     pts = rng.uniform(0, 300, (3000, 2))
     for d, most in ((7.0, 10_000), (7.0, 150), (0.5, 10_000)):
-        keep = _kernels.spaced_subset(pts, d, most)
+        keep = spaced_subset(pts, d, most)
         kept = pts[keep]
         assert len(keep) <= most and np.all(np.diff(keep) > 0)  # in the given order
         gaps = np.hypot(*(kept[:, None] - kept[None]).transpose(2, 0, 1)) + np.eye(len(kept)) * 1e9
@@ -35,7 +35,7 @@ def test_spaced_subset_is_the_greedy_rule(rng):
                 assert np.hypot(*(earlier - pts[i]).T).min() < d
     # A bounding box that would need too many cells: the grid coarsens, the rule holds.
     far = np.array([[0.0, 0.0], [1e7, 1e7], [1.0, 0.0], [1e7, 1e7 + 0.5], [3.0, 0.0]])
-    assert _kernels.spaced_subset(far, 2.0, 10).tolist() == [0, 1, 4]
+    assert spaced_subset(far, 2.0, 10).tolist() == [0, 1, 4]
 
 
 def test_candidates_and_picking_are_good_features_to_track(scene):
@@ -99,19 +99,20 @@ def test_tracked_refit_is_reweighted_out_to_the_feature_threshold(scene):
 
 def _fit(H, rng, n=400, sigma=0.3):
     from homog_cli.geometry import apply_homography
-    from homog_cli.quality import assess
+    from homog_cli.quality import triage
     from homog_cli.robust import find_homography
 
     src = rng.uniform(0, [640, 480], (n, 2))
     dst = apply_homography(H, src) + rng.normal(0, sigma, (n, 2))
     r = find_homography(src, dst, image_size=(640, 480))
-    return r, assess(r, src, (640, 480), n_matches=n, final=False)  # as the pipeline judges its attempts
+    return r, triage(r, src, (640, 480), n_matches=n)  # as the pipeline judges its attempts
 
 
 def test_a_tracked_fit_far_beyond_the_feature_fits_uncertainty_replaces_it(rng):
     from homog_cli.geometry import translation
     from homog_cli.config import PipelineConfig
-    from homog_cli.pipeline import _Attempt, _tracks_contradict
+    from homog_cli.pipeline.align import tracks_contradict
+    from homog_cli.pipeline.attempt import Attempt
 
     TRACK_CONTRADICTS = PipelineConfig().track_contradiction
 
@@ -119,14 +120,14 @@ def test_a_tracked_fit_far_beyond_the_feature_fits_uncertainty_replaces_it(rng):
 
     def attempt(H_fit, sigma, n):
         r, q = _fit(H_fit, rng, n=n, sigma=sigma)
-        return _Attempt("x", None, None, r, q, None, None, None, None, {})
+        return Attempt("x", None, None, None, None, None, {}, robust=r, quality=q)
 
     base = attempt(H, 0.3, 400)
     sigma = base.robust.corner_uncertainty
     near = attempt(translation(0.5 * TRACK_CONTRADICTS * sigma, 0) @ H, 0.5, 100)
     far = attempt(translation(2.0 * TRACK_CONTRADICTS * sigma, 0) @ H, 0.5, 100)
     assert far.rank() < base.rank()  # the less certain fit: the rank alone would keep base
-    assert _tracks_contradict(far, base, (640, 480), TRACK_CONTRADICTS)
-    assert not _tracks_contradict(near, base, (640, 480), TRACK_CONTRADICTS)
+    assert tracks_contradict(far, base, (640, 480), TRACK_CONTRADICTS)
+    assert not tracks_contradict(near, base, (640, 480), TRACK_CONTRADICTS)
     far.quality = dataclasses.replace(far.quality, verdict="suspect")  # a worse verdict never replaces
-    assert not _tracks_contradict(far, base, (640, 480), TRACK_CONTRADICTS)
+    assert not tracks_contradict(far, base, (640, 480), TRACK_CONTRADICTS)

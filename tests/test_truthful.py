@@ -252,9 +252,9 @@ def test_verbose_after_the_command_logs_each_stage(tmp_path):
 def test_escalation_says_so_at_the_default_level(tmp_path, monkeypatch):
     # A verdict made suspect on purpose, and a cheap escalation detector (with the threshold of a
     # noticeable wait lowered to match), so that the test is fast.
-    import homog_cli.pipeline
+    import homog_cli.pipeline.align
 
-    monkeypatch.setattr(homog_cli.pipeline, "NOTICE_ESCALATION_S", 0.0)
+    monkeypatch.setattr(homog_cli.pipeline.align, "NOTICE_ESCALATION_S", 0.0)
     cfg = tmp_path / "c.toml"
     cfg.write_text("[quality]\nsuspect_inliers = 1000000\n[pipeline]\nescalation = ['orb']\ntrack = false\n")
     rows = _suite_rows(1)

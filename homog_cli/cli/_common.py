@@ -257,7 +257,7 @@ def _print_version(ctx, param, value):
         kernels = f"not loadable ({exc})"
     else:
         kernels = (f"compiled (Cython {BUILD['cython']}, {BUILD['compiler']}; {BUILD['instructions']}; "
-                   f"from _kernels.pyx {BUILD['source_sha256'][:12]})")
+                   f"from sources {BUILD['source_sha256'][:12]})")
     from ..io import code_version
 
     click.echo(f"homog, version {__version__}\ncode: {code_version()} (a digest of the source: batch records carry it)"

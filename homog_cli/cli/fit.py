@@ -68,7 +68,7 @@ def fit(matches, cfg, seed, as_json, output, fail_on):
         raise InvalidInputError(f"fit: expected one matches file or two point files, got {len(matches)} files")
     src, dst = np.asarray(src, dtype=np.float64), np.asarray(dst, dtype=np.float64)
     result = find_homography(src, dst, scores=scores, rng=seed, config=cfg.robust)
-    quality = assess(result, src, result.region, config=cfg.quality, points_b=dst, final=True, rng=seed)
+    quality = assess(result, src, result.region, config=cfg.quality, points_b=dst, rng=seed)
     from ..io import code_version
 
     d = result.to_dict()

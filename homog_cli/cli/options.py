@@ -18,7 +18,7 @@ from ..config import (BLENDERS, DETECTORS, INTERPOLATIONS, METHODS, OVERLAY_MODE
 from ._common import handle_errors
 
 __all__ = ["CONFIG_FLAGS", "configured", "resolve_flags", "json_option", "workers_option", "scheduler_option",
-           "interpolation_option", "overlay_mode_option", "fail_on_option", "fails", "VERDICTS", "ROBUST", "FEATURES",
+           "interpolation_option", "overlay_mode_option", "fail_on_option", "fails", "ROBUST", "FEATURES",
            "READING", "PIPELINE", "STITCH", "VERDICT"]
 
 
@@ -138,16 +138,16 @@ def configured(*groups, seed: bool = True):
     return decorator
 
 
-#: Verdicts from best to worst; --fail-on V exits 1 on V or worse.
-VERDICTS = ("ok", "suspect", "failed")
 fail_on_option = click.option("--fail-on", type=click.Choice(["suspect", "failed"]), default="failed",
                               show_default=True,
                               help="Exit 1 on this verdict or worse: 'suspect' exits 1 unless the result is ok.")
 
 
 def fails(verdict: str, fail_on: str) -> bool:
-    """Whether ``verdict`` is ``fail_on`` or worse."""
-    return VERDICTS.index(verdict) >= VERDICTS.index(fail_on)
+    """Whether ``verdict`` is ``fail_on`` or worse (--fail-on V exits 1 on V or worse)."""
+    from ..quality import Verdict
+
+    return Verdict.parse(verdict) <= fail_on
 
 
 json_option = click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")

@@ -17,7 +17,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import _kernels
 from ..geometry import apply_homography, translation
 
 __all__ = ["Corners", "corner_candidates", "pick_corners", "refine_matches", "track", "CORNER_QUALITY",
@@ -191,7 +190,7 @@ def pick_corners(corners: Corners, region: np.ndarray, max_points: int, min_dist
 
     Candidates inside the uint8 mask ``region`` (full-resolution px) whose response exceeds
     ``quality`` times the strongest inside it, then greedily spaced by ``min_distance`` px,
-    strongest first (:func:`homog_cli._kernels.spaced_subset`), at most ``max_points``:
+    strongest first (:func:`homog_cli.features._spacing.spaced_subset`), at most ``max_points``:
     ``(M, 2)`` float64 positions.
     """
     p = corners.points
@@ -203,7 +202,9 @@ def pick_corners(corners: Corners, region: np.ndarray, max_points: int, min_dist
         return np.zeros((0, 2))
     resp = corners.response[inside]
     cand = p[inside][resp > quality * resp[0]]  # resp is decreasing: resp[0] is the strongest inside
-    keep = _kernels.spaced_subset(cand, float(min_distance), int(max_points))
+    from ._spacing import spaced_subset
+
+    keep = spaced_subset(cand, float(min_distance), int(max_points))
     return cand[keep]
 
 

@@ -34,7 +34,7 @@ def code_version() -> str:
         from .files import tree_digest
 
         package = Path(__file__).resolve().parents[1]
-        _CODE_VERSION = f"{__version__}+{tree_digest(package, ('.py', '.pyx', '.toml', '.json'))[:12]}"
+        _CODE_VERSION = f"{__version__}+{tree_digest(package, ('.py', '.pyx', '.pxd', '.pxi', '.toml', '.json'))[:12]}"
     return _CODE_VERSION
 
 

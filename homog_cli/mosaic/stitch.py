@@ -13,6 +13,7 @@ from .. import SCHEMA_VERSION
 from ..io import code_version
 from ..config import Config
 from ..errors import InvalidInputError, StitchError
+from ..quality import Verdict
 from .adjustment import adjust_transforms
 from .graph import candidate_pairs, chain, has_loop, spanning_tree
 from .verification import MosaicState, Verifier, detect_all, subsample
@@ -98,15 +99,12 @@ class StitchResult:
         }
 
 
-_RANK = {"ok": 2, "suspect": 1, "failed": 0}
-
-
 def _best_pair(k: int, edges: list, names: list) -> dict | None:
     """The pair of image ``k`` that came closest to verification: best verdict, then most inliers."""
     mine = [e for e in edges if k in (e["i"], e["j"])]
     if not mine:
         return None
-    e = max(mine, key=lambda e: (_RANK.get(e["verdict"], 0), e["n_inliers"]))
+    e = max(mine, key=lambda e: (Verdict.parse(e["verdict"]).rank, e["n_inliers"]))
     best = {"with": names[e["j"] if e["i"] == k else e["i"]], "verdict": e["verdict"], "n_inliers": e["n_inliers"]}
     if e.get("reasons"):
         best["reasons"] = list(e["reasons"])

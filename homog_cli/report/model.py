@@ -8,9 +8,8 @@ import math
 from dataclasses import dataclass, field
 
 from ..evaluation import SUCCESS_PX
+from ..quality import Verdict
 
-#: Verdicts in the order of badness (the default sort puts the worst first).
-VERDICTS = ("failed", "suspect", "ok")
 
 
 @dataclass
@@ -121,7 +120,7 @@ def report_data(records: list[dict], *, title: str, scores: list | None = None, 
 
 def sort_key(row: dict):
     """Worst first: failed, then the largest error against the truth, else the largest bound."""
-    bad = VERDICTS.index(row["verdict"])
+    bad = Verdict.parse(row["verdict"]).rank  # the worst first
     e = row["error"] if row["error"] is not None else (math.inf if row["verdict"] == "failed" else -1.0)
     b = row["bound"] if row["bound"] is not None else -1.0
     return (bad, -e, -b, row["id"] or "")
