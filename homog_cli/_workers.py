@@ -18,10 +18,8 @@ ORPHAN_POLL_S = 0.5
 #: OpenCV threads in each worker process homog starts (pool workers, dask tasks, a single-worker
 #: batch's isolated worker). Two, whatever the number of workers, so that a pair gives the same
 #: answer with any executor: the pipeline's serial stretches (Python, numpy) leave OpenCV's threads
-#: idle, so two per worker fill the cores better than one even when the workers do. Measured on
-#: these 2-core machines (benchmarks/bench_batch.py, pairs/s, one thread -> two): the 20 real
-#: pairs 0.51 -> 0.86 with one worker and 0.71 -> 1.02 with two; the synthetic suite x2 1.36 ->
-#: 2.52 and 2.45 -> 3.12.
+#: idle, so two per worker fill the cores better than one even when the workers do
+#: (docs/benchmarks.md, batch throughput).
 WORKER_OPENCV_THREADS = 2
 
 

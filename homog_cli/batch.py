@@ -22,7 +22,7 @@ from . import SCHEMA_VERSION
 from .io import code_version
 from ._workers import WORKER_OPENCV_THREADS, dask_client, init_worker, new_pool, opencv_threads
 from .config import Config
-from .errors import HomogError, InvalidInputError
+from .errors import HomogError, InvalidInputError, signal_of
 from .io import AppendLog, FolderLock, file_digest, load_results, remove_file
 
 __all__ = ["sanitise_id", "pair_key", "provenance", "config_digest", "failure_reason", "check_inputs", "run_pair", "run_batch", "load_results", "BatchSummary", "RESULTS_NAME", "META_NAME"]
@@ -161,9 +161,9 @@ class BatchSummary:
     done, skipped, failed : int
         Pairs run by this call, reused from the results file, and failed among those run.
     seconds : float
-    interrupted : int
-        0, or the exit code of the interruption (130 for Ctrl-C, 128 + the signal's number for
-        SIGTERM and SIGHUP); truthy when interrupted.
+    signal : int or None
+        The signal that interrupted the run (SIGINT for Ctrl-C, SIGTERM, SIGHUP), None when it
+        ran to its end.
     failed_ids : list of str
         Every pair of the manifest whose record in the results file is failed, whichever run wrote
         it: the state of the results, which the exit code reports.
@@ -184,7 +184,7 @@ class BatchSummary:
     skipped: int
     failed: int
     seconds: float
-    interrupted: int = 0  # the exit code of the interruption (130 for Ctrl-C), 0 when none
+    signal: int | None = None  # the signal that interrupted the run, None when none did
     failed_ids: list = field(default_factory=list)
     missing_ids: list = field(default_factory=list)
     suspect_ids: list = field(default_factory=list)
@@ -275,14 +275,16 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
             client.close()
 
 
-def _run_with(rows, config, out, *, seed, workers, resume, retry_failed, overwrite, save_overlays, client, progress,
-              isolate) -> BatchSummary:
-    """:func:`run_batch` once the folder is this process's (and the scheduler reached)."""
-    results = out / RESULTS_NAME
-    t0 = time.perf_counter()
-    provs = {r["id"]: provenance(r, config, seed) for r in rows}
-    keys = {r["id"]: pair_key(r, config, seed, provs[r["id"]]) for r in rows}
-    resume = resume or retry_failed
+def _kept_records(rows, results, keys, provs, *, resume, retry_failed, overwrite) -> list:
+    """The records of the results file that this run keeps (same inputs, config and code; not
+    failed with ``retry_failed``), after the checks that an earlier batch's file may be reused.
+
+    Raises
+    ------
+    InvalidInputError
+        Records there without ``resume`` (nor ``overwrite``), or records of pairs the manifest
+        does not list.
+    """
     existing = load_results(results) if (resume or not overwrite) else []
     if existing and not resume:
         raise InvalidInputError(f"{results}: holds {len(existing)} record(s) of an earlier batch; "
@@ -294,54 +296,91 @@ def _run_with(rows, config, out, *, seed, workers, resume, retry_failed, overwri
         # would be lost without a word.
         raise InvalidInputError(f"{results}: holds {len(foreign)} record(s) of pairs this manifest does not list "
                                 f"({', '.join(foreign[:5])}{' ...' if len(foreign) > 5 else ''}): the results of "
-                                f"another manifest? Write to another folder, "
-                                f"or --overwrite to replace them")
+                                f"another manifest? Write to another folder, or --overwrite to replace them")
     keep = [rec for rec in existing if keys.get(rec["id"]) == rec.get("key")
             and not (retry_failed and rec.get("status") != "ok")]
-    done_ids = {rec["id"] for rec in keep}
     if resume:
         # Say what is rerun because its record was made by other code, config or inputs: a
         # resume after an upgrade must not mix old and new results without a word.
+        done_ids = {rec["id"] for rec in keep}
         stale = {}
         for rec in existing:
             if rec["id"] in keys and rec["id"] not in done_ids and keys[rec["id"]] != rec.get("key"):
                 stale.setdefault(_why_stale(rec, provs[rec["id"]]), set()).add(rec["id"])
         if stale:
-            from . import NOTICE
             import logging
+
+            from . import NOTICE
 
             logging.getLogger("homog").log(
                 NOTICE, "resume: rerunning %d pair(s) recorded by %s", sum(map(len, stale.values())),
                 ", ".join(f"{why} ({len(ids)})" for why, ids in sorted(stale.items())))
-    # The status of each id as the results file holds it (what the exit code reports, not this
-    # run): the lines kept, then every line appended.
-    status, verdicts, errors = {}, {}, {}
-    if resume:
-        # Rewrite without stale or duplicate lines before appending.
-        from .io import atomic_write_text
+    return keep
 
+
+class _Ledger:
+    """The state of each pair as the results file holds it (what the exit code reports, not this
+    run alone): status, verdict and error of the lines kept, then of every line appended."""
+
+    def __init__(self):
+        self.status, self.verdicts, self.errors = {}, {}, {}
+
+    def add(self, rec) -> None:
+        self.status[rec["id"]] = rec.get("status")
+        self.verdicts[rec["id"]] = rec.get("verdict")
+        self.errors[rec["id"]] = (rec.get("error"), bool(rec.get("retryable")))
+
+    def summarise(self, summary: "BatchSummary", rows) -> "BatchSummary":
+        status, verdicts, errors = self.status, self.verdicts, self.errors
+        summary.failed_ids = [r["id"] for r in rows if r["id"] in status and status[r["id"]] != "ok"]
+        summary.missing_ids = [r["id"] for r in rows if r["id"] not in status]
+        summary.suspect_ids = [r["id"] for r in rows if status.get(r["id"]) == "ok"
+                               and verdicts.get(r["id"]) == "suspect"]
+        groups = {}
+        for i in summary.failed_ids:
+            groups.setdefault(failure_reason(errors.get(i, (None, False))[0]), []).append(i)
+        summary.failure_groups = dict(sorted(groups.items(), key=lambda kv: (-len(kv[1]), kv[0])))
+        summary.retryable_ids = [i for i in summary.failed_ids if errors.get(i, (None, False))[1]]
+        return summary
+
+
+def _start(out, results, keep, ledger: _Ledger, *, resume, config, seed, workers, n_pairs) -> None:
+    """The results file as this run starts it (the kept records rewritten, without stale or
+    duplicate lines; or none), and ``batch.json``: what made this run, for the report (the records
+    carry digests, it the whole)."""
+    import datetime
+
+    from .io import atomic_write_text, write_json
+
+    if resume:
         lines = []
         for rec in keep:
-            if rec["id"] not in status:
-                status[rec["id"]] = rec.get("status")
-                verdicts[rec["id"]] = rec.get("verdict")
-                errors[rec["id"]] = (rec.get("error"), bool(rec.get("retryable")))
+            if rec["id"] not in ledger.status:
+                ledger.add(rec)
                 lines.append(json.dumps(rec, sort_keys=True))
         atomic_write_text(results, "".join(line + "\n" for line in lines))
     else:
         remove_file(results)
-    # What made this run, for the report (homog report): the records carry digests, this the whole.
-    import datetime
-
-    from .io import write_json
-
     write_json(out / META_NAME, {"config": config.to_dict(), "seed": seed, "version": code_version(),
-                                 "workers": workers, "pairs": len(rows), "schema_version": SCHEMA_VERSION,
+                                 "workers": workers, "pairs": n_pairs, "schema_version": SCHEMA_VERSION,
                                  "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")})
+
+
+def _run_with(rows, config, out, *, seed, workers, resume, retry_failed, overwrite, save_overlays, client, progress,
+              isolate) -> BatchSummary:
+    """:func:`run_batch` once the folder is this process's (and the scheduler reached)."""
+    results = out / RESULTS_NAME
+    t0 = time.perf_counter()
+    provs = {r["id"]: provenance(r, config, seed) for r in rows}
+    keys = {r["id"]: pair_key(r, config, seed, provs[r["id"]]) for r in rows}
+    resume = resume or retry_failed
+    keep = _kept_records(rows, results, keys, provs, resume=resume, retry_failed=retry_failed, overwrite=overwrite)
+    done_ids = {rec["id"] for rec in keep}
+    ledger = _Ledger()
+    _start(out, results, keep, ledger, resume=resume, config=config, seed=seed, workers=workers, n_pairs=len(rows))
     todo = [r for r in rows if r["id"] not in done_ids]
     summary = BatchSummary(total=len(rows), done=0, skipped=len(rows) - len(todo), failed=0, seconds=0.0)
     args = [(r, config, seed, str(out), save_overlays, keys[r["id"]], provs[r["id"]]) for r in todo]
-
     log = AppendLog(results)
 
     def emit(rec):
@@ -350,9 +389,7 @@ def _run_with(rows, config, out, *, seed, workers, resume, retry_failed, overwri
         except OSError as exc:
             raise HomogError(f"{results}: cannot write ({exc.strerror or exc}); every line before this pair is "
                              f"complete, and --resume goes on from there") from exc
-        status[rec["id"]] = rec["status"]
-        verdicts[rec["id"]] = rec.get("verdict")
-        errors[rec["id"]] = (rec.get("error"), bool(rec.get("retryable")))
+        ledger.add(rec)
         summary.done += 1
         summary.failed += rec["status"] != "ok"
         if progress:
@@ -367,21 +404,12 @@ def _run_with(rows, config, out, *, seed, workers, resume, retry_failed, overwri
                     emit(run_pair(*a))
         elif args:
             _run_pool(args, min(workers, len(args)), emit)
-    except KeyboardInterrupt as exc:
-        # Ctrl-C (130), or SIGTERM/SIGHUP raised by the command line (128 + its number).
-        summary.interrupted = 128 + exc.signum if hasattr(exc, "signum") else 130
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM/SIGHUP raised by the command line
+        summary.signal = signal_of(exc)
     finally:
         log.close()
     summary.seconds = time.perf_counter() - t0
-    summary.failed_ids = [r["id"] for r in rows if r["id"] in status and status[r["id"]] != "ok"]
-    summary.missing_ids = [r["id"] for r in rows if r["id"] not in status]
-    summary.suspect_ids = [r["id"] for r in rows if status.get(r["id"]) == "ok" and verdicts.get(r["id"]) == "suspect"]
-    groups = {}
-    for i in summary.failed_ids:
-        groups.setdefault(failure_reason(errors.get(i, (None, False))[0]), []).append(i)
-    summary.failure_groups = dict(sorted(groups.items(), key=lambda kv: (-len(kv[1]), kv[0])))
-    summary.retryable_ids = [i for i in summary.failed_ids if errors.get(i, (None, False))[1]]
-    return summary
+    return ledger.summarise(summary, rows)
 
 
 def _isolated(a) -> dict:

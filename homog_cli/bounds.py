@@ -274,59 +274,76 @@ def error_bound(H, src, dst, size_a, size_b=None, *, rng=0) -> ErrorBound:
     if not (np.all(w_c > 0) or np.all(w_c < 0)):
         return ErrorBound(None, None, n_points=n, reason="H sends a corner of image a through the horizon: "
                                                          "its mean corner error is not defined")
-    # Coordinates of a with the corners at radius 1 (well conditioned for the field's monomials).
-    c0 = np.array([(w_a - 1) / 2, (h_a - 1) / 2])
-    s = math.hypot(w_a, h_a) / 2
-    Ta = np.array([[1 / s, 0, -c0[0] / s], [0, 1 / s, -c0[1] / s], [0, 0, 1]])
-    Hn = H @ np.linalg.inv(Ta)
-    Hn = Hn / np.linalg.norm(Hn)
-    u = (src - c0) / s
-    Jh, x = _h_jacobian(Hn, u)
-    r = (dst - x).reshape(-1)
-    Bf = np.einsum("nij,njk->nik", _point_jacobian(H, src), _field_basis(u))
-    A0 = Jh.reshape(2 * n, 9)
-    A1 = np.concatenate([Jh, Bf], axis=2).reshape(2 * n, -1)
-    k_f = Bf.shape[2]
-    sigma0_2 = float(r @ r) / max(2 * n - 8, 1)
-    prior = np.concatenate([np.zeros(9), np.full(k_f, sigma0_2 / FIELD_PRIOR_PX**2)])
-    th0, cov0, res0, _ = _solve(A0, r, np.zeros(9))
-    th1, cov1, res1, _ = _solve(A1, r, prior)
-    rss0, rss1 = float(res0 @ res0), float(res1 @ res1)
-    # BIC: 2N log(RSS0 / RSS1) against the field's parameters times log(2N).
-    field = rss1 > 0 and 2 * n * math.log(max(rss0, 1e-300) / max(rss1, 1e-300)) > k_f * math.log(2 * n)
-    theta, cov, res = (th1, cov1, res1) if field else (th0, cov0, res0)
-    dof = max(2 * n - (8 + (k_f if field else 0)), 1)
-    res2 = res.reshape(n, 2)
-    structure = _structure(res2, u)
-    total = float((res2**2).sum(axis=1).mean())
-    sigma2 = max(total - structure, 1e-12) / 2 * (2 * n) / dof
-    cov = cov * sigma2 * NOISE_INFLATION**2
-
-    def design(pts):
-        uu = (pts - c0) / s
-        Jc, _ = _h_jacobian(Hn, uu)
-        if not field:
-            return Jc
-        return np.concatenate([Jc, np.einsum("nij,njk->nik", _point_jacobian(H, pts), _field_basis(uu))], axis=2)
-
-    kappa = FIELD_MODEL_ERROR
-    if field:
-        kappa = max(kappa, HOLDOUT_SCALE * _holdout_error(Jh, Bf, r, u, prior, n))
-
+    f = _Linearised(H, src, dst, w_a, h_a)
     # Draws of every parameter at once (the corners are correlated through them).
-    evals, evecs = np.linalg.eigh((cov + cov.T) / 2)
+    evals, evecs = np.linalg.eigh((f.cov + f.cov.T) / 2)
     L = evecs * np.sqrt(np.clip(evals, 0.0, None))
-    z = gen.standard_normal((SAMPLES, len(theta))) @ L.T
-    Ac = design(corners)
-    mu_c = np.einsum("ckp,p->ck", Ac, theta)
+    z = gen.standard_normal((SAMPLES, len(f.theta))) @ L.T
+    Ac = f.design(corners)
+    mu_c = np.einsum("ckp,p->ck", Ac, f.theta)
     noise_c = np.einsum("ckp,sp->sck", Ac, z)
-    model_sd = kappa * np.linalg.norm(mu_c, axis=1)[None, :, None] if field else 0.0
-    e_c = (mu_c[None] + noise_c + gen.standard_normal(noise_c.shape) * math.sqrt(structure / 2)
+    model_sd = f.kappa * np.linalg.norm(mu_c, axis=1)[None, :, None] if f.field else 0.0
+    e_c = (mu_c[None] + noise_c + gen.standard_normal(noise_c.shape) * math.sqrt(f.structure / 2)
            + gen.standard_normal(noise_c.shape) * model_sd)
     corner = math.hypot(float(np.quantile(np.linalg.norm(e_c, axis=2).mean(axis=1), CONFIDENCE)), FLOOR_PX)
     noise = float(np.quantile(np.linalg.norm(noise_c, axis=2).mean(axis=1), CONFIDENCE))
+    overlap = _overlap_bound(f, H, dst, w_a, h_a, size_b, z, gen)
+    return ErrorBound(corner, overlap, noise_px=noise, field_px=float(np.linalg.norm(mu_c, axis=1).mean()),
+                      structure_px=math.sqrt(f.structure), sigma_px=math.sqrt(f.sigma2), field=bool(f.field),
+                      n_points=n)
 
-    # The overlap: a's grid points that H maps inside b (or the inliers' box in b).
+
+class _Linearised:
+    """The first-order model of the error of ``H`` at image a's points: H's 8 parameters and, when
+    BIC prefers it, a smooth field of model violation (lens, relief), fitted to the inliers'
+    residuals with the noise, the local structure and the parameters' covariance."""
+
+    def __init__(self, H, src, dst, w_a: float, h_a: float):
+        n = len(src)
+        # Coordinates of a with the corners at radius 1 (well conditioned for the field's monomials).
+        self.H, self.c0, self.s = H, np.array([(w_a - 1) / 2, (h_a - 1) / 2]), math.hypot(w_a, h_a) / 2
+        c0, s = self.c0, self.s
+        Ta = np.array([[1 / s, 0, -c0[0] / s], [0, 1 / s, -c0[1] / s], [0, 0, 1]])
+        Hn = H @ np.linalg.inv(Ta)
+        self.Hn = Hn = Hn / np.linalg.norm(Hn)
+        u = (src - c0) / s
+        Jh, x = _h_jacobian(Hn, u)
+        r = (dst - x).reshape(-1)
+        Bf = np.einsum("nij,njk->nik", _point_jacobian(H, src), _field_basis(u))
+        A0 = Jh.reshape(2 * n, 9)
+        A1 = np.concatenate([Jh, Bf], axis=2).reshape(2 * n, -1)
+        k_f = Bf.shape[2]
+        sigma0_2 = float(r @ r) / max(2 * n - 8, 1)
+        prior = np.concatenate([np.zeros(9), np.full(k_f, sigma0_2 / FIELD_PRIOR_PX**2)])
+        th0, cov0, res0, _ = _solve(A0, r, np.zeros(9))
+        th1, cov1, res1, _ = _solve(A1, r, prior)
+        rss0, rss1 = float(res0 @ res0), float(res1 @ res1)
+        # BIC: 2N log(RSS0 / RSS1) against the field's parameters times log(2N).
+        field = rss1 > 0 and 2 * n * math.log(max(rss0, 1e-300) / max(rss1, 1e-300)) > k_f * math.log(2 * n)
+        theta, cov, res = (th1, cov1, res1) if field else (th0, cov0, res0)
+        dof = max(2 * n - (8 + (k_f if field else 0)), 1)
+        res2 = res.reshape(n, 2)
+        self.structure = _structure(res2, u)
+        total = float((res2**2).sum(axis=1).mean())
+        self.sigma2 = max(total - self.structure, 1e-12) / 2 * (2 * n) / dof
+        self.field, self.theta, self.cov = field, theta, cov * self.sigma2 * NOISE_INFLATION**2
+        self.kappa = FIELD_MODEL_ERROR
+        if field:
+            self.kappa = max(self.kappa, HOLDOUT_SCALE * _holdout_error(Jh, Bf, r, u, prior, n))
+
+    def design(self, pts):
+        """The model's design at image a's points ``pts``: ``(K, 2, parameters)``."""
+        uu = (pts - self.c0) / self.s
+        Jc, _ = _h_jacobian(self.Hn, uu)
+        if not self.field:
+            return Jc
+        return np.concatenate([Jc, np.einsum("nij,njk->nik", _point_jacobian(self.H, pts), _field_basis(uu))],
+                              axis=2)
+
+
+def _overlap_bound(f: _Linearised, H, dst, w_a, h_a, size_b, z, gen) -> float | None:
+    """The bound over the overlap: a's grid points that H maps inside b (or the inliers' box in
+    b), from the same parameter draws ``z`` as the corners'; None without an overlap."""
     gx, gy = np.meshgrid(np.linspace(0, w_a - 1, _OVERLAP_GRID[0]), np.linspace(0, h_a - 1, _OVERLAP_GRID[1]))
     grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
     gb = apply_homography(H, grid)
@@ -337,16 +354,15 @@ def error_bound(H, src, dst, size_a, size_b=None, *, rng=0) -> ErrorBound:
     inside = np.isfinite(gb).all(axis=1) & np.all((gb >= lo) & (gb <= hi), axis=1)
     overlap = None
     if inside.any():
-        Ag = design(grid[inside])
-        mu_g = np.einsum("ckp,p->ck", Ag, theta)
+        Ag = f.design(grid[inside])
+        mu_g = np.einsum("ckp,p->ck", Ag, f.theta)
         # RMS^2 of (mu + A z) over the grid is a quadratic form in z: M = mean(A^T A).
         M = np.einsum("ckp,ckq->pq", Ag, Ag) / len(Ag)
         q = mu_g.reshape(-1) @ Ag.reshape(-1, Ag.shape[2]) / len(Ag)
         ms = (mu_g**2).sum(axis=1).mean() + 2 * z @ q + np.einsum("sp,pq,sq->s", z, M, z)
-        model = (kappa**2 * (mu_g**2).sum(axis=1).mean() * gen.chisquare(2, SAMPLES) / 2) if field else 0.0
-        overlap = float(np.sqrt(np.quantile(np.maximum(ms, 0.0) + structure + model, CONFIDENCE) + FLOOR_PX**2))
-    return ErrorBound(corner, overlap, noise_px=noise, field_px=float(np.linalg.norm(mu_c, axis=1).mean()),
-                      structure_px=math.sqrt(structure), sigma_px=math.sqrt(sigma2), field=bool(field), n_points=n)
+        model = (f.kappa**2 * (mu_g**2).sum(axis=1).mean() * gen.chisquare(2, SAMPLES) / 2) if f.field else 0.0
+        overlap = float(np.sqrt(np.quantile(np.maximum(ms, 0.0) + f.structure + model, CONFIDENCE) + FLOOR_PX**2))
+    return overlap
 
 
 def chance_support(n_points: int, n_inliers: int, threshold: float, area_b: float) -> float:

@@ -7,7 +7,8 @@ No module here imports click: library callers catch these as ordinary Python exc
 
 from __future__ import annotations
 
-__all__ = ["HomogError", "InvalidInputError", "EstimationError", "StitchError", "CanvasError"]
+__all__ = ["HomogError", "InvalidInputError", "EstimationError", "StitchError", "CanvasError", "Terminated",
+           "signal_of"]
 
 
 class HomogError(Exception):
@@ -58,3 +59,27 @@ class StitchError(EstimationError):
 
 class CanvasError(HomogError):
     """A warp or mosaic that would be invalid (horizon inside an image) or too large to allocate."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised where the process is (by the command line's signal handler) so
+    that every ``finally`` runs (temporary files are removed, results files closed on a complete
+    line), as Ctrl-C does.
+
+    Attributes
+    ----------
+    signum : int
+        The signal's number.
+    """
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def signal_of(exc: KeyboardInterrupt) -> int:
+    """The signal an interruption came from: its own for :class:`Terminated`, SIGINT (Ctrl-C)
+    otherwise."""
+    import signal
+
+    return exc.signum if isinstance(exc, Terminated) else int(signal.SIGINT)

@@ -15,6 +15,7 @@ at integers); ``to_crs = crs_matrix(ref) @ H`` maps photo pixels to the referenc
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 
@@ -33,6 +34,119 @@ COARSE_PIXELS = 4_000_000
 WINDOW_MARGIN = 0.15
 #: Ground control points written by ``--gcps``: a GCP_GRID x GCP_GRID grid over the photo.
 GCP_GRID = 5
+
+log = logging.getLogger("homog.georef")
+
+
+@dataclass
+class Reference:
+    """Image b of a registration as :func:`read_reference` found it.
+
+    Attributes
+    ----------
+    path : str
+    info : RasterInfo or None
+        A georeferenced raster's header: registered by windows, never read whole (``pixels`` is
+        then None).
+    pixels : array or None
+        Otherwise its pixels: decoded as a picture, or rendered through GDAL.
+    read : dict
+        What reading did (``LoadedImage.to_dict`` or ``RasterInfo.to_dict``), for the result's
+        ``images``.
+    """
+
+    path: str
+    info: object
+    pixels: np.ndarray | None
+    read: dict
+
+    @property
+    def georeferenced(self) -> bool:
+        return self.info is not None
+
+
+def read_reference(path, config: Config | None = None) -> Reference:
+    """Image b of a registration: a raster with a CRS (the geo extra) as its header only, else its
+    pixels, decoded as a picture or, for a raster without a CRS that the picture decoders refuse
+    (16-bit multiband, a GDAL-only layout), read through GDAL and rendered to 8 bits (said in one
+    warning: it is aligned as pixels).
+
+    Raises
+    ------
+    InvalidInputError
+        Unreadable, or over ``config.pipeline.max_pixels``.
+    """
+    from .io import georeferenced_info, load_image, looks_geo, raster_info, render
+
+    cfg = config or Config()
+    info = georeferenced_info(path)
+    if info is not None:
+        return Reference(str(path), info, None, info.to_dict())
+    try:
+        loaded = load_image(path, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
+    except InvalidInputError:
+        if not looks_geo(path):
+            raise
+        plain = raster_info(path)
+        log.warning("%s: has no CRS (a plain TIFF): read through GDAL and aligned as pixels", path)
+        return Reference(str(path), None, render(path, max_pixels=cfg.pipeline.max_pixels), plain.to_dict())
+    if looks_geo(path):
+        log.info("%s: has no CRS (a plain TIFF): aligned as pixels", path)
+    return Reference(str(path), None, loaded.pixels, loaded.to_dict())
+
+
+def read_pair(path_a, path_b, config: Config | None = None) -> tuple[np.ndarray, dict, Reference]:
+    """Both images of a registration: ``(pixels of a, what reading a did, image b)``. Image b as
+    :func:`read_reference` reads it; image a by :func:`read_photo` when b is georeferenced, else
+    as a picture (both pictures decoded at once, on two threads).
+
+    Raises
+    ------
+    InvalidInputError
+        Either unreadable or over the pixel guard; CRSs that differ.
+    """
+    from .io import georeferenced_info, load_images
+
+    cfg = config or Config()
+    info = georeferenced_info(path_b)
+    if info is not None:
+        ref = Reference(str(path_b), info, None, info.to_dict())
+        return (*read_photo(path_a, info, cfg), ref)
+    try:
+        la, lb = load_images([path_a, path_b], cfg.pipeline.max_pixels,
+                             ignore_orientation=cfg.pipeline.ignore_orientation)
+    except InvalidInputError:
+        ref = read_reference(path_b, cfg)  # the GDAL fallback, or the error of b's own
+        la = load_images([path_a], cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)[0]
+        return la.pixels, la.to_dict(), ref
+    from .io import looks_geo
+
+    if looks_geo(path_b):
+        log.info("%s: has no CRS (a plain TIFF): aligned as pixels", path_b)
+    return la.pixels, la.to_dict(), Reference(str(path_b), None, lb.pixels, lb.to_dict())
+
+
+def read_photo(path, reference, config: Config | None = None) -> tuple[np.ndarray, dict]:
+    """Image a of a registration onto the georeferenced ``reference`` (a RasterInfo): a raster
+    rendered through GDAL (its CRS must be the reference's when it has one), else a picture.
+    Returns ``(pixels, what reading did)``.
+
+    Raises
+    ------
+    InvalidInputError
+        Unreadable, over the pixel guard, or in another CRS than the reference.
+    """
+    from .io import load_image, looks_geo, raster_info, render
+
+    cfg = config or Config()
+    if looks_geo(path):
+        ia = raster_info(path)
+        if ia.georeferenced and ia.crs != reference.crs and (ia.epsg is None or ia.epsg != reference.epsg):
+            raise InvalidInputError(f"{path} and {reference.path}: different CRSs (EPSG {ia.epsg} and "
+                                    f"{reference.epsg}); reproject one first (gdalwarp -t_srs)")
+        return render(path, max_pixels=cfg.pipeline.max_pixels), ia.to_dict()
+    la = load_image(path, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
+    return la.pixels, la.to_dict()
 
 
 @dataclass

@@ -27,6 +27,7 @@ def _records(folder):
     return [json.loads(line) for line in lines]
 
 
+@pytest.mark.slow
 def test_batch_writes_one_line_per_pair_and_resumes_without_loss_or_duplicates(tmp_path):
     rows = _rows(4)
     out = tmp_path / "out"
@@ -75,6 +76,7 @@ def test_missing_images_are_named_before_anything_runs(tmp_path):
     assert not (tmp_path / "out" / "results.ndjson").exists()
 
 
+@pytest.mark.slow
 def test_hostile_ids_stay_inside_outdir(tmp_path):
     base = _rows(1)[0]
     ids = ["../../escape", "/etc/passwd", "a/b/c", "..", ".hidden", "ok-id"]
@@ -94,6 +96,7 @@ def test_hostile_ids_stay_inside_outdir(tmp_path):
     assert len({sanitise_id(i) for i in ids}) == len(ids)
 
 
+@pytest.mark.slow
 def test_same_h_whatever_the_executor(tmp_path):
     rows = _rows(4)
     run_batch(rows, FAST, tmp_path / "w1", workers=1)
@@ -122,6 +125,7 @@ def _perturbed_suite(tmp_path, rows, which):
     return out / "manifest.csv"
 
 
+@pytest.mark.slow
 def test_eval_baseline_regression_names_the_pairs_and_junit_parses(tmp_path):
     rows = _rows(4)
     run_batch(rows, FAST, tmp_path / "res")
@@ -147,6 +151,7 @@ def test_eval_baseline_regression_names_the_pairs_and_junit_parses(tmp_path):
     assert (tmp_path / "p.png").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_eval_runs_estimators_side_by_side(tmp_path):
     rows = _rows(2)
     manifest = tmp_path / "m.csv"

@@ -187,6 +187,7 @@ def test_fit_reports_the_bound_and_fail_on_suspect(tmp_path):
     assert res.exit_code == 1 and "--fail-on suspect" in res.stderr
 
 
+@pytest.mark.slow
 def test_bound_covers_the_committed_suite():
     """On the committed suite (classic pairs and the four photo pairs, through the whole pipeline:
     tracked points, whose noise is not independent), the bound covers the true error of all but a

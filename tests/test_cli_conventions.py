@@ -142,6 +142,7 @@ def _manifest(tmp_path, n=3):
     return path, rows
 
 
+@pytest.mark.slow
 def test_eval_lists_the_pairs_that_are_off_and_junit_carries_the_numbers(tmp_path):
     path, rows = _manifest(tmp_path)
     out = tmp_path / "out"
@@ -164,6 +165,7 @@ def test_eval_lists_the_pairs_that_are_off_and_junit_carries_the_numbers(tmp_pat
     assert cases[recs[0]["id"]].find("failure") is not None
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("ext, magic", [("png", b"\x89PNG"), ("svg", b"<?xml"), ("pdf", b"%PDF")])
 def test_eval_plots_by_extension(tmp_path, ext, magic):
     pytest.importorskip("matplotlib", reason="matplotlib is in the test extras (and the plot extra)")

@@ -1,4 +1,5 @@
 import hashlib
+import pytest
 import json
 
 import numpy as np
@@ -16,6 +17,7 @@ def _digest(folder):
     return h.hexdigest()
 
 
+@pytest.mark.slow
 def test_synth_writes_pairs_and_manifest(tmp_path):
     out = tmp_path / "suite"
     res = CliRunner().invoke(main, ["synth", "-o", str(out), "--count", "3", "--preset", "easy,hard", "--seed", "5"])

@@ -31,6 +31,8 @@ def test_default_preset_lists_every_key():
 
 
 def test_unknown_keys_and_sections_are_rejected():
+    with pytest.raises(InvalidInputError, match=r"unknown key 'guided' in \[pipeline\] \(it is a key of \[matching\]\)"):
+        config_from_dict({"pipeline": {"guided": True}})
     with pytest.raises(InvalidInputError, match="unknown key 'threshhold'.*valid keys"):
         load_config("[robust]\nthreshhold = 3\n")
     with pytest.raises(InvalidInputError, match="unknown section 'robustness'"):

@@ -67,6 +67,7 @@ def test_estimate_onto_a_reference_gives_h_and_the_crs(geo_suite, tmp_path):
     assert np.abs(ground - pts[:, :2]).max() < 0.1  # m
 
 
+@pytest.mark.slow
 def test_a_large_reference_is_read_by_window(geo_suite, monkeypatch):
     # Make the 1536 x 1536 reference "large": located on a decimated whole, then read by window.
     from homog_cli import georef
@@ -101,6 +102,7 @@ def test_warp_into_the_reference_grid_as_a_cog(geo_suite, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["H.json", "out.tif"]  # no temporary left
 
 
+@pytest.mark.slow
 def test_a_georeferenced_uint16_photo_keeps_its_bands_and_dtype(geo_suite, tmp_path):
     from homog_cli.io import write_geotiff
 
@@ -122,6 +124,7 @@ def test_a_georeferenced_uint16_photo_keeps_its_bands_and_dtype(geo_suite, tmp_p
     assert back[3].max() == 65535
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::rasterio.errors.NotGeoreferencedWarning")  # the test's own plain TIFF
 def test_bad_references(geo_suite, tmp_path):
     from homog_cli.errors import InvalidInputError
@@ -164,6 +167,7 @@ def test_bad_references(geo_suite, tmp_path):
     assert not list(tmp_path.glob("*far.tif*"))
 
 
+@pytest.mark.slow
 def test_batch_and_eval_of_a_georeferenced_suite(geo_suite, tmp_path):
     res = CliRunner().invoke(main, ["eval", str(geo_suite / "manifest.csv"), "--json", "--no-escalate"])
     assert res.exit_code == 0, res.output

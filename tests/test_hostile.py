@@ -99,6 +99,7 @@ def test_an_oriented_tiff_pair_is_estimated_in_the_displayed_frame(tmp_path, wor
     assert corner_error(np.array(d["H"]), H_true, 640, 480) < 0.1  # measured 0.01 px
 
 
+@pytest.mark.slow
 def test_noise_and_tiny_images_are_no_estimate_not_a_bug(work):
     code, _, err = homog("estimate", work / "noise1.png", work / "noise2.png", "--no-escalate")
     assert code == 1 and "0 matches" in one_line_error(err)
@@ -111,13 +112,15 @@ def test_noise_and_tiny_images_are_no_estimate_not_a_bug(work):
         assert code == 1 and "too small to have features" in one_line_error(err)
 
 
+@pytest.mark.slow
 def test_corrupt_and_sparse_jpegs_are_refused(work, tmp_path):
     img = cv2.imread(str(work / "a.png"))
     data = cv2.imencode(".jpg", img)[1].tobytes()
     (tmp_path / "half.jpg").write_bytes(data[: len(data) // 2] + b"\xff\xd9")  # cut, and closed again
     code, _, err = homog("estimate", tmp_path / "half.jpg", work / "b.png")
     assert code == 2 and "corrupt JPEG data" in one_line_error(err)
-    assert "Corrupt JPEG data:" not in err.replace("homog: error:", "")[:0] or err.count("Corrupt JPEG") == 1
+    # libjpeg's own warning is quoted once inside homog's line, never printed as a line of its own.
+    assert err.count("Corrupt JPEG data:") == 1 and len(err.strip().splitlines()) == 1, err
     small = bytearray(cv2.imencode(".jpg", np.full((48, 64, 3), 128, np.uint8))[1].tobytes())
     sof = small.find(b"\xff\xc0")
     small[sof + 5:sof + 9] = struct.pack(">HH", 9000, 9000)  # declares 9000x9000 over 64x48 of data
@@ -229,6 +232,7 @@ def _manifest(path, rows, header="id,a,b"):
     return path
 
 
+@pytest.mark.slow
 def test_bad_manifests_are_exit_2(work, tmp_path):
     cases = {
         "missing.csv": "id,a,b\nx,a.png\n",
@@ -248,6 +252,7 @@ def test_bad_manifests_are_exit_2(work, tmp_path):
     assert code == 0, err
 
 
+@pytest.mark.slow
 def test_eval_reads_truth_first_and_points_from_the_manifests_folder(work, tmp_path):
     (work / "bad_truth.json").write_text("{not json")
     _manifest(work / "badtruth.csv", [["x", "a.png", "b.png", "bad_truth.json"]], "id,a,b,truth")
@@ -267,6 +272,7 @@ def test_eval_reads_truth_first_and_points_from_the_manifests_folder(work, tmp_p
     assert json.loads(out)["pairs"]["homog"][0]["point_error"] < 0.1
 
 
+@pytest.mark.slow
 def test_another_manifests_resume_is_refused_and_loses_nothing(work, tmp_path):
     _manifest(work / "mA.csv", [["A1", "a.png", "b.png"]])
     _manifest(work / "mB.csv", [["B1", "b.png", "a.png"]])
@@ -278,6 +284,7 @@ def test_another_manifests_resume_is_refused_and_loses_nothing(work, tmp_path):
     assert ids == ["A1"]
 
 
+@pytest.mark.slow
 def test_a_second_batch_on_the_same_folder_is_refused(work, tmp_path):
     rows = [[f"p{i}", "a.png", "b.png"] for i in range(6)]
     _manifest(work / "m6.csv", rows)
@@ -294,6 +301,7 @@ def test_a_second_batch_on_the_same_folder_is_refused(work, tmp_path):
     assert code == 2 and f"pid {first.pid}" in one_line_error(err)
 
 
+@pytest.mark.slow
 def test_a_full_disk_leaves_complete_lines_and_exit_1(work, tmp_path):
     rows = [[f"p{i}", "a.png", "b.png"] for i in range(4)]
     _manifest(work / "m4.csv", rows)
@@ -311,6 +319,7 @@ def test_a_full_disk_leaves_complete_lines_and_exit_1(work, tmp_path):
     assert len((out / "results.ndjson").read_text().splitlines()) == 4
 
 
+@pytest.mark.slow
 def test_a_pair_that_kills_the_single_worker_is_recorded(work, tmp_path):
     _manifest(work / "m3.csv", [["c1", "a.png", "b.png"], ["c2", "b.png", "a.png"], ["c3", "a.png", "b.png"]])
     env = dict(os.environ, HOMOG_FAULT_CRASH_ID="c2")
@@ -321,6 +330,7 @@ def test_a_pair_that_kills_the_single_worker_is_recorded(work, tmp_path):
     assert recs["c1"]["status"] == recs["c3"]["status"] == "ok" and recs["c2"]["status"] == "failed"
 
 
+@pytest.mark.slow
 def test_sigterm_leaves_no_temporary_file(tmp_path):
     out = tmp_path / "s"
     proc = subprocess.Popen([sys.executable, "-m", "homog_cli.cli", "synth", "-o", str(out), "--count", "40",
@@ -336,6 +346,7 @@ def test_sigterm_leaves_no_temporary_file(tmp_path):
     assert not [p for p in out.rglob("*") if ".tmp" in p.name or p.name.startswith(".homog")], list(out.rglob("*"))
 
 
+@pytest.mark.slow
 def test_dask_addresses_are_refused_in_seconds(work, tmp_path):
     pytest.importorskip("distributed", reason="dask.distributed is the dask extra")
     _manifest(work / "md.csv", [["d1", "a.png", "b.png"]])

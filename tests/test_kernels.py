@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from homog_cli import _kernels as K
-from homog_cli._kernels import _boundary
+from homog_cli._kernels import _boundary, _core
 from homog_cli.errors import InvalidInputError
 from homog_cli.features._spacing import spaced_subset
 from homog_cli.geometry import apply_homography
@@ -203,6 +203,7 @@ def test_the_battery_does_not_crash_a_fresh_interpreter():
     assert res.returncode == 0 and "survived" in res.stdout, (res.returncode, res.stderr[-2000:])
 
 
+@pytest.mark.slow
 def test_the_gil_is_released_while_the_loop_runs():
     # Random correspondences: no model has support, so the loop draws until max_iters (about
     # half a second). With the GIL held by the call, the main thread could not run at all.
@@ -228,7 +229,7 @@ def test_the_gil_is_released_while_the_loop_runs():
 def test_a_stale_build_is_refused(monkeypatch):
     monkeypatch.setitem(K.BUILD, "source_sha256", "0" * 64)
     with pytest.raises(ImportError, match="rebuild"):
-        _boundary._refuse_if_stale()
+        _core._refuse_if_stale()
 
 
 def test_the_build_in_use_is_this_checkouts():

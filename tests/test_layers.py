@@ -1,6 +1,6 @@
 """The house's layers: every import of every module, lazy ones inside functions included, points
-down the list below, no two modules import each other in a loop, and the README's architecture
-section is this list."""
+down the list below, no two modules import each other in a loop, and docs/architecture.md's layer
+block is this list."""
 
 import ast
 import re
@@ -12,10 +12,10 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "homog_cli"
 
 #: The layers, top to bottom (a package counts as one layer): what each holds, and whom it may import:
-#: only layers below it. The README's "Architecture" block lists the same names in the same order.
+#: only layers below it. docs/architecture.md's "Layers" block lists the same names in the same order.
 LAYERS = [
-    "cli", "report", "evaluation", "batch", "mosaic", "georef", "pipeline", "compose", "quality", "bounds", "features", "robust",
-    "solvers",
+    "cli", "report", "evaluation", "batch", "align", "mosaic", "georef", "pipeline", "compose", "quality", "bounds",
+    "features", "refine", "robust", "solvers",
     "_kernels", "synthetic", "io", "_workers", "geometry", "config", "errors", "homog_cli",
 ]
 #: Edges allowed to point up, each with its reason; none may be added without one.
@@ -129,15 +129,15 @@ def test_the_layer_test_sees_lazy_imports_and_cython():
     # A function-level import is an import: the test must not be blind to it, nor to the kernels.
     deps = imports_of(PACKAGE / "cli" / "estimate.py")
     assert "homog_cli.pipeline" in deps and "homog_cli.compose" in deps
-    assert _cython_imports(PACKAGE / "_kernels" / "_boundary.pyx") == {"homog_cli.errors", "homog_cli._kernels._core",
-                                                                       "homog_cli._kernels.sources"}
+    assert _cython_imports(PACKAGE / "_kernels" / "_boundary.pyx") == {"homog_cli.errors", "homog_cli._kernels._core"}
+    assert _cython_imports(PACKAGE / "_kernels" / "_core.pyx") == {"homog_cli._kernels.sources"}
     assert _cython_imports(PACKAGE / "features" / "_spacing.pyx") == {"homog_cli._kernels._boundary"}
 
 
-def test_the_readme_architecture_is_the_layer_list():
-    text = (ROOT / "README.md").read_text()
-    block = re.search(r"## Architecture\n.*?```\n(.*?)```", text, re.S)
-    assert block, "README: no Architecture block"
+def test_the_documented_layers_are_the_layer_list():
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    block = re.search(r"## Layers\n.*?```\n(.*?)```", text, re.S)
+    assert block, "docs/architecture.md: no Layers block"
     names = [line.split()[0].rstrip("/") for line in block.group(1).splitlines()
              if line.strip() and not line.startswith((" ", "│", "|"))]
     assert names == LAYERS, names

@@ -28,6 +28,7 @@ def grid():
     return render_grid(4, 4, "medium", rng=3)
 
 
+@pytest.mark.slow
 def test_grid_truth_agrees_with_an_independent_estimate(grid):
     # Neighbours' truth (H_to_ref composed) against align_pair on the rendered pixels.
     H_to_ref = grid.H_to_ref
@@ -53,6 +54,7 @@ def test_grid_layout_overlaps_as_asked(grid):
     assert set(grid.neighbours()) <= pairs
 
 
+@pytest.mark.slow
 def test_grid_is_deterministic_and_bad_layouts_are_refused():
     a, b = render_grid(2, 2, "easy", rng=11), render_grid(2, 2, "easy", rng=11)
     assert all(np.array_equal(x, y) for x, y in zip(a.images, b.images))
@@ -62,6 +64,7 @@ def test_grid_is_deterministic_and_bad_layouts_are_refused():
             render_grid(*args)
 
 
+@pytest.mark.slow
 def test_synth_grid_writes_views_json_with_the_truth(tmp_path):
     res = CliRunner().invoke(main, ["synth", "-o", str(tmp_path), "--grid", "2x3", "--seed", "4"])
     assert res.exit_code == 0, res.output
@@ -83,6 +86,7 @@ def test_synth_grid_writes_views_json_with_the_truth(tmp_path):
         assert res.exit_code == 2, (bad, res.output)
 
 
+@pytest.mark.slow
 def test_candidates_keep_every_true_neighbour_and_grow_with_the_neighbours():
     g = render_grid(5, 5, "medium", rng=0)
     cfg = Config()
@@ -182,6 +186,7 @@ def test_correspondence_noise_is_the_bulk_scale():
     assert correspondence_noise({}) == 0.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 3])
 def test_auto_loss_scale_outweighs_a_heavy_tail(seed):
     # Tracked correspondences are heavy-tailed (on the 10x10 grids: MAD scale 0.03 px, RMS 0.08
@@ -208,6 +213,7 @@ def test_auto_loss_scale_outweighs_a_heavy_tail(seed):
             adjust_transforms(T_chain, ref, corr, [SIZE] * len(truth), loss_scale=bad)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [2, 4])
 def test_every_view_of_a_10x10_grid_within_a_pixel(seed):
     # The seeds whose worst view was 0.99 and 1.20 px with the loss at 1 px (issue 27's target:
@@ -237,6 +243,7 @@ def test_adjustment_drops_a_pair_that_disagrees_with_the_loops():
         adjust_transforms({0: np.eye(3)}, 1, {}, [SIZE])
 
 
+@pytest.mark.slow
 def test_stitching_a_grid_registers_every_view_and_any_executor_agrees(grid, tmp_path):
     from distributed import LocalCluster
 
@@ -261,6 +268,7 @@ def test_stitching_a_grid_registers_every_view_and_any_executor_agrees(grid, tmp
         assert np.array_equal(one.pano, other.pano)
 
 
+@pytest.mark.slow
 def test_adjustment_off_gives_the_chain(grid):
     cfg = Config()
     import dataclasses
@@ -276,6 +284,7 @@ def test_strips_have_no_loop_to_adjust():
     assert r.adjustment is None  # views 0 and 2 share nothing: the verified pairs are a tree
 
 
+@pytest.mark.slow
 def test_cli_stitch_report_names_candidates_and_adjustment(grid, tmp_path):
     import cv2
 
@@ -295,6 +304,7 @@ def test_cli_stitch_report_names_candidates_and_adjustment(grid, tmp_path):
     assert json.loads(res.stdout)["adjustment"] is None
 
 
+@pytest.mark.slow
 def test_cli_stitch_workers_give_the_same_report(tmp_path):
     import cv2
 

@@ -141,6 +141,7 @@ DETECTOR_TOLERANCE = {"sift": 0.6, "rootsift": 0.55, "orb": 0.75, "akaze": 2.3, 
 # measured:               0.19,        0.18,        0.25,        0.75,          0.48
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("detector", ["sift", "rootsift", "orb", "akaze", "brisk"])
 def test_detectors(medium_scene, detector):
     cfg = Config(features=FeatureConfig(detector=detector), pipeline=PipelineConfig(escalate=False, track=False))

@@ -60,6 +60,7 @@ def _H(d: Path) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- pipes
+@pytest.mark.slow
 def test_estimate_into_warp_through_a_pipe(work, tmp_path):
     out = tmp_path / "w.png"
     c1, c2, _, err = pipe(["estimate", work / "a.png", work / "b.png", "-o", "-"],
@@ -83,6 +84,7 @@ def test_match_into_fit_through_a_pipe(work):
     assert d["verdict"] == "ok" and d["n_inliers"] > 100  # measured: 1000+ of the easy pair's matches
 
 
+@pytest.mark.slow
 def test_dash_is_standard_input_for_every_input(work, tmp_path):
     # Images
     with open(work / "a.png", "rb") as fh:
@@ -112,6 +114,7 @@ def test_dash_is_standard_input_for_every_input(work, tmp_path):
     ["warp", "{d}/a.png", "--H", "{H}", "-o", "-"],
     ["eval", "{m}", "--no-escalate"],
 ])
+@pytest.mark.slow
 def test_a_reader_that_closes_early_ends_homog_quietly(work, tmp_path, args):
     # `homog ... | head -c 0`, `homog eval ... | true`: the reader is gone before homog writes.
     np.savetxt(tmp_path / "H.txt", _H(work))
@@ -125,6 +128,7 @@ def test_a_reader_that_closes_early_ends_homog_quietly(work, tmp_path, args):
 
 
 # ----------------------------------------------------------------------------- quiet and sinks
+@pytest.mark.slow
 def test_quiet_silences_the_summary(work, tmp_path):
     code, out, err = run("estimate", work / "a.png", work / "b.png", "-o", tmp_path / "H.txt", "-q")
     assert code == 0 and out == b"", out
@@ -136,6 +140,7 @@ def test_quiet_silences_the_summary(work, tmp_path):
     assert code == 0 and out == b""
 
 
+@pytest.mark.slow
 def test_dev_null_is_a_sink_for_every_output(work, tmp_path):
     np.savetxt(tmp_path / "H.txt", _H(work))
     for args in (["estimate", work / "a.png", work / "b.png", "-o", os.devnull, "--no-escalate"],
@@ -147,6 +152,7 @@ def test_dev_null_is_a_sink_for_every_output(work, tmp_path):
     assert os.path.exists(os.devnull) and not Path(os.devnull).is_file()  # still the device
 
 
+@pytest.mark.slow
 def test_a_failed_result_given_as_h_says_it_failed(work, tmp_path):
     code, _, err = run("estimate", work / "a.png", work / "other.png", "-o", tmp_path / "failed.json")
     assert code == 1, err
@@ -175,6 +181,7 @@ def test_unrelated_images_are_refused_without_escalating(work, tmp_path):
     assert d["reasons"] == [d["reasons"][0]] and d["reasons"][0].startswith("no overlap found")
 
 
+@pytest.mark.slow
 def test_stitch_names_every_unconnected_image_and_partial_needs_two(work, tmp_path):
     for extra in ([], ["--partial"]):
         code, _, err = run("stitch", work / "a.png", work / "other.png", "-o", tmp_path / "p.png", *extra)
@@ -196,6 +203,7 @@ def test_the_api_matches_the_cli(work):
 
 
 # ----------------------------------------------------------------------------- batches
+@pytest.mark.slow
 def test_batch_records_know_what_made_them_and_resume_says_what_it_reruns(work, tmp_path):
     m = tmp_path / "m.csv"
     m.write_text(f"id,a,b\np1,{work / 'a.png'},{work / 'b.png'}\np2,{work / 'b.png'},{work / 'a.png'}\n")
@@ -219,6 +227,7 @@ def test_batch_records_know_what_made_them_and_resume_says_what_it_reruns(work, 
     assert code == 0 and "rerunning 2 pair(s) recorded by another config (2)" in err, err
 
 
+@pytest.mark.slow
 def test_eval_refuses_records_of_other_images(work, tmp_path):
     m = tmp_path / "m.csv"
     m.write_text(f"id,a,b,truth\np1,{work / 'a.png'},{work / 'b.png'},{PAIR / 'truth.json'}\n")
@@ -233,6 +242,7 @@ def test_eval_refuses_records_of_other_images(work, tmp_path):
     assert code == 0, err
 
 
+@pytest.mark.slow
 def test_batch_names_missing_files_before_running_and_groups_failures(work, tmp_path):
     m = tmp_path / "m.csv"
     # Paths relative to the current folder instead of the manifest's: every one named, nothing run.

@@ -23,6 +23,7 @@ def _pairs():
     return json.loads(manifest.read_text())["pairs"]
 
 
+@pytest.mark.slow
 def test_homog_solves_more_real_pairs_than_plain_opencv():
     rows = []
     for p in _pairs():
@@ -48,6 +49,7 @@ def test_homog_solves_more_real_pairs_than_plain_opencv():
     assert not lost, lost
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 4, 5])
 def test_graf_1_5_is_solved_whatever_the_seed(seed):
     # With these seeds the first SIFT fit is a chance one (8-10 inliers) and guided matching
@@ -61,6 +63,7 @@ def test_graf_1_5_is_solved_whatever_the_seed(seed):
     assert err < SOLVED_PX, (pair.detector, pair.verdict, err)
 
 
+@pytest.mark.slow
 def test_graf_1_3_at_12_mp_registered_at_3_mp_keeps_the_tracked_fit():
     # SIFT's fit on the 3 MP copy is biased by the viewpoint change (20.4 px off at 12 MP) yet as
     # certain of itself as the tracked refit (1.32 against 1.33 px): the tracks contradicting it by

@@ -26,6 +26,7 @@ def _lines(folder):
     return [json.loads(line) for line in (Path(folder) / RESULTS_NAME).read_text().splitlines()]
 
 
+@pytest.mark.slow
 def test_a_worker_that_dies_is_retried_once_then_failed_and_the_batch_finishes(tmp_path, monkeypatch):
     rows = read_manifest(SUITE / "manifest.csv")[:5]
     monkeypatch.setenv("HOMOG_FAULT_CRASH_ID", rows[2]["id"])
@@ -37,6 +38,7 @@ def test_a_worker_that_dies_is_retried_once_then_failed_and_the_batch_finishes(t
     assert s.failed == 1
 
 
+@pytest.mark.slow
 def test_ctrl_c_leaves_complete_lines_and_resume_finishes(tmp_path):
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "homog_cli.cli", "batch", str(SUITE / "manifest.csv"), "-o", str(out),
@@ -112,6 +114,7 @@ def _strip(obj):
     return obj
 
 
+@pytest.mark.slow
 def test_same_command_twice_gives_the_same_json_apart_from_timings(tmp_path):
     row = read_manifest(SUITE / "manifest.csv")[3]
     outs = []
@@ -125,6 +128,7 @@ def test_same_command_twice_gives_the_same_json_apart_from_timings(tmp_path):
     assert _strip(_lines(tmp_path / "b0")) == _strip(_lines(tmp_path / "b1"))
 
 
+@pytest.mark.slow
 def test_cli_batch_with_a_dying_worker_finishes_and_exits_1_naming_it(tmp_path, monkeypatch):
     rows = read_manifest(SUITE / "manifest.csv")[:4]
     manifest = tmp_path / "m.csv"

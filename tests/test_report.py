@@ -61,6 +61,7 @@ def _report(out, *args):
     return res
 
 
+@pytest.mark.slow
 def test_report_writes_a_page_with_a_picture_per_pair(batch_dir, tmp_path):
     out, manifest = batch_dir
     page = tmp_path / "r.html"
@@ -127,6 +128,7 @@ def test_bad_folders_are_exit_2(tmp_path, batch_dir):
     assert not (tmp_path / "r.html").exists()
 
 
+@pytest.mark.slow
 def test_eval_html(tmp_path):
     rows = read_manifest(SUITE / "manifest.csv")[:2]
     m = tmp_path / "m.csv"
@@ -152,6 +154,7 @@ def _browser():
     return chromium, sync_playwright
 
 
+@pytest.mark.slow
 def test_the_page_in_chromium(batch_dir, tmp_path):
     chromium, sync_playwright = _browser()
     out, manifest = batch_dir

@@ -259,7 +259,7 @@ def _two_layers(rng, gap=2.4):
 
 
 def test_reweight_fits_both_layers_whatever_the_seed():
-    from homog_cli.robust import reweight
+    from homog_cli.refine import reweight
 
     src, dst, H_mid = _two_layers(np.random.default_rng(5))
     for seed in range(6):
@@ -276,7 +276,7 @@ def test_reweight_fits_both_layers_whatever_the_seed():
 
 
 def test_reweight_returns_the_fit_when_too_few_points_carry_weight(rng):
-    from homog_cli.robust import reweight
+    from homog_cli.refine import reweight
 
     src, dst, _ = _two_layers(rng)
     r = find_homography(src, dst, threshold=1.0, rng=0)

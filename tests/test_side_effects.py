@@ -3,6 +3,7 @@ OpenCV's thread count, its log level and its random generator, after an estimate
 one worker and a stitch (in a fresh process, so that nothing else has touched them)."""
 
 import subprocess
+import pytest
 import sys
 
 CODE = r"""
@@ -58,6 +59,7 @@ print("unchanged")
 """
 
 
+@pytest.mark.slow
 def test_a_library_call_leaves_the_host_process_as_it_found_it():
     res = subprocess.run([sys.executable, "-c", CODE], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0 and "unchanged" in res.stdout, res.stderr[-2000:]

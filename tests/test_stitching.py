@@ -37,6 +37,7 @@ def strip(request):
     return render_strip(request.param, "easy", rng=5, texture="coffee")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("blend", ["feather", "multiband", "none"])
 def test_mosaic_matches_ground_truth(strip, blend):
     result = stitch_images(strip.images, Config(stitch=StitchConfig(blend=blend)), reference=0)
@@ -93,6 +94,7 @@ def test_cli_canvas_guards(tmp_path):
         assert not out.exists()
 
 
+@pytest.mark.slow
 def test_non_overlapping_images_are_named(tmp_path):
     strip = render_strip(2, "easy", rng=6, texture="astronaut")
     other = render_strip(1, "easy", rng=7, texture="coins").images[0]
@@ -205,6 +207,7 @@ def grid3():
     return render_grid(3, 3, "medium", rng=1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("blend", ["feather", "multiband", "none"])
 @pytest.mark.parametrize("seams,gain", [(False, False), (True, False), (True, True)])
 def test_block_by_block_composes_the_mosaic_in_memory(grid3, blend, seams, gain):

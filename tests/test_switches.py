@@ -74,6 +74,7 @@ def test_min_iters_is_a_floor(min_iters, expected):
         assert r.iterations == expected
 
 
+@pytest.mark.slow
 def test_escalation_to_asift_with_a_guided_refit():
     row = next(r for r in read_manifest(SUITE / "manifest.csv") if r["id"] == "extreme-0019")
     a, b = read_image(row["a"]), read_image(row["b"])
@@ -98,6 +99,7 @@ def _strip_files(tmp_path, views=3):
 
 @pytest.mark.parametrize("opts", [["--blend", "multiband", "--gain"], ["--seams"], ["--crop"], ["--ref", "2"]],
                          ids=["multiband-gain", "seams", "crop", "ref"])
+@pytest.mark.slow
 def test_stitch_options(tmp_path, opts):
     strip, paths = _strip_files(tmp_path)
     out = tmp_path / "p.png"
@@ -118,6 +120,7 @@ def test_stitch_options(tmp_path, opts):
         assert d["reference"] == paths[2] and np.allclose(T[paths[2]][:2, :2], np.eye(2))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("interp", ["nearest", "linear", "cubic", "lanczos", "area"])
 def test_warp_interpolations_and_inverse(tmp_path, interp):
     strip, paths = _strip_files(tmp_path, 2)
@@ -142,6 +145,7 @@ def test_warp_interpolations_and_inverse(tmp_path, interp):
     assert np.abs(w2[..., :3].astype(int) - cv2.imread(paths[1]).astype(int))[valid2].mean() < 12
 
 
+@pytest.mark.slow
 def test_eval_estimators_side_by_side_and_baseline_files(tmp_path):
     with open(SUITE / "manifest.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))[:2]

@@ -13,6 +13,7 @@ from homog_cli.synthetic.scenes import CLASSIC
 from conftest import SUITE, plain_opencv_pipeline
 
 
+@pytest.mark.slow
 def test_independent_estimate_agrees_with_truth_on_easy_scenes():
     errs = []
     for i in range(6):
@@ -87,6 +88,7 @@ def test_bad_preset_and_size_raise():
         list(iter_suite(0, ["easy"]))
 
 
+@pytest.mark.slow
 def test_committed_suite_regenerates():
     """data/synthetic is reproduced by `homog synth -o data/synthetic --count 24 --preset all --seed 0 --grey`
     and its four photo pairs (model violations) by `homog synth -o data/synthetic --count 4 --first 24

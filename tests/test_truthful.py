@@ -51,6 +51,7 @@ def failing_manifest(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 def test_batch_exit_code_is_the_state_of_the_results_also_on_resume(failing_manifest, tmp_path):
     out = tmp_path / "out"
     res = CliRunner().invoke(main, ["batch", str(failing_manifest), "-o", str(out), "--no-escalate"])
@@ -71,6 +72,7 @@ def test_batch_exit_code_is_the_state_of_the_results_also_on_resume(failing_mani
     assert sorted(r["id"] for r in recs) == sorted(["flat-1", "flat-2"] + [r["id"] for r in _suite_rows(2)])
 
 
+@pytest.mark.slow
 def test_batch_refuses_to_overwrite_results_unless_asked(failing_manifest, tmp_path):
     out = tmp_path / "out"
     two = _manifest(tmp_path, _suite_rows(2), "two.csv")
@@ -83,6 +85,7 @@ def test_batch_refuses_to_overwrite_results_unless_asked(failing_manifest, tmp_p
     assert res.exit_code == 0 and "2 pair(s) run" in res.stdout
 
 
+@pytest.mark.slow
 def test_failed_records_and_failed_json_carry_no_H(failing_manifest, tmp_path):
     out = tmp_path / "out"
     CliRunner().invoke(main, ["batch", str(failing_manifest), "-o", str(out), "--no-escalate"])

@@ -71,6 +71,7 @@ def violated():
     return render_scene("medium", rng=3, violations=PHOTO, nuisances=Nuisances())
 
 
+@pytest.mark.slow
 def test_renders_agree_with_the_true_mapping(violated):
     """The texture lies where the true mapping says, as closely as in a render of the same cameras
     without violations (where the mapping is H exactly): the measurement's own floor, about 0.1 px
@@ -158,6 +159,7 @@ def test_truth_file_round_trip(violated):
         TrueMapping.from_truth(d, np.asarray(d["H"]))
 
 
+@pytest.mark.slow
 def test_strips_share_one_lens_and_write_pair_truths():
     views = render_strip(3, "photo", rng=4, grey=True)
     assert not views.violations.none and views.violations.lens_a == views.violations.lens_b
@@ -175,6 +177,7 @@ def test_synth_refuses_violations_before_writing(tmp_path):
     assert r.exit_code == 2 and "--distortion" in r.output
 
 
+@pytest.mark.slow
 def test_synth_appends_and_eval_scores_the_true_mapping(tmp_path):
     out = tmp_path / "s"
     assert CliRunner().invoke(main, ["synth", "-o", str(out), "--count", "1", "--grey"]).exit_code == 0

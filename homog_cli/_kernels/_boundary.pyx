@@ -16,7 +16,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from ..errors import InvalidInputError
-from ._core import Model, Score
+from ._core import BUILD, Model, Score
 
 from libc.math cimport isfinite, INFINITY
 from libc.stdint cimport int64_t, uint64_t
@@ -449,60 +449,3 @@ def transfer_errors(H, src, dst):
     with nogil:
         _core.transfer_errors(&h[0, 0], &a[0, 0], &b[0, 0], n, &o[0])
     return out
-
-
-cdef extern from *:
-    """
-    #ifndef HOMOG_SOURCE_DIGEST
-    #define HOMOG_SOURCE_DIGEST ""
-    #endif
-    #if defined(__AVX512F__)
-    #define HOMOG_ISA "AVX-512 (built for the building machine: HOMOG_NATIVE=1)"
-    #elif defined(__AVX2__)
-    #define HOMOG_ISA "AVX2 (built for the building machine: HOMOG_NATIVE=1)"
-    #elif defined(__AVX__)
-    #define HOMOG_ISA "AVX (built for the building machine: HOMOG_NATIVE=1)"
-    #elif defined(__x86_64__)
-    #define HOMOG_ISA "x86-64 baseline (portable)"
-    #elif defined(__aarch64__)
-    #define HOMOG_ISA "AArch64 baseline (portable)"
-    #else
-    #define HOMOG_ISA "the compiler's default target"
-    #endif
-    #if defined(__clang__)
-    #define HOMOG_CC "clang " __clang_version__
-    #elif defined(__GNUC__)
-    #define HOMOG_CC "gcc " __VERSION__
-    #elif defined(_MSC_VER)
-    #define HOMOG_CC "msvc"
-    #else
-    #define HOMOG_CC "unknown compiler"
-    #endif
-    """
-    const char* HOMOG_SOURCE_DIGEST
-    const char* HOMOG_ISA
-    const char* HOMOG_CC
-    const char* __PYX_ABI_VERSION
-
-#: What this build is: its Cython and compiler, the instructions it may use, and the SHA-256 of the
-#: kernels' sources it was built from (:mod:`homog_cli._kernels.sources`; ``homog --version``
-#: prints it).
-BUILD = {"cython": __PYX_ABI_VERSION.decode().replace("_", "."), "compiler": HOMOG_CC.decode(),
-         "instructions": HOMOG_ISA.decode(), "source_sha256": HOMOG_SOURCE_DIGEST.decode()}
-
-
-def _refuse_if_stale():
-    """In a source checkout (the kernels' sources beside this module), refuse to load a build made
-    from another version of them: an edited checkout must never run stale machine code (``pip
-    install -e .`` rebuilds). An installed wheel has no sources beside it and is its own truth."""
-    import os
-
-    from .sources import digest
-
-    current = digest(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    if BUILD["source_sha256"] and current is not None and current != BUILD["source_sha256"]:
-        raise ImportError("homog_cli._kernels was built from another version of its sources; rebuild it with: "
-                          "pip install -e .")
-
-
-_refuse_if_stale()

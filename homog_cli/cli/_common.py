@@ -46,21 +46,15 @@ def _fail(message: str, code: int) -> None:
     sys.exit(code)
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM or SIGHUP, raised where the process is so that every ``finally`` runs (temporary
-    files are removed, results files closed on a complete line), as Ctrl-C does."""
-
-    def __init__(self, signum: int):
-        super().__init__(signum)
-        self.signum = signum
-
-
-def interrupted_exit(exc: BaseException) -> int:
-    """The exit code of an interruption: 130 for Ctrl-C, 128 + the signal's number otherwise."""
-    return 128 + exc.signum if isinstance(exc, Terminated) else 130
+def signal_exit(signum: int) -> int:
+    """The exit code of a run a signal ended, as a shell reports it: 128 + the signal's number
+    (130 for Ctrl-C)."""
+    return 128 + int(signum)
 
 
 def _on_signal(signum, frame):
+    from ..errors import Terminated
+
     raise Terminated(signum)
 
 
@@ -84,7 +78,7 @@ def handle_errors(func):
 
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
-        from ..errors import HomogError, InvalidInputError
+        from ..errors import HomogError, InvalidInputError, Terminated, signal_of
 
         try:
             return func(*args, **kwargs)
@@ -101,7 +95,7 @@ def handle_errors(func):
         except KeyboardInterrupt as exc:
             click.echo("homog: interrupted" if not isinstance(exc, Terminated) else
                        f"homog: terminated by signal {exc.signum}", err=True)
-            sys.exit(interrupted_exit(exc))
+            sys.exit(signal_exit(signal_of(exc)))
         except MemoryError:
             # A resource, not a bug: the input is larger than this machine can hold.
             if _Ctx.debug:
@@ -384,3 +378,34 @@ class _Progress:
 def _correspondences(pair) -> str:
     """What ``pair.n_matches`` counts: tracked corners when tracking made the kept estimate."""
     return "tracked corners" if pair.detector.endswith("+track") else "matches"
+
+
+# ----------------------------------------------------------------------------- verdicts
+def bound_line(metrics: dict) -> str:
+    """``error bound: 1.23 px at the corners, 0.45 px over the overlap (95%)`` or why there is none."""
+    b = metrics.get("error_bound_px")
+    if b is None:
+        why = (metrics.get("bound") or {}).get("reason") or "not computed (no supported model)"
+        return f"error bound: none ({why})"
+    o = metrics.get("overlap_error_bound_px")
+    return f"error bound: {b:.3f} px at the corners" + ("" if o is None else f", {o:.3f} px over the overlap") + " (95%)"
+
+
+def report_verdict(quality, output, fail_on) -> None:
+    """One stderr line for a suspect result, and a warning when its H goes to a file that cannot
+    hold the verdict (.txt, .npy)."""
+    if quality.verdict != "suspect":
+        return
+    log.warning("suspect: %s", "; ".join(quality.reasons))
+    if output and output != "-" and not output.lower().endswith(".json"):
+        log.warning("%s holds the matrix only: its verdict (suspect) is not in it; write .json to keep it", output)
+
+
+def raise_if_fails(quality, fail_on) -> None:
+    """Exit 1 (EstimationError) when the verdict is ``fail_on`` or worse (outputs are written)."""
+    from ..errors import EstimationError
+    from ..quality import Verdict
+
+    # --fail-on V exits 1 on V or worse.
+    if quality.verdict != "failed" and Verdict.parse(quality.verdict) <= fail_on:
+        raise EstimationError(f"verdict {quality.verdict} (--fail-on {fail_on}): " + "; ".join(quality.reasons))

@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from ._common import EXIT_FAILED, _Progress, main, say
+from ._common import EXIT_FAILED, _Progress, main, say, signal_exit
 from .options import (FEATURES, PIPELINE, READING, ROBUST, VERDICT, configured, fail_on_option, scheduler_option,
                       workers_option)
 
@@ -48,9 +48,9 @@ def batch(manifest, out_dir, workers, resume, retry_failed, overwrite, save_over
         bar.close()
     say(f"{summary.done} pair(s) run, {summary.skipped} already recorded, {summary.failed} failed "
                f"in {summary.seconds:.1f} s -> {out_dir}/{RESULTS_NAME}")
-    if summary.interrupted:
+    if summary.signal is not None:
         click.echo("homog: interrupted; every line written is complete (--resume goes on)", err=True)
-        sys.exit(int(summary.interrupted))
+        sys.exit(signal_exit(summary.signal))
     if summary.failed_ids:
         ids = summary.failed_ids
         # Grouped by reason, where it is read: the cause, not only the ids.

@@ -5,18 +5,10 @@ from __future__ import annotations
 import click
 
 from .. import NOTICE
-from ._common import (
-    _check_outputs,
-    _correspondences,
-    format_H,
-    log,
-    main,
-    say,
-    write_or_print_json,
-)
-from .fit import bound_line, raise_if_fails, report_verdict
-from .options import (FEATURES, PIPELINE, READING, ROBUST, VERDICT, configured, fail_on_option, json_option,
-                      overlay_mode_option)
+from ._common import (_check_outputs, _correspondences, bound_line, format_H, log, main, raise_if_fails, report_verdict,
+                      say, write_or_print_json)
+from .options import (FEATURES, PIPELINE, READING, ROBUST, VERDICT, bands_option, configured, fail_on_option,
+                      json_option, overlay_mode_option)
 
 
 def _summary_pair(pair) -> str:
@@ -52,7 +44,7 @@ def _summary_pair(pair) -> str:
 @click.option("--gcps", "gcps_path", type=click.Path(dir_okay=False), default=None,
               help="With a georeferenced IMAGE_B: ground control points of IMAGE_A, .points (QGIS's "
                    "georeferencer) or .txt (gdal_translate -gcp options). Needs the geo extra.")
-@click.option("--bands", default=None, metavar="R[,G,B]",
+@click.option("--bands", default=None, metavar="R[,G,B]", callback=bands_option,
               help="With a georeferenced IMAGE_B: the band (or three bands) registration renders, 1-based.")
 @fail_on_option
 def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_draw, overlay_path, overlay_mode,
@@ -64,35 +56,26 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
     line on stderr saying why.
     """
     from ..errors import EstimationError, InvalidInputError
-    from ..io import check_result_path, load_images, write_image
+    from ..georef import read_pair
+    from ..io import check_result_path, geo_available, write_image
     from ..pipeline import align_pair
 
     _check_outputs(output, draw_matches, overlay_path, warped, gcps_path, inputs=(image_a, image_b))
     check_result_path(output)
-    geo = _georeferenced(image_b, gcps_path, bands)
-    if geo is not None:
+    flag = "--gcps" if gcps_path else ("--bands" if bands else None)
+    if flag and not geo_available():
+        raise InvalidInputError(f"{flag} needs homog[geo]: pip install 'homog[geo]'")
+    a, read_a, ref = read_pair(image_a, image_b, cfg)
+    if ref.georeferenced:
         if draw_matches or overlay_path or warped:
             raise InvalidInputError(f"{image_b}: a georeferenced reference is not read whole; --overlay, --warped and "
                                     "--draw-matches do not apply (homog warp IMAGE_A --H RESULT --ref "
                                     f"{image_b} -o OUT.tif writes the photo in its grid)")
-        return _estimate_geo(image_a, image_b, geo, cfg, seed, as_json, output, gcps_path, bands, fail_on)
-    from ..io import load_image, looks_geo
-
-    try:
-        la, lb = load_images([image_a, image_b], cfg.pipeline.max_pixels,
-                             ignore_orientation=cfg.pipeline.ignore_orientation)
-        a, b = la.pixels, lb.pixels
-    except InvalidInputError:
-        if not looks_geo(image_b):
-            raise
-        # A raster without a CRS that the picture decoders refuse (16-bit multiband, a GDAL-only
-        # layout): read through GDAL, rendered to 8 bits, and aligned as pixels.
-        from ..io import raster_info, render
-
-        la = load_image(image_a, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
-        lb = raster_info(image_b)
-        a, b = la.pixels, render(image_b, max_pixels=cfg.pipeline.max_pixels)
-        log.warning("%s: has no CRS (a plain TIFF): read through GDAL and aligned as pixels", image_b)
+        return _estimate_geo(a, read_a, image_a, image_b, ref.info, cfg, seed, as_json, output, gcps_path, bands,
+                             fail_on)
+    if flag:
+        raise InvalidInputError(f"{flag}: IMAGE_B {image_b} is not a georeferenced raster (a GeoTIFF with a CRS)")
+    b = ref.pixels
     try:
         pair = align_pair(a, b, cfg, rng=seed)
     except EstimationError as exc:
@@ -103,7 +86,7 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
         raise
     d = pair.to_dict()
     # H is in the frames the user sees: say what reading did to each image.
-    d.update(image_a=image_a, image_b=image_b, images={"a": la.to_dict(), "b": lb.to_dict()})
+    d.update(image_a=image_a, image_b=image_b, images={"a": read_a, "b": ref.read})
     if pair.verdict == "failed":
         # The JSON says why it failed ("H": null; the rejected candidates are under "attempts");
         # a .txt or .npy output would be a matrix, so none is written.
@@ -136,52 +119,13 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
     raise_if_fails(pair.quality, fail_on)
 
 
-def _parse_bands(text):
-    from ..errors import InvalidInputError
-
-    try:
-        out = tuple(int(v) for v in text.split(","))
-    except ValueError:
-        out = ()
-    if len(out) not in (1, 3) or min(out) < 1:
-        raise InvalidInputError(f"--bands: expected one band or three, 1-based, such as 1 or 4,3,2; got {text!r}")
-    return out
-
-
-def _georeferenced(image_b, gcps_path, bands):
-    """IMAGE_B's RasterInfo when it is a georeferenced raster read through the geo extra; the
-    flags that need one refused otherwise (one line each)."""
-    from ..errors import InvalidInputError
-    from ..io import geo_available, georeferenced_info, looks_geo
-
-    info = georeferenced_info(image_b)
-    if info is None and looks_geo(image_b):
-        log.info("%s: has no CRS (a plain TIFF): aligned as pixels", image_b)
-    if info is None and (gcps_path or bands):
-        flag = "--gcps" if gcps_path else "--bands"
-        if not geo_available():
-            raise InvalidInputError(f"{flag} needs homog[geo]: pip install 'homog[geo]'")
-        raise InvalidInputError(f"{flag}: IMAGE_B {image_b} is not a georeferenced raster (a GeoTIFF with a CRS)")
-    return info
-
-
-def _estimate_geo(image_a, image_b, info, cfg, seed, as_json, output, gcps_path, bands, fail_on):
+def _estimate_geo(photo, images_a, image_a, image_b, info, cfg, seed, as_json, output, gcps_path, bands, fail_on):
     """``homog estimate PHOTO REF.tif``: H onto the reference's pixels, and its CRS."""
-    from ..errors import EstimationError, InvalidInputError
+    from ..errors import EstimationError
     from ..georef import align_to_reference, geo_result
-    from ..io import atomic_write_text, gcp_text, load_image, looks_geo, raster_info, render
+    from ..io import atomic_write_text, gcp_text
 
-    band_list = _parse_bands(bands) if bands else None
-    if looks_geo(image_a):
-        ia = raster_info(image_a)
-        if ia.georeferenced and ia.crs != info.crs and (ia.epsg is None or ia.epsg != info.epsg):
-            raise InvalidInputError(f"{image_a} and {image_b}: different CRSs (EPSG {ia.epsg} and {info.epsg}); "
-                                    "reproject one first (gdalwarp -t_srs)")
-        photo, images_a = render(image_a, max_pixels=cfg.pipeline.max_pixels), ia.to_dict()
-    else:
-        la = load_image(image_a, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
-        photo, images_a = la.pixels, la.to_dict()
-    g = align_to_reference(photo, image_b, cfg, rng=seed, bands=band_list)
+    g = align_to_reference(photo, image_b, cfg, rng=seed, bands=bands)
     d = geo_result(g.pair.to_dict(), g)
     d.update(image_a=image_a, image_b=image_b, images={"a": images_a, "b": info.to_dict()})
     if d["verdict"] == "failed":

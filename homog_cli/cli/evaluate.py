@@ -41,36 +41,11 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
     from pathlib import Path
 
     from ..errors import InvalidInputError
-    from ..evaluation import (
-        PLOT_FORMATS,
-        calibration_table,
-        compare,
-        evaluate_manifest,
-        junit_xml,
-        markdown_table,
-        per_pair_table,
-        plot_curves,
-        plot_reliability,
-    )
-    from ..io import (
-        atomic_write_bytes,
-        load_results,
-        atomic_write_text,
-        read_json,
-        read_manifest,
-        write_json,
-    )
+    from ..evaluation import calibration_table, compare, evaluate_manifest, markdown_table, per_pair_table
+    from ..io import load_results, read_json, read_manifest
 
     _check_outputs(save_baseline, junit, markdown, plot, reliability, html_path, inputs=(manifest, results_path))
-    for flag, path in (("--plot", plot), ("--reliability", reliability)):
-        if not path:
-            continue
-        if Path(path).suffix.lower() not in PLOT_FORMATS:
-            raise InvalidInputError(f"{flag} {path}: expected one of {', '.join(PLOT_FORMATS)}")
-        try:
-            import matplotlib  # noqa: F401 - checked before the evaluation runs
-        except ImportError as exc:
-            raise InvalidInputError(f"{flag} needs matplotlib: pip install 'homog[plot]'") from exc
+    _check_plots(plot, reliability)
     rows = read_manifest(manifest)
     names = tuple(e.strip() for e in estimators.split(",") if e.strip())
     results = None
@@ -91,8 +66,56 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
         log.warning("%d of %d pair(s) have no record in %s and count as failed: %s", len(ev.missing), len(rows),
                     results_path, some_ids(ev.missing))
     lead = next(iter(ev.scores))  # the pipeline's row: what the baseline and JUnit judge
+    regressions = compare(ev.scores[lead], baseline, abs_tol=abs_tol, rel_tol=rel_tol) if baseline is not None else None
+    _write_outputs(ev, lead, manifest, regressions, baseline, cfg, seed, save_baseline=save_baseline, junit=junit,
+                   markdown=markdown, plot=plot, reliability=reliability, html_path=html_path, abs_tol=abs_tol,
+                   rel_tol=rel_tol)
+    d = ev.to_dict()
+    d.update(config=cfg.to_dict(), seed=seed, regressions=regressions)
+    if as_json:
+        click.echo(_json.dumps(d, indent=2, sort_keys=True, default=str))
+    else:
+        click.echo(markdown_table(ev), nl=False)
+        click.echo("\ncalibration (95% error bound against the true error; verdicts by error):\n"
+                   + calibration_table(ev), nl=False)
+        table = per_pair_table(ev, threshold=3.0, all_pairs=per_pair)
+        if table:
+            click.echo("\n" + ("every pair:" if per_pair else "pairs off by more than 3 px or failed:") + "\n" + table,
+                       nl=False)
+    if regressions:
+        for r in regressions:
+            click.echo(f"homog: regression: {r['id']}: {r['why']}", err=True)
+        click.echo(f"homog: error: {len(regressions)} pair(s) regressed against {baseline_path}", err=True)
+        sys.exit(EXIT_FAILED)
+
+
+def _check_plots(plot, reliability) -> None:
+    """Refuse a plot of another format, or without matplotlib, before the evaluation runs."""
+    from pathlib import Path
+
+    from ..errors import InvalidInputError
+    from ..evaluation import PLOT_FORMATS
+
+    for flag, path in (("--plot", plot), ("--reliability", reliability)):
+        if not path:
+            continue
+        if Path(path).suffix.lower() not in PLOT_FORMATS:
+            raise InvalidInputError(f"{flag} {path}: expected one of {', '.join(PLOT_FORMATS)}")
+        try:
+            import matplotlib  # noqa: F401 - checked before the evaluation runs
+        except ImportError as exc:
+            raise InvalidInputError(f"{flag} needs matplotlib: pip install 'homog[plot]'") from exc
+
+
+def _write_outputs(ev, lead, manifest, regressions, baseline, cfg, seed, *, save_baseline, junit, markdown, plot,
+                   reliability, html_path, abs_tol, rel_tol) -> None:
+    """Every file eval was asked to write: the baseline, JUnit XML, Markdown, plots, the page."""
+    from pathlib import Path
+
+    from ..evaluation import junit_xml, markdown_table, plot_curves, plot_reliability
+    from ..io import atomic_write_bytes, atomic_write_text, write_json
+
     first = ev.scores[lead]
-    regressions = compare(first, baseline, abs_tol=abs_tol, rel_tol=rel_tol) if baseline is not None else None
     if save_baseline:
         write_json(save_baseline, ev.baseline(lead))
     if junit:
@@ -118,20 +141,3 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
                            notes=[f"{len(ev.missing)} pair(s) have no record and count as failed"] if ev.missing else [])
         done = write_report(data, html_path, max_pixels=cfg.pipeline.max_pixels)
         log.info("wrote %s (%d pairs, %.1f MB)", html_path, done["pairs"], done["bytes"] / 1e6)
-    d = ev.to_dict()
-    d.update(config=cfg.to_dict(), seed=seed, regressions=regressions)
-    if as_json:
-        click.echo(_json.dumps(d, indent=2, sort_keys=True, default=str))
-    else:
-        click.echo(markdown_table(ev), nl=False)
-        click.echo("\ncalibration (95% error bound against the true error; verdicts by error):\n"
-                   + calibration_table(ev), nl=False)
-        table = per_pair_table(ev, threshold=3.0, all_pairs=per_pair)
-        if table:
-            click.echo("\n" + ("every pair:" if per_pair else "pairs off by more than 3 px or failed:") + "\n" + table,
-                       nl=False)
-    if regressions:
-        for r in regressions:
-            click.echo(f"homog: regression: {r['id']}: {r['why']}", err=True)
-        click.echo(f"homog: error: {len(regressions)} pair(s) regressed against {baseline_path}", err=True)
-        sys.exit(EXIT_FAILED)

@@ -4,18 +4,9 @@ from __future__ import annotations
 
 import click
 
-from ._common import _check_outputs, format_H, log, main, say, write_or_print_json
+from ._common import (_check_outputs, bound_line, format_H, log, main, raise_if_fails, report_verdict, say,
+                      write_or_print_json)
 from .options import FEATURES, READING, ROBUST, VERDICT, configured, fail_on_option, json_option
-
-
-def bound_line(metrics: dict) -> str:
-    """``error bound: 1.23 px at the corners, 0.45 px over the overlap (95%)`` or why there is none."""
-    b = metrics.get("error_bound_px")
-    if b is None:
-        why = (metrics.get("bound") or {}).get("reason") or "not computed (no supported model)"
-        return f"error bound: none ({why})"
-    o = metrics.get("overlap_error_bound_px")
-    return f"error bound: {b:.3f} px at the corners" + ("" if o is None else f", {o:.3f} px over the overlap") + " (95%)"
 
 
 def _summary_fit(result, quality) -> str:
@@ -90,25 +81,6 @@ def fit(matches, cfg, seed, as_json, output, fail_on):
             + (f" ({'; '.join(d['reasons'])})" if d["reasons"] else ""),
             essential=None if output else format_H(result.H))
     raise_if_fails(quality, fail_on)
-
-
-def report_verdict(quality, output, fail_on) -> None:
-    """One stderr line for a suspect result, and a warning when its H goes to a file that cannot
-    hold the verdict (.txt, .npy)."""
-    if quality.verdict != "suspect":
-        return
-    log.warning("suspect: %s", "; ".join(quality.reasons))
-    if output and output != "-" and not output.lower().endswith(".json"):
-        log.warning("%s holds the matrix only: its verdict (suspect) is not in it; write .json to keep it", output)
-
-
-def raise_if_fails(quality, fail_on) -> None:
-    """Exit 1 (EstimationError) when the verdict is ``fail_on`` or worse (outputs are written)."""
-    from ..errors import EstimationError
-    from .options import fails
-
-    if quality.verdict != "failed" and fails(quality.verdict, fail_on):
-        raise EstimationError(f"verdict {quality.verdict} (--fail-on {fail_on}): " + "; ".join(quality.reasons))
 
 
 @main.command("match")

@@ -18,7 +18,7 @@ from ..config import (BLENDERS, DETECTORS, INTERPOLATIONS, METHODS, OVERLAY_MODE
 from ._common import handle_errors
 
 __all__ = ["CONFIG_FLAGS", "configured", "resolve_flags", "json_option", "workers_option", "scheduler_option",
-           "interpolation_option", "overlay_mode_option", "fail_on_option", "fails", "ROBUST", "FEATURES",
+           "interpolation_option", "overlay_mode_option", "fail_on_option", "bands_option", "reference_option", "ROBUST", "FEATURES",
            "READING", "PIPELINE", "STITCH", "VERDICT"]
 
 
@@ -143,13 +143,6 @@ fail_on_option = click.option("--fail-on", type=click.Choice(["suspect", "failed
                               help="Exit 1 on this verdict or worse: 'suspect' exits 1 unless the result is ok.")
 
 
-def fails(verdict: str, fail_on: str) -> bool:
-    """Whether ``verdict`` is ``fail_on`` or worse (--fail-on V exits 1 on V or worse)."""
-    from ..quality import Verdict
-
-    return Verdict.parse(verdict) <= fail_on
-
-
 json_option = click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")
 workers_option = click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1),
                               help="Worker processes. The same results for any number.")
@@ -160,3 +153,29 @@ interpolation_option = click.option("--interpolation", type=click.Choice(INTERPO
                                     show_default=True)
 overlay_mode_option = click.option("--overlay-mode", type=click.Choice(OVERLAY_MODES), default="checkerboard",
                                    show_default=True)
+
+
+def bands_option(ctx, param, value):
+    """``--bands R[,G,B]``: one band or three, 1-based, as a tuple (a click callback)."""
+    if value is None:
+        return None
+    try:
+        out = tuple(int(v) for v in value.split(","))
+    except ValueError:
+        out = ()
+    if len(out) not in (1, 3) or min(out) < 1:
+        raise click.BadParameter(f"expected one band or three, 1-based, such as 1 or 4,3,2; got {value!r}")
+    return out
+
+
+def reference_option(ctx, param, value):
+    """``--ref IMAGE|INDEX`` of a command whose IMAGES came first: the index of the reference
+    image among them (a click callback; None when not given)."""
+    if value is None:
+        return None
+    images = list(ctx.params.get("images") or ())
+    if value in images:
+        return images.index(value)
+    if value.isdigit() and int(value) < len(images):
+        return int(value)
+    raise click.BadParameter(f"{value!r} is neither one of the images nor an index below {len(images)}")

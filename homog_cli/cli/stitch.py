@@ -14,13 +14,13 @@ from ._common import (
     write_or_print_json,
 )
 from .options import (FEATURES, PIPELINE, READING, ROBUST, STITCH, VERDICT, configured, fail_on_option, json_option,
-                      scheduler_option, workers_option)
+                      reference_option, scheduler_option, workers_option)
 
 
 @main.command()
-@click.argument("images", nargs=-1, required=True, type=str)
+@click.argument("images", nargs=-1, required=True, type=str, is_eager=True)  # before --ref, which names one
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Output mosaic (PNG: RGBA).")
-@click.option("--ref", type=str, default=None,
+@click.option("--ref", "reference", type=str, default=None, callback=reference_option,
               help="Reference image (a path given above, or its index); default the best connected.")
 @click.option("--partial", is_flag=True, help="Stitch the connected images and skip the others.")
 @click.option("--georef", "georef_path", type=str, default=None,
@@ -32,7 +32,7 @@ from .options import (FEATURES, PIPELINE, READING, ROBUST, STITCH, VERDICT, conf
 @scheduler_option
 @fail_on_option
 @configured(STITCH, FEATURES, PIPELINE, READING, ROBUST, VERDICT)
-def stitch(images, output, ref, partial, georef_path, as_json, report, workers, scheduler, fail_on, cfg, seed):
+def stitch(images, output, reference, partial, georef_path, as_json, report, workers, scheduler, fail_on, cfg, seed):
     """Stitch two or more IMAGES of a plane into one mosaic.
 
     Pairwise homographies from the pipeline (every pair of up to 13 images; above, the pairs the
@@ -43,11 +43,9 @@ def stitch(images, output, ref, partial, georef_path, as_json, report, workers, 
     (its error bound under --max-error). With --partial, images left out make the result suspect:
     --fail-on suspect then exits 1 (after writing the mosaic and the report).
     """
-    from .. import SCHEMA_VERSION
-    from ..io import code_version
     from ..errors import CanvasError, EstimationError, InvalidInputError, StitchError
     from ..io import load_images
-    from ..mosaic import stitch_images
+    from ..mosaic import StitchReport, describe_best, stitch_images
 
     if len(images) < 2:
         raise InvalidInputError(f"stitch: expected at least two images, got {len(images)}")
@@ -66,14 +64,6 @@ def stitch(images, output, ref, partial, georef_path, as_json, report, workers, 
         raise InvalidInputError("--georef needs homog[geo]: pip install 'homog[geo]'")
     # A .tif mosaic above the canvas guard is written block by block (with the geo extra).
     raster = output if tif and geo_available() else None
-    reference = None
-    if ref is not None:
-        if ref in images:
-            reference = images.index(ref)
-        elif ref.isdigit() and int(ref) < len(images):
-            reference = int(ref)
-        else:
-            raise InvalidInputError(f"--ref: {ref!r} is neither one of the images nor an index below {len(images)}")
     loaded = load_images(images, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
     pics = [li.pixels for li in loaded]
     n = len(pics)
@@ -82,39 +72,24 @@ def stitch(images, output, ref, partial, georef_path, as_json, report, workers, 
         result = stitch_images(pics, cfg, reference=reference, partial=partial, names=list(images), rng=seed,
                                progress=bar, workers=workers, scheduler=scheduler, raster=raster,
                                ref_raster=georef_path)
-    except StitchError as exc:
+    except (StitchError, CanvasError) as exc:
         bar.close()
         # The report is what explains a failure: write it (every pair's verdict), no mosaic.
-        d = {"status": "failed", "error": str(exc), "unconnected": exc.unconnected, "pairs": exc.pairs,
-             "config": cfg.to_dict(), "seed": seed, "output": None, "schema_version": SCHEMA_VERSION,
-             "version": code_version()}
-        write_or_print_json(d, report, as_json, json_only=True)
+        write_or_print_json(StitchReport.failed(exc, cfg, seed).to_dict(), report, as_json, json_only=True)
+        if not isinstance(exc, StitchError):
+            raise  # the registration worked, the canvas cannot be made (too large, a horizon)
         for u in exc.unconnected:
-            b = u["best"]
-            why = "no pair tried" if b is None else (
-                f"best pair with {b['with']}: {b['verdict']}, {b['n_inliers']} inliers"
-                + (": " + "; ".join(b.get("reasons") or []) if b.get("reasons") else "")
-                + (": " + b["error"] if b.get("error") else ""))
-            click.echo(f"homog: {u['image']} connects to no other image ({why})", err=True)
+            click.echo(f"homog: {u['image']} connects to no other image ({describe_best(u['best'])})", err=True)
         every = len(exc.unconnected) == len(images)
         raise EstimationError(f"{len(exc.unconnected)} of {len(images)} images connect to no other: "
                               + ", ".join(u["image"] for u in exc.unconnected)
                               + (" (no two images connect: nothing to stitch)" if every
                                  else " (--partial stitches the rest)")) from exc
-    except CanvasError as exc:
-        bar.close()
-        # The registration worked, the canvas cannot be made (too large, a horizon): the report
-        # says so, and no mosaic is written.
-        d = {"status": "failed", "error": str(exc), "unconnected": [], "pairs": [], "config": cfg.to_dict(),
-             "seed": seed, "output": None, "schema_version": SCHEMA_VERSION, "version": code_version()}
-        write_or_print_json(d, report, as_json, json_only=True)
-        raise
     bar.close()
     pano = result.pano
     if pano is not None:
         write_image_output(output, pano)
-    d = result.to_dict(list(images))
-    d.update(status="ok", config=cfg.to_dict(), seed=seed, output=output, images=[li.to_dict() for li in loaded])
+    d = StitchReport.ok(result, cfg, seed, output, list(images), [li.to_dict() for li in loaded]).to_dict()
     for name in d["skipped"]:
         log.warning("skipped %s: it connects to no other image", name)
     if not write_or_print_json(d, report, as_json, json_only=True) and output != "-":

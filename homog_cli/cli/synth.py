@@ -87,7 +87,7 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
     neighbours and a manifest of those pairs.
     """
     from ..errors import InvalidInputError
-    from ..io import append_manifest, check_output_dir, read_manifest, write_manifest
+    from ..io import append_manifest, check_output_dir, write_manifest
     from ..synthetic import PRESETS, iter_suite, parse_presets
     from ..synthetic.suites import write_synthetic_pair, write_synthetic_views
 
@@ -106,19 +106,10 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
             raise InvalidInputError(f"{name}: expected an integer from 32 to 8192, got {v}")
     layout = parse_grid(grid) if grid is not None else (1, views)
     if geo:
-        from ..io import _rasterio_or_refuse
-
         if layout_views or ranges is not None or append or first:
             raise InvalidInputError("--geo: photos of one reference; --views, --grid, --distortion, --relief, "
                                     "--append and --first do not apply")
-        _rasterio_or_refuse("--geo")
-        from ..synthetic.suites import write_geo_suite
-
-        out = check_output_dir(out_dir)
-        rows = write_geo_suite(out, count, seed, width, height)
-        write_manifest(out / "manifest.csv", rows)
-        say(f"wrote a reference and {len(rows)} photo(s) of it to {out} (manifest {out / 'manifest.csv'})")
-        return
+        return _synth_geo(out_dir, count, seed, width, height)
     if layout_views:
         from ..synthetic import MAX_GRID_VIEWS
 
@@ -135,15 +126,8 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
     out = check_output_dir(out_dir)
     save = append_manifest if append else write_manifest
     if append and (out / "manifest.csv").exists():
-        # Refused before a pair is written over: ids are {preset}-{i:04d} (strips and grids insert
-        # their layout and add the views of each pair).
-        kind = "" if not layout_views else ("-grid" if grid is not None else "-strip")
-        planned = {f"{presets[i % len(presets)]}{kind}-{i:04d}" for i in range(first, first + count)}
-        held = {row["id"] for row in read_manifest(out / "manifest.csv")}
-        clash = sorted(p for p in planned if p in held or any(h.startswith(p + "-") for h in held))
-        if clash:
-            raise InvalidInputError(f"{out / 'manifest.csv'}: already holds {clash[0]!r}; start after its last pair "
-                                    "with --first")
+        _refuse_clashes(out / "manifest.csv", presets, first, count,
+                        "" if not layout_views else ("-grid" if grid is not None else "-strip"))
     if grid is not None or views != 2:
         from ..synthetic import iter_views
 
@@ -168,3 +152,29 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
     save(out / "manifest.csv", rows)
     log.info("wrote %d pair(s) and %s", len(rows), out / "manifest.csv")
     say(f"wrote {len(rows)} pair(s) to {out} (manifest {out / 'manifest.csv'})")
+
+
+def _synth_geo(out_dir, count, seed, width, height) -> None:
+    """``synth --geo``: a georeferenced reference and photos of it."""
+    from ..io import _rasterio_or_refuse, check_output_dir, write_manifest
+    from ..synthetic.suites import write_geo_suite
+
+    _rasterio_or_refuse("--geo")
+    out = check_output_dir(out_dir)
+    rows = write_geo_suite(out, count, seed, width, height)
+    write_manifest(out / "manifest.csv", rows)
+    say(f"wrote a reference and {len(rows)} photo(s) of it to {out} (manifest {out / 'manifest.csv'})")
+
+
+def _refuse_clashes(manifest, presets, first, count, kind: str) -> None:
+    """Refuse, before a pair is written over, ids that ``manifest`` already holds: ids are
+    ``{preset}{kind}-{i:04d}`` (strips and grids insert their layout and add the views of each
+    pair)."""
+    from ..errors import InvalidInputError
+    from ..io import read_manifest
+
+    planned = {f"{presets[i % len(presets)]}{kind}-{i:04d}" for i in range(first, first + count)}
+    held = {row["id"] for row in read_manifest(manifest)}
+    clash = sorted(p for p in planned if p in held or any(h.startswith(p + "-") for h in held))
+    if clash:
+        raise InvalidInputError(f"{manifest}: already holds {clash[0]!r}; start after its last pair with --first")

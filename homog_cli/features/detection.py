@@ -47,8 +47,7 @@ class Keypoints:
         px, <= 1), which the feature stage's thresholds are scaled by
         (:func:`homog_cli.pipeline.working_config`). The other caps on the detection size
         (``max_size``, ASIFT's own size, stitching's ``stitch_detect_scale``) keep the full-size
-        thresholds, as before there was a registration scale: scaling them too made graf 1-6 (ASIFT
-        at 0.8) 1.31 px off against 0.82, and the 5-view strips' worst view 0.55 px against 0.32.
+        thresholds: scaling them too made graf 1-6 and the 5-view strips less precise.
     """
 
     points: np.ndarray

@@ -26,10 +26,9 @@ _log = logging.getLogger("homog")
 
 
 # ----------------------------------------------------------------------------- images
-#: zlib level of the PNGs homog writes. Lossless at any level; measured on a 4000x3200 RGBA image
-#: (one OpenCV thread): level 1 encodes in 0.75 s to 13.3 MB, 3 in 1.2 s to 12.3 MB, 6 in 3.4 s to
-#: 10.7 MB, 9 in 34 s to 10.1 MB. Level 9 made encoding dominate a stitch (4.3 of 6-7 s on boat's
-#: six); 1 costs a third more bytes. Committed suites (``homog synth``) keep 9: small, written once.
+#: zlib level of the PNGs homog writes: lossless at any level, and level 9 made encoding dominate a
+#: stitch for a quarter fewer bytes (docs/benchmarks.md). Committed suites (``homog synth``) keep 9:
+#: small, written once.
 PNG_COMPRESSION = 1
 
 
@@ -37,10 +36,8 @@ SUITE_PNG_COMPRESSION = 9
 
 
 #: At the fast levels (up to this one) every row is filtered by "up" (minus the row above) instead
-#: of libpng's adaptive choice, which tries all five filters on every row: on a 4000x3200 photo
-#: (the 12 MP copy of graf 1) 0.44 s to 14.4 MB against 0.70 s to 14.7 MB as BGR, 0.61 s to
-#: 16.8 MB against 0.88 s to 17.4 MB as BGRA; boat's six-image mosaic 85 ms to 2.24 MB against
-#: 150 ms to 2.18 MB. The suites' level 9 keeps the adaptive filters (smallest files).
+#: of libpng's adaptive choice, which tries all five filters on every row: a third faster for 2-4%
+#: more bytes. The suites' level 9 keeps the adaptive filters (smallest files).
 PNG_FAST_LEVEL = 3
 
 

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 from .adjustment import Adjustment, adjust_transforms
 from .graph import candidate_pairs
-from .stitch import Registration, StitchResult, register_views, stitch_images
+from .stitch import Registration, StitchReport, StitchResult, describe_best, register_views, stitch_images
 from .votes import image_votes
 
-__all__ = ["Adjustment", "adjust_transforms", "candidate_pairs", "Registration", "StitchResult", "register_views",
+__all__ = ["Adjustment", "adjust_transforms", "candidate_pairs", "Registration", "StitchReport", "StitchResult", "describe_best", "register_views",
            "stitch_images", "image_votes"]

@@ -22,14 +22,9 @@ from .graph import still_connected
 
 __all__ = ["Adjustment", "adjust_transforms", "correspondence_noise", "AUTO_LOSS_FACTOR", "MIN_LOSS_SCALE"]
 
-#: ``loss_scale="auto"``: the soft-L1 scale as a multiple of :func:`correspondence_noise`. Tracked
-#: correspondences are heavy-tailed (on the 10x10 medium grids: a MAD scale of 0.03 px, an RMS of
-#: 0.08 px), and a loss that stays quadratic out to 1 px gives the tail full weight; the tail is
-#: what placed one view relative to the rest 0.02 px off over its own frame, which the grid
-#: carries projectively to 1.2 px at its far corner. Over seeds 0-11, the worst view of each grid
-#: (``benchmarks/bench_mosaic.py --grids 10x10 --seeds 0-11 --loss-scale 1``): 0.18-1.20 px at
-#: 1 px, 0.11-0.43 px at 0.5 x the noise; 0.25 x did no better on the same correspondences (worst
-#: 0.40 px, adjusted offline) for more evaluations.
+#: ``loss_scale="auto"``: the soft-L1 scale as a multiple of :func:`correspondence_noise`: tracked
+#: correspondences are heavy-tailed, and a loss quadratic out to a fixed scale gives the tail full
+#: weight (docs/decisions/008-adjustment-loss.md).
 AUTO_LOSS_FACTOR = 0.5
 #: px: the smallest automatic loss scale (exact correspondences have no noise to scale by).
 MIN_LOSS_SCALE = 1e-3

@@ -19,7 +19,7 @@ from .graph import candidate_pairs, chain, has_loop, spanning_tree
 from .verification import MosaicState, Verifier, detect_all, subsample
 from .votes import image_votes
 
-__all__ = ["Registration", "StitchResult", "register_views", "stitch_images"]
+__all__ = ["Registration", "StitchResult", "StitchReport", "describe_best", "register_views", "stitch_images"]
 
 
 @dataclass(frozen=True)
@@ -99,6 +99,71 @@ class StitchResult:
         }
 
 
+@dataclass(frozen=True)
+class StitchReport:
+    """The report of one stitch, what ``homog stitch --report`` writes: a :class:`StitchResult`
+    with what made it, or a failure with every pair's verdict (no mosaic, no transforms).
+
+    Attributes
+    ----------
+    status : {"ok", "failed"}
+    config : Config
+    seed : int
+    result : StitchResult or None
+    names : list of str
+        What the images are called (the paths given).
+    output : str or None
+        Where the mosaic went.
+    images : list of dict
+        What reading did to each image.
+    error : str or None
+    unconnected, pairs : list of dict
+        Of a failure (:class:`~homog_cli.errors.StitchError`): each image left out with its best
+        pair, and every pair tried.
+    """
+
+    status: str
+    config: Config
+    seed: object
+    result: StitchResult | None = None
+    names: list | None = None
+    output: str | None = None
+    images: list | None = None
+    error: str | None = None
+    unconnected: list = ()
+    pairs: list = ()
+
+    @classmethod
+    def ok(cls, result: StitchResult, config: Config, seed, output, names, images=None) -> "StitchReport":
+        return cls("ok", config, seed, result, names, output, images)
+
+    @classmethod
+    def failed(cls, exc: Exception, config: Config, seed) -> "StitchReport":
+        """From the error that stopped the stitch (a :class:`~homog_cli.errors.StitchError` names
+        the unconnected images and every pair; another error, a canvas that cannot be made, has
+        neither)."""
+        return cls("failed", config, seed, error=str(exc), unconnected=list(getattr(exc, "unconnected", ())),
+                   pairs=list(getattr(exc, "pairs", ())))
+
+    def to_dict(self) -> dict:
+        d = self.result.to_dict(self.names) if self.result is not None else {
+            "error": self.error, "unconnected": list(self.unconnected), "pairs": list(self.pairs),
+            "schema_version": SCHEMA_VERSION, "version": code_version()}
+        d.update(status=self.status, config=self.config.to_dict(), seed=self.seed, output=self.output)
+        if self.images is not None:
+            d["images"] = self.images
+        return d
+
+
+def describe_best(best: dict | None) -> str:
+    """``best pair with B: suspect, 12 inliers: REASONS`` for an unconnected image's best pair
+    (:attr:`~homog_cli.errors.StitchError.unconnected`), or ``no pair tried``."""
+    if best is None:
+        return "no pair tried"
+    why = "; ".join(best.get("reasons") or []) or best.get("error") or ""
+    return f"best pair with {best['with']}: {best['verdict']}, {best['n_inliers']} inliers" + (f": {why}" if why else "")
+
+
 def _best_pair(k: int, edges: list, names: list) -> dict | None:
     """The pair of image ``k`` that came closest to verification: best verdict, then most inliers."""
     mine = [e for e in edges if k in (e["i"], e["j"])]
@@ -114,12 +179,7 @@ def _best_pair(k: int, edges: list, names: list) -> dict | None:
 
 
 def _describe(u: dict) -> str:
-    b = u["best"]
-    if b is None:
-        return f"{u['image']} (no pair tried)"
-    why = "; ".join(b.get("reasons") or []) or b.get("error") or ""
-    return f"{u['image']} (best pair with {b['with']}: {b['verdict']}, {b['n_inliers']} inliers" + \
-        (f": {why})" if why else ")")
+    return f"{u['image']} ({describe_best(u['best'])})"
 
 
 def _check_args(images, reference, workers) -> int:
@@ -146,6 +206,60 @@ def _as_arrays(images: list, names, cfg: Config):
         images = [load_image(im, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation).pixels
                   if p else im for im, p in zip(images, paths)]
     return list(images), list(names) if names else default
+
+
+class _PairGraph:
+    """The pairs of a mosaic verified so far: each pair's edge record, and for the verified ones
+    their H, inlier count (the spanning tree's weight) and inlier correspondences (the
+    adjustment's)."""
+
+    def __init__(self, n: int, reference: int | None):
+        self.n, self.reference = n, reference
+        self.H, self.weights, self.edges, self.corr = {}, {}, {}, {}
+
+    def record(self, pairs, results, how) -> None:
+        for (i, j), (edge, H, c) in zip(pairs, results):
+            edge["candidate"] = how if (i, j) not in self.edges else self.edges[(i, j)]["candidate"]
+            self.edges[(i, j)] = edge
+            if H is not None:
+                self.H[(i, j)], self.weights[(i, j)], self.corr[(i, j)] = H, edge["n_inliers"], c
+
+    def tree(self) -> tuple[int, dict]:
+        """``(reference, parent)``: the reference (given, else the image with the most verified
+        inliers) and the maximum spanning tree of verified inlier counts from it."""
+        ref = self.reference
+        if ref is None:
+            score = [sum(w for (i, j), w in self.weights.items() if k in (i, j)) for k in range(self.n)]
+            ref = int(np.argmax(score))
+        return ref, spanning_tree(self.n, self.weights, ref)
+
+
+def _unconnected(skipped, edges, names) -> StitchError:
+    """The error naming the images that connect to no other, each with its best pair."""
+    n = len(names)
+    named = [dict(e, a=names[e["i"]], b=names[e["j"]]) for e in edges]
+    unconnected = [{"image": names[k], "best": _best_pair(k, named, names)} for k in skipped]
+    tail = " (partial=True stitches the rest)" if len(skipped) < n else " (no two images connect)"
+    return StitchError("these images connect to no other: " + "; ".join(_describe(u) for u in unconnected) + tail,
+                       unconnected=unconnected, pairs=named, n_images=n, n_connected=n - len(skipped))
+
+
+def _adjust(T: dict, ref: int, corr: dict, sizes, edges: list, sc) -> tuple[dict, dict | None]:
+    """Every transform adjusted jointly over every verified pair when they contain a loop
+    (``stitch.adjust``): ``(transforms, what the adjustment did or None)``; the edges gain their
+    residuals and whether they were kept."""
+    verified = [p for p in sorted(corr) if p[0] in T and p[1] in T]
+    if not (sc.adjust and has_loop(set(T), verified)):
+        return T, None
+    adj = adjust_transforms(T, ref, {p: corr[p] for p in verified}, sizes, loss_scale=sc.adjust_loss_scale,
+                            max_residual=sc.adjust_max_residual, max_evaluations=sc.adjust_max_evaluations)
+    for e in edges:
+        p = (e["i"], e["j"])
+        if p in adj.residuals:
+            e["residual_px"] = round(adj.residuals[p], 4)
+        if p in adj.dropped:
+            e["adjusted"] = False
+    return adj.transforms, adj.to_dict()
 
 
 def register_views(images: list, config: Config | None = None, *, reference: int | None = None,
@@ -202,68 +316,36 @@ def register_views(images: list, config: Config | None = None, *, reference: int
     else:
         votes = image_votes(small, k=sc.vote_neighbours, ratio=sc.vote_ratio)
         candidates, why = candidate_pairs(votes, sc.max_partners, sc.min_votes), "votes"
-    H_pair, weights, edges, corr = {}, {}, {}, {}
-
-    def record(pairs, results, how):
-        for (i, j), (edge, H, c) in zip(pairs, results):
-            edge["candidate"] = how if (i, j) not in edges else edges[(i, j)]["candidate"]
-            edges[(i, j)] = edge
-            if H is not None:
-                H_pair[(i, j)], weights[(i, j)], corr[(i, j)] = H, edge["n_inliers"], c
-
-    def tree():
-        ref = reference
-        if ref is None:
-            score = [sum(w for (i, j), w in weights.items() if k in (i, j)) for k in range(n)]
-            ref = int(np.argmax(score))
-        return ref, spanning_tree(n, weights, ref)
-
+    g = _PairGraph(n, reference)
     state = MosaicState(images, feats, small, corners, cfg, rng, names)
     with Verifier(state, workers, scheduler) as verifier:
-        record(candidates, verifier.run(candidates, False, progress), why)
-        ref, parent = tree()
+        g.record(candidates, verifier.run(candidates, False, progress), why)
+        ref, parent = g.tree()
         # Loop closures: pairs the verified ones place over each other, not tried yet.
-        T = chain(parent, ref, H_pair)
+        T = chain(parent, ref, g.H)
         ov = footprint_overlap([T.get(k) for k in range(n)], sizes)
         more = [(i, j) for i in range(n) for j in range(i + 1, n)
-                if ov[i, j] >= sc.min_overlap and (i, j) not in edges]
+                if ov[i, j] >= sc.min_overlap and (i, j) not in g.edges]
         if more:
-            record(more, verifier.run(more, False, progress), "overlap")
-            ref, parent = tree()
+            g.record(more, verifier.run(more, False, progress), "overlap")
+            ref, parent = g.tree()
         if cfg.pipeline.escalate and len(parent) < n:
-            retry = [(i, j) for (i, j) in sorted(edges)
-                     if (i not in parent or j not in parent) and (i, j) not in H_pair]
-            record(retry, verifier.run(retry, True, progress), None)
-            ref, parent = tree()
-    edges = [edges[k] for k in sorted(edges)]
+            retry = [(i, j) for (i, j) in sorted(g.edges)
+                     if (i not in parent or j not in parent) and (i, j) not in g.H]
+            g.record(retry, verifier.run(retry, True, progress), None)
+            ref, parent = g.tree()
+    edges = [g.edges[k] for k in sorted(g.edges)]
     t1 = time.perf_counter()
     skipped = tuple(k for k in range(n) if k not in parent)
     if len(parent) < 2:  # the reference connects to nothing either: no two images make a mosaic
         skipped = tuple(range(n))
     if skipped and (not partial or len(skipped) == n):
-        named = [dict(e, a=names[e["i"]], b=names[e["j"]]) for e in edges]
-        unconnected = [{"image": names[k], "best": _best_pair(k, named, names)} for k in skipped]
-        tail = " (partial=True stitches the rest)" if len(skipped) < n else " (no two images connect)"
-        raise StitchError("these images connect to no other: " + "; ".join(_describe(u) for u in unconnected)
-                          + tail, unconnected=unconnected, pairs=named,
-                          n_images=n, n_connected=n - len(skipped))
-    T = chain(parent, ref, H_pair)
+        raise _unconnected(skipped, edges, names)
+    T = chain(parent, ref, g.H)
     in_tree = {(min(c, p), max(c, p)) for c, p in parent.items() if p is not None}
     for e in edges:
         e["in_tree"] = (e["i"], e["j"]) in in_tree
-    adjustment = None
-    verified = [p for p in sorted(corr) if p[0] in T and p[1] in T]
-    if sc.adjust and has_loop(set(T), verified):
-        adj = adjust_transforms(T, ref, {p: corr[p] for p in verified}, sizes, loss_scale=sc.adjust_loss_scale,
-                                max_residual=sc.adjust_max_residual, max_evaluations=sc.adjust_max_evaluations)
-        T = adj.transforms
-        adjustment = adj.to_dict()
-        for e in edges:
-            p = (e["i"], e["j"])
-            if p in adj.residuals:
-                e["residual_px"] = round(adj.residuals[p], 4)
-            if p in adj.dropped:
-                e["adjusted"] = False
+    T, adjustment = _adjust(T, ref, g.corr, sizes, edges, sc)
     t2 = time.perf_counter()
     return Registration(transforms=T, reference=ref, skipped=skipped, edges=tuple(edges), adjustment=adjustment,
                         timings={"features": (t_detect - t0) * 1e3, "pairs": (t1 - t_detect) * 1e3,

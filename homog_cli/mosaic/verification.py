@@ -122,8 +122,7 @@ def _dask_verify(state, i, j, escalate):
 
 
 #: Threads that verify pairs in the stitching process itself (no ``workers``): OpenCV's tracking
-#: and detection release the GIL and leave a core idle between their parallel sections (boat's 15
-#: pairs: 807 ms on one thread, 767 ms on two, median of 10 runs).
+#: and detection release the GIL and leave a core idle between their parallel sections.
 LOCAL_THREADS = 2
 
 

@@ -24,7 +24,8 @@ from ..errors import EstimationError
 from ..features import (MIN_FEATURE_SIDE, Corners, Keypoints, Matches, corner_candidates, descriptor_distance, detect,
                         guided_match, match, to_grey, track)
 from ..quality import Quality, Verdict, triage
-from ..robust import RobustResult, find_homography, reweight
+from ..refine import reweight
+from ..robust import RobustResult, find_homography
 
 __all__ = ["PairImages", "Attempt", "Floor", "fit", "features_attempt", "guided_attempt", "track_attempt", "match_pair",
            "working_config", "tracking_corners"]

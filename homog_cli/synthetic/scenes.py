@@ -24,9 +24,8 @@ import numpy as np
 
 from .. import SCHEMA_VERSION, __version__
 from ..errors import InvalidInputError
-from ..geometry import apply_homography, homography_from_plane
-from .render import (TEXTURES, _degrade, _draw, _intrinsics, _look_at, _paste_occluders, _plane_to_image,
-                     load_texture, plane_texture, render_view)
+from .cameras import _add_panel, _draw_rig
+from .render import TEXTURES, _degrade, _draw, _paste_occluders, load_texture, plane_texture, render_view
 from .violations import (MAX_RELIEF_SLOPE, Lens, Relief, TrueMapping, View, Violations, check_relief,
                          render_surface)
 
@@ -65,13 +64,23 @@ class ScenePreset:
     """Ranges from which one scene's geometry and nuisances are drawn.
 
     Angles in degrees; ``scale`` is the ratio of camera b's distance to camera a's (log-uniform),
-    so ``(0.5, 2.0)`` means up to a 2x zoom either way.
+    so ``(0.5, 2.0)`` means up to a 2x zoom either way. Camera b's tilt is drawn in ``[min_tilt,
+    max_tilt]``, its focal length in ``focal_b`` times the width (a telephoto sees the plane at a
+    grazing angle without its horizon in view); camera a stands ``distance_a`` focal lengths from
+    the plane (1: a texture pixel is about a pixel; farther, so that a zoomed-in b still sees
+    detail, on a texture of ``texture_tiles`` x ``texture_tiles`` pictures). The views overlap by at
+    least ``min_overlap`` of view b.
     """
 
     name: str
     max_tilt: float
     max_roll: float
     scale: tuple[float, float]
+    min_tilt: float = 0.0
+    focal_b: tuple[float, float] = (1.0, 1.4)
+    distance_a: tuple[float, float] = (0.9, 1.1)
+    texture_tiles: int = 3
+    min_overlap: float = 0.35
     gain: tuple[float, float] = (1.0, 1.0)
     gamma: tuple[float, float] = (1.0, 1.0)
     noise_sigma: tuple[float, float] = (0.0, 0.0)
@@ -163,10 +172,21 @@ PRESETS: dict[str, ScenePreset] = {
         ScenePreset("photo", max_tilt=30, max_roll=30, scale=(0.75, 1.35), gain=(0.85, 1.15), gamma=(0.9, 1.1),
                     noise_sigma=(0.5, 2.0), blur_sigma=(0.0, 0.6), jpeg_quality=(80, 95), occluders=(0, 1),
                     violations=PHOTO_VIOLATIONS),
+        # Extreme views, the kind MODS and ASIFT were made for: a grazing view (tilt 60-80 degrees,
+        # seen through a telephoto), a 4-6x zoom, and both at once (tilt 45-65, 2.5-4x).
+        ScenePreset("oblique", min_tilt=60, max_tilt=80, max_roll=30, scale=(0.8, 1.25), focal_b=(2.0, 3.2),
+                    min_overlap=0.12, gain=(0.8, 1.2), noise_sigma=(0.0, 2.0), blur_sigma=(0.0, 0.5)),
+        ScenePreset("zoom", max_tilt=20, max_roll=180, scale=(1 / 6, 1 / 4), distance_a=(3.5, 4.5), texture_tiles=5,
+                    gain=(0.8, 1.2), noise_sigma=(0.0, 2.0), blur_sigma=(0.0, 0.5)),
+        ScenePreset("wide", min_tilt=45, max_tilt=65, max_roll=90, scale=(1 / 4, 1 / 2.5), focal_b=(1.4, 2.2),
+                    distance_a=(2.5, 3.5), texture_tiles=5, min_overlap=0.2, gain=(0.8, 1.2), noise_sigma=(0.0, 2.0),
+                    blur_sigma=(0.0, 0.5)),
     )
 }
 #: The presets ``--preset all`` cycles through (the committed suite's): the model holds exactly.
 CLASSIC = ("easy", "medium", "hard", "extreme")
+#: The extreme views (``--preset views`` cycles through them).
+EXTREME_VIEWS = ("oblique", "zoom", "wide")
 
 
 def scene_seed(seed: int, index: int) -> np.random.Generator:
@@ -262,25 +282,6 @@ class SyntheticScene:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n"
 
 
-def _overlap(H: np.ndarray, width: int, height: int) -> float:
-    """Fraction of a grid of image-b pixels whose preimage under H (a -> b) lies inside a."""
-    gx, gy = np.meshgrid(np.linspace(0, width - 1, 24), np.linspace(0, height - 1, 18))
-    pb = np.stack([gx.ravel(), gy.ravel()], axis=1)
-    pa = apply_homography(np.linalg.inv(H), pb)
-    inside = (pa[:, 0] >= 0) & (pa[:, 0] <= width - 1) & (pa[:, 1] >= 0) & (pa[:, 1] <= height - 1)
-    return float(inside.mean())
-
-
-def _in_front(H_tv: np.ndarray, width: int, height: int) -> bool:
-    """True when every view pixel sees the plane in front of the camera (no horizon in view)."""
-    H_vt = np.linalg.inv(H_tv)
-    gx, gy = np.meshgrid(np.linspace(-0.5, width - 0.5, 16), np.linspace(-0.5, height - 0.5, 12))
-    p = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)], axis=1) @ H_vt.T
-    # Plane coordinates of a visible point have a consistent sign of w (the homography from the
-    # plane is K [r1 r2 t] up to the sign that normalisation picked); mixed signs mean a horizon.
-    return bool((np.sign(p[:, 2]) == np.sign(p[0, 2])).all() and np.abs(p[:, 2]).min() > 1e-9)
-
-
 def render_scene(preset: str | ScenePreset = "easy", *, rng=0, width: int = 640, height: int = 480,
                  texture: str | None = None, nuisances: Nuisances | None = None, index: int = 0,
                  seed: int | None = None, grey: bool = False,
@@ -333,42 +334,10 @@ def render_scene(preset: str | ScenePreset = "easy", *, rng=0, width: int = 640,
     if seed is None:
         seed = rng if isinstance(rng, (int, np.integer)) else 0
     tex_name = texture if texture is not None else TEXTURES[int(gen.integers(len(TEXTURES)))]
-    tex = plane_texture(tex_name, gen)
+    tex = plane_texture(tex_name, gen, tiles=preset.texture_tiles)
 
-    f_a = width * gen.uniform(1.0, 1.4)
-    f_b = width * gen.uniform(1.0, 1.4)
-    K_a, K_b = _intrinsics(f_a, width, height), _intrinsics(f_b, width, height)
-    target = np.array([tex.shape[1] / 2, tex.shape[0] / 2, 0.0])
-    ex, ey, ez = np.eye(3)
-    for _attempt in range(100):
-        # Camera a: nearly frontal at the distance where one texture pixel is about one pixel.
-        dist_a = f_a * gen.uniform(0.9, 1.1)
-        tilt_a = math.radians(gen.uniform(0, preset.max_tilt / 4))
-        az_a = gen.uniform(0, 2 * math.pi)
-        C_a = target + dist_a * np.array([math.sin(tilt_a) * math.cos(az_a), math.sin(tilt_a) * math.sin(az_a),
-                                          -math.cos(tilt_a)])
-        R_aw, t_aw = _look_at(C_a, target, math.radians(gen.uniform(-5, 5)))
-        # Camera b: orbit the (slightly shifted) target with the preset's tilt, roll and scale.
-        shift = np.array([gen.uniform(-0.1, 0.1) * width, gen.uniform(-0.1, 0.1) * height, 0.0])
-        tilt_b = math.radians(gen.uniform(0, preset.max_tilt))
-        az_b = gen.uniform(0, 2 * math.pi)
-        lo, hi = np.log(preset.scale)
-        dist_b = dist_a * (f_b / f_a) * math.exp(gen.uniform(lo, hi))
-        C_b = target + shift + dist_b * np.array([math.sin(tilt_b) * math.cos(az_b),
-                                                  math.sin(tilt_b) * math.sin(az_b), -math.cos(tilt_b)])
-        roll_b = math.radians(gen.uniform(-preset.max_roll, preset.max_roll))
-        R_bw, t_bw = _look_at(C_b, target + shift, roll_b)
-        H_ta = _plane_to_image(K_a, R_aw, t_aw, np.zeros(3), ex, ey)
-        H_tb = _plane_to_image(K_b, R_bw, t_bw, np.zeros(3), ex, ey)
-        R_ba = R_bw @ R_aw.T
-        t_ba = t_bw - R_ba @ t_aw
-        n_a = R_aw @ ez
-        d_a = float(-n_a @ t_aw)
-        H = homography_from_plane(K_a, K_b, R_ba, t_ba, n_a, d_a)
-        if _in_front(H_ta, width, height) and _in_front(H_tb, width, height) and _overlap(H, width, height) >= 0.35:
-            break
-    else:  # pragma: no cover - the presets leave ample room
-        raise InvalidInputError(f"preset {preset.name!r}: could not draw a pair of cameras that overlap")
+    rig = _draw_rig(gen, preset, width, height, tex.shape)
+    K_a, K_b, R_aw, t_aw, R_bw, t_bw = rig.K_a, rig.K_b, rig.R_aw, rig.t_aw, rig.R_bw, rig.t_bw
 
     if nuisances is None:
         nuisances = Nuisances(
@@ -395,40 +364,14 @@ def render_scene(preset: str | ScenePreset = "easy", *, rng=0, width: int = 640,
         view_a = render_surface(tex, cam_a, violations.relief, width, height)
         view_b = render_surface(tex, cam_b, violations.relief, width, height)
     else:
-        view_a = render_view(tex, H_ta, width, height)
-        view_b = render_view(tex, H_tb, width, height)
+        view_a = render_view(tex, rig.H_ta, width, height)
+        view_b = render_view(tex, rig.H_tb, width, height)
 
     second = None
     if nuisances.second_plane:
-        # A standing panel whose foot lies on the main plane near the target, leaning towards
-        # the cameras (negative world Z), with a texture of its own.
-        tex2 = load_texture(TEXTURES[int(gen.integers(len(TEXTURES)))])
-        for _attempt in range(20):
-            yaw = gen.uniform(0, 2 * math.pi)
-            u2 = np.array([math.cos(yaw), math.sin(yaw), 0.0])
-            lean = math.radians(gen.uniform(20, 50))
-            v2 = math.cos(lean) * -ez + math.sin(lean) * np.cross(ez, u2)
-            panel_w, panel_h = width * gen.uniform(0.25, 0.4), height * gen.uniform(0.25, 0.4)
-            o2 = target + np.array([gen.uniform(-0.25, 0.25) * width, gen.uniform(-0.25, 0.25) * height, 0.0])
-            o2 = o2 - panel_w / 2 * u2
-            corners = [o2 + a * panel_w * u2 + b * panel_h * v2 for a in (0, 1) for b in (0, 1)]
-            # With all four corners in front of both cameras no ray meets the panel behind one.
-            if all((R @ c + t)[2] > 0 for R, t in ((R_aw, t_aw), (R_bw, t_bw)) for c in corners):
-                break
-        else:
+        second = _add_panel(gen, rig, view_a, view_b, width, height)
+        if second is None:
             nuisances = replace(nuisances, second_plane=False)
-    if nuisances.second_plane:
-        H2a = _plane_to_image(K_a, R_aw, t_aw, o2, u2, v2)
-        H2b = _plane_to_image(K_b, R_bw, t_bw, o2, u2, v2)
-        n2_a = R_aw @ np.cross(u2, v2)
-        d2_a = float(-n2_a @ (R_aw @ o2 + t_aw))
-        mask_tex = np.zeros(tex2.shape[:2], np.float32)
-        mask_tex[: int(panel_h), : int(panel_w)] = 255.0
-        for view, H2v in ((view_a, H2a), (view_b, H2b)):
-            m = render_view(mask_tex, H2v, width, height, border="zero") / 255.0
-            p = render_view(tex2, H2v, width, height)
-            view[:] = view * (1 - m[..., None]) + p * m[..., None]
-        second = {"H": homography_from_plane(K_a, K_b, R_ba, t_ba, n2_a, d2_a), "n_a": n2_a, "d_a": d2_a}
 
     if nuisances.occluders:
         patch_tex = load_texture(TEXTURES[int(gen.integers(len(TEXTURES)))])
@@ -442,8 +385,8 @@ def render_scene(preset: str | ScenePreset = "easy", *, rng=0, width: int = 640,
     if grey:
         image_a = cv2.cvtColor(image_a, cv2.COLOR_BGR2GRAY)
         image_b = cv2.cvtColor(image_b, cv2.COLOR_BGR2GRAY)
-    return SyntheticScene(image_a=image_a, image_b=image_b, H=H, K_a=K_a, K_b=K_b, R_ba=R_ba, t_ba=t_ba,
-                          n_a=n_a, d_a=d_a, nuisances=nuisances, preset=preset.name, texture=tex_name,
+    return SyntheticScene(image_a=image_a, image_b=image_b, H=rig.H, K_a=K_a, K_b=K_b, R_ba=rig.R_ba, t_ba=rig.t_ba,
+                          n_a=rig.n_a, d_a=rig.d_a, nuisances=nuisances, preset=preset.name, texture=tex_name,
                           seed=int(seed), index=int(index), second_plane=second, views=(cam_a, cam_b),
                           violations=violations)
 
@@ -459,19 +402,22 @@ def _draw_violations(gen: np.random.Generator, ranges: ViolationRanges) -> Viola
 
 def parse_presets(spec: str) -> list[str]:
     """``"easy,hard"`` -> ``["easy", "hard"]``; ``"all"`` -> the four classic presets (:data:`CLASSIC`,
-    the model holds exactly), easiest first; ``photo`` is named on its own.
+    the model holds exactly), easiest first; ``"views"`` -> the extreme views
+    (:data:`EXTREME_VIEWS`); ``photo`` is named on its own.
 
     Raises
     ------
     InvalidInputError
         For an empty list or an unknown name.
     """
-    names = list(CLASSIC) if spec.strip() == "all" else [s.strip() for s in spec.split(",") if s.strip()]
+    groups = {"all": CLASSIC, "views": EXTREME_VIEWS}
+    names = list(groups[spec.strip()]) if spec.strip() in groups else [s.strip() for s in spec.split(",") if s.strip()]
     if not names:
         raise InvalidInputError(f"preset: expected a name or a comma-separated list, got {spec!r}")
     unknown = [n for n in names if n not in PRESETS]
     if unknown:
-        raise InvalidInputError(f"unknown preset {unknown[0]!r}; expected one of {', '.join(PRESETS)} or 'all'")
+        raise InvalidInputError(f"unknown preset {unknown[0]!r}; expected one of {', '.join(PRESETS)}, 'all' or "
+                                "'views'")
     return names
 
 

@@ -1,74 +1,17 @@
-"""Every default of homog, declared once, in frozen dataclasses; TOML presets load over them.
-
-A preset file has one table per section (``[robust]``, ``[features]``, ``[matching]``,
-``[quality]``, ``[pipeline]``, ``[stitch]``); a flag given on the command line wins over the
-file, which wins over these defaults. Unknown sections or keys are an error naming the valid
-ones, and every value is type- and range-checked (a boolean must be ``true`` or ``false``, not a
-string). The presets that ship with homog (``default``, ``fast``, ``accurate``) are package data,
-found by name (:data:`PRESETS`, read by :func:`homog_cli.io.read_config`).
-"""
+"""The config's sections, one frozen dataclass each, every default declared once (the knobs users
+turn: a module constant elsewhere is an internal, with its reason beside it)."""
 
 from __future__ import annotations
 
-import dataclasses
-import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
 
-from .errors import InvalidInputError
+from ..errors import InvalidInputError
+from .checks import check_bool as _bool, check_choice as _choice, check_int as _int, check_number as _num
+from .choices import BLENDERS, DETECTORS, MATCHERS, MAX_ITERS, METHODS, SCORES
 
-__all__ = ["RobustConfig", "FeatureConfig", "MatchConfig", "QualityConfig", "PipelineConfig", "StitchConfig",
-           "Config", "load_config", "config_from_dict", "METHODS", "SCORES", "DETECTORS", "MATCHERS", "BLENDERS",
-           "INTERPOLATIONS", "OVERLAY_MODES", "PRESETS", "MAX_ITERS"]
-
-#: Estimators behind ``find_homography(method=...)``: ours and OpenCV's, like for like.
-METHODS = ("homog", "opencv-ransac", "opencv-lmeds", "opencv-rho", "opencv-magsac", "opencv-accurate",
-           "opencv-prosac", "opencv-default", "opencv-fast")
-SCORES = ("msac", "magsac")
-DETECTORS = ("sift", "rootsift", "orb", "akaze", "brisk", "asift")
-MATCHERS = ("auto", "bf", "flann")
-#: Blenders of :func:`homog_cli.compose.compose_mosaic`.
-BLENDERS = ("feather", "multiband", "none")
-#: Interpolations of :func:`homog_cli.compose.warp_image`.
-INTERPOLATIONS = ("nearest", "linear", "cubic", "lanczos", "area")
-#: Modes of :func:`homog_cli.compose.overlay`.
-OVERLAY_MODES = ("checkerboard", "blend")
-#: The presets that ship as package data, by name (``--config fast``).
-PRESETS = ("default", "fast", "accurate")
-#: Most hypotheses ``max_iters`` may ask for: at 1-10 us a hypothesis, 10^8 is already minutes.
-MAX_ITERS = 10**8
+__all__ = ["RobustConfig", "FeatureConfig", "MatchConfig", "QualityConfig", "PipelineConfig", "StitchConfig"]
 
 
-# ----------------------------------------------------------------------------- value checks
-def _int(obj, name: str, lo: int | None = None, hi: int | None = None) -> None:
-    v = getattr(obj, name)
-    if isinstance(v, bool) or not isinstance(v, int) or (lo is not None and v < lo) or (hi is not None and v > hi):
-        rng = f" from {lo} to {hi}" if lo is not None and hi is not None else (f" >= {lo}" if lo is not None else "")
-        raise InvalidInputError(f"{name}: expected an integer{rng}, got {v!r}")
-
-
-def _num(obj, name: str, lo: float, hi: float, *, lo_open: bool = False, hi_open: bool = False) -> None:
-    v = getattr(obj, name)
-    ok = (not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
-          and (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi))
-    if not ok:
-        interval = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
-        raise InvalidInputError(f"{name}: expected a number in {interval}, got {v!r}")
-
-
-def _bool(obj, *names: str) -> None:
-    for name in names:
-        v = getattr(obj, name)
-        if not isinstance(v, bool):
-            raise InvalidInputError(f"{name}: expected true or false, got {v!r}")
-
-
-def _choice(obj, name: str, choices: tuple) -> None:
-    v = getattr(obj, name)
-    if v not in choices:
-        raise InvalidInputError(f"{name}: expected one of {', '.join(choices)}, got {v!r}")
-
-
-# ----------------------------------------------------------------------------- sections
 @dataclass(frozen=True)
 class RobustConfig:
     """Options of the robust estimator (see :func:`homog_cli.robust.find_homography`).
@@ -87,9 +30,8 @@ class RobustConfig:
     min_iters : int
         Lower bound (guards against a lucky early sample with an optimistic inlier ratio).
     score : {"msac", "magsac"}
-        Hypothesis score: the truncated quadratic (MSAC) or MAGSAC++'s marginalised loss. MSAC is the
-        default because ``benchmarks/bench_estimator.py`` measured the same median error and success
-        rate for both over its 54 cells (0.541 px, 94% under 3 px) with MSAC 17% faster.
+        Hypothesis score: the truncated quadratic (MSAC) or MAGSAC++'s marginalised loss; MSAC, as
+        accurate and faster, is the default (docs/decisions/001-msac-default.md).
     score_radius : float
         Radius up to which residuals contribute to the score, in thresholds (1 to 10). MAGSAC++'s
         maximum residual ``K sigma_max``; 2.5 gives OpenCV's 7.5 px at the default 3 px threshold.
@@ -157,8 +99,8 @@ class FeatureConfig:
         Registration resolution: detect and match on a copy scaled down to at most this many
         megapixels (0 = full size), as cv2.Stitcher's ``registrationResol``; keypoints are mapped
         back to full resolution, the feature stage's thresholds are scaled to match, and tracking
-        at full resolution restores the precision. The default is chosen by
-        ``benchmarks/bench_end_to_end.py`` (README): it leaves the usual 0.3-2 MP images alone.
+        at full resolution restores the precision. The default leaves the usual 0.3-2 MP images
+        alone (docs/benchmarks.md, end to end).
     max_size : int
         Downscale for detection so that the long side is at most this many px (0 = no limit);
         keypoints are mapped back to full resolution.
@@ -323,24 +265,23 @@ class PipelineConfig:
     track_threshold : float
         Inlier threshold of the refit to the tracks, px in image b (tracks are sub-pixel), at the
         registration size: divided by the square root of the registration scale for larger images
-        (see the README's phone-sized photos).
+        (docs/decisions/002-tracking-at-full-resolution.md).
     track_reweight : bool
         After the refit, reweight it over every track within the feature fit's threshold of it
-        (Tukey's biweight, :func:`homog_cli.robust.reweight`): a consensus at the tight threshold
+        (Tukey's biweight, :func:`homog_cli.refine.reweight`): a consensus at the tight threshold
         is one part of a scene that is planar only to a few tenths of a pixel, and which part
-        wins depends on the seed (boat 1-2 at 27 MP: 4.0-9.2 px over five seeds, reweighted
-        1.7-2.2 px).
+        wins depends on the seed (docs/decisions/005-reweighting.md).
     track_reweight_steps : int
-        Reweighting steps (each a weighted Levenberg-Marquardt fit); on the tracks of the large
-        real copies the corner error changes by under 0.01 px after the third.
+        Reweighting steps (each a weighted Levenberg-Marquardt fit); the corner error settles
+        after the third.
     track_verify_tracks, track_verify_fraction : int, float
         Tracks may raise the verdict of the fit they started at only when at least this many of
         them, and this fraction, agree: under a wrong H, Lucas-Kanade loses most tracks and the
-        rest scatter (7-39 tracks, 24-67% consistent, on unrelated views).
+        rest scatter (docs/decisions/003-refinements-and-evidence.md).
     track_contradiction : float
         A verified tracked refit whose corners lie more than this many of the feature fit's
-        sigmas from it replaces it whatever their uncertainties (graf 1-3 at 12 MP registered at
-        3 MP: the feature fit 20.4 px off the truth, the tracks 3.8 px, 13.1 sigmas apart).
+        sigmas from it replaces it whatever their uncertainties: the uncertainty measures noise,
+        not bias (docs/decisions/003-refinements-and-evidence.md).
     """
 
     escalate: bool = True
@@ -419,8 +360,7 @@ class StitchConfig:
     adjust_loss_scale : float or "auto"
         px: the soft-L1 loss of the adjustment is quadratic below it and linear above; ``"auto"``:
         half the correspondences' robust noise scale, nearly an L1 cost (see
-        :func:`homog_cli.mosaic.adjust_transforms`; on 10x10 grids it took the worst view from
-        1.2 px to 0.43 px over seeds 0-11).
+        :func:`homog_cli.mosaic.adjust_transforms`; docs/decisions/008-adjustment-loss.md).
     adjust_max_residual : float
         px: a pair whose median residual stays above this after the adjustment disagrees with the
         others and is left out (unless it is an image's only link).
@@ -472,83 +412,3 @@ class StitchConfig:
         _num(self, "adjust_max_residual", 0.0, 1e6, lo_open=True)
         _int(self, "adjust_max_evaluations", 1, 10**6)
         _choice(self, "blend", BLENDERS)
-
-
-@dataclass(frozen=True)
-class Config:
-    """The whole resolved configuration; one attribute per section of a TOML preset."""
-
-    robust: RobustConfig = field(default_factory=RobustConfig)
-    features: FeatureConfig = field(default_factory=FeatureConfig)
-    matching: MatchConfig = field(default_factory=MatchConfig)
-    quality: QualityConfig = field(default_factory=QualityConfig)
-    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
-    stitch: StitchConfig = field(default_factory=StitchConfig)
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-
-#: Keys that moved between sections: ``(section, old key) -> (section, new key)``, so that an old
-#: preset is refused with a message naming the new place.
-MOVED = {("pipeline", f"stitch_{k}"): ("stitch", k) for k in (
-    "detect_scale", "prescreen_features", "prescreen_matches", "prescreen_inliers", "max_partners", "min_overlap",
-    "adjust", "adjust_points")}
-
-
-def _section_from_dict(cls, values: dict, where: str, section: str):
-    valid = {f.name for f in fields(cls)}
-    unknown = sorted(set(values) - valid)
-    for key in unknown:
-        if (section, key) in MOVED:
-            new_section, new_key = MOVED[(section, key)]
-            raise InvalidInputError(f"{where}: [{section}] {key} moved to [{new_section}] {new_key}")
-    if unknown:
-        raise InvalidInputError(f"{where}: unknown key {unknown[0]!r}; valid keys: {', '.join(sorted(valid))}")
-    try:
-        return cls(**values)
-    except TypeError as exc:
-        raise InvalidInputError(f"{where}: {exc}") from exc
-    except InvalidInputError as exc:
-        raise InvalidInputError(f"{where}: [{section}] {exc}") from exc
-
-
-def config_from_dict(data: dict, base: Config | None = None, where: str = "config") -> Config:
-    """Merge a nested dict (as parsed from TOML) over ``base`` (default: the built-in defaults).
-
-    Raises
-    ------
-    InvalidInputError
-        An unknown section or key (a moved key names its new place), or a value of the wrong
-        type or out of range, naming the section and key.
-    """
-    base = base or Config()
-    sections = {f.name: f for f in fields(Config)}
-    unknown = sorted(set(data) - set(sections))
-    if unknown:
-        raise InvalidInputError(f"{where}: unknown section {unknown[0]!r}; valid sections: {', '.join(sections)}")
-    updates = {}
-    for name, value in data.items():
-        if not isinstance(value, dict):
-            raise InvalidInputError(f"{where}: [{name}] must be a table of keys")
-        current = dataclasses.asdict(getattr(base, name))
-        current.update(value)
-        updates[name] = _section_from_dict(type(getattr(base, name)), current, where, name)
-    return dataclasses.replace(base, **updates)
-
-
-def load_config(text: str, where: str = "config") -> Config:
-    """Parse TOML text (with :mod:`tomllib`) into a :class:`Config` over the defaults.
-
-    Raises
-    ------
-    InvalidInputError
-        Text that is not TOML, or any error of :func:`config_from_dict`.
-    """
-    import tomllib
-
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise InvalidInputError(f"{where}: not valid TOML ({exc})") from exc
-    return config_from_dict(data, where=where)
