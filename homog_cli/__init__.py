@@ -11,7 +11,7 @@ __version__ = "0.2.0"
 
 #: Version of the JSON and NDJSON that homog writes (``schema_version`` in each), whose JSON
 #: Schemas ship in ``homog_cli/schemas/``; raised when a key changes meaning or goes away.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 #: Log level of the lines a user sees by default (between INFO and WARNING): an escalation and its
 #: cost, periodic progress when stderr is not a terminal. ``-q`` hides them, ``-v`` adds INFO.

@@ -89,7 +89,7 @@ def _why_stale(rec: dict, prov: dict) -> str:
 def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, save_overlays: bool = False,
              key: str | None = None, prov: dict | None = None) -> dict:
     """Align one manifest row; never raises for a bad pair: the record says ``status: failed``."""
-    from .io import georeferenced_info, load_image, make_dir, write_image
+    from .io import georeferenced_info, load_image, own_dir, write_image
     from .pipeline import align_pair
 
     t0 = time.perf_counter()
@@ -99,6 +99,11 @@ def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, s
         os._exit(70)
     rec = {"id": row["id"], "a": str(row["a"]), "b": str(row["b"]), "key": key, "seed": seed,
            "schema_version": SCHEMA_VERSION, "H": None, **(prov or {})}
+    gone = missing_images(row)
+    if gone:  # batch --skip-missing: recorded, not run; restoring the file changes the key
+        rec.update(status="failed", error=f"{gone[0]}: no such file (restore it; --resume reruns the pair)",
+                   missing=True, seconds=0.0)
+        return rec
     try:
         pc = config.pipeline
         la = load_image(row["a"], pc.max_pixels, ignore_orientation=pc.ignore_orientation)
@@ -131,7 +136,7 @@ def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, s
         if save_overlays and out_dir is not None and d["verdict"] != "failed" and b is not None:
             from .compose import overlay
 
-            folder = make_dir(Path(out_dir) / "overlays")
+            folder = own_dir(Path(out_dir) / "overlays", "overlays")
             write_image(folder / f"{sanitise_id(row['id'])}.png", overlay(a, b, pair.H))
     except HomogError as exc:
         ev = getattr(exc, "overlap", None)
@@ -192,20 +197,53 @@ class BatchSummary:
     retryable_ids: list = field(default_factory=list)
 
 
-def failure_reason(error: str | None) -> str:
-    """The kind of a failure, for grouping: its message without the file it names, its numbers
-    and its details (``"no overlap found between a and b"``, ``"only N inliers"``)."""
+def _headline(error: str | None) -> str:
+    """A failure's message without the file it names and its details (after `` (`` or ``; ``)."""
     text = (error or "no error recorded").strip()
     if text.startswith("estimation failed: "):
         text = text[len("estimation failed: "):]
     text = re.sub(r"^\S*[/\\.]\S*: ", "", text)  # a leading path: 'x/a.png: corrupt JPEG data'
-    text = re.split(r" \(|; ", text, maxsplit=1)[0]
-    text = re.sub(r"\d+(\.\d+)?", "N", text)
-    return text[:100]
+    return re.split(r" \(|; ", text, maxsplit=1)[0][:100]
 
 
-def check_inputs(rows: list[dict]) -> None:
+_NUMBER = re.compile(r"\d+(?:\.\d+)?")
+
+
+def failure_reason(error: str | None) -> str:
+    """The kind of a failure, for grouping: its headline with its numbers as N (``"no overlap
+    found between a and b"``, ``"only N inliers"``)."""
+    return _NUMBER.sub("N", _headline(error))
+
+
+def failure_label(errors: list) -> str:
+    """What a group of failures of one kind is called: their headline when they share it, else
+    the headline with each number as the range the group holds (``only 5-9 inliers``)."""
+    heads = [_headline(e) for e in errors]
+    if len(set(heads)) == 1:
+        return heads[0]
+    numbers = [[float(x) for x in _NUMBER.findall(h)] for h in heads]
+    if len({len(n) for n in numbers}) != 1 or len({_NUMBER.sub("N", h) for h in heads}) != 1:
+        return failure_reason(errors[0])
+    it = iter(zip(*numbers))
+
+    def span(_):
+        lo_hi = next(it)
+        lo, hi = min(lo_hi), max(lo_hi)
+        return f"{lo:g}" if lo == hi else f"{lo:g}-{hi:g}"
+
+    return _NUMBER.sub(span, heads[0])
+
+
+def missing_images(row: dict) -> list[str]:
+    """The image paths of a manifest row that are not files."""
+    return [str(row[k]) for k in ("a", "b") if not os.path.isfile(row[k])]
+
+
+def check_inputs(rows: list[dict], skip_missing: bool = False) -> None:
     """Before anything runs: every image of the manifest is a file.
+
+    With ``skip_missing`` a missing image is not an error: the pair is recorded as failed
+    (:func:`run_pair`) and the rest run; a warning counts them.
 
     Raises
     ------
@@ -214,15 +252,23 @@ def check_inputs(rows: list[dict]) -> None:
         manifest's folder, and a retry cannot make a missing file appear.
     """
     missing = [f"{row['id']}: {row[k]}" for row in rows for k in ("a", "b") if not os.path.isfile(row[k])]
-    if missing:
+    if missing and skip_missing:
+        import logging
+
+        n = sum(bool(missing_images(row)) for row in rows)
+        logging.getLogger("homog").warning("%d pair(s) have a missing image and are recorded as failed "
+                                           "(--skip-missing): %s", n, "; ".join(missing[:5]))
+    elif missing:
         shown = "; ".join(missing[:10]) + (f" and {len(missing) - 10} more" if len(missing) > 10 else "")
         raise InvalidInputError(f"manifest: {len(missing)} image path(s) are not files: {shown} (paths in a "
-                                "manifest are relative to the manifest's folder)")
+                                "manifest are relative to the manifest's folder; batch --skip-missing records those pairs as failed "
+                                "and runs the rest)")
 
 
 def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, workers: int = 1, resume: bool = False,
               retry_failed: bool = False, overwrite: bool = False, save_overlays: bool = False,
-              scheduler: str | None = None, progress=None, isolate: bool = True) -> BatchSummary:
+              scheduler: str | None = None, progress=None, isolate: bool = True,
+              skip_missing: bool = False) -> BatchSummary:
     """Run every manifest row and append its record to ``out_dir/results.ndjson``.
 
     Parameters
@@ -249,6 +295,9 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
         JSON file: run the same work there (needs ``pip install 'homog[dask]'``).
     progress : callable, optional
         Called with each record as it is written.
+    skip_missing : bool
+        Record a pair whose image is not a file as failed (``missing: true``) and run the rest,
+        instead of refusing the manifest.
 
     Raises
     ------
@@ -261,7 +310,9 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
 
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise InvalidInputError(f"workers: expected a positive integer, got {workers!r}")
-    check_inputs(rows)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InvalidInputError(f"seed: expected an integer >= 0, got {seed!r}")
+    check_inputs(rows, skip_missing)
     # A scheduler is reached (or refused) before anything is written.
     client = dask_client(scheduler) if scheduler else None
     try:
@@ -273,6 +324,21 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
     finally:
         if client is not None:
             client.close()
+
+
+def _stored(rec: dict, out: Path) -> dict:
+    """A record as the results file holds it: its image paths relative to OUTDIR, so that they
+    resolve from there (:func:`homog_cli.io.load_results` resolves them back), wherever a reader
+    runs from; absolute where no relative path leads there (another drive)."""
+    d = dict(rec)
+    base = os.path.abspath(out)
+    for k in ("a", "b"):
+        if isinstance(d.get(k), str):
+            try:
+                d[k] = Path(os.path.relpath(os.path.abspath(d[k]), base)).as_posix()
+            except ValueError:
+                d[k] = os.path.abspath(d[k])
+    return d
 
 
 def _kept_records(rows, results, keys, provs, *, resume, retry_failed, overwrite) -> list:
@@ -339,7 +405,8 @@ class _Ledger:
         groups = {}
         for i in summary.failed_ids:
             groups.setdefault(failure_reason(errors.get(i, (None, False))[0]), []).append(i)
-        summary.failure_groups = dict(sorted(groups.items(), key=lambda kv: (-len(kv[1]), kv[0])))
+        labelled = {failure_label([errors.get(i, (None, False))[0] for i in ids]): ids for ids in groups.values()}
+        summary.failure_groups = dict(sorted(labelled.items(), key=lambda kv: (-len(kv[1]), kv[0])))
         summary.retryable_ids = [i for i in summary.failed_ids if errors.get(i, (None, False))[1]]
         return summary
 
@@ -357,7 +424,7 @@ def _start(out, results, keep, ledger: _Ledger, *, resume, config, seed, workers
         for rec in keep:
             if rec["id"] not in ledger.status:
                 ledger.add(rec)
-                lines.append(json.dumps(rec, sort_keys=True))
+                lines.append(json.dumps(_stored(rec, out), sort_keys=True))
         atomic_write_text(results, "".join(line + "\n" for line in lines))
     else:
         remove_file(results)
@@ -374,18 +441,26 @@ def _run_with(rows, config, out, *, seed, workers, resume, retry_failed, overwri
     provs = {r["id"]: provenance(r, config, seed) for r in rows}
     keys = {r["id"]: pair_key(r, config, seed, provs[r["id"]]) for r in rows}
     resume = resume or retry_failed
+    if save_overlays:
+        from .io import own_dir
+
+        own_dir(out / "overlays", "overlays")  # refused before anything runs when a link is in the way
     keep = _kept_records(rows, results, keys, provs, resume=resume, retry_failed=retry_failed, overwrite=overwrite)
     done_ids = {rec["id"] for rec in keep}
     ledger = _Ledger()
     _start(out, results, keep, ledger, resume=resume, config=config, seed=seed, workers=workers, n_pairs=len(rows))
     todo = [r for r in rows if r["id"] not in done_ids]
+    absent = [r for r in todo if missing_images(r)]  # --skip-missing: recorded here, nothing to run
     summary = BatchSummary(total=len(rows), done=0, skipped=len(rows) - len(todo), failed=0, seconds=0.0)
-    args = [(r, config, seed, str(out), save_overlays, keys[r["id"]], provs[r["id"]]) for r in todo]
+    args = [(r, config, seed, str(out), save_overlays, keys[r["id"]], provs[r["id"]]) for r in todo
+            if r not in absent]
     log = AppendLog(results)
+    if hasattr(progress, "already"):
+        progress.already(keep)  # a resumed run's count includes what the earlier runs recorded
 
     def emit(rec):
         try:
-            log.write(json.dumps(rec, sort_keys=True))
+            log.write(json.dumps(_stored(rec, out), sort_keys=True))
         except OSError as exc:
             raise HomogError(f"{results}: cannot write ({exc.strerror or exc}); every line before this pair is "
                              f"complete, and --resume goes on from there") from exc
@@ -396,6 +471,8 @@ def _run_with(rows, config, out, *, seed, workers, resume, retry_failed, overwri
             progress(rec)
 
     try:
+        for r in absent:
+            emit(run_pair(r, config, seed, key=keys[r["id"]], prov=provs[r["id"]]))
         if client is not None:
             _run_dask(client, args, emit)
         elif workers == 1 and not isolate:

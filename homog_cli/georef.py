@@ -191,6 +191,25 @@ class GeoAlignment:
         b, ob = q.get("error_bound_px"), q.get("overlap_error_bound_px")
         return (None if b is None else b * per_px), (None if ob is None else ob * per_px)
 
+    def view(self, ref_path, max_pixels: int = 100_000_000, bands: tuple[int, ...] | None = None):
+        """The reference as it was registered (its window, at its scale: the whole of a reference
+        that fits the pixel guard) and the photo's H into it: ``(pixels, H)``, for an overlay or a
+        warp that a user looks at.
+
+        Raises
+        ------
+        InvalidInputError
+            When the registration failed (no H), or the rendering is refused (see ``io.render``).
+        """
+        from .io import render
+
+        if self.H is None:
+            raise InvalidInputError("the photo was not placed on the reference: nothing to draw")
+        img = render(ref_path, window=self.window, scale=self.scale, bands=bands, max_pixels=max_pixels)
+        sx, sy = img.shape[1] / self.window[2], img.shape[0] / self.window[3]
+        Hv = pixel_scale(sx, sy) @ translation(-self.window[0], -self.window[1]) @ self.H
+        return img, Hv / Hv[2, 2]
+
     def gcps(self, n: int = GCP_GRID) -> list[tuple[float, float, float, float]]:
         """``(pixel, line, X, Y)`` ground control points on an ``n x n`` grid of the photo (GDAL's
         pixel-corner convention for pixel and line)."""

@@ -37,7 +37,7 @@ from .bounds import chance_support, error_bound
 from .config import QualityConfig
 from .errors import InvalidInputError
 
-__all__ = ["Verdict", "Quality", "assess", "triage", "local_scales"]
+__all__ = ["Verdict", "Reason", "STRUCTURAL", "Quality", "assess", "triage", "local_scales"]
 
 
 @enum.unique
@@ -97,6 +97,26 @@ class Verdict(enum.StrEnum):
 _RANKS = {Verdict.FAILED: 0, Verdict.SUSPECT: 1, Verdict.OK: 2}
 
 
+class Reason(str):
+    """One reason of a verdict: its sentence (what users read, and JSON writes), and ``code``, the
+    name of the check that gave it (what code decides on: never the sentence)."""
+
+    __slots__ = ("code",)
+
+    def __new__(cls, text: str, code: str):
+        self = super().__new__(cls, text)
+        self.code = code
+        return self
+
+    def __reduce__(self):
+        return Reason, (str(self), self.code)
+
+
+#: Checks that more matches cannot change (the geometry of H itself), unlike too few inliers or
+#: too large an uncertainty.
+STRUCTURAL = frozenset({"scale_change", "horizon", "mirrored", "singular", "behind"})
+
+
 @dataclass(frozen=True)
 class Quality:
     """Verdict with reasons and the numbers behind it.
@@ -121,8 +141,14 @@ class Quality:
     def __post_init__(self):
         object.__setattr__(self, "verdict", Verdict.parse(self.verdict))
 
+    @property
+    def codes(self) -> tuple:
+        """The names of the checks behind the reasons, in their order (None for a reason made
+        elsewhere)."""
+        return tuple(getattr(r, "code", None) for r in self.reasons)
+
     def to_dict(self) -> dict:
-        return {"verdict": str(self.verdict), "reasons": list(self.reasons), "metrics": self.metrics}
+        return {"verdict": str(self.verdict), "reasons": [str(r) for r in self.reasons], "metrics": self.metrics}
 
     def capped(self, base: "Quality", label: str, why: str) -> "Quality":
         """This quality (a refinement's) held at ``base``'s verdict when that is worse: the
@@ -155,10 +181,10 @@ def _geometry(result, points_a, size_a, cfg: QualityConfig, failed: list, suspec
     w_a, h_a = size_a
     n_in = result.n_inliers
     if n_in < cfg.min_inliers:
-        failed.append(f"only {n_in} inliers (at least {cfg.min_inliers} needed)")
+        failed.append(Reason(f"only {n_in} inliers (at least {cfg.min_inliers} needed)", "min_inliers"))
     rival = getattr(result, "rival", None)
     if rival:
-        suspect.append(_ambiguous(rival, n_in))
+        suspect.append(Reason(_ambiguous(rival, n_in), "rival"))
     # Spatial coverage: fraction of an 8x8 grid over image a holding at least one inlier.
     src_in = np.asarray(points_a)[result.inliers]
     coverage = 0.0
@@ -168,20 +194,20 @@ def _geometry(result, points_a, size_a, cfg: QualityConfig, failed: list, suspec
         coverage = float(np.unique(cy * 8 + cx).size / 64.0)
     Hn = H / np.linalg.norm(H)
     if abs(np.linalg.det(Hn)) < 1e-12:
-        failed.append("H is singular (degenerate estimate)")
+        failed.append(Reason("H is singular (degenerate estimate)", "singular"))
     det, w = local_scales(H, w_a, h_a)
     mirrored = bool(np.any(det[w > 0] < 0))
     horizon = bool(np.any(w <= 0) and np.any(w > 0)) or bool(np.all(w <= 0))
     if np.all(w <= 0):
-        failed.append("H sends all of image a behind the camera")
+        failed.append(Reason("H sends all of image a behind the camera", "behind"))
     elif horizon:
-        suspect.append("the horizon of H crosses image a")
+        suspect.append(Reason("the horizon of H crosses image a", "horizon"))
     if mirrored:
-        failed.append("H mirrors the image (impossible between two views of one side of a plane)")
+        failed.append(Reason("H mirrors the image (impossible between two views of one side of a plane)", "mirrored"))
     front = det[(w > 0) & np.isfinite(det)]
     rmse = float(np.sqrt(np.mean(result.residuals[result.inliers] ** 2))) if n_in else None
     if rmse is not None and rmse > cfg.max_rmse * result.config.threshold:
-        suspect.append(f"high reprojection RMSE: {rmse:.2f} px")
+        suspect.append(Reason(f"high reprojection RMSE: {rmse:.2f} px", "rmse"))
     return {"coverage": coverage, "rmse": rmse, "corner_uncertainty": result.corner_uncertainty,
             "scale_min": float(np.sqrt(np.abs(front).min())) if front.size else None,
             "scale_max": float(np.sqrt(np.abs(front).max())) if front.size else None,
@@ -229,21 +255,23 @@ def triage(result, points_a: np.ndarray, size_a: tuple[int, int], n_matches: int
     metrics = dict(counts, **_geometry(result, points_a, size_a, cfg, failed, found))
     suspect = []
     if cfg.min_inliers <= n_in < cfg.suspect_inliers:
-        suspect.append(f"few inliers: {n_in} (< {cfg.suspect_inliers})")
+        suspect.append(Reason(f"few inliers: {n_in} (< {cfg.suspect_inliers})", "few_inliers"))
     if ratio < cfg.min_inlier_ratio:
-        suspect.append(f"low inlier ratio: {ratio:.2f} (< {cfg.min_inlier_ratio})")
+        suspect.append(Reason(f"low inlier ratio: {ratio:.2f} (< {cfg.min_inlier_ratio})", "inlier_ratio"))
     suspect += found
     coverage = metrics["coverage"]
     if n_in and coverage < cfg.min_coverage:
-        suspect.append(f"inliers cover {100 * coverage:.0f}% of image a (< {100 * cfg.min_coverage:.0f}%)")
+        suspect.append(Reason(f"inliers cover {100 * coverage:.0f}% of image a (< {100 * cfg.min_coverage:.0f}%)",
+                              "coverage"))
     if metrics["scale_min"] is not None:
         lo, hi = metrics["scale_min"], metrics["scale_max"]
         change = max(hi / max(lo, 1e-300), hi, 1.0 / max(lo, 1e-300))
         if change > cfg.max_scale_change:
-            suspect.append(f"implausible scale change across image a: {change:.1f}x (> {cfg.max_scale_change:g}x)")
+            suspect.append(Reason(f"implausible scale change across image a: {change:.1f}x (> {cfg.max_scale_change:g}x)",
+                                  "scale_change"))
     unc = metrics["corner_uncertainty"]
     if unc is not None and unc > cfg.max_uncertainty:
-        suspect.append(f"corner uncertainty {unc:.1f} px (> {cfg.max_uncertainty:g} px)")
+        suspect.append(Reason(f"corner uncertainty {unc:.1f} px (> {cfg.max_uncertainty:g} px)", "uncertainty"))
     return _quality(failed, suspect, metrics)
 
 
@@ -309,8 +337,8 @@ def _final_evidence(result, src_in, points_b, size_a, size_b, n_all, coverage, i
     nfa = chance_support(n_all, n_in, result.config.threshold, area_b)
     metrics["nfa"] = None if not np.isfinite(nfa) else round(nfa, 3)
     if n_in >= cfg.min_inliers and not nfa <= cfg.max_nfa:
-        failed.append(f"{n_in} inliers of {n_all} are what random correspondences give (log10 NFA "
-                      f"{nfa:.1f} > {cfg.max_nfa:g}): no supported model")
+        failed.append(Reason(f"{n_in} inliers of {n_all} are what random correspondences give (log10 NFA "
+                             f"{nfa:.1f} > {cfg.max_nfa:g}): no supported model", "chance"))
     bound = None
     if dst_in is not None and not failed:
         bound = error_bound(H, src_in, dst_in, size_a, size_b, rng=rng)
@@ -318,7 +346,7 @@ def _final_evidence(result, src_in, points_b, size_a, size_b, n_all, coverage, i
     metrics["overlap_error_bound_px"] = None if bound is None else bound.overlap_px
     metrics["bound"] = None if bound is None else bound.to_dict()
     if bound is not None and bound.corner_px is None:
-        suspect.append(f"no error bound: {bound.reason}")
+        suspect.append(Reason(f"no error bound: {bound.reason}", "no_bound"))
     elif bound is not None and bound.corner_px > cfg.max_error_px:
         parts = [f"noise {bound.noise_px:.2f} px"]
         if bound.field:
@@ -327,15 +355,16 @@ def _final_evidence(result, src_in, points_b, size_a, size_b, n_all, coverage, i
             parts.append(f"local structure {bound.structure_px:.2f} px")
         extra = (f"; inliers cover {100 * coverage:.0f}% of image a, the corners extrapolate" if coverage < 0.25
                  else "")
-        suspect.append(f"error bound {bound.corner_px:.1f} px (> {cfg.max_error_px:g} px): {', '.join(parts)}{extra}")
+        suspect.append(Reason(f"error bound {bound.corner_px:.1f} px (> {cfg.max_error_px:g} px): {', '.join(parts)}{extra}",
+                              "error_bound"))
     photometric = None
     if images is not None and not failed:
         from .features.agreement import photometric_agreement
 
         photometric = photometric_agreement(images[0], images[1], H)
         if photometric is not None and photometric["score"] < cfg.min_photometric:
-            suspect.append(f"the overlap disagrees under H: photometric agreement {photometric['score']:.2f} "
-                           f"(< {cfg.min_photometric:g}; a right H scores 0.6-0.95 on the real pairs)")
+            suspect.append(Reason(f"the overlap disagrees under H: photometric agreement {photometric['score']:.2f} "
+                           f"(< {cfg.min_photometric:g}; a right H scores 0.6-0.95 on the real pairs)", "photometric"))
     metrics["photometric"] = photometric
 
 

@@ -30,7 +30,7 @@ from .config import METHODS, RobustConfig
 from .errors import EstimationError, InvalidInputError
 from .geometry import check_point_pairs, hartley_normalization, invert_similarity, normalize_homography
 
-__all__ = ["RobustResult", "find_homography", "find_affine", "adaptive_iterations"]
+__all__ = ["RobustResult", "find_homography", "find_affine", "adaptive_iterations", "check_rng"]
 
 @dataclass(frozen=True)
 class RobustResult:
@@ -139,6 +139,21 @@ def adaptive_iterations(inlier_ratio: float, confidence: float = 0.99, sample_si
 def _seed32(seed: int) -> int:
     # SeedSequence costs about 7 us, a tenth of a small estimate: callers repeat a few seeds.
     return int(np.random.SeedSequence(seed).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def check_rng(rng) -> None:
+    """Refuse a seed the estimators cannot take, before any work: a negative int, or anything but
+    an int, a numpy Generator or None.
+
+    Raises
+    ------
+    InvalidInputError
+    """
+    if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool):
+        if rng < 0:
+            raise InvalidInputError(f"rng: expected a non-negative seed, got {rng}")
+    elif not (rng is None or isinstance(rng, np.random.Generator)):
+        raise InvalidInputError(f"rng: expected an int, a numpy Generator or None, got {type(rng).__name__}")
 
 
 def _seed_from(rng) -> tuple[int, int | None]:

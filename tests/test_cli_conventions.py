@@ -112,7 +112,7 @@ def test_draw_matches_is_capped_and_says_so(pair, tmp_path):
     res = CliRunner().invoke(main, ["estimate", a, b, "--no-escalate", "--no-track", "--draw-matches", str(out),
                                     "--max-draw", "50"])
     assert res.exit_code == 0, res.output
-    assert "drew 50 of" in res.stderr
+    assert f"homog: wrote {out} (50 of " in res.stderr, res.stderr
 
 
 def test_warped_is_rgba_like_warp(pair, tmp_path):

@@ -50,7 +50,8 @@ def test_warp_image_samples_at_the_inverse_map_of_each_pixel_centre():
 def test_warp_to_its_own_canvas_keeps_the_convention():
     img = _ramp()
     rgba, H_out = warp_to_canvas(img, H)
-    err = _position_error(rgba[..., 0], H_out, rgba[..., 3] > 0, img)
+    assert rgba.shape[2] == 2  # grey in, grey (+ alpha) out
+    err = _position_error(rgba[..., 0], H_out, rgba[..., -1] > 0, img)
     assert abs(err) < 0.001, err  # measured 5e-9 px (float32)
 
 
@@ -59,5 +60,6 @@ def test_a_mosaic_places_each_image_by_its_transform(blend):
     # 8-bit, as mosaics are: rounding to whole grey levels averages out over the pixels.
     img = np.clip(np.rint(_ramp(dtype=np.float64)), 0, 255).astype(np.uint8)
     pano, T = compose_mosaic([img], [H], blend=blend)
-    err = _position_error(pano[..., 0], T @ H, pano[..., 3] > 0, img)
+    assert pano.shape[2] == 2  # grey + alpha
+    err = _position_error(pano[..., 0], T @ H, pano[..., -1] > 0, img)
     assert abs(err) < 0.005, err  # measured -0.0005 px

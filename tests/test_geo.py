@@ -224,12 +224,12 @@ def test_stitch_above_the_canvas_guard_is_written_block_by_block(geo_suite, tmp_
 
     mem = cv2.imread(str(tmp_path / "m.png"), cv2.IMREAD_UNCHANGED)
     with rasterio.open(tmp_path / "m.tif") as ds:
-        assert ds.profile["tiled"] and ds.count == 4 and ds.crs is None
+        assert ds.profile["tiled"] and ds.count == 2 and ds.crs is None  # grey crops: grey + alpha
         blk = np.moveaxis(ds.read(), 0, -1)
-    assert blk.shape[:2] == mem.shape[:2] == (d["canvas"]["height"], d["canvas"]["width"])
-    assert np.array_equal(blk[..., 3] > 0, mem[..., 3] > 0)
-    both = (blk[..., 3] > 0) & (mem[..., 3] > 0)
-    diff = np.abs(blk[..., 0].astype(int) - mem[..., 2].astype(int))[both]  # R band vs the PNG's R (BGRA)
+    assert blk.shape[:2] == mem.shape[:2] == (d["canvas"][1], d["canvas"][0])
+    assert np.array_equal(blk[..., 1] > 0, mem[..., 3] > 0)  # OpenCV reads the grey + alpha PNG as BGRA
+    both = (blk[..., 1] > 0) & (mem[..., 3] > 0)
+    diff = np.abs(blk[..., 0].astype(int) - mem[..., 2].astype(int))[both]
     assert diff.mean() < 0.5 and diff.max() <= 2, (diff.mean(), diff.max())  # measured: identical but rounding
     # With gain compensation too: the same gains (both from one downscaled canvas), the same mosaic.
     for out, extra in ((tmp_path / "g.png", []), (tmp_path / "g.tif", ["--max-pixels", "400000"])):
@@ -259,8 +259,8 @@ def test_block_by_block_crops_blends_and_cuts_seams_as_asked(geo_suite, tmp_path
     with rasterio.open(tmp_path / "c.tif") as ds:
         blk = np.moveaxis(ds.read(), 0, -1)
     # Cropped: every pixel covered, the in-memory rectangle (one crop, from the footprints).
-    assert blk[..., 3].min() == 255 and mem[..., 3].min() == 255
-    assert blk.shape == mem.shape, (blk.shape, mem.shape)
+    assert blk[..., -1].min() == 255 and mem[..., 3].min() == 255
+    assert blk.shape[:2] == mem.shape[:2], (blk.shape, mem.shape)
     res = CliRunner().invoke(main, ["stitch", *imgs, "-o", str(tmp_path / "g.tif"), "--crop",
                                     "--georef", str(geo_suite / "reference.tif")])
     assert res.exit_code == 2 and "crop with a georeferenced reference" in res.output
@@ -277,10 +277,76 @@ def test_stitch_onto_a_georeferenced_reference(geo_suite, tmp_path):
     with rasterio.open(out) as ds, rasterio.open(geo_suite / "reference.tif") as ref:
         assert ds.crs == ref.crs and ds.transform == ref.transform
         assert ds.tags(ns="IMAGE_STRUCTURE").get("LAYOUT") == "COG"
-        mosaic, alpha = ds.read(1).astype(float), ds.read(4) > 0
+        assert ds.count == 2  # grey crops: one band + alpha
+        mosaic, alpha = ds.read(1).astype(float), ds.read(2) > 0
     # Each crop lands where it was cut from: the mosaic is the reference there.
     inside = np.zeros_like(alpha)
     for c, r in spots:
         inside[r + 2:r + 478, c + 2:c + 638] = True
     assert alpha[inside].all() and alpha.sum() < inside.sum() * 1.1
     assert np.abs(mosaic[inside] - band[inside]).mean() < 1.0  # grey levels; measured 0.3
+
+
+# ----------------------------------------------------------------------------- issue 34: georeferenced flows
+HOMOG = [sys.executable, "-m", "homog_cli.cli"]
+
+
+def _run(*args, cwd=None):
+    r = subprocess.run([*HOMOG, *map(str, args)], capture_output=True, cwd=cwd, timeout=300)
+    return r.returncode, r.stdout.decode(), r.stderr.decode()
+
+
+def test_warp_onto_a_georeferenced_reference_to_a_picture(geo_suite, tmp_path):
+    # 34.1: a PNG in the reference's pixel frame, not "not an image that can be decoded".
+    import cv2
+
+    ref = geo_suite / "reference.tif"
+    code, _, err = _run("estimate", geo_suite / "geo-0001.png", ref, "-o", tmp_path / "H.json")
+    assert code == 0, err
+    code, _, err = _run("warp", geo_suite / "geo-0001.png", "--H", tmp_path / "H.json", "--ref", ref, "-o",
+                        tmp_path / "w.png")
+    assert code == 0, err
+    w = cv2.imread(str(tmp_path / "w.png"), cv2.IMREAD_UNCHANGED)
+    with rasterio.open(ref) as ds:
+        assert w.shape[:2] == ds.shape
+        r = ds.read(1).astype(float)
+    alpha = w[..., -1] > 0
+    grey = w[..., 0].astype(float)
+    m = alpha & (grey > 15) & (grey < 240)
+    assert m.sum() > 50_000 and np.corrcoef(grey[m], r[m])[0, 1] > 0.95  # measured 0.99
+
+
+def test_estimate_draws_its_overlay_on_a_georeferenced_reference(geo_suite, tmp_path):
+    # 34.2: the overlay (and --warped) of a reference registered whole, in its pixel frame.
+    import cv2
+
+    ref = geo_suite / "reference.tif"
+    code, _, err = _run("estimate", geo_suite / "geo-0000.png", ref, "--overlay", tmp_path / "ov.png", "--warped",
+                        tmp_path / "w.png", "--overlay-mode", "blend")
+    assert code == 0, err
+    assert f"homog: wrote {tmp_path / 'ov.png'} (blend of a on the reference)" in err, err
+    ov = cv2.imread(str(tmp_path / "ov.png"), cv2.IMREAD_UNCHANGED)
+    w = cv2.imread(str(tmp_path / "w.png"), cv2.IMREAD_UNCHANGED)
+    with rasterio.open(ref) as ds:
+        assert ov.shape[:2] == w.shape[:2] == ds.shape
+    covered = w[..., -1] > 0
+    assert 0.05 < covered.mean() < 0.5  # the photo's footprint, nothing else
+
+
+def test_stitch_on_a_reference_places_every_photo_that_registers_onto_it(geo_suite, tmp_path):
+    # 34.3: the suite's photos overlap each other little or not at all; each registers onto the
+    # reference, so each belongs in the mosaic, at its truth.
+    from homog_cli.geometry import corner_error
+
+    photos = [geo_suite / f"geo-{k:04d}.png" for k in range(3)]
+    out = tmp_path / "m.tif"
+    code, _, err = _run("stitch", *photos, "-o", out, "--georef", geo_suite / "reference.tif", "--report",
+                        tmp_path / "r.json")
+    assert code == 0, err
+    d = json.loads((tmp_path / "r.json").read_text())
+    assert d["skipped"] == [] and len(d["raster"]["placed"]) == 3, d["raster"]
+    assert {p["via"] for p in d["raster"]["placed"]} <= {"mosaic", "reference"}
+    errors = [corner_error(np.array(d["transforms"][k]["H"]), _truth(geo_suite, k), 640, 480) for k in range(3)]
+    assert max(errors) < 0.05, errors  # px of the reference; measured 0.005-0.011
+    with rasterio.open(out) as ds:
+        assert ds.count == 2 and ds.dtypes[0] == "uint8"  # grey photos: one band + alpha (34.4)

@@ -269,3 +269,29 @@ def test_tracks_under_a_wrong_homography_do_not_verify_it():
     base.quality = dataclasses.replace(base.quality, verdict="suspect")
     wrong = track_attempt(base, PairImages.of(s1.image_a, s2.image_b), Config(), 0)
     assert wrong.robust is None or wrong.quality.verdict != "ok"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preset", ["oblique", "zoom", "wide"])
+def test_extreme_views_are_solved(preset):
+    # Grazing tilts (60-80 degrees), 4-6x zooms, and both (45-65 degrees at 2.5-4x): the synthetic
+    # suite of extreme views. Measured over seed 7's first 24 pairs: 24 within 3 px, worst 1.8 px
+    # (bench_pipeline's extreme set).
+    errs = []
+    for k in range(2):
+        scene = render_scene(preset, rng=scene_seed(7, 3 * k + ("oblique", "zoom", "wide").index(preset)))
+        pair = align_pair(scene.image_a, scene.image_b, rng=0)
+        errs.append(corner_error(pair.H, scene.H, *scene.size) if pair.H is not None else np.inf)
+    assert max(errs) < 3.0, errs
+
+
+def test_the_escalation_plan_is_checked():
+    with pytest.raises(InvalidInputError, match="listed 2 times"):
+        PipelineConfig(escalation=("asift", "asift"))
+    with pytest.raises(InvalidInputError, match="asift_views"):
+        PipelineConfig(asift_views=((320, 2), (320, 2)))
+    with pytest.raises(InvalidInputError, match="asift_views"):
+        PipelineConfig(asift_views=((32, 2),))
+    with pytest.raises(InvalidInputError, match="asift_views"):
+        PipelineConfig(asift_views="320")
+    assert PipelineConfig(asift_views=[[480, 3]]).asift_views == ((480, 3),)

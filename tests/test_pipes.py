@@ -5,7 +5,6 @@ failed results fed on, unrelated images, records that know what made them.
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import shutil
@@ -102,7 +101,8 @@ def test_dash_is_standard_input_for_every_input(work, tmp_path):
     code, _, err = run("batch", "-", "-o", tmp_path / "out", "--no-escalate", input=manifest, cwd=work)
     assert code == 0, err
     rec = json.loads((tmp_path / "out" / "results.ndjson").read_text())
-    assert rec["status"] == "ok" and rec["a"] == str(Path("a.png"))
+    # The record's path resolves from OUTDIR (issue 35.7), to the file the manifest named.
+    assert rec["status"] == "ok" and (tmp_path / "out" / rec["a"]).resolve() == (work / "a.png").resolve()
     # Standard input feeds one input at most
     code, _, err = run("warp", "-", "--H", "-", "-o", tmp_path / "x.png", input=b"")
     assert code == 2 and "standard input (-) can feed one input only" in err
@@ -171,14 +171,21 @@ def test_presets_are_found_by_name_from_any_folder(work, tmp_path):
 
 
 # ----------------------------------------------------------------------------- unrelated images
-def test_unrelated_images_are_refused_without_escalating(work, tmp_path):
+def test_unrelated_images_are_refused_after_the_escalations_first_step(work, tmp_path):
     code, out, err = run("estimate", work / "a.png", work / "other.png", "--json")
     assert code == 1
     lines = [x for x in err.splitlines() if x.startswith("homog: error:")]
     assert len(lines) == 1 and "no overlap found between" in lines[0] and "other.png" in lines[0], err
+    assert "ASIFT at 320 px" in lines[0] and "n_features_a=" not in lines[0], lines[0]  # its counts said once
     d = json.loads(out)
-    assert d["H"] is None and d["escalated"] is False and d["quality"]["overlap"]["found"] is False
+    assert d["H"] is None and d["escalated"] is True and d["quality"]["overlap"]["found"] is False
+    assert d["quality"]["overlap"]["escalation"]["views"] == [320, 2]  # the cheapest step, and no other
+    assert not [a for a in d["attempts"] if a["effective"].get("features", {}).get("asift_views", [320])[0] > 320]
     assert d["reasons"] == [d["reasons"][0]] and d["reasons"][0].startswith("no overlap found")
+    # One reason for one cause, whatever the preset: without escalation too.
+    code, out, err = run("estimate", work / "a.png", work / "other.png", "--config", "fast", "--json")
+    assert code == 1 and json.loads(out)["reasons"][0].startswith("no overlap found"), out
+    assert "escalation is off" in err, err
 
 
 @pytest.mark.slow
@@ -215,13 +222,14 @@ def test_batch_records_know_what_made_them_and_resume_says_what_it_reruns(work, 
 
     for r in recs:
         assert r["version"] == code_version() and "+" in r["version"] and len(r["config_digest"]) == 16
-        assert r["inputs"]["a"] == {"size": Path(r["a"]).stat().st_size, "sha256": file_digest(r["a"])}
+        a = out / r["a"]  # recorded relative to OUTDIR
+        assert r["inputs"]["a"] == {"size": a.stat().st_size, "sha256": file_digest(a)}
     # A record made by other code (an upgrade) is rerun, and the resume says so.
     recs[0].update(version="0.1.0", key="made-by-0.1.0")
     (out / "results.ndjson").write_text("".join(json.dumps(r) + "\n" for r in recs))
     code, out_, err = run("batch", m, "-o", out, "--no-escalate", "--resume")
     assert code == 0, err
-    assert "resume: rerunning 1 pair(s) recorded by other code (1)" in err and b"1 pair(s) run, 1 already" in out_
+    assert "resume: rerunning 1 pair(s) recorded by other code (1)" in err and b"(1 run now, 1 recorded before)" in out_
     # Another config: every pair rerun, said.
     code, _, err = run("batch", m, "-o", out, "--no-escalate", "--resume", "--threshold", "2.5")
     assert code == 0 and "rerunning 2 pair(s) recorded by another config (2)" in err, err
@@ -256,6 +264,7 @@ def test_batch_names_missing_files_before_running_and_groups_failures(work, tmp_
     code, _, err = run("batch", ok, "-o", tmp_path / "out2", "-v")
     assert code == 1
     # Lines from the pool's workers reach stderr, naming their pair.
-    assert "homog: pair u1: overlap probe" in err and "homog: pair u2: overlap probe" in err, err
+    assert "homog: pair u1: escalated" in err and "homog: pair u2: escalated" in err, err
+    assert err.count("(no overlap)") >= 2, err
     assert "homog: 2 pair(s): no overlap found between a and b: u1, u2" in err, err
     assert "--retry-failed" not in err

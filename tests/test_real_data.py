@@ -66,8 +66,9 @@ def test_graf_1_5_is_solved_whatever_the_seed(seed):
 @pytest.mark.slow
 def test_graf_1_3_at_12_mp_registered_at_3_mp_keeps_the_tracked_fit():
     # SIFT's fit on the 3 MP copy is biased by the viewpoint change (20.4 px off at 12 MP) yet as
-    # certain of itself as the tracked refit (1.32 against 1.33 px): the tracks contradicting it by
-    # 13 of its sigmas are what keeps the refit (3.8 px).
+    # certain of itself as the tracked refit. The refit (3.8 px) is taken on evidence it did not
+    # make: the feature fit's own error bound admits it (17.4 px away within 19.2), and the
+    # overlap agrees better under it (photometric 0.80 against 0.72).
     import cv2
 
     from homog_cli.config import Config, FeatureConfig
@@ -87,4 +88,31 @@ def test_graf_1_3_at_12_mp_registered_at_3_mp_keeps_the_tracked_fit():
     pair = align_pair(a, b, Config(features=FeatureConfig(work_megapixels=3)), rng=0)
     err = corner_error(pair.H, H_true, a.shape[1], a.shape[0])
     assert pair.detector == "sift+track", (pair.detector, err)
+    sel = pair.quality.metrics["selection"]
+    assert sel["taken"] and sel["evidence"]["photometric"]["gain"] > 0.02, sel
     assert err < 3 * 3.8, err  # measured 3.77 px
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, solved", [("graf/img6.png", True), ("v_dogman/6.ppm", False)])
+def test_a_real_overlap_that_needs_escalation_is_never_refused(name, solved):
+    # graf 1-6 (a 60 degree viewpoint change) is solved by the escalation's cheapest step (ASIFT on
+    # 320 px copies: measured 1.09 px); v_dogman 1-6 (a 28x zoom) is not, and says so: suspect,
+    # with a reason (a 196 px error bound), not "no overlap".
+    _pairs()
+    folder = name.split("/")[0]
+    a = read_image(REAL_DATA / folder / ("img1.png" if folder == "graf" else "1.ppm"))
+    b = read_image(REAL_DATA / name)
+    truth = read_homography(REAL_DATA / folder / ("H1to6p" if folder == "graf" else "H_1_6"))
+    pair = align_pair(a, b, rng=0)
+    assert pair.escalated and not any("no overlap" in r for r in pair.quality.reasons), pair.quality.reasons
+    views = [x["effective"]["features"].get("asift_views") for x in pair.attempts if x["detector"] == "asift"]
+    if solved:
+        assert pair.verdict == "ok" and corner_error(pair.H, truth, a.shape[1], a.shape[0]) < SOLVED_PX
+        assert views == [[320, 2]], views  # stopped at the first step that verified
+    else:
+        assert pair.verdict == "suspect" and pair.quality.reasons, pair.quality.reasons
+        # Each larger step shrinks the corner uncertainty (24, 12, 6.5 px measured), a reason more
+        # views can change: the escalation runs its three steps, and says why it is not ok.
+        assert views == [[320, 2], [480, 3], [640, 5]], views
+        assert any("error bound" in r for r in pair.quality.reasons), pair.quality.reasons

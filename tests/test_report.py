@@ -89,10 +89,17 @@ def test_report_writes_a_page_with_a_picture_per_pair(batch_dir, tmp_path):
     assert "within 1px: 83%" in text  # 5 of 6: the failed pair counts as a miss
     # Offline: nothing is fetched from anywhere (no http, no CDN).
     assert not re.search(r"""(src|href)\s*=\s*["']?(https?:)?//""", text)
-    # Regenerating gives the same page, and removes pictures no row uses any more.
+    # Regenerating gives the same page, and removes the pictures it recorded writing that no row
+    # uses any more; a file it did not write stays (issue 35.3: the folder may be a user's).
+    ledger = tmp_path / "r_files" / ".homog-pictures.json"
+    written = json.loads(ledger.read_text())["pictures"]
+    assert sorted(written) == sorted(p.name for p in (tmp_path / "r_files").glob("*.jpg"))
     (tmp_path / "r_files" / "stale.jpg").write_bytes(b"x")
+    ledger.write_text(json.dumps({"pictures": written + ["stale.jpg"]}))
+    (tmp_path / "r_files" / "mine.jpg").write_bytes(b"a user's")
     assert _report(out, "-o", page, "--manifest", manifest).exit_code == 0
     assert page.read_text() == text and not (tmp_path / "r_files" / "stale.jpg").exists()
+    assert (tmp_path / "r_files" / "mine.jpg").read_bytes() == b"a user's"
 
 
 def test_the_picture_shows_the_recorded_h(batch_dir):

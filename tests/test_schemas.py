@@ -21,7 +21,9 @@ def _validate(obj, name):
     schema = json.loads((resources.files("homog_cli") / "schemas" / name).read_text())
     jsonschema.Draft202012Validator.check_schema(schema)
     jsonschema.validate(obj, schema, cls=jsonschema.Draft202012Validator)
-    assert obj["schema_version"] == 1
+    from homog_cli import SCHEMA_VERSION
+
+    assert obj["schema_version"] == SCHEMA_VERSION == 2
 
 
 @pytest.fixture(scope="module")

@@ -117,7 +117,7 @@ def test_non_overlapping_images_are_named(tmp_path):
     assert report["skipped"] == [str(paths[2])]
     assert [t["image"] for t in report["transforms"]] == [str(paths[0]), str(paths[1])]
     pano = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
-    assert pano.shape[2] == 4 and pano.shape[:2] == (report["canvas"]["height"], report["canvas"]["width"])
+    assert pano.shape[2] == 4 and pano.shape[:2] == (report["canvas"][1], report["canvas"][0])
 
 
 def test_cli_warp_modes(tmp_path):
@@ -184,7 +184,7 @@ def test_cli_stitch_detection_and_tracking_options(tmp_path):
                          [("feather", False, False), ("feather", True, True), ("none", False, False)])
 def test_grey_images_compose_in_one_channel_to_the_same_bytes(blend, gain, seams):
     # All-grey inputs are warped and blended in one channel (a third of the work); the mosaic must
-    # be byte for byte the one their BGR copies give.
+    # be byte for byte the one their BGR copies give, in one band.
     import cv2
 
     rng = np.random.default_rng(3)
@@ -195,9 +195,11 @@ def test_grey_images_compose_in_one_channel_to_the_same_bytes(blend, gain, seams
     grey, Tg = compose_mosaic(views, Ts, blend=blend, gain=gain, seams=seams)
     colour, Tc = compose_mosaic([cv2.cvtColor(v, cv2.COLOR_GRAY2BGR) for v in views], Ts, blend=blend, gain=gain,
                                 seams=seams)
-    assert grey.shape == colour.shape and grey.shape[2] == 4
-    assert np.array_equal(grey, colour) and np.array_equal(Tg, Tc)
-    assert (grey[..., 3] > 0).mean() > 0.5  # a real mosaic, not an empty canvas
+    # Grey in, grey out (issue 34.4): grey + alpha, the same pixels as any band of the colour one.
+    assert grey.shape[:2] == colour.shape[:2] and grey.shape[2] == 2 and colour.shape[2] == 4
+    assert np.array_equal(grey[..., 0], colour[..., 0]) and np.array_equal(grey[..., 1], colour[..., 3])
+    assert np.array_equal(colour[..., 0], colour[..., 2]) and np.array_equal(Tg, Tc)
+    assert (grey[..., 1] > 0).mean() > 0.5  # a real mosaic, not an empty canvas
 
 
 @pytest.fixture(scope="module")

@@ -107,7 +107,7 @@ def test_stitch_options(tmp_path, opts):
     assert res.exit_code == 0, res.output
     d = json.loads(res.stdout)
     pano = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
-    assert pano.shape[:2] == (d["canvas"]["height"], d["canvas"]["width"])
+    assert pano.shape[:2] == (d["canvas"][1], d["canvas"][0])
     T = {t["image"]: np.asarray(t["H"]) for t in d["transforms"]}
     for k in range(1, 3):  # registration survives every option (measured <= 0.23 px)
         H_est = np.linalg.inv(T[paths[0]]) @ T[paths[k]]

@@ -7,7 +7,7 @@ import pytest
 from homog_cli.errors import InvalidInputError
 from homog_cli.geometry import apply_homography, corner_error
 from homog_cli.io import read_manifest
-from homog_cli.synthetic import PRESETS, iter_suite, render_scene, render_view, scene_seed
+from homog_cli.synthetic import iter_suite, render_scene, render_view, scene_seed
 from homog_cli.synthetic.scenes import CLASSIC
 
 from conftest import SUITE, plain_opencv_pipeline

@@ -97,37 +97,40 @@ def test_tracked_refit_is_reweighted_out_to_the_feature_threshold(scene):
         assert corner_error(res.H, scene.H, *scene.size) < 0.3
 
 
-def _fit(H, rng, n=400, sigma=0.3):
-    from homog_cli.geometry import apply_homography
-    from homog_cli.quality import triage
+def test_a_refinement_is_taken_only_on_evidence_it_did_not_make():
+    # The selection of the tracked refit reads the base fit's own bound and the overlap's
+    # photometric agreement, never the refit's own numbers: a refit within the base's bound is
+    # taken; one 6 px off (as far as a sub-plane lock puts it) is not, however many tracks agree
+    # with it; nor one whose reported verdict is worse.
+    from homog_cli.config import Config
+    from homog_cli.geometry import apply_homography, translation
+    from homog_cli.pipeline.attempt import PairImages, features_attempt, track_attempt
+    from homog_cli.pipeline.select import choose, report
     from homog_cli.robust import find_homography
+    from homog_cli.synthetic import render_scene, scene_seed
 
-    src = rng.uniform(0, [640, 480], (n, 2))
-    dst = apply_homography(H, src) + rng.normal(0, sigma, (n, 2))
-    r = find_homography(src, dst, image_size=(640, 480))
-    return r, triage(r, src, (640, 480), n_matches=n)  # as the pipeline judges its attempts
+    scene = render_scene("easy", rng=scene_seed(8, 0))
+    pair = PairImages.of(scene.image_a, scene.image_b)
+    cfg = Config()
+    base = features_attempt(pair, cfg, "sift", 0)
+    base_q = report(base, pair, cfg, 0)
+    tracked = track_attempt(base, pair, cfg, 0)
+    kept, q, sel = choose(base, base_q, tracked, pair, cfg, 0)
+    assert sel["taken"] and kept is tracked and sel["evidence"]["bound_admits"], sel
+    assert corner_error(kept.robust.H, scene.H, *scene.size) < 0.05  # measured 0.004 px
 
+    # The same tracks, moved 6 px: 2000 of them agree with a wrong H to a hundredth of a pixel.
+    wrong = track_attempt(base, pair, cfg, 0)
+    wrong.dst = apply_homography(translation(6.0, 0.0), wrong.dst)
+    wrong.robust = find_homography(wrong.src, wrong.dst, threshold=1.0, image_size=scene.size)
+    kept, q, sel = choose(base, base_q, wrong, pair, cfg, 0)
+    assert not sel["taken"] and kept is base and not sel["evidence"]["bound_admits"], sel
+    assert sel["evidence"]["photometric"]["gain"] < -0.02 and q is base_q
+    assert "agrees worse" in sel["why"] or "admits" in sel["why"]
 
-def test_a_tracked_fit_far_beyond_the_feature_fits_uncertainty_replaces_it(rng):
-    from homog_cli.geometry import translation
-    from homog_cli.config import PipelineConfig
-    from homog_cli.pipeline.align import tracks_contradict
-    from homog_cli.pipeline.attempt import Attempt
-
-    TRACK_CONTRADICTS = PipelineConfig().track_contradiction
-
-    H = np.array([[1.0, 0.02, 5.0], [-0.01, 1.0, 3.0], [1e-5, 0.0, 1.0]])
-
-    def attempt(H_fit, sigma, n):
-        r, q = _fit(H_fit, rng, n=n, sigma=sigma)
-        return Attempt("x", None, None, None, None, None, {}, robust=r, quality=q)
-
-    base = attempt(H, 0.3, 400)
-    sigma = base.robust.corner_uncertainty
-    near = attempt(translation(0.5 * TRACK_CONTRADICTS * sigma, 0) @ H, 0.5, 100)
-    far = attempt(translation(2.0 * TRACK_CONTRADICTS * sigma, 0) @ H, 0.5, 100)
-    assert far.rank() < base.rank()  # the less certain fit: the rank alone would keep base
-    assert tracks_contradict(far, base, (640, 480), TRACK_CONTRADICTS)
-    assert not tracks_contradict(near, base, (640, 480), TRACK_CONTRADICTS)
-    far.quality = dataclasses.replace(far.quality, verdict="suspect")  # a worse verdict never replaces
-    assert not tracks_contradict(far, base, (640, 480), TRACK_CONTRADICTS)
+    # A refit whose reported verdict is worse is not taken, whatever else says.
+    worse = track_attempt(base, pair, dataclasses.replace(cfg, quality=dataclasses.replace(
+        cfg.quality, min_inliers=10**6)), 0)
+    kept, q, sel = choose(base, base_q, worse, pair, dataclasses.replace(cfg, quality=dataclasses.replace(
+        cfg.quality, min_inliers=10**6)), 0)
+    assert not sel["taken"] and "verdict" in sel["why"], sel

@@ -63,11 +63,13 @@ def test_batch_exit_code_is_the_state_of_the_results_also_on_resume(failing_mani
     # Resuming runs nothing, but the file still holds two failed records: still exit 1, named.
     res = CliRunner().invoke(main, ["batch", str(failing_manifest), "-o", str(out), "--no-escalate", "--resume"])
     assert res.exit_code == 1, res.output
-    assert "0 pair(s) run" in res.stdout and "flat-1" in res.stderr and "flat-2" in res.stderr
+    # stdout's summary says the state the exit code reports (item 34.11: it said "0 failed").
+    assert "2 failed (0 run now, 4 recorded before)" in res.stdout, res.stdout
+    assert "flat-1" in res.stderr and "flat-2" in res.stderr
     # --retry-failed reruns exactly the failed pairs.
     res = CliRunner().invoke(main, ["batch", str(failing_manifest), "-o", str(out), "--no-escalate",
                                     "--retry-failed"])
-    assert res.exit_code == 1 and "2 pair(s) run, 2 already recorded" in res.stdout
+    assert res.exit_code == 1 and "2 failed (2 run now, 2 recorded before)" in res.stdout
     recs = [json.loads(line) for line in (out / RESULTS_NAME).read_text().splitlines()]
     assert sorted(r["id"] for r in recs) == sorted(["flat-1", "flat-2"] + [r["id"] for r in _suite_rows(2)])
 
@@ -82,7 +84,7 @@ def test_batch_refuses_to_overwrite_results_unless_asked(failing_manifest, tmp_p
     assert res.exit_code == 2 and "--resume" in res.stderr and "--overwrite" in res.stderr
     assert (out / RESULTS_NAME).read_text() == before
     res = CliRunner().invoke(main, ["batch", str(two), "-o", str(out), "--no-escalate", "--overwrite"])
-    assert res.exit_code == 0 and "2 pair(s) run" in res.stdout
+    assert res.exit_code == 0 and "2 pair(s): 2 solved, 0 failed (2 run now" in res.stdout
 
 
 @pytest.mark.slow

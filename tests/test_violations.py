@@ -23,7 +23,7 @@ from homog_cli.evaluation import true_errors
 from homog_cli.geometry import apply_homography
 from homog_cli.synthetic import render_scene, render_strip
 from homog_cli.synthetic.scenes import PRESETS, Nuisances, ViolationRanges, scene_seed
-from homog_cli.synthetic.violations import Lens, Relief, TrueMapping, Violations, check_relief
+from homog_cli.synthetic.violations import Lens, Relief, TrueMapping, check_relief
 
 
 def _residual_shifts(scene, mapping, n=40, half=24, seed=0):

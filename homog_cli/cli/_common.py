@@ -289,6 +289,16 @@ def _check_outputs(*paths, inputs=()) -> None:
             check_output_file(path)
 
 
+def wrote(path, detail: str | None = None) -> None:
+    """The one line a file written gets, on stderr at the default level (``-q`` hides it):
+    ``homog: wrote PATH (DETAIL)``. Standard output and devices are not files written."""
+    from ..io import is_sink
+
+    if path is None or str(path) == "-" or is_sink(path):
+        return
+    log.log(NOTICE, "wrote %s%s", path, f" ({detail})" if detail else "")
+
+
 def write_or_print_json(obj, output, as_json: bool, *, json_only: bool = False) -> bool:
     """A result to ``-o FILE`` (by its extension: .json, .txt, .npy; ``json_only`` always writes
     JSON) and/or, with ``--json`` or ``-o -``, as JSON on stdout. Returns whether stdout got the
@@ -297,7 +307,7 @@ def write_or_print_json(obj, output, as_json: bool, *, json_only: bool = False) 
 
     if output and output != "-":
         (write_json if json_only else write_result)(output, obj)
-        log.info("wrote %s", output)
+        wrote(output)
     to_stdout = as_json or output == "-"
     if to_stdout:
         click.echo(to_json_text(obj), nl=False)
@@ -314,8 +324,9 @@ def say(text: str, *, essential: str | None = None) -> None:
     click.echo(text)
 
 
-def write_image_output(path, image) -> None:
-    """An image to ``path`` (format by extension), or as PNG bytes to stdout for ``-``."""
+def write_image_output(path, image, detail: str | None = None) -> None:
+    """An image to ``path`` (format by extension; said in one "wrote" line), or as PNG bytes to
+    stdout for ``-``."""
     from ..io import encode_image, write_image
 
     if path == "-":
@@ -324,6 +335,7 @@ def write_image_output(path, image) -> None:
         stream.flush()
     else:
         write_image(path, image)
+        wrote(path, detail or f"{image.shape[1]}x{image.shape[0]}")
 
 
 def format_H(H) -> str:
@@ -336,39 +348,79 @@ class _Progress:
     """Progress on stderr: a bar redrawn in place on a terminal, a plain line every ``every`` items
     or 10 s otherwise (CI logs), at the NOTICE level so that ``-q`` silences it.
 
-    Called with one record per item done (a batch record, a stitch pair); with ``count="failed"``
-    it counts the records whose ``status`` (or ``verdict``) is not ok, with ``"verified"`` those
-    whose is.
+    It counts what the user asked for, each item once: a batch's pairs (with those an earlier run
+    recorded, :meth:`already`), a mosaic's pairs (a pair retried with escalation is the same
+    pair), an evaluation's pairs for each estimator in turn (:meth:`stage`). Called with one
+    record per item done (a batch record, a stitch edge); with ``count="failed"`` it counts the
+    records whose ``status`` (or ``verdict``) is not ok, with ``"verified"`` those whose is.
     """
 
     def __init__(self, total: int, label: str, unit: str = "pairs", every: int = 25, count: str = "failed"):
+        self.total, self.label, self.unit, self.every, self.count = total, label, unit, every, count
+        self.tty = sys.stderr.isatty() and log.isEnabledFor(NOTICE)
+        self._reset()
+
+    def _reset(self) -> None:
         import time
 
-        self.total, self.label, self.unit, self.every, self.count = total, label, unit, every, count
-        self.done = self.counted = 0
+        self.state: dict = {}  # item -> whether it is counted (failed, or verified)
+        self.pending: set = set()
+        self.before = 0  # items done by an earlier run
         self.t0 = self.last = time.perf_counter()
-        self.tty = sys.stderr.isatty() and log.isEnabledFor(NOTICE)
+
+    @property
+    def done(self) -> int:
+        return len(self.state)
+
+    @property
+    def counted(self) -> int:
+        return sum(self.state.values())
+
+    def _key(self, rec):
+        if "id" in rec:
+            return rec["id"]
+        if "i" in rec and "j" in rec:
+            return (rec["i"], rec["j"])
+        return len(self.state)
+
+    def _counts(self, rec) -> bool:
+        return ((rec.get("status") or rec.get("verdict")) == "ok") == (self.count == "verified")
 
     def __call__(self, rec) -> None:
         import time
 
-        self.done += 1
-        self.total = max(self.total, self.done)  # stitching retries some pairs with escalation
-        self.counted += ((rec.get("status") or rec.get("verdict")) == "ok") == (self.count == "verified")
+        self.state[self._key(rec)] = self._counts(rec)
+        self.total = max(self.total, self.done)
         now = time.perf_counter()
-        rate = self.done / max(now - self.t0, 1e-9)
+        rate = (self.done - self.before) / max(now - self.t0, 1e-9)
         line = f"{self.label}: {self.done}/{self.total} {self.unit}, {rate:.2f}/s, {self.counted} {self.count}"
+        if self.before:
+            line += f" ({self.before} recorded before)"
         if self.tty:
             width = 24
             filled = round(width * self.done / max(self.total, 1))
             click.echo(f"\r[{'#' * filled}{'.' * (width - filled)}] {line}", err=True, nl=False)
-        elif self.done == self.total or self.done % self.every == 0 or now - self.last >= 10:
+        elif self.done == self.total or (self.done - self.before) % self.every == 0 or now - self.last >= 10:
             self.last = now
             log.log(NOTICE, line)
 
-    def expect(self, more: int) -> None:
-        """``more`` items are coming (stitching learns its pairs stage by stage)."""
-        self.total = self.done + int(more)
+    def already(self, records) -> None:
+        """Items an earlier run did (a batch's ``--resume``): counted as done, not in the rate."""
+        for rec in records:
+            self.state[self._key(rec)] = self._counts(rec)
+        self.before = self.done
+
+    def expect(self, keys) -> None:
+        """These items are coming (stitching learns its pairs stage by stage; a pair already
+        counted is not counted again)."""
+        self.pending |= set(keys)
+        self.total = len(self.pending | set(self.state))
+
+    def stage(self, label: str, total: int) -> None:
+        """A new round over ``total`` items (an evaluation's next estimator)."""
+        self.close()
+        self.label, self.total = label, total
+        self._reset()
 
     def close(self) -> None:
         if self.tty and self.done:

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import click
 
-from ._common import EXIT_FAILED, _Progress, main, say, signal_exit
+from ._common import EXIT_FAILED, _Progress, main, say, signal_exit, wrote
 from .options import (FEATURES, PIPELINE, READING, ROBUST, VERDICT, configured, fail_on_option, scheduler_option,
                       workers_option)
 
@@ -20,11 +21,15 @@ from .options import (FEATURES, PIPELINE, READING, ROBUST, VERDICT, configured, 
 @click.option("--retry-failed", is_flag=True, help="Resume, and rerun the pairs recorded as failed.")
 @click.option("--overwrite", is_flag=True, help="Replace the results already in OUTDIR (default: refuse).")
 @click.option("--save-overlays", is_flag=True, help="Write OUTDIR/overlays/<id>.png for each solved pair.")
+@click.option("--skip-missing", is_flag=True,
+              help="Record a pair whose image is missing as failed and run the rest (default: refuse the "
+                   "manifest before anything runs).")
 @scheduler_option
 @click.option("--scheduler-file", default=None, type=click.Path(dir_okay=False), help="dask scheduler JSON file.")
 @fail_on_option
 @configured(FEATURES, PIPELINE, READING, ROBUST, VERDICT)
-def batch(manifest, out_dir, workers, resume, retry_failed, overwrite, save_overlays, scheduler, scheduler_file,
+def batch(manifest, out_dir, workers, resume, retry_failed, overwrite, save_overlays, skip_missing, scheduler,
+          scheduler_file,
           fail_on, cfg, seed):
     """Align every pair of MANIFEST (CSV id,a,b[,truth]); one JSON line per pair in OUTDIR/results.ndjson.
 
@@ -43,11 +48,19 @@ def batch(manifest, out_dir, workers, resume, retry_failed, overwrite, save_over
     try:
         summary = run_batch(rows, cfg, out_dir, seed=seed, workers=workers, resume=resume,
                             retry_failed=retry_failed, overwrite=overwrite, save_overlays=save_overlays,
-                            scheduler=scheduler or scheduler_file, progress=bar)
+                            scheduler=scheduler or scheduler_file, progress=bar,
+                            skip_missing=skip_missing)
     finally:
         bar.close()
-    say(f"{summary.done} pair(s) run, {summary.skipped} already recorded, {summary.failed} failed "
-               f"in {summary.seconds:.1f} s -> {out_dir}/{RESULTS_NAME}")
+    results = Path(out_dir) / RESULTS_NAME
+    # The state of the results file, which the exit code reports: after --resume the failures an
+    # earlier run recorded count too.
+    n_failed, n_missing = len(summary.failed_ids), len(summary.missing_ids)
+    state = f"{summary.total - n_failed - n_missing} solved, {n_failed} failed"
+    state += f", {n_missing} not run" if n_missing else ""
+    say(f"{summary.total} pair(s): {state} ({summary.done} run now, {summary.skipped} recorded before) "
+        f"in {summary.seconds:.1f} s")
+    wrote(results, f"{summary.total - n_missing} record(s)")
     if summary.signal is not None:
         click.echo("homog: interrupted; every line written is complete (--resume goes on)", err=True)
         sys.exit(signal_exit(summary.signal))
@@ -61,12 +74,11 @@ def batch(manifest, out_dir, workers, resume, retry_failed, overwrite, save_over
         hint = (f"--retry-failed reruns the {len(retry)} that a rerun can change (the worker died, ran out of "
                 "memory or met a bug in homog)" if retry else
                 "a rerun with the same inputs and config gives the same answer; the reasons are in each record")
-        click.echo(f"homog: error: {len(ids)} of {summary.total} pair(s) failed in {out_dir}/{RESULTS_NAME} "
-                   f"({hint})", err=True)
+        click.echo(f"homog: error: {len(ids)} of {summary.total} pair(s) failed in {results} ({hint})", err=True)
         sys.exit(EXIT_FAILED)
     if fail_on == "suspect" and summary.suspect_ids:
         ids = summary.suspect_ids
         shown = ", ".join(ids[:20]) + (f" and {len(ids) - 20} more" if len(ids) > 20 else "")
         click.echo(f"homog: error: {len(ids)} of {summary.total} pair(s) are suspect (--fail-on suspect): {shown}; "
-                   f"their reasons are in {out_dir}/{RESULTS_NAME}", err=True)
+                   f"their reasons are in {results}", err=True)
         sys.exit(EXIT_FAILED)

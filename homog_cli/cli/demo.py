@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import click
 
-from ._common import _correspondences, handle_errors, main, say
+from ._common import _correspondences, handle_errors, main, say, wrote
 
 
 @main.command()
 @click.option("-o", "--output", "out_dir", default="homog-demo", show_default=True, type=click.Path(),
               help="Folder for the demo's outputs.")
 @click.option("--preset", default="medium", show_default=True, help="Synthetic scene preset.")
-@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(min=0))
 @handle_errors
 def demo(out_dir, preset, seed):
     """Render a synthetic plane scene, estimate its H, compare with the truth, write pictures."""
@@ -44,9 +44,10 @@ def demo(out_dir, preset, seed):
     d["truth"] = scene.to_dict()
     d["corner_error"] = err
     write_json(out / "result.json", d)
-    say(f"rendered a {preset} synthetic pair ({scene.texture}, seed {seed}) into {out}/a.png, b.png\n"
-               f"estimated H: verdict {pair.verdict}, {pair.robust.n_inliers} inliers of {pair.n_matches} "
-               f"{_correspondences(pair)} ({pair.detector})\n"
-               f"error against the truth: {err:.3f} px mean corner error\n"
-               f"wrote {out}/overlay.png (checkerboard of b and a warped into it), {out}/stitched.png, "
-               f"{out}/result.json in {time.perf_counter() - t0:.1f} s")
+    wrote(out, "a.png and b.png (the pair), overlay.png (b with a warped into it, a checkerboard), stitched.png, "
+          "result.json")
+    article = "an" if preset[:1] in "aeiou" else "a"
+    say(f"rendered {article} {preset} synthetic pair ({scene.texture}, seed {seed})\n"
+        f"estimated H: verdict {pair.verdict}, {pair.robust.n_inliers} inliers of {pair.n_matches} "
+        f"{_correspondences(pair)} ({pair.detector})\n"
+        f"error against the truth: {err:.3f} px mean corner error, in {time.perf_counter() - t0:.1f} s")

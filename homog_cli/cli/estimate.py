@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import click
 
-from .. import NOTICE
-from ._common import (_check_outputs, _correspondences, bound_line, format_H, log, main, raise_if_fails, report_verdict,
-                      say, write_or_print_json)
+from ._common import (_check_outputs, _correspondences, bound_line, format_H, main, raise_if_fails, report_verdict,
+                      say, write_image_output, write_or_print_json, wrote)
 from .options import (FEATURES, PIPELINE, READING, ROBUST, VERDICT, bands_option, configured, fail_on_option,
                       json_option, overlay_mode_option)
 
@@ -38,7 +37,8 @@ def _summary_pair(pair) -> str:
 @click.option("--max-draw", type=click.IntRange(1), default=300, show_default=True,
               help="Correspondences drawn at most by --draw-matches (chosen evenly).")
 @click.option("--overlay", "overlay_path", type=click.Path(dir_okay=False), default=None,
-              help="PNG of B with A warped into it.")
+              help="PNG of B with A warped into it (a georeferenced B: the reference as registered, whole when it "
+                   "fits --max-pixels).")
 @overlay_mode_option
 @click.option("--warped", type=click.Path(dir_okay=False), default=None, help="A warped into B's frame.")
 @click.option("--gcps", "gcps_path", type=click.Path(dir_okay=False), default=None,
@@ -57,7 +57,7 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
     """
     from ..errors import EstimationError, InvalidInputError
     from ..georef import read_pair
-    from ..io import check_result_path, geo_available, write_image
+    from ..io import check_result_path, geo_available
     from ..pipeline import align_pair
 
     _check_outputs(output, draw_matches, overlay_path, warped, gcps_path, inputs=(image_a, image_b))
@@ -67,12 +67,10 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
         raise InvalidInputError(f"{flag} needs homog[geo]: pip install 'homog[geo]'")
     a, read_a, ref = read_pair(image_a, image_b, cfg)
     if ref.georeferenced:
-        if draw_matches or overlay_path or warped:
-            raise InvalidInputError(f"{image_b}: a georeferenced reference is not read whole; --overlay, --warped and "
-                                    "--draw-matches do not apply (homog warp IMAGE_A --H RESULT --ref "
-                                    f"{image_b} -o OUT.tif writes the photo in its grid)")
+        pictures = dict(draw_matches=draw_matches, max_draw=max_draw, overlay_path=overlay_path,
+                        overlay_mode=overlay_mode, warped=warped)
         return _estimate_geo(a, read_a, image_a, image_b, ref.info, cfg, seed, as_json, output, gcps_path, bands,
-                             fail_on)
+                             fail_on, pictures)
     if flag:
         raise InvalidInputError(f"{flag}: IMAGE_B {image_b} is not a georeferenced raster (a GeoTIFF with a CRS)")
     b = ref.pixels
@@ -82,7 +80,7 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
         if getattr(exc, "overlap", None):
             from ..pipeline import no_overlap_message
 
-            raise EstimationError(no_overlap_message(exc.overlap, image_a, image_b), **exc.counts) from exc
+            raise EstimationError(no_overlap_message(exc.overlap, image_a, image_b)) from exc  # its counts in it
         raise
     d = pair.to_dict()
     # H is in the frames the user sees: say what reading did to each image.
@@ -92,34 +90,38 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
         # a .txt or .npy output would be a matrix, so none is written.
         json_out = output if output == "-" or (output or "").lower().endswith(".json") else None
         write_or_print_json(d, json_out, as_json)
-        raise EstimationError(pair.failure(image_a, image_b),
-                              n_features_a=pair.n_features_a, n_features_b=pair.n_features_b,
-                              n_matches=pair.n_matches, n_inliers=pair.robust.n_inliers)
-    if draw_matches:
-        from ..features import draw_matches as draw
-
-        picture, drawn = draw(a, b, pair.points_a, pair.points_b, pair.robust.inliers, max_lines=max_draw)
-        write_image(draw_matches, picture)
-        log.log(NOTICE, "drew %d of %d correspondences into %s (--max-draw)", drawn, len(pair.points_a),
-                draw_matches)
-    if overlay_path or warped:
-        from ..compose import overlay
-
-        if overlay_path:
-            write_image(overlay_path, overlay(a, b, pair.H, mode=overlay_mode))
-        if warped:
-            # RGBA like ``homog warp``: alpha marks the pixels that A covers.
-            from ..compose import warp_to_canvas
-
-            rgba, _ = warp_to_canvas(a, pair.H, (b.shape[1], b.shape[0]), max_pixels=cfg.pipeline.max_pixels)
-            write_image(warped, rgba)
+        raise pair.error(image_a, image_b)
+    _pictures(a, b, pair, cfg, draw_matches=draw_matches, max_draw=max_draw, overlay_path=overlay_path,
+              overlay_mode=overlay_mode, warped=warped)
     report_verdict(pair.quality, output, fail_on)
     if not write_or_print_json(d, output, as_json):
         say(_summary_pair(pair), essential=None if output else format_H(pair.H))
     raise_if_fails(pair.quality, fail_on)
 
 
-def _estimate_geo(photo, images_a, image_a, image_b, info, cfg, seed, as_json, output, gcps_path, bands, fail_on):
+def _pictures(a, b, pair, cfg, *, draw_matches, max_draw, overlay_path, overlay_mode, warped, H=None, frame="b's frame"):
+    """The pictures a user checks a result with: matches drawn, an overlay, a warped into b's frame
+    (``b`` is what was registered: image b, or the reference's registered window)."""
+    H = pair.H if H is None else H
+    if draw_matches:
+        from ..features import draw_matches as draw
+
+        picture, drawn = draw(a, b, pair.points_a, pair.points_b, pair.robust.inliers, max_lines=max_draw)
+        write_image_output(draw_matches, picture, f"{drawn} of {len(pair.points_a)} correspondences (--max-draw)")
+    if overlay_path:
+        from ..compose import overlay
+
+        write_image_output(overlay_path, overlay(a, b, H, mode=overlay_mode), f"{overlay_mode} of a on {frame}")
+    if warped:
+        # With alpha like ``homog warp``: alpha marks the pixels that A covers.
+        from ..compose import warp_to_canvas
+
+        rgba, _ = warp_to_canvas(a, H, (b.shape[1], b.shape[0]), max_pixels=cfg.pipeline.max_pixels)
+        write_image_output(warped, rgba, f"a in {frame}")
+
+
+def _estimate_geo(photo, images_a, image_a, image_b, info, cfg, seed, as_json, output, gcps_path, bands, fail_on,
+                  pictures):
     """``homog estimate PHOTO REF.tif``: H onto the reference's pixels, and its CRS."""
     from ..errors import EstimationError
     from ..georef import align_to_reference, geo_result
@@ -137,7 +139,14 @@ def _estimate_geo(photo, images_a, image_a, image_b, info, cfg, seed, as_json, o
 
         fmt = "points" if Path(gcps_path).suffix.lower() == ".points" else "gdal"
         atomic_write_text(gcps_path, gcp_text(g.gcps(), fmt, info.crs))
-        log.info("wrote %d ground control points to %s", len(g.gcps()), gcps_path)
+        wrote(gcps_path, f"{len(g.gcps())} ground control points")
+    if pictures["draw_matches"] or pictures["overlay_path"] or pictures["warped"]:
+        # Drawn on the reference as it was registered: the whole of one within --max-pixels,
+        # else the window the photo was placed in, at the scale it was read.
+        view, Hv = g.view(image_b, cfg.pipeline.max_pixels, bands)
+        whole = tuple(g.window) == (0, 0, info.width, info.height) and g.scale == 1
+        frame = "the reference" if whole else (f"the reference's window {tuple(g.window)} at scale {g.scale:.3g}")
+        _pictures(photo, view, g.pair, cfg, H=Hv, frame=frame, **pictures)
     report_verdict(g.pair.quality, output, fail_on)
     if not write_or_print_json(d, output, as_json):
         b, ob = g.bounds_ground()

@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from ._common import EXIT_FAILED, _check_outputs, _Progress, log, main
+from ._common import EXIT_FAILED, _check_outputs, _Progress, log, main, wrote
 from .options import FEATURES, PIPELINE, READING, ROBUST, VERDICT, configured, json_option
 
 
@@ -54,7 +54,7 @@ def eval_cmd(manifest, results_path, estimators, baseline_path, save_baseline, a
             raise InvalidInputError(f"{results_path}: no such results file")
         results = load_results(Path(results_path))
     baseline = read_json(baseline_path) if baseline_path else None
-    bar = _Progress(len(rows) * (len(names) + (len(names) > 1)), "eval")
+    bar = _Progress(len(rows), "eval")
     try:
         ev = evaluate_manifest(rows, cfg, estimators=names, seed=seed, results=results, workers=workers,
                                progress=bar)
@@ -118,16 +118,21 @@ def _write_outputs(ev, lead, manifest, regressions, baseline, cfg, seed, *, save
     first = ev.scores[lead]
     if save_baseline:
         write_json(save_baseline, ev.baseline(lead))
+        wrote(save_baseline, "baseline")
     if junit:
         atomic_write_text(junit, junit_xml(first, regressions, baseline=baseline, abs_tol=abs_tol, rel_tol=rel_tol))
+        wrote(junit, "JUnit XML")
     if markdown:
         atomic_write_text(markdown, markdown_table(ev))
+        wrote(markdown)
     if plot:
         atomic_write_bytes(plot, plot_curves(ev, Path(plot).suffix.lower().lstrip("."),
                                              title=f"homog eval {Path(manifest).name}"))
+        wrote(plot, "error curves")
     if reliability:
         atomic_write_bytes(reliability, plot_reliability(ev, Path(reliability).suffix.lower().lstrip("."),
                                                          title=f"homog eval {Path(manifest).name}"))
+        wrote(reliability, "error against the bound")
     if html_path:
         import datetime
 
@@ -140,4 +145,4 @@ def _write_outputs(ev, lead, manifest, regressions, baseline, cfg, seed, *, save
                                  "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")},
                            notes=[f"{len(ev.missing)} pair(s) have no record and count as failed"] if ev.missing else [])
         done = write_report(data, html_path, max_pixels=cfg.pipeline.max_pixels)
-        log.info("wrote %s (%d pairs, %.1f MB)", html_path, done["pairs"], done["bytes"] / 1e6)
+        wrote(html_path, f"{done['pairs']} pairs, {done['bytes'] / 1e6:.1f} MB")

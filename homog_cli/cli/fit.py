@@ -5,7 +5,7 @@ from __future__ import annotations
 import click
 
 from ._common import (_check_outputs, bound_line, format_H, log, main, raise_if_fails, report_verdict, say,
-                      write_or_print_json)
+                      write_or_print_json, wrote)
 from .options import FEATURES, READING, ROBUST, VERDICT, configured, fail_on_option, json_option
 
 
@@ -121,5 +121,6 @@ def match_cmd(image_a, image_b, output, cfg):
     log.info("%d and %d features, %d matches", len(ka), len(kb), len(m))
     if output and output != "-":
         write_matches(output, src, dst, m.score)
+        wrote(output, f"{len(m)} matches")
     else:
         click.echo(format_matches(src, dst, m.score), nl=False)

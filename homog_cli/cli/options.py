@@ -33,6 +33,24 @@ def _default(section: str, key: str) -> str:
     return f"[default: {value}]"
 
 
+class WholeNumber(click.ParamType):
+    """An integer that may be written as its help shows it: ``100000000`` or ``1e8`` (not
+    ``1.5e3`` or ``2.5``)."""
+
+    name = "integer"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        try:
+            number = float(str(value).strip())
+        except ValueError:
+            number = None
+        if number is None or not number.is_integer() or abs(number) > 2**63:
+            self.fail(f"{value!r} is not a whole number (such as 100000000 or 1e8)", param, ctx)
+        return int(number)
+
+
 #: Options that set a config key: parameter name -> (section, key).
 CONFIG_FLAGS: dict[str, tuple[str, str]] = {}
 
@@ -60,7 +78,7 @@ FEATURES = [
     _flag("ratio", "matching", "ratio", "--ratio", type=float, help="Lowe's ratio test."),
 ]
 READING = [
-    _flag("max_pixels", "pipeline", "max_pixels", "--max-pixels", type=int,
+    _flag("max_pixels", "pipeline", "max_pixels", "--max-pixels", type=WholeNumber(),
           help="Refuse larger images (header) and outputs."),
     _flag("ignore_orientation", "pipeline", "ignore_orientation", "--ignore-orientation", is_flag=True,
           help="Keep images in their stored frame (default: turned by their EXIF orientation, as viewers show "
@@ -89,7 +107,9 @@ STITCH = [
 
 _CONFIG = click.option("--config", "config_file", type=str, default=None, metavar="NAME|FILE",
                        help=f"Preset: one of {', '.join(PRESETS)}, or a TOML file; flags given here win over it.")
-_SEED = click.option("--seed", type=int, default=0, show_default=True, help="Seed: same inputs, same output.")
+#: Seeds are integers >= 0 (a negative one is refused by click, with the option named).
+SEED = click.IntRange(min=0)
+_SEED = click.option("--seed", type=SEED, default=0, show_default=True, help="Seed: same inputs, same output.")
 
 
 def resolve_flags(config_file, **flags) -> Config:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from ._common import _Progress, _check_outputs, handle_errors, log, main, say
+from ._common import _Progress, _check_outputs, handle_errors, log, main, wrote
 
 
 @main.command()
@@ -89,10 +89,9 @@ def report(out_dir, output, manifest, workers):
     data.provenance["written"] = written.isoformat(timespec="seconds")
     bar = _Progress(len(records), "report", unit="pairs", count="failed")
     try:
-        done = write_report(data, output, workers=workers, progress=lambda r: bar({"status": "ok"}))
+        done = write_report(data, output, workers=workers, progress=lambda r: bar({"id": r.get("id"), "status": "failed" if r.get("verdict") == "failed" else "ok"}))
     finally:
         bar.close()
     log.info("report: %s", done)
-    say(f"wrote {output}: {done['pairs']} pair(s), {done['pictures']} with pictures"
-        + (f", {done['missing']} without (images missing)" if done["missing"] else "")
-        + f", {done['bytes'] / 1e6:.1f} MB")
+    wrote(output, f"{done['pairs']} pair(s), {done['pictures']} with pictures"
+          + (f", {done['missing']} without (images missing)" if done["missing"] else "") + f", {done['bytes'] / 1e6:.1f} MB")

@@ -4,15 +4,7 @@ from __future__ import annotations
 
 import click
 
-from ._common import (
-    _check_outputs,
-    _Progress,
-    log,
-    main,
-    say,
-    write_image_output,
-    write_or_print_json,
-)
+from ._common import _check_outputs, _Progress, log, main, say, write_image_output, write_or_print_json, wrote
 from .options import (FEATURES, PIPELINE, READING, ROBUST, STITCH, VERDICT, configured, fail_on_option, json_option,
                       reference_option, scheduler_option, workers_option)
 
@@ -46,6 +38,7 @@ def stitch(images, output, reference, partial, georef_path, as_json, report, wor
     from ..errors import CanvasError, EstimationError, InvalidInputError, StitchError
     from ..io import load_images
     from ..mosaic import StitchReport, describe_best, stitch_images
+    from ..mosaic.stitch import best_pair
 
     if len(images) < 2:
         raise InvalidInputError(f"stitch: expected at least two images, got {len(images)}")
@@ -66,8 +59,7 @@ def stitch(images, output, reference, partial, georef_path, as_json, report, wor
     raster = output if tif and geo_available() else None
     loaded = load_images(images, cfg.pipeline.max_pixels, ignore_orientation=cfg.pipeline.ignore_orientation)
     pics = [li.pixels for li in loaded]
-    n = len(pics)
-    bar = _Progress(n * (n - 1) // 2, "stitch", unit="pairs", every=50, count="verified")
+    bar = _Progress(0, "stitch", unit="pairs", every=50, count="verified")
     try:
         result = stitch_images(pics, cfg, reference=reference, partial=partial, names=list(images), rng=seed,
                                progress=bar, workers=workers, scheduler=scheduler, raster=raster,
@@ -78,25 +70,29 @@ def stitch(images, output, reference, partial, georef_path, as_json, report, wor
         write_or_print_json(StitchReport.failed(exc, cfg, seed).to_dict(), report, as_json, json_only=True)
         if not isinstance(exc, StitchError):
             raise  # the registration worked, the canvas cannot be made (too large, a horizon)
+        on_ref = f" and does not register onto {georef_path}" if georef_path else ""
         for u in exc.unconnected:
-            click.echo(f"homog: {u['image']} connects to no other image ({describe_best(u['best'])})", err=True)
+            why = describe_best(u["best"]) + (f"; onto the reference: {u['reference']}" if u.get("reference") else "")
+            click.echo(f"homog: {u['image']} connects to no other image{on_ref} ({why})", err=True)
         every = len(exc.unconnected) == len(images)
-        raise EstimationError(f"{len(exc.unconnected)} of {len(images)} images connect to no other: "
+        raise EstimationError(f"{len(exc.unconnected)} of {len(images)} images connect to no other{on_ref}: "
                               + ", ".join(u["image"] for u in exc.unconnected)
-                              + (" (no two images connect: nothing to stitch)" if every
-                                 else " (--partial stitches the rest)")) from exc
+                              + (" (no two images connect: nothing to stitch)" if every and not georef_path
+                                 else " (nothing to stitch)" if every else " (--partial stitches the rest)")) from exc
     bar.close()
     pano = result.pano
     if pano is not None:
         write_image_output(output, pano)
+    else:
+        wrote(output, f"{result.canvas[0]}x{result.canvas[1]}, block by block")
     d = StitchReport.ok(result, cfg, seed, output, list(images), [li.to_dict() for li in loaded]).to_dict()
     for name in d["skipped"]:
-        log.warning("skipped %s: it connects to no other image", name)
+        best = best_pair(images.index(name), d["pairs"], list(images))
+        on_ref = f" and does not register onto {georef_path}" if georef_path else ""
+        log.warning("skipped %s: it connects to no other image%s (%s)", name, on_ref, describe_best(best))
     if not write_or_print_json(d, report, as_json, json_only=True) and output != "-":
-        say(f"stitched {len(result.used)} of {len(images)} images into {output} "
-                   f"({d['canvas']['width']}x{d['canvas']['height']}"
-                   + (", written block by block" if pano is None else "") + f"), reference {images[result.reference]}"
-                   + (f"; skipped {', '.join(d['skipped'])}" if d["skipped"] else ""))
+        say(f"stitched {len(result.used)} of {len(images)} images ({d['canvas'][0]}x{d['canvas'][1]}), reference "
+            f"{images[result.reference]}" + (f"; skipped {', '.join(d['skipped'])}" if d["skipped"] else ""))
     if fail_on == "suspect" and d["skipped"]:
         raise EstimationError(f"suspect (--fail-on suspect): {len(d['skipped'])} of {len(images)} images left out: "
                               + ", ".join(d["skipped"]))

@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from ._common import handle_errors, log, main, say
+from ._common import handle_errors, main, wrote
 
 
 def parse_grid(spec: str) -> tuple[int, int]:
@@ -51,7 +51,7 @@ def parse_violations(distortion: str | None, relief: str | None):
 @click.option("--preset", default="easy", show_default=True,
               help="easy, medium, hard, extreme, photo (lens distortion and relief drawn per pair), a "
                    "comma-separated list (cycled), or 'all' (the four without violations).")
-@click.option("--seed", default=0, show_default=True, type=int, help="Seed: same seed, same pixels.")
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(min=0), help="Seed: same seed, same pixels.")
 @click.option("--width", default=640, show_default=True, type=int)
 @click.option("--height", default=480, show_default=True, type=int)
 @click.option("--grey", is_flag=True, help="Single-channel images (smaller files).")
@@ -84,7 +84,9 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
     (columns id,a,b,truth; paths relative to OUT). With --views K (K != 2) or --grid RxC:
     OUT/ID/view0..png (a grid row by row), OUT/ID/views.json (the H of each view into the
     reference view: view 0 of a strip, the centre of a grid), OUT/ID/pairI-J.json for each pair of
-    neighbours and a manifest of those pairs.
+    neighbours and a manifest of those pairs. With --geo the files are flat: OUT/reference.tif,
+    OUT/geo-NNNN.png and OUT/geo-NNNN.json (the truth of each photo onto the reference) and
+    OUT/manifest.csv.
     """
     from ..errors import InvalidInputError
     from ..io import append_manifest, check_output_dir, write_manifest
@@ -140,7 +142,7 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
                 bar.update(1)
         save(out / "manifest.csv", rows)
         what = f"grid(s) of {layout[0]}x{layout[1]}" if grid is not None else f"strip(s) of {views}"
-        say(f"wrote {count} {what} views to {out} (manifest {out / 'manifest.csv'})")
+        wrote(out, f"{count} {what}, manifest {out / 'manifest.csv'}")
         return
     rows = []
     with click.progressbar(length=count, label="rendering", file=sys.stderr,
@@ -150,8 +152,7 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
             rows.append(write_synthetic_pair(out, pair_id, scene))
             bar.update(1)
     save(out / "manifest.csv", rows)
-    log.info("wrote %d pair(s) and %s", len(rows), out / "manifest.csv")
-    say(f"wrote {len(rows)} pair(s) to {out} (manifest {out / 'manifest.csv'})")
+    wrote(out, f"{len(rows)} pair(s), manifest {out / 'manifest.csv'}")
 
 
 def _synth_geo(out_dir, count, seed, width, height) -> None:
@@ -163,7 +164,7 @@ def _synth_geo(out_dir, count, seed, width, height) -> None:
     out = check_output_dir(out_dir)
     rows = write_geo_suite(out, count, seed, width, height)
     write_manifest(out / "manifest.csv", rows)
-    say(f"wrote a reference and {len(rows)} photo(s) of it to {out} (manifest {out / 'manifest.csv'})")
+    wrote(out, f"reference.tif and {len(rows)} photo(s) of it, manifest {out / 'manifest.csv'}")
 
 
 def _refuse_clashes(manifest, presets, first, count, kind: str) -> None:

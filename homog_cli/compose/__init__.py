@@ -12,9 +12,9 @@ from .canvas import Canvas, canvas_bounds, outline, plan_canvas
 from .crop import covered_rectangle
 from .exposure import gain_compensation
 from .seams import find_seams
-from .tiles import bgra, compose_array, compose_mosaic, compose_tiles, plan_mosaic
+from .tiles import bgra, compose_array, compose_mosaic, compose_tiles, composed_pixels, plan_mosaic
 from .warp import overlay, warp_image, warp_to_canvas
 
 __all__ = ["Blender", "FeatherBlender", "MultiBandBlender", "NoBlender", "make_blender", "Canvas", "canvas_bounds",
-           "outline", "plan_canvas", "covered_rectangle", "gain_compensation", "find_seams", "bgra", "compose_array", "compose_mosaic",
+           "outline", "plan_canvas", "covered_rectangle", "gain_compensation", "find_seams", "bgra", "composed_pixels", "compose_array", "compose_mosaic",
            "compose_tiles", "plan_mosaic", "overlay", "warp_image", "warp_to_canvas"]

@@ -2,8 +2,8 @@
 
 Each is a small class in OpenCV's (and OpenStitching's) shape: :meth:`~Blender.prepare` a
 rectangle, :meth:`~Blender.feed` it each warped image with the mask of the pixels it may give and
-its place, then :meth:`~Blender.result` for any part of the rectangle. Images are 8-bit, with one
-channel (grey) or three (BGR); the result has the same channels.
+its place, then :meth:`~Blender.result` for any part of the rectangle. Images are 8 or 16 bits,
+with one channel (grey) or three (BGR); the result has the same channels and depth.
 
 References
 ----------
@@ -47,23 +47,33 @@ class Blender:
     margin = 0
     weighted = False
 
-    def prepare(self, rect: tuple[int, int, int, int], channels: int) -> None:
-        """Start on the canvas rectangle ``rect = (x, y, w, h)`` with images of ``channels`` (1 or 3)."""
-        self.rect, self.channels = rect, channels
+    def prepare(self, rect: tuple[int, int, int, int], channels: int, dtype=np.uint8) -> None:
+        """Start on the canvas rectangle ``rect = (x, y, w, h)`` with images of ``channels`` (1 or 3)
+        and ``dtype`` (uint8 or uint16)."""
+        self.rect, self.channels, self.dtype = rect, channels, np.dtype(dtype)
 
     def feed(self, image: np.ndarray, mask: np.ndarray, rect: tuple[int, int, int, int],
              weights: np.ndarray | None = None) -> None:
-        """Add ``image`` (uint8, the size of ``rect``, a part of the prepared rectangle), giving
-        the pixels where ``mask`` (uint8) is non-zero."""
+        """Add ``image`` (the prepared dtype, the size of ``rect``, a part of the prepared
+        rectangle), giving the pixels where ``mask`` (uint8) is non-zero."""
         raise NotImplementedError
 
     def result(self, rect: tuple[int, int, int, int]) -> np.ndarray:
-        """The blended colours (uint8, ``channels``) of ``rect``, a part of the prepared rectangle;
-        0 where nothing was fed."""
+        """The blended colours (the prepared dtype and ``channels``) of ``rect``, a part of the
+        prepared rectangle; 0 where nothing was fed."""
         raise NotImplementedError
 
     def _shape(self, w: int, h: int) -> tuple:
         return (h, w) if self.channels == 1 else (h, w, self.channels)
+
+    def _to_dtype(self, values: np.ndarray) -> np.ndarray:
+        """Rounded and saturated to the prepared dtype (OpenCV's, not numpy's element-wise code:
+        on a many-megapixel canvas that is most of the time)."""
+        import cv2
+
+        if self.dtype == np.uint8:
+            return cv2.convertScaleAbs(values)
+        return np.clip(np.rint(values), 0, np.iinfo(self.dtype).max).astype(self.dtype)
 
     def _local(self, rect) -> tuple[slice, slice]:
         x, y, w, h = rect
@@ -73,9 +83,9 @@ class Blender:
 class NoBlender(Blender):
     """Later images overwrite earlier ones."""
 
-    def prepare(self, rect, channels):
-        super().prepare(rect, channels)
-        self.out = np.zeros(self._shape(rect[2], rect[3]), np.uint8)
+    def prepare(self, rect, channels, dtype=np.uint8):
+        super().prepare(rect, channels, dtype)
+        self.out = np.zeros(self._shape(rect[2], rect[3]), self.dtype)
 
     def feed(self, image, mask, rect, weights=None):
         import cv2
@@ -92,8 +102,8 @@ class FeatherBlender(Blender):
 
     weighted = True
 
-    def prepare(self, rect, channels):
-        super().prepare(rect, channels)
+    def prepare(self, rect, channels, dtype=np.uint8):
+        super().prepare(rect, channels, dtype)
         self.acc = np.zeros(self._shape(rect[2], rect[3]), np.float32)  # the running weighted mean so far
         self.wsum = np.zeros((rect[3], rect[2]), np.float32)
 
@@ -109,14 +119,13 @@ class FeatherBlender(Blender):
         wsum += weights
 
     def result(self, rect):
-        import cv2
-
-        return cv2.convertScaleAbs(self.acc[self._local(rect)])  # rounded and saturated; 0 where nothing was fed
+        return self._to_dtype(self.acc[self._local(rect)])  # 0 where nothing was fed
 
 
 class MultiBandBlender(Blender):
     """OpenCV's Laplacian-pyramid blender (:data:`BANDS` bands); grey images go through it as
-    three equal channels, which it blends alike."""
+    three equal channels, which it blends alike, and 16-bit ones at half their value (its pyramid
+    is signed 16-bit), so that they keep 15 of their 16 bits."""
 
     #: Bands of the pyramid (OpenCV's default).
     BANDS = 5
@@ -125,10 +134,10 @@ class MultiBandBlender(Blender):
     #: level (docs/decisions/004-block-compositing.md).
     margin = 8 * 2 ** BANDS
 
-    def prepare(self, rect, channels):
+    def prepare(self, rect, channels, dtype=np.uint8):
         import cv2
 
-        super().prepare(rect, channels)
+        super().prepare(rect, channels, dtype)
         self.blender = cv2.detail.MultiBandBlender(0, self.BANDS)
         self.blender.prepare(tuple(int(v) for v in rect))
         self.out = None
@@ -138,6 +147,7 @@ class MultiBandBlender(Blender):
 
         if image.ndim == 2:
             image = cv2.merge([image] * 3)
+        image = (image >> 1) if image.dtype == np.uint16 else image
         self.blender.feed(image.astype(np.int16), mask, (int(rect[0]), int(rect[1])))
 
     def result(self, rect):
@@ -145,7 +155,8 @@ class MultiBandBlender(Blender):
 
         if self.out is None:
             res, _ = self.blender.blend(None, None)
-            self.out = cv2.convertScaleAbs(np.maximum(res, 0))  # int16 -> uint8, saturated (no abs of ringing)
+            res = np.maximum(res, 0)  # no abs of ringing
+            self.out = cv2.convertScaleAbs(res) if self.dtype == np.uint8 else self._to_dtype(res.astype(np.float32) * 2)
             if self.channels == 1:
                 self.out = np.ascontiguousarray(self.out[..., 0])
         return np.ascontiguousarray(self.out[self._local(rect)])

@@ -72,7 +72,7 @@ def gain_compensation(images: list[np.ndarray], transforms: list[np.ndarray], si
 
 
 def apply_gain(image: np.ndarray, gain: float) -> np.ndarray:
-    """An 8-bit image times ``gain``, saturated (the image itself for a gain of 1)."""
+    """An 8- or 16-bit image times ``gain``, saturated (the image itself for a gain of 1)."""
     if gain == 1.0:
         return image
-    return np.clip(image.astype(np.float32) * gain, 0, 255).astype(np.uint8)
+    return np.clip(image.astype(np.float32) * gain, 0, np.iinfo(image.dtype).max).astype(image.dtype)

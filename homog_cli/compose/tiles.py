@@ -25,19 +25,34 @@ from .crop import covered_rectangle
 from .exposure import apply_gain, gain_compensation
 from .seams import find_seams
 
-__all__ = ["compose_tiles", "compose_array", "compose_mosaic", "plan_mosaic", "bgra", "Sink"]
+__all__ = ["compose_tiles", "compose_array", "compose_mosaic", "plan_mosaic", "bgra", "composed_pixels", "Sink"]
 
 #: ``sink(tile, colour, covered)``: a composed tile ``(x, y, w, h)`` of the canvas, its colours
-#: (uint8, ``(h, w)`` for grey images or ``(h, w, 3)`` BGR) and its coverage (uint8, 255 where an
-#: image lies).
+#: (the images' depth, ``(h, w)`` for grey images or ``(h, w, 3)`` BGR) and its coverage (uint8, 255
+#: where an image lies).
 Sink = Callable[[tuple, np.ndarray, np.ndarray], None]
 
 
 def bgra(colour: np.ndarray, covered: np.ndarray) -> np.ndarray:
-    """A composed tile as BGRA (grey copied into B, G and R), alpha = its coverage."""
+    """A composed tile with its alpha channel (the coverage, at the colours' depth): grey + alpha
+    for grey images (two channels), BGRA for colour ones."""
     import cv2
 
-    return cv2.merge([colour] * 3 + [covered] if colour.ndim == 2 else [*cv2.split(colour), covered])
+    alpha = covered if colour.dtype == np.uint8 else (covered > 0).astype(colour.dtype) * np.iinfo(colour.dtype).max
+    return cv2.merge([colour, alpha] if colour.ndim == 2 else [*cv2.split(colour), alpha])
+
+
+def composed_pixels(images: list[np.ndarray]) -> tuple[list, int, np.dtype]:
+    """The images as the blenders take them: their own bands and depth when they share them
+    (grey, or BGR with alpha dropped; 8 or 16 bits), else 8-bit BGR. ``(pixels, channels, dtype)``."""
+    dtypes = {im.dtype for im in images}
+    grey = all(im.ndim == 2 or (im.ndim == 3 and im.shape[2] == 1) for im in images)
+    if len(dtypes) == 1 and dtypes <= {np.dtype(np.uint8), np.dtype(np.uint16)}:
+        if grey:
+            return [im.reshape(im.shape[:2]) for im in images], 1, dtypes.pop()
+        if all(im.ndim == 3 and im.shape[2] in (3, 4) for im in images):
+            return [np.ascontiguousarray(im[..., :3]) for im in images], 3, dtypes.pop()
+    return [to_bgr8(im) for im in images], 3, np.dtype(np.uint8)
 
 
 def _intersect(a, b):
@@ -69,8 +84,9 @@ def compose_tiles(images: list[np.ndarray], transforms: list[np.ndarray], size: 
     Parameters
     ----------
     images : list of arrays
-        Grey, BGR or BGRA, any bit depth: all 8-bit grey images compose in one channel, others as
-        8-bit BGR (:func:`~homog_cli.features.to_bgr8`).
+        Grey, BGR or BGRA, 8 or 16 bits: images that share their bands and depth compose in
+        them (grey in one channel, colour as BGR, alpha dropped), others as 8-bit BGR
+        (:func:`~homog_cli.features.to_bgr8`).
     blend : {"feather", "multiband", "none"}
         :mod:`homog_cli.compose.blenders`.
     gain, seams : bool
@@ -97,8 +113,7 @@ def compose_tiles(images: list[np.ndarray], transforms: list[np.ndarray], size: 
     if len(images) != len(transforms) or not images:
         raise InvalidInputError("mosaic: expected as many transforms as images (at least one)")
     W, Hc = size
-    grey = all(im.dtype == np.uint8 and im.ndim == 2 for im in images)
-    pixels = [im if grey else to_bgr8(im) for im in images]
+    pixels, channels, dtype = composed_pixels(images)
     if gain and len(images) > 1:
         pixels = [apply_gain(p, g) for p, g in zip(pixels, gain_compensation(images, transforms, size))]
     # Seams from the images as they came (before the gains).
@@ -119,7 +134,7 @@ def compose_tiles(images: list[np.ndarray], transforms: list[np.ndarray], size: 
         parts = [(k, r) for k in range(len(pixels)) if (r := _intersect(rois[k], context)) is not None]
         if not parts:
             continue
-        blender.prepare(context, 1 if grey else 3)
+        blender.prepare(context, channels, dtype)
         covered = np.zeros((bh, bw), np.uint8)
         for k, rect in parts:
             hw = pixels[k].shape[:2]
@@ -172,8 +187,8 @@ def compose_mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, bl
 
     Returns
     -------
-    pano : (h, w, 4) uint8 BGRA
-        Alpha = the union of the footprints.
+    pano : (h, w, 4) BGRA, or (h, w, 2) grey + alpha for grey images
+        At the images' depth (8 or 16 bits) when they share it; alpha = the union of the footprints.
     T : (3, 3) array
         ``T @ transforms[i]`` maps image i into ``pano`` (crop included).
 
@@ -195,7 +210,7 @@ def compose_mosaic(images: list[np.ndarray], transforms: list[np.ndarray], *, bl
 
 def compose_array(images: list[np.ndarray], transforms: list[np.ndarray], canvas: Canvas, *, blend: str = "feather",
                   gain: bool = False, seams: bool = False) -> np.ndarray:
-    """The mosaic on ``canvas`` as one BGRA array (alpha = coverage): :func:`compose_tiles` with
+    """The mosaic on ``canvas`` as one array with alpha (:func:`bgra`): :func:`compose_tiles` with
     the whole canvas as one tile. ``transforms[i]`` maps image i into the frame ``canvas.T`` maps
     onto the canvas. The caller has checked the canvas's size (:meth:`Canvas.check`)."""
     out = {}
@@ -204,4 +219,7 @@ def compose_array(images: list[np.ndarray], transforms: list[np.ndarray], canvas
         out["pano"] = bgra(colour, covered)
 
     compose_tiles(images, [canvas.T @ T for T in transforms], canvas.size, keep, blend=blend, gain=gain, seams=seams)
-    return out.get("pano", np.zeros((canvas.height, canvas.width, 4), np.uint8))
+    if "pano" not in out:  # nothing covered
+        _, channels, dtype = composed_pixels(images)
+        return np.zeros((canvas.height, canvas.width, 2 if channels == 1 else 4), dtype)
+    return out["pano"]

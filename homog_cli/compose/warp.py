@@ -77,9 +77,10 @@ def warp_to_canvas(image: np.ndarray, H, size: tuple[int, int] | None = None, *,
                    max_pixels: int = 100_000_000) -> tuple[np.ndarray, np.ndarray]:
     """Warp ``image`` by ``H`` into an output of ``size``, or into its own bounding canvas.
 
-    Returns ``(rgba, H_out)``: the warped image with an alpha channel marking valid pixels (BGRA,
-    or grey + alpha as BGRA for a grey input; same bit depth as the input) and the homography that
-    maps the input's pixels to the output's (``T @ H`` with the canvas offset ``T``).
+    Returns ``(image, H_out)``: the warped image with an alpha channel marking valid pixels (grey +
+    alpha for a grey input, BGRA for a colour one; the input's bit depth) and the homography that
+    maps the input's pixels to the output's (``T @ H`` with the canvas offset ``T``: into its own
+    bounding canvas the output's pixel (0, 0) is the frame's ``(-T[0, 2], -T[1, 2])``).
 
     Raises
     ------
@@ -100,10 +101,11 @@ def warp_to_canvas(image: np.ndarray, H, size: tuple[int, int] | None = None, *,
     w, h = canvas.check(max_pixels, "warp").size
     H_out = canvas.T @ H
     warped, mask = warp_image(image, H_out, (w, h), interpolation=interpolation, max_pixels=max_pixels)
-    colour = cv2.cvtColor(warped, cv2.COLOR_GRAY2BGR) if warped.ndim == 2 else warped[..., :3]
     full = np.iinfo(image.dtype).max if np.issubdtype(image.dtype, np.integer) else 1.0
     alpha = ((mask > 0) * full).astype(image.dtype)
-    return np.dstack([colour, alpha]), H_out
+    if warped.ndim == 2 or warped.shape[2] == 1:
+        return cv2.merge([warped.reshape(h, w), alpha]), H_out
+    return np.dstack([warped[..., :3], alpha]), H_out
 
 
 def overlay(image_a: np.ndarray, image_b: np.ndarray, H, *, mode: str = "checkerboard", tile: int = 64) -> np.ndarray:

@@ -107,4 +107,6 @@ def load_config(text: str, where: str = "config") -> Config:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InvalidInputError(f"{where}: not valid TOML ({exc})") from exc
+    except RecursionError as exc:
+        raise InvalidInputError(f"{where}: TOML nested too deeply to read") from exc
     return config_from_dict(data, where=where)

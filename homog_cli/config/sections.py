@@ -12,6 +12,24 @@ from .choices import BLENDERS, DETECTORS, MATCHERS, MAX_ITERS, METHODS, SCORES
 __all__ = ["RobustConfig", "FeatureConfig", "MatchConfig", "QualityConfig", "PipelineConfig", "StitchConfig"]
 
 
+def _views(value) -> tuple:
+    """``asift_views`` as a tuple of ``(size, max_tilt)`` int pairs, 1 to 6 of them, each size 64
+    to 4096 px and tilt 0 to 8, no step twice."""
+    try:
+        views = tuple((v[0], v[1]) for v in value if len(v) == 2)
+        ok = len(views) == len(value)
+    except (TypeError, KeyError, IndexError):
+        ok = False
+    if ok:
+        ok = 1 <= len(views) <= 6 and all(
+            isinstance(s, int) and not isinstance(s, bool) and 64 <= s <= 4096 and isinstance(t, int)
+            and not isinstance(t, bool) and 0 <= t <= 8 for s, t in views) and len(set(views)) == len(views)
+    if not ok:
+        raise InvalidInputError(f"asift_views: expected 1 to 6 distinct [size, max_tilt] steps (size 64-4096 px, "
+                                f"tilt 0-8), such as [[320, 2], [480, 3], [640, 5]]; got {value!r}")
+    return views
+
+
 @dataclass(frozen=True)
 class RobustConfig:
     """Options of the robust estimator (see :func:`homog_cli.robust.find_homography`).
@@ -243,13 +261,16 @@ class PipelineConfig:
         When the verdict is not ``ok``, retry with the ``escalation`` detectors and keep the best
         verified result (MODS-style; Mishkin, Matas and Perdoch, CVIU 2015).
     escalation : tuple of str
-        Detectors tried in order, stopping at the first ``ok``.
+        Detectors tried in order, each at most once, stopping at the first ``ok``.
+    asift_views : tuple of (int, int)
+        ASIFT's steps in the escalation, cheap views first: ``(long side px, max tilt)`` each (the
+        tilts simulated are sqrt(2)^k, k = 0 .. max tilt), tried in order while nothing is ``ok``
+        (docs/decisions/006-overlap-evidence.md).
     overlap_probe : bool
-        Escalate to ASIFT only on evidence that the images overlap: the first attempt's support is
-        meaningful (a-contrario, :func:`homog_cli.bounds.chance_support`), or a quick ASIFT probe
-        on 192 px copies finds a meaningful model. Unrelated images are then refused in about a
-        third of a second more than the first attempt, instead of the full ASIFT's 4-7 s. Off:
-        escalate whenever the first verdict is not ``ok``.
+        Stop escalating, and refuse the pair as "no overlap found", when neither the first attempt
+        nor the escalation's first step finds support that chance would not give (a-contrario,
+        :func:`homog_cli.bounds.chance_support`): unrelated images are refused after the cheapest
+        step. Off: every step runs whatever the evidence.
     max_pixels : int
         Refuse images whose header declares more pixels (checked before decoding).
     ignore_orientation : bool
@@ -258,8 +279,9 @@ class PipelineConfig:
         those frames.
     track : bool
         Refine a verified H at full resolution: corners inside the overlap are tracked into the
-        other image warped by H (Lucas-Kanade), and H is refitted to the tracks; kept when the
-        refit is at least as well verified and more certain.
+        other image warped by H (Lucas-Kanade), and H is refitted to the tracks; taken only on
+        evidence the refit did not make (``refit_photometric_gain``;
+        docs/decisions/003-refinements-and-evidence.md).
     track_points : int
         Most corners tracked, half from each image.
     track_threshold : float
@@ -278,14 +300,21 @@ class PipelineConfig:
         Tracks may raise the verdict of the fit they started at only when at least this many of
         them, and this fraction, agree: under a wrong H, Lucas-Kanade loses most tracks and the
         rest scatter (docs/decisions/003-refinements-and-evidence.md).
-    track_contradiction : float
-        A verified tracked refit whose corners lie more than this many of the feature fit's
-        sigmas from it replaces it whatever their uncertainties: the uncertainty measures noise,
-        not bias (docs/decisions/003-refinements-and-evidence.md).
+    refit_admit_px : float
+        A refinement (the tracked refit) replaces the fit it started from when it lies within that
+        fit's own 95% error bound of it, or within this many px (a feature fit localised to a
+        fraction of a pixel states a bound smaller than its keypoints' bias): the base's
+        correspondences, which the refinement did not use, do not contradict it.
+    refit_photometric_gain : float
+        ... or when the overlap agrees better under it photometrically by at least this
+        (:func:`homog_cli.features.photometric_agreement`); never when its reported verdict is
+        worse. A refinement outside the bound that the overlap scores worse by more than this
+        does not cap the base's verdict (docs/decisions/003-refinements-and-evidence.md).
     """
 
     escalate: bool = True
     escalation: tuple = ("asift",)
+    asift_views: tuple = ((320, 2), (480, 3), (640, 5))
     overlap_probe: bool = True
     max_pixels: int = 100_000_000
     ignore_orientation: bool = False
@@ -296,7 +325,8 @@ class PipelineConfig:
     track_reweight_steps: int = 3
     track_verify_tracks: int = 100
     track_verify_fraction: float = 0.8
-    track_contradiction: float = 5.0
+    refit_admit_px: float = 1.0
+    refit_photometric_gain: float = 0.02
 
     def __post_init__(self):
         if isinstance(self.escalation, (str, bytes)) or not hasattr(self.escalation, "__iter__"):
@@ -306,6 +336,11 @@ class PipelineConfig:
         bad = [d for d in esc if d not in DETECTORS]
         if bad:
             raise InvalidInputError(f"escalation: unknown detector {bad[0]!r}; expected {', '.join(DETECTORS)}")
+        twice = sorted({d for d in esc if esc.count(d) > 1})
+        if twice:  # each step is a retry: a detector tried twice only doubles the wait
+            raise InvalidInputError(f"escalation: {twice[0]!r} is listed {esc.count(twice[0])} times; each detector "
+                                    "at most once")
+        object.__setattr__(self, "asift_views", _views(self.asift_views))
         _int(self, "max_pixels", 1, 10**12)
         _bool(self, "escalate", "overlap_probe", "ignore_orientation", "track", "track_reweight")
         _int(self, "track_points", 8, 10**6)
@@ -313,7 +348,8 @@ class PipelineConfig:
         _int(self, "track_reweight_steps", 1, 100)
         _int(self, "track_verify_tracks", 0, 10**6)
         _num(self, "track_verify_fraction", 0.0, 1.0)
-        _num(self, "track_contradiction", 0.0, 1e6, lo_open=True)
+        _num(self, "refit_admit_px", 0.0, 1e6)
+        _num(self, "refit_photometric_gain", 0.0, 1.0)
 
 
 @dataclass(frozen=True)

@@ -208,6 +208,19 @@ def plot_curves(ev: Evaluation, fmt: str = "png", title: str = "homog eval") -> 
     return _figure_bytes(plt, fig, fmt)
 
 
+def clip_phrase(text: str, limit: int = 120) -> str:
+    """``text`` cut to about ``limit`` characters at the end of a phrase (``; `` or ``, ``), with
+    an ellipsis: a table cell never ends mid-phrase or on a dangling separator."""
+    if len(text) <= limit:
+        return text
+    head = text[:limit]
+    for sep in ("; ", ", ", " ("):
+        cut = head.rfind(sep)
+        if cut > limit // 3:
+            return head[:cut].rstrip(" ,;(") + " …"
+    return head[:head.rfind(" ")].rstrip(" ,;(") + " …" if " " in head else head + "…"
+
+
 def per_pair_table(ev: Evaluation, threshold: float = 3.0, all_pairs: bool = False) -> str:
     """Markdown rows of the pairs whose error is above ``threshold`` px or that failed (all pairs
     with ``all_pairs``), per estimator; an empty string when none is."""
@@ -218,7 +231,7 @@ def per_pair_table(ev: Evaluation, threshold: float = 3.0, all_pairs: bool = Fal
                 err = "failed" if not math.isfinite(s.error) else f"{s.error:.3f}"
                 ov = "" if s.overlap_error is None else f"{s.overlap_error:.3f}"
                 bound = "" if s.error_bound is None else f"{s.error_bound:.3f}"
-                msg = (s.message or "").replace("|", "/")[:100]
+                msg = clip_phrase((s.message or "").replace("|", "/"))
                 rows.append(f"| {name} | {s.id} | {err} | {ov} | {s.verdict} | {bound} | {s.seconds:.2f} | {msg} |")
     if not rows:
         return ""

@@ -357,6 +357,8 @@ def evaluate_manifest(rows: list[dict], config: Config, *, estimators=("homog",)
             # because half its results are missing.
             recs = [by_id.get(row["id"], {"status": "failed", "error": "no result recorded"}) for row in rows]
         else:
+            if len(runs) > 1 and hasattr(progress, "stage"):
+                progress.stage(f"eval {est}", len(rows))  # each estimator counts the pairs again
             with tempfile.TemporaryDirectory(prefix="homog-eval-") as tmp:
                 run_batch(rows, cfg, tmp, seed=seed, workers=workers, progress=progress)
                 by_id = {r["id"]: r for r in load_results(Path(tmp) / RESULTS_NAME)}

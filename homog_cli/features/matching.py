@@ -169,13 +169,25 @@ def match(a: Keypoints, b: Keypoints, config: MatchConfig | None = None) -> Matc
     return Matches(ia.astype(np.int64), ib.astype(np.int64), score.astype(np.float64))
 
 
+#: Rows of descriptors compared at once by :func:`descriptor_distance`.
+DISTANCE_BLOCK = 8192
+
+
 def descriptor_distance(a: Keypoints, b: Keypoints, idx_a: np.ndarray, idx_b: np.ndarray) -> np.ndarray:
     """Distance between the descriptors ``a[idx_a[i]]`` and ``b[idx_b[i]]``: Hamming for binary
     descriptors, L2 for float ones; ``(K,)`` float64."""
-    da, db = a.descriptors[idx_a], b.descriptors[idx_b]
-    if a.binary:
-        return np.unpackbits(np.bitwise_xor(da, db), axis=1).sum(axis=1).astype(np.float64)
-    return np.sqrt(((da.astype(np.float32) - db.astype(np.float32)) ** 2).sum(axis=1)).astype(np.float64)
+    out = np.empty(len(idx_a), np.float64)
+    # In blocks of rows that stay in cache (4x faster than whole gathers on 700 000 pairs: a
+    # guided step of a dense ASIFT attempt), with the same arithmetic per row.
+    for s in range(0, len(idx_a), DISTANCE_BLOCK):
+        da, db = a.descriptors[idx_a[s:s + DISTANCE_BLOCK]], b.descriptors[idx_b[s:s + DISTANCE_BLOCK]]
+        if a.binary:
+            out[s:s + DISTANCE_BLOCK] = np.unpackbits(np.bitwise_xor(da, db), axis=1).sum(axis=1)
+        else:
+            d = da.astype(np.float32) - db.astype(np.float32)
+            np.multiply(d, d, out=d)
+            out[s:s + DISTANCE_BLOCK] = np.sqrt(d.sum(axis=1))
+    return out
 
 
 def radius_pairs(query: np.ndarray, points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:

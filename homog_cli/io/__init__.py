@@ -9,7 +9,7 @@ from __future__ import annotations
 
 _NAMES = {
     "files": ("MAX_FILE_BYTES", "AppendLog", "FolderLock", "atomic_write_bytes", "atomic_write_text", "check_not_an_input", "check_output_dir",
-              "check_output_file", "file_digest", "is_sink", "make_dir", "read_bytes", "read_text", "remove_file", "tree_digest"),
+              "check_output_file", "file_digest", "is_sink", "make_dir", "own_dir", "read_bytes", "read_text", "remove_file", "tree_digest"),
     "geo": ("_rasterio_or_refuse", "BLOCK", "GEO_SUFFIXES", "GeoTiffWriter", "RasterInfo", "crs_matrix", "gcp_text", "geo_available", "georeferenced_info",
             "looks_geo", "raster_info", "read_bands", "render", "write_geotiff"),
     "images": ("CHECKED_FORMATS", "PNG_COMPRESSION", "SUITE_PNG_COMPRESSION", "LoadedImage", "apply_orientation",

@@ -159,15 +159,22 @@ def check_output_file(path) -> Path:
     return path
 
 
-def read_bytes(path, what: str = "file", limit: int | None = None) -> bytes:
+def read_bytes(path, what: str = "file", limit: int | None = None, *, regular: bool = False,
+               text: bool = False) -> bytes:
     """The bytes of a file (or of a pipe or device), at most ``limit`` (default
     :data:`MAX_FILE_BYTES`): a regular file's size is checked before a byte is read, anything else
-    is read up to one byte past the limit.
+    is read in 1 MiB blocks up to one byte past the limit.
+
+    ``regular`` refuses anything but a regular file (a FIFO would block, a device never end):
+    for the files homog keeps itself and those a manifest lists. ``text`` stops at the first
+    block holding a NUL byte, which no text homog reads contains (``/dev/zero`` is refused at
+    once, not after the limit).
 
     Raises
     ------
     InvalidInputError
-        Naming the file: missing, a folder, unreadable, or larger than the limit.
+        Naming the file: missing, a folder, unreadable, larger than the limit, not a regular file
+        (``regular``), or holding a NUL byte (``text``).
     """
     import stat
 
@@ -177,10 +184,21 @@ def read_bytes(path, what: str = "file", limit: int | None = None) -> bytes:
         st = path.stat()
         if stat.S_ISDIR(st.st_mode):
             raise InvalidInputError(f"{path}: is a folder, expected a {what}")
+        if regular and not stat.S_ISREG(st.st_mode):
+            raise InvalidInputError(f"{path}: is not a regular file (a FIFO or a device?), expected a {what}")
         if stat.S_ISREG(st.st_mode) and st.st_size > limit:
             raise InvalidInputError(f"{path}: {st.st_size} bytes is more than the {limit} bytes homog reads at most")
+        parts, n = [], 0
         with open(path, "rb") as fh:
-            data = fh.read(limit + 1)
+            while n <= limit:
+                block = fh.read(min(1 << 20, limit + 1 - n))
+                if not block:
+                    break
+                if text and b"\0" in block:
+                    raise InvalidInputError(f"{path}: holds a NUL byte; expected a {what} (text)")
+                parts.append(block)
+                n += len(block)
+        data = b"".join(parts)
     except FileNotFoundError as exc:
         raise InvalidInputError(f"{path}: no such {what}") from exc
     except IsADirectoryError as exc:
@@ -192,21 +210,20 @@ def read_bytes(path, what: str = "file", limit: int | None = None) -> bytes:
     return data
 
 
-def read_text(path, what: str = "file", *, errors: str = "strict", limit: int | None = None) -> str:
-    """A UTF-8 text file (:func:`read_bytes`, capped), or InvalidInputError naming it.
+def read_text(path, what: str = "file", *, errors: str = "strict", limit: int | None = None,
+              regular: bool = False) -> str:
+    """A UTF-8 text file (:func:`read_bytes` with ``text``, capped), or InvalidInputError naming it.
 
     Raises
     ------
     InvalidInputError
         As :func:`read_bytes`, or text that is not UTF-8 (with ``errors="strict"``).
     """
-    data = read_bytes(path, what, limit)
+    data = read_bytes(path, what, limit, regular=regular, text=True)
     try:
         return data.decode("utf-8", errors=errors)
     except UnicodeDecodeError as exc:
         raise InvalidInputError(f"{path}: the {what} is not UTF-8 text ({exc})") from exc
-
-
 
 
 def make_dir(path) -> Path:
@@ -225,6 +242,22 @@ def make_dir(path) -> Path:
     except OSError as exc:
         raise InvalidInputError(f"{path}: cannot create the folder ({exc.strerror or exc})") from exc
     return path
+
+
+def own_dir(path, what: str = "folder") -> Path:
+    """A folder homog writes into and deletes its own files from: created if missing, refused when
+    the name is a symbolic link (whose target, a user's folder, homog would write into) or a file.
+
+    Raises
+    ------
+    InvalidInputError
+        A link, a file in the way, or a folder that cannot be created.
+    """
+    path = Path(path)
+    if path.is_symlink():
+        raise InvalidInputError(f"{path}: is a symbolic link; homog writes its {what} only into a folder of its own "
+                                "(remove the link, or choose another output name)")
+    return make_dir(path)
 
 
 def file_digest(path) -> str:
@@ -285,9 +318,16 @@ class AppendLog:
         try:
             # Unbuffered bytes: a line goes to the file in one write, and a failed one can be cut
             # back (below) without a buffer that would try to write it again at close.
-            self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK,
+                               0o644)
         except OSError as exc:
-            raise InvalidInputError(f"{self.path}: cannot open for writing ({exc.strerror or exc})") from exc
+            raise InvalidInputError(f"{self.path}: cannot open for writing ({exc.strerror or exc}; a symbolic link "
+                                    "or a FIFO in homog's place?)") from exc
+        import stat
+
+        if not stat.S_ISREG(os.fstat(self._fd).st_mode):
+            os.close(self._fd)
+            raise InvalidInputError(f"{self.path}: is not a regular file; homog keeps its results in one (remove it)")
 
     def write(self, line: str) -> None:
         """Append ``line`` (without its newline), whole or not at all: when the disk refuses part
@@ -424,10 +464,19 @@ class FolderLock:
     def __enter__(self):
         import fcntl
 
+        import errno
+        import stat
+
         try:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            # Never through a link: a lock planted as a link to a user's file would be truncated.
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o644)
         except OSError as exc:
+            if exc.errno == errno.ELOOP:
+                raise InvalidInputError(f"{self.path}: is a symbolic link, not homog's lock file; remove it") from exc
             raise InvalidInputError(f"{self.path}: cannot create the lock file ({exc.strerror or exc})") from exc
+        if not stat.S_ISREG(os.fstat(fd).st_mode):  # a FIFO or a device planted under the name
+            os.close(fd)
+            raise InvalidInputError(f"{self.path}: is not a regular file, not homog's lock file; remove it")
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:

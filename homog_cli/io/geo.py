@@ -31,6 +31,37 @@ BLOCK = 512
 GDAL_CACHE_MB = 256
 #: Percentiles of the per-band stretch to 8 bits (valid pixels only).
 STRETCH = (2.0, 98.0)
+#: Source pixels a decimated read may go through when the raster has no overviews: GDAL reads
+#: every one of them (a 10^6 x 10^6 VRT would take hours), so a larger read is refused.
+READ_BUDGET_PIXELS = 2_000_000_000
+
+
+def in_thread(fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` on a worker thread while this (the main) thread waits in short
+    steps, so that SIGINT, SIGTERM and SIGHUP are acted on during a long GDAL call (which holds no
+    Python lock but never returns to the interpreter until it ends): the signal's exception is
+    raised here at once, and the abandoned call ends with the process. ``fn`` must own every
+    GDAL object it uses (open and close its datasets itself). Off the main thread, a plain call.
+    """
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return fn(*args, **kwargs)
+    box: dict = {}
+
+    def run():
+        try:
+            box["value"] = fn(*args, **kwargs)
+        except BaseException as exc:  # handed to the caller
+            box["error"] = exc
+
+    worker = threading.Thread(target=run, name="homog-gdal", daemon=True)
+    worker.start()
+    while worker.is_alive():
+        worker.join(0.1)
+    if "error" in box:
+        raise box["error"]
+    return box["value"]
 
 
 def _rasterio(what: str = "this"):
@@ -185,24 +216,8 @@ def render(path, *, window: tuple[int, int, int, int] | None = None, scale: floa
         A band that does not exist, a rendering above ``max_pixels``, or a window without a valid
         pixel (nodata only).
     """
-    rasterio = _rasterio(f"{path}: reading a georeferenced raster")
-    from rasterio.enums import Resampling
-    from rasterio.windows import Window
-
-    with _open(path) as ds:
-        if bands is None:
-            bands = (1, 2, 3) if ds.count >= 3 else (1,)
-        bad = [b for b in bands if not 1 <= b <= ds.count]
-        if bad:
-            raise InvalidInputError(f"{path}: band {bad[0]} does not exist (the raster has {ds.count})")
-        col, row, w, h = window if window is not None else (0, 0, ds.width, ds.height)
-        ow, oh = max(1, round(w * scale)), max(1, round(h * scale))
-        if ow * oh > max_pixels:
-            raise InvalidInputError(f"{path}: a rendering of {ow}x{oh} px is above the pixel limit {max_pixels} "
-                                    "(--max-pixels)")
-        win = Window(col, row, w, h)
-        data = ds.read(list(bands), window=win, out_shape=(len(bands), oh, ow),
-                       resampling=Resampling.average if scale < 1 else Resampling.nearest, masked=True)
+    _rasterio(f"{path}: reading a georeferenced raster")
+    data, (col, row, w, h) = in_thread(_read_rendering, path, window, scale, bands, max_pixels)
     valid = ~np.ma.getmaskarray(data).any(axis=0)
     if not valid.any():
         raise InvalidInputError(f"{path}: the window {col},{row} {w}x{h} holds nodata only")
@@ -224,6 +239,32 @@ def render(path, *, window: tuple[int, int, int, int] | None = None, scale: floa
     if len(out) == 3:
         return np.dstack([out[2], out[1], out[0], alpha])  # R, G, B bands -> BGR
     return np.dstack([out[0], out[0], out[0], alpha])
+
+
+def _read_rendering(path, window, scale, bands, max_pixels):
+    """:func:`render`'s read (on :func:`in_thread`'s worker): the masked bands and the window."""
+    from rasterio.enums import Resampling
+    from rasterio.windows import Window
+
+    with _open(path) as ds:
+        if bands is None:
+            bands = (1, 2, 3) if ds.count >= 3 else (1,)
+        bad = [b for b in bands if not 1 <= b <= ds.count]
+        if bad:
+            raise InvalidInputError(f"{path}: band {bad[0]} does not exist (the raster has {ds.count})")
+        col, row, w, h = window if window is not None else (0, 0, ds.width, ds.height)
+        ow, oh = max(1, round(w * scale)), max(1, round(h * scale))
+        if ow * oh > max_pixels:
+            raise InvalidInputError(f"{path}: a rendering of {ow}x{oh} px is above the pixel limit {max_pixels} "
+                                    "(--max-pixels)")
+        if scale < 1 and w * h > READ_BUDGET_PIXELS and not ds.overviews(bands[0]):
+            raise InvalidInputError(
+                f"{path}: {ds.width}x{ds.height} px without overviews; reading {w}x{h} of it decimated means "
+                f"reading every pixel ({w * h / 1e9:.3g} GP, more than {READ_BUDGET_PIXELS / 1e9:g} GP): build "
+                "overviews first (gdaladdo -r average FILE) or crop it (gdal_translate -srcwin)")
+        data = ds.read(list(bands), window=Window(col, row, w, h), out_shape=(len(bands), oh, ow),
+                       resampling=Resampling.average if scale < 1 else Resampling.nearest, masked=True)
+    return data, (col, row, w, h)
 
 
 def read_bands(path) -> np.ndarray:
@@ -302,20 +343,14 @@ class GeoTiffWriter:
                 os.replace(self._tmp, self.path)
                 self._tmp = None
             elif exc_type is None:
-                from rasterio.enums import Resampling
-                from rasterio.shutil import copy
-
-                factors = [2 ** k for k in range(1, 12) if max(self.ref.width, self.ref.height) / 2 ** k >= BLOCK / 2]
-                if factors:
-                    self._ds.build_overviews(factors, Resampling.average)
                 self._ds.close()
                 self._ds = None
                 folder = self.path.parent if str(self.path.parent) else Path(".")
                 fd, cog = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".cog.tif", dir=folder)
                 os.close(fd)
-                # The COG driver copies block by block from the tiled file (no full read).
-                copy(self._tmp, cog, driver="COG", COMPRESS="DEFLATE", BLOCKSIZE=BLOCK, BIGTIFF="IF_SAFER",
-                     OVERVIEWS="FORCE_USE_EXISTING")
+                # Overviews and the COG copy are long GDAL calls: on a worker thread, so that a
+                # signal is acted on (and these files removed) at once.
+                in_thread(_finish_cog, self._tmp, cog, max(self.ref.width, self.ref.height))
                 default_mode(cog)
                 os.replace(cog, self.path)
                 cog = None
@@ -328,6 +363,22 @@ class GeoTiffWriter:
                         os.unlink(p)
             self._env.__exit__(None, None, None)
         return False
+
+
+def _finish_cog(tmp: str, cog: str, side: int) -> None:
+    """Overviews on the tiled file ``tmp``, then its copy to ``cog`` as a Cloud-Optimized GeoTIFF
+    (block by block: no full read); opens and closes its own datasets (:func:`in_thread`)."""
+    from rasterio.enums import Resampling
+    from rasterio.shutil import copy
+
+    rasterio = _rasterio()
+    factors = [2 ** k for k in range(1, 12) if side / 2 ** k >= BLOCK / 2]
+    with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB):  # GDAL's options are per thread here
+        if factors:
+            with _open(tmp, "r+") as ds:
+                ds.build_overviews(factors, Resampling.average)
+        copy(tmp, cog, driver="COG", COMPRESS="DEFLATE", BLOCKSIZE=BLOCK, BIGTIFF="IF_SAFER",
+             OVERVIEWS="FORCE_USE_EXISTING")
 
 
 def write_geotiff(path, data: np.ndarray, crs: str, transform: tuple, *, nodata=None) -> Path:

@@ -45,12 +45,37 @@ PNG_FAST_LEVEL = 3
 _NO_ALPHA = (".jpg", ".jpeg", ".bmp", ".ppm", ".pgm")
 
 
+def _png_grey_alpha(image: np.ndarray, level: int) -> bytes:
+    """A grey + alpha PNG (colour type 4, 8 or 16 bits), which OpenCV's encoder does not write:
+    each row filtered by "up", zlib at ``level`` (PNG specification, ISO/IEC 15948)."""
+    import struct
+    import zlib
+
+    h, w, _ = image.shape
+    depth = 16 if image.dtype == np.uint16 else 8
+    data = np.ascontiguousarray(image, dtype=">u2" if depth == 16 else np.uint8).view(np.uint8).reshape(h, -1)
+    up = data.copy()
+    up[1:] = data[1:] - data[:-1]  # the "up" filter, modulo 256
+    raw = np.concatenate([np.full((h, 1), 2, np.uint8), up], axis=1).tobytes()
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
+
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, depth, 4, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(raw, max(1, level))) + chunk(b"IEND", b""))
+
+
 def encode_image(path, image: np.ndarray, png_compression: int = PNG_COMPRESSION) -> bytes:
-    """Encode ``image`` (uint8 or uint16, grey, BGR or BGRA) by the extension of ``path``; the
-    alpha channel is dropped for formats that have none (JPEG, BMP, PNM)."""
+    """Encode ``image`` (uint8 or uint16, grey, grey + alpha, BGR or BGRA) by the extension of
+    ``path``; the alpha channel is dropped for formats that have none (JPEG, BMP, PNM). Grey +
+    alpha stays two channels in a PNG; other formats get it as BGRA."""
     import cv2
 
     ext = Path(path).suffix.lower() or ".png"
+    if image.ndim == 3 and image.shape[2] == 2:
+        if ext == ".png" and image.dtype in (np.uint8, np.uint16):
+            return _png_grey_alpha(image, png_compression)
+        image = cv2.merge([image[..., 0]] * 3 + [image[..., 1]])
     if ext in _NO_ALPHA and image.ndim == 3 and image.shape[2] == 4:
         image = image[..., :3]
     params = []

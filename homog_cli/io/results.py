@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -49,19 +50,26 @@ def write_json(path, obj) -> Path:
     return atomic_write_text(path, to_json_text(obj))
 
 
-def read_json(path):
-    """Read a JSON file.
+def parse_json(text: str, name: str):
+    """JSON text, or InvalidInputError naming ``name``: not JSON, or nested too deeply for the
+    parser (100 000 brackets: Python's recursion limit, not a crash)."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InvalidInputError(f"{name}: not valid JSON ({exc})") from exc
+    except RecursionError as exc:
+        raise InvalidInputError(f"{name}: JSON nested too deeply to read") from exc
+
+
+def read_json(path, *, regular: bool = False):
+    """Read a JSON file (``regular``: refuse a FIFO or a device, as :func:`read_bytes` does).
 
     Raises
     ------
     InvalidInputError
         If the file is missing, unreadable or not JSON.
     """
-    text = read_text(path, "JSON file")
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InvalidInputError(f"{path}: not valid JSON ({exc})") from exc
+    return parse_json(read_text(path, "JSON file", regular=regular), str(path))
 
 
 def read_homography(path) -> np.ndarray:
@@ -87,11 +95,8 @@ def read_homography(path) -> np.ndarray:
         text, name = read_text(path, "homography file"), str(path)
     stripped = text.lstrip()
     if stripped.startswith("{"):
-        try:
-            obj = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise InvalidInputError(f"{name}: not valid JSON ({exc})") from exc
-        if "H" not in obj:
+        obj = parse_json(text, name)
+        if not isinstance(obj, dict) or "H" not in obj:
             raise InvalidInputError(f"{name}: JSON without an 'H' key")
         H = obj["H"]
         if H is None:  # a failed result: say so, not "expected shape (3, 3)"
@@ -126,8 +131,8 @@ def read_truth(path) -> tuple[np.ndarray, dict]:
     path = Path(path)
     if path.suffix.lower() == ".npy":
         return H, {}
-    text = read_text(path, "homography file")
-    return H, (json.loads(text) if text.lstrip().startswith("{") else {})
+    text = read_text(path, "homography file", regular=True)
+    return H, (parse_json(text, str(path)) if text.lstrip().startswith("{") else {})
 
 
 #: What ``-o`` writes for a result that holds an H, by extension.
@@ -191,7 +196,8 @@ def write_result(path, obj: dict) -> Path:
 def read_config(spec):
     """A :class:`~homog_cli.config.Config` from a preset over the built-in defaults: a name of
     :data:`homog_cli.config.PRESETS` (``--config fast``: package data, found from any folder) or
-    the path of a TOML file (``--config ./fast`` reads a file even where the name is a preset's).
+    the path of a TOML file (``--config ./fast`` reads a file even where the name is a preset's), or
+    ``-`` for standard input.
 
     Raises
     ------
@@ -202,6 +208,8 @@ def read_config(spec):
     from ..config import PRESETS, load_config
 
     spec = str(spec)
+    if spec == "-":  # --config -: the TOML on standard input
+        return load_config(read_stdin_text("config (TOML)"), where="stdin")
     if spec in PRESETS:
         from importlib.resources import files
 
@@ -237,9 +245,23 @@ def read_views(path) -> dict:
     return dict(d, reference=ref, views=views)
 
 
+def _resolved(rec: dict, folder: Path) -> dict:
+    """A record's image paths as this process reaches them: records of schema 2 and later hold
+    them relative to the results file's folder (OUTDIR); earlier ones as the batch was given them."""
+    version = rec.get("schema_version")
+    if not (isinstance(version, int) and not isinstance(version, bool) and version >= 2):
+        return rec
+    for k in ("a", "b"):
+        p = rec.get(k)
+        if isinstance(p, str) and p and not os.path.isabs(p):
+            rec[k] = os.path.normpath(os.path.join(folder, p))
+    return rec
+
+
 def load_results(path, *, count_unreadable: bool = False):
     """The records of a ``results.ndjson``: complete, parseable lines holding an ``id`` (a torn
-    last line is dropped); an empty list when the file does not exist. With ``count_unreadable``,
+    last line is dropped), their image paths resolved against the file's folder (where a batch
+    records them relative to); an empty list when the file does not exist. With ``count_unreadable``,
     ``(records, number of non-empty lines left out)``.
 
     Raises
@@ -250,18 +272,18 @@ def load_results(path, *, count_unreadable: bool = False):
     path = Path(path)
     if not path.exists():
         return ([], 0) if count_unreadable else []
-    text = read_text(path, "results file", errors="replace")
+    text = read_text(path, "results file", errors="replace", regular=True)
     out, bad = [], 0
     for line in text.splitlines():
         if not line.strip():
             continue
         try:
             rec = json.loads(line)
-        except json.JSONDecodeError:
+        except (json.JSONDecodeError, RecursionError):
             bad += 1
             continue
         if isinstance(rec, dict) and "id" in rec:
-            out.append(rec)
+            out.append(_resolved(rec, path.parent))
         else:
             bad += 1
     return (out, bad) if count_unreadable else out

@@ -4,6 +4,7 @@ the pixels by :mod:`homog_cli.compose`."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -19,7 +20,8 @@ from .graph import candidate_pairs, chain, has_loop, spanning_tree
 from .verification import MosaicState, Verifier, detect_all, subsample
 from .votes import image_votes
 
-__all__ = ["Registration", "StitchResult", "StitchReport", "describe_best", "register_views", "stitch_images"]
+__all__ = ["Registration", "StitchResult", "StitchReport", "best_pair", "describe_best", "register_views",
+           "stitch_images"]
 
 
 @dataclass(frozen=True)
@@ -87,7 +89,7 @@ class StitchResult:
         names = names or [str(i) for i in range(len(self.transforms))]
         w, h = (self.pano.shape[1], self.pano.shape[0]) if self.pano is not None else self.canvas
         return {
-            "canvas": {"width": int(w), "height": int(h)},
+            "canvas": [int(w), int(h)],
             "raster": self.raster,
             "reference": names[self.reference],
             "transforms": [{"image": names[i], "H": self.transforms[i].tolist()} for i in self.used],
@@ -164,7 +166,7 @@ def describe_best(best: dict | None) -> str:
     return f"best pair with {best['with']}: {best['verdict']}, {best['n_inliers']} inliers" + (f": {why}" if why else "")
 
 
-def _best_pair(k: int, edges: list, names: list) -> dict | None:
+def best_pair(k: int, edges: list, names: list) -> dict | None:
     """The pair of image ``k`` that came closest to verification: best verdict, then most inliers."""
     mine = [e for e in edges if k in (e["i"], e["j"])]
     if not mine:
@@ -238,7 +240,7 @@ def _unconnected(skipped, edges, names) -> StitchError:
     """The error naming the images that connect to no other, each with its best pair."""
     n = len(names)
     named = [dict(e, a=names[e["i"]], b=names[e["j"]]) for e in edges]
-    unconnected = [{"image": names[k], "best": _best_pair(k, named, names)} for k in skipped]
+    unconnected = [{"image": names[k], "best": best_pair(k, named, names)} for k in skipped]
     tail = " (partial=True stitches the rest)" if len(skipped) < n else " (no two images connect)"
     return StitchError("these images connect to no other: " + "; ".join(_describe(u) for u in unconnected) + tail,
                        unconnected=unconnected, pairs=named, n_images=n, n_connected=n - len(skipped))
@@ -302,6 +304,9 @@ def register_views(images: list, config: Config | None = None, *, reference: int
     """
     from ..geometry import footprint_overlap
 
+    from ..robust import check_rng
+
+    check_rng(rng)
     cfg = config or Config()
     sc = cfg.stitch
     n = _check_args(images, reference, workers)
@@ -356,39 +361,93 @@ def register_views(images: list, config: Config | None = None, *, reference: int
 STREAM_MAX_PIXELS = 50_000_000_000
 
 
-def _on_reference(images, reg, cfg, ref_raster, rng, names):
-    """The mosaic's canvas in ``ref_raster``'s grid and CRS, its reference image registered onto
-    it: ``(Canvas, raster info, how)``.
+@dataclass
+class _OnReference:
+    """Images placed on a georeferenced raster (:func:`_place_on_reference`)."""
+
+    transforms: dict  # image index -> H onto the raster's full-resolution pixels
+    reg: Registration | None  # the mosaic among the images, when two of them connect
+    skipped: tuple
+    how: dict
+    info: object
+    edges: tuple
+
+
+def _place_on_reference(images, cfg, ref_raster, *, reference, partial, names, rng, progress, workers, scheduler):
+    """Every image that belongs on ``ref_raster``: the images that connect to each other, placed
+    through their reference image's registration onto the raster, and each of the others
+    registered onto the raster alone (where a photo that overlaps no other photo still belongs).
+
+    A photo placed alone must register with the verdict ``ok``: no neighbour checks it.
 
     Raises
     ------
-    EstimationError
-        The reference image could not be placed on the raster.
+    StitchError
+        Images that neither connect to another nor register onto the raster, unless ``partial``;
+        with ``partial`` too when no image is placed.
     """
-    from ..compose import Canvas
-    from ..errors import EstimationError
     from ..georef import align_to_reference
 
-    g = align_to_reference(images[reg.reference], ref_raster, cfg, rng=rng,
-                           label=f"{names[reg.reference]} -> {ref_raster}")
-    if g.H is None:
-        raise EstimationError(f"the mosaic's reference image {names[reg.reference]} could not be placed on "
-                              f"{ref_raster}: " + (g.reason or g.pair.failure(names[reg.reference], str(ref_raster))))
-    how = {"georeferenced": True, "crs": g.ref.crs, "epsg": g.ref.epsg, "reference_H": g.H.tolist(),
-           "reference_verdict": g.pair.verdict}
-    return Canvas(g.ref.width, g.ref.height, g.H), g.ref, how
+    # Photo pairs are not escalated: a photo they leave out is registered onto the raster, which
+    # escalates as it needs (one registration per photo instead of one per pair).
+    among = dataclasses.replace(cfg, pipeline=dataclasses.replace(cfg.pipeline, escalate=False))
+    try:
+        reg = register_views(images, among, reference=reference, partial=True, names=names, rng=rng,
+                             progress=progress, workers=workers, scheduler=scheduler)
+        edges = reg.edges
+    except StitchError as exc:  # no two images connect: each is placed alone
+        reg, edges = None, tuple({k: v for k, v in e.items() if k not in ("a", "b")} for e in exc.pairs)
+    placed, placements, why, info, anchor = {}, {}, {}, None, None
+    if reg is not None:
+        k0 = reg.reference
+        g = align_to_reference(images[k0], ref_raster, cfg, rng=rng, label=f"{names[k0]} -> {ref_raster}")
+        info = g.ref
+        if g.H is not None:
+            anchor = {"reference_H": g.H.tolist(), "reference_verdict": g.pair.verdict}
+            for k, T in reg.transforms.items():
+                placed[k] = g.H @ T
+                placements[k] = {"image": names[k], "via": "mosaic", "verdict": g.pair.verdict}
+        else:
+            why[k0] = g.reason or g.pair.failure(names[k0], str(ref_raster))
+    for k in range(len(images)):
+        if k in placed:
+            continue
+        g = align_to_reference(images[k], ref_raster, cfg, rng=rng, label=f"{names[k]} -> {ref_raster}")
+        info = g.ref
+        if g.H is not None and g.pair.verdict == "ok":
+            placed[k] = g.H
+            placements[k] = {"image": names[k], "via": "reference", "verdict": "ok"}
+        else:
+            why[k] = (g.reason or (g.pair.failure(names[k], str(ref_raster)) if g.H is None else
+                                   f"{g.pair.verdict} on the reference: " + "; ".join(g.pair.quality.reasons)))
+    skipped = tuple(k for k in range(len(images)) if k not in placed)
+    if skipped and (not partial or not placed):
+        named = [dict(e, a=names[e["i"]], b=names[e["j"]]) for e in edges]
+        unconnected = [{"image": names[k], "best": best_pair(k, named, names), "reference": why.get(k)}
+                       for k in skipped]
+        lines = "; ".join(f"{u['image']} ({describe_best(u['best'])}; onto {ref_raster}: {u['reference']})"
+                          for u in unconnected)
+        tail = " (partial=True stitches the rest)" if placed else ""
+        raise StitchError(f"these images connect to no other and do not register onto the reference: {lines}{tail}",
+                          unconnected=unconnected, pairs=named, n_images=len(images), n_connected=len(placed))
+    how = {"georeferenced": True, "crs": info.crs, "epsg": info.epsg, **(anchor or {}),
+           "placed": [placements[k] for k in sorted(placements)]}
+    return _OnReference(placed, reg, skipped, how, info, edges)
 
 
 def _write_tiles(images, transforms, canvas, cfg, raster, info, cog: bool) -> int:
-    """Compose onto ``canvas`` block by block into the GeoTIFF ``raster`` (``info``'s grid):
-    tiles written."""
-    from ..compose import bgra, compose_tiles
+    """Compose onto ``canvas`` block by block into the GeoTIFF ``raster`` (``info``'s grid), in
+    the images' bands and depth (grey: one band; colour: R, G, B), with an alpha band: tiles
+    written."""
+    from ..compose import bgra, compose_tiles, composed_pixels
     from ..io import BLOCK, GeoTiffWriter
 
     sc = cfg.stitch
-    with GeoTiffWriter(raster, info, 3, "uint8", alpha=True, cog=cog) as out:
-        def sink(win, colour, covered):  # BGRA -> bands R, G, B, alpha
-            out.write(win, np.moveaxis(bgra(colour, covered)[..., [2, 1, 0, 3]], -1, 0))
+    _, channels, dtype = composed_pixels(images)
+    order = [0, 1] if channels == 1 else [2, 1, 0, 3]  # BGRA -> R, G, B, alpha
+    with GeoTiffWriter(raster, info, channels, str(dtype), alpha=True, cog=cog) as out:
+        def sink(win, colour, covered):
+            out.write(win, np.moveaxis(bgra(colour, covered)[..., order], -1, 0))
 
         return compose_tiles(images, [canvas.T @ T for T in transforms], canvas.size, sink, blend=sc.blend,
                              gain=sc.gain, seams=sc.seams, block=BLOCK)
@@ -408,9 +467,11 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
         may pass 4 GB), never held in memory (``pano`` is then None). Below the guard and without
         ``ref_raster`` the mosaic is composed in memory as usual. Needs the geo extra.
     ref_raster : path, optional
-        A georeferenced raster: the mosaic's reference image is registered onto it
-        (:func:`homog_cli.georef.align_to_reference`) and the mosaic is written in its grid and CRS,
-        as a Cloud-Optimized GeoTIFF. Needs ``raster``; ``config.stitch.crop`` cannot apply (the
+        A georeferenced raster: the images that connect are placed on it through their reference
+        image's registration (:func:`homog_cli.georef.align_to_reference`), each of the others
+        is registered onto it alone (it belongs if that verdict is ok), and the mosaic is written
+        in the raster's grid and CRS, as a Cloud-Optimized GeoTIFF (``raster["placed"]`` says how
+        each image was placed). Needs ``raster``; ``config.stitch.crop`` cannot apply (the
         output takes the reference's grid).
 
     Raises
@@ -422,7 +483,7 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
         ``config.pipeline.max_pixels`` (without ``raster``; with it, above
         :data:`STREAM_MAX_PIXELS`).
     """
-    from ..compose import compose_array, plan_mosaic
+    from ..compose import Canvas, compose_array, plan_mosaic
     from ..io import RasterInfo
 
     cfg = config or Config()
@@ -436,16 +497,22 @@ def stitch_images(images: list, config: Config | None = None, *, reference: int 
                                 "it in your GIS (gdal_translate -projwin), or leave out the reference")
     images, names = _as_arrays(images, names, cfg)
     t0 = time.perf_counter()
-    reg = register_views(images, cfg, reference=reference, partial=partial, names=names, rng=rng, progress=progress,
-                         workers=workers, scheduler=scheduler)
+    kw = dict(reference=reference, partial=partial, names=names, rng=rng, progress=progress, workers=workers,
+              scheduler=scheduler)
+    pano = how = None
+    if ref_raster is not None:
+        on = _place_on_reference(images, cfg, ref_raster, **kw)
+        reg = on.reg or Registration(transforms={}, reference=min(on.transforms), skipped=on.skipped,
+                                     edges=on.edges, adjustment=None, timings={})
+        reg = dataclasses.replace(reg, transforms=on.transforms, skipped=on.skipped, edges=on.edges)
+        canvas, info, how = Canvas(on.info.width, on.info.height, np.eye(3)), on.info, on.how
+    else:
+        reg = register_views(images, cfg, **kw)
     t1 = time.perf_counter()
     used = tuple(sorted(reg.transforms))
     pics = [images[k] for k in used]
     Tr = [reg.transforms[k] for k in used]
-    pano = how = None
-    if ref_raster is not None:
-        canvas, info, how = _on_reference(images, reg, cfg, ref_raster, rng, names)
-    else:
+    if ref_raster is None:
         canvas = plan_mosaic([(im.shape[1], im.shape[0]) for im in pics], Tr, crop=sc.crop,
                              names=[names[k] for k in used])
         info = RasterInfo(str(raster), canvas.width, canvas.height, 3, "uint8", None,

@@ -73,15 +73,16 @@ def verify_pair(state: MosaicState, i: int, j: int, escalate: bool):
         cfg = dataclasses.replace(cfg, pipeline=dataclasses.replace(cfg.pipeline, escalate=False))
         why = _prescreen(state.prescreen[i], state.prescreen[j], cfg, state.seed)
         if why:
-            return {"i": i, "j": j, "verdict": "failed", "n_inliers": 0, "error": why, "escalate": False}, None, None
+            return ({"i": i, "j": j, "verdict": "failed", "n_inliers": 0, "error": why, "reasons": [why],
+                     "escalate": False}, None, None)
     try:
         pair = align_pair(state.images[i], state.images[j], cfg, rng=state.seed,
                           keypoints=(state.features[i], state.features[j]),
                           corners=(state.corners[i], state.corners[j]),
                           label=f"{state.names[i]} -> {state.names[j]}" if state.names else None)
     except EstimationError as exc:
-        return ({"i": i, "j": j, "verdict": "failed", "n_inliers": 0, "error": str(exc), "escalate": escalate},
-                None, None)
+        return ({"i": i, "j": j, "verdict": "failed", "n_inliers": 0, "error": str(exc), "reasons": [str(exc)],
+                 "escalate": escalate}, None, None)
     edge = {"i": i, "j": j, "verdict": pair.verdict, "n_inliers": pair.robust.n_inliers,
             "reasons": list(pair.quality.reasons), "escalated": pair.escalated, "escalate": escalate,
             "tracked": pair.detector.endswith("+track"), "effective": pair.effective}
@@ -182,7 +183,7 @@ class Verifier:
         else:
             from concurrent.futures import as_completed
         if hasattr(progress, "expect"):
-            progress.expect(len(pairs))
+            progress.expect(pairs)
         out = [None] * len(pairs)
         futs = {self._submit(i, j, escalate): n for n, (i, j) in enumerate(pairs)}
         try:

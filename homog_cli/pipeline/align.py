@@ -1,10 +1,12 @@
 """The pair pipeline, :func:`align_pair`: a loop over a plan of attempts
 (:mod:`homog_cli.pipeline.attempt`). The cheap attempt first (SIFT, ratio test, our RANSAC,
-guided matching); while its verdict is not ``ok`` and the images show an overlap
-(:mod:`.overlap`), the escalation's detectors (ASIFT by default: affine view synthesis for large
-viewpoint changes, as in MODS), each followed by guided matching of the first features under its
-H, until one is ``ok``; then the best attempt's H refined by tracking at full resolution. The
-reported verdict is :func:`homog_cli.quality.assess`'s on the kept attempt.
+guided matching); while nothing is ``ok``, the escalation's steps, cheap views first (ASIFT's
+affine view synthesis on small copies with few tilts, then larger copies and more tilts, as MODS
+does), each followed by guided matching of the first features under its H, stopping at the first
+``ok``; a pair whose first steps find nothing that chance would not give is refused as "no
+overlap found" there (:mod:`.overlap`). Then the best attempt's H is refined by tracking at full
+resolution, the refit taken only on evidence it did not make (:mod:`.select`). The reported
+verdict is :func:`homog_cli.quality.assess`'s on the attempt kept.
 
 References
 ----------
@@ -23,13 +25,13 @@ import numpy as np
 from .. import NOTICE
 from ..config import Config
 from ..errors import EstimationError
-from ..geometry import corner_error
-from ..quality import Verdict, assess
+from ..quality import STRUCTURAL, Verdict
 from .attempt import Attempt, PairImages, features_attempt, guided_attempt, track_attempt
-from .overlap import overlap_evidence
+from .overlap import EVIDENCE_LOG_NFA, chance_only, log_nfa, overlap_evidence
 from .result import PairResult, no_overlap_message
+from .select import choose, report
 
-__all__ = ["align_pair", "tracks_contradict"]
+__all__ = ["align_pair"]
 
 log = logging.getLogger("homog.pipeline")
 
@@ -49,43 +51,40 @@ def _log_attempt(att: Attempt) -> None:
              f": {s['error']}" if s.get("error") else "")
 
 
-def _escalation(first: Attempt, pair: PairImages, cfg: Config, rng):
-    """The escalation's plan, one step at a time: each detector of ``pipeline.escalation`` in
-    turn, followed by guided matching of the first attempt's features under its H when it found
-    one (the full-resolution features are usually more precise than those of ASIFT's smaller
-    copy). Yields each step's attempts as they run."""
+def _steps(cfg: Config):
+    """The escalation's plan: ``(detector, config)`` per step, cheap first (ASIFT once per view
+    step of ``pipeline.asift_views``; the first attempt's detector is not retried)."""
     for det in cfg.pipeline.escalation:
-        if det == cfg.features.detector:
+        if det != "asift":
+            if det != cfg.features.detector:
+                yield det, cfg
             continue
-        att = features_attempt(pair, cfg, det, rng)
+        for size, tilt in cfg.pipeline.asift_views:
+            yield det, dataclasses.replace(cfg, features=dataclasses.replace(cfg.features, asift_max_size=size,
+                                                                              asift_max_tilt=tilt))
+
+
+def _escalation(first: Attempt, pair: PairImages, cfg: Config, rng):
+    """The escalation's plan, one step at a time: each step's attempt, followed by guided matching
+    of the first attempt's features under its H when it found one (the full-resolution features
+    are usually more precise than those of ASIFT's smaller copy). Yields each step's attempts."""
+    for det, step_cfg in _steps(cfg):
+        att = features_attempt(pair, step_cfg, det, rng)
+        if det == "asift":
+            att.effective["features"]["asift_views"] = [step_cfg.features.asift_max_size,
+                                                        step_cfg.features.asift_max_tilt]
         step = [att]
         if att.robust is not None and att.verdict != Verdict.FAILED and len(first.keypoints[0]):
             step.append(guided_attempt(first, att.robust.H, pair.size_a, cfg, rng, f"{det}+guided"))
         yield step
 
 
-def tracks_contradict(tracked: Attempt, base: Attempt, size_a, sigmas: float) -> bool:
-    """Whether a verified tracked refit lies further from the feature fit it started at than that
-    fit's own uncertainty allows (``sigmas``, ``pipeline.track_contradiction``, at the corners of
-    image a): the corner uncertainty measures the noise of the inliers, not their bias, and
-    tracks that agree with one another and place the corners many sigmas away say that the
-    feature fit is the biased one (docs/decisions/003-refinements-and-evidence.md)."""
-    if tracked.robust is None or base.robust is None or tracked.rank()[0] < base.rank()[0]:
-        return False
-    sigma = base.robust.corner_uncertainty
-    if sigma is None:
-        return False
-    return corner_error(tracked.robust.H, base.robust.H, *size_a) > sigmas * sigma
-
-
 class _Run:
-    """The attempts of one :func:`align_pair` call, in the order they ran, and its timings."""
+    """The attempts of one :func:`align_pair` call, in the order they ran."""
 
     def __init__(self, pair: PairImages, cfg: Config, rng, label: str | None):
         self.pair, self.cfg, self.rng, self.label = pair, cfg, rng, label
         self.attempts: list[Attempt] = []
-        self.t0 = time.perf_counter()
-        self.marks = {}
 
     def add(self, att: Attempt) -> Attempt:
         self.attempts.append(att)
@@ -95,44 +94,65 @@ class _Run:
     def best(self, attempts=None) -> Attempt:
         return max(self.attempts if attempts is None else attempts, key=lambda a: a.rank())
 
-    def escalate(self) -> None:
-        """Run the escalation's plan until an attempt is ``ok``."""
+    def escalate(self) -> dict | None:
+        """Run the escalation's plan until an attempt is ``ok``. Returns the evidence against an
+        overlap when its first step found none (``pipeline.overlap_probe``), which ends it."""
         first, cfg = self.attempts[0], self.cfg
         log.info("escalating: %s verdict %s; trying %s", first.detector, first.verdict,
                  ", ".join(cfg.pipeline.escalation))
         t = time.perf_counter()
-        for step in _escalation(first, self.pair, cfg, self.rng):
+        no_overlap, previous = None, None
+        for k, step in enumerate(_escalation(first, self.pair, cfg, self.rng)):
             for att in step:
                 self.add(att)
             if any(att.verdict == Verdict.OK for att in step):
                 break
+            if k == 0 and cfg.pipeline.overlap_probe:
+                no_overlap = overlap_evidence(self.attempts, self.pair, cfg, (time.perf_counter() - t) * 1e3)
+                if no_overlap is not None:
+                    break
+            # Two steps that found the geometry (support chance would not give) and leave the
+            # verdict where it was for reasons of H's own geometry (an 8x scale change across
+            # image a): larger views find more of the same matches, which cannot change those
+            # reasons (unlike too few inliers or too large an uncertainty), and they cost the most.
+            top = max(step, key=lambda a: a.rank())
+            if (previous is not None and top.verdict <= previous and top.quality is not None
+                    and set(top.quality.codes) <= STRUCTURAL and log_nfa(top, self.pair.size_b, cfg) < EVIDENCE_LOG_NFA):
+                break
+            previous = top.verdict
         s = time.perf_counter() - t
         top = self.best(self.attempts[1:]) if len(self.attempts) > 1 else first
         log.log(NOTICE if s >= NOTICE_ESCALATION_S else logging.INFO,
-                "%sescalated (%s verdict %s) to %s: %.1f s, best %s verdict %s", f"{self.label}: " if self.label else "",
-                first.detector, first.verdict, ", ".join(cfg.pipeline.escalation), s, top.detector, top.verdict)
-
-    def refine(self, best: Attempt, corners) -> Attempt:
-        """Track under ``best``'s H: the tracked refit is kept when it ranks higher (at least as
-        well verified and more certain) or contradicts the H it started from."""
-        tracked = self.add(track_attempt(best, self.pair, self.cfg, self.rng, corners or (None, None)))
-        kept = self.best()
-        if kept is not tracked and tracks_contradict(tracked, best, self.pair.size_a,
-                                                      self.cfg.pipeline.track_contradiction):
-            kept = tracked
-        return kept
+                "%sescalated (%s verdict %s) to %s: %.1f s, best %s verdict %s%s", f"{self.label}: " if self.label else "",
+                first.detector, first.verdict, ", ".join(cfg.pipeline.escalation), s, top.detector, top.verdict,
+                " (no overlap)" if no_overlap else "")
+        return no_overlap
 
     def fail(self, no_overlap: dict | None) -> EstimationError:
         """The error of a run in which no attempt found a homography."""
         first = self.attempts[0]
-        counts = dict(n_features_a=len(first.keypoints[0]), n_features_b=len(first.keypoints[1]),
-                      n_matches=len(first.matches))
         if no_overlap is not None:
-            exc = EstimationError(no_overlap_message(no_overlap), **counts)
+            # The message carries its counts; the error's counts are for callers.
+            exc = EstimationError(no_overlap_message(no_overlap))
+            exc.counts = dict(n_features_a=len(first.keypoints[0]), n_features_b=len(first.keypoints[1]),
+                              n_matches=len(first.matches))
             exc.overlap = no_overlap  # for callers that name the images (no_overlap_message)
             return exc
-        return EstimationError("no homography found: " + "; ".join(f"{a.detector}: {a.error}" for a in self.attempts),
-                               **counts)
+        na, nb = (max(len(a.keypoints[k]) for a in self.attempts) for k in (0, 1))
+        need = self.cfg.quality.min_inliers
+        if min(na, nb) < need:
+            which = " and ".join(f"{n} in image {x}" for n, x in ((na, "a"), (nb, "b")) if n < need)
+            exc = EstimationError(f"too few features to align: {which} (at least {need} needed: a flat, blank or "
+                                  "tiny image?)")
+            exc.counts = dict(n_features_a=na, n_features_b=nb, n_matches=len(first.matches))  # said in the line
+            return exc
+        # One line per kind of failure, with the attempts that met it.
+        kinds: dict = {}
+        for a in self.attempts:
+            kinds.setdefault(a.error, []).append(a.detector)
+        why = "; ".join(f"{'/'.join(dict.fromkeys(dets))}: {err}" for err, dets in kinds.items())
+        return EstimationError("no homography found: " + why, n_features_a=len(first.keypoints[0]),
+                               n_features_b=len(first.keypoints[1]), n_matches=len(first.matches))
 
 
 def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoints=None,
@@ -173,49 +193,50 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
         No attempt produced any homography (too few features or matches, degenerate matches);
         the message carries the features and matches counted.
     """
+    from ..robust import check_rng
+
+    check_rng(rng)  # before any work: a bad seed would fail every attempt, and read as "no overlap"
     cfg = config or Config()
     pc = cfg.pipeline
     t0 = time.perf_counter()
     pair = PairImages.of(image_a, image_b)
     seed = rng if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool) else None
+    bound_rng = seed if seed is not None else 0
     run = _Run(pair, cfg, rng, label)
     first = run.add(features_attempt(pair, cfg, cfg.features.detector, rng, keypoints))
     t_first = time.perf_counter()
-    hard = pc.escalate and first.verdict < Verdict.OK
-    no_overlap = None  # the evidence against an overlap, when the probe found none
-    if hard and pc.overlap_probe and "asift" in pc.escalation:
-        no_overlap = overlap_evidence(first, pair, cfg, rng, label)
-    t_probe = time.perf_counter()
-    escalated = hard and no_overlap is None
-    if escalated:
-        run.escalate()
+    escalated = pc.escalate and first.verdict < Verdict.OK
+    no_overlap = run.escalate() if escalated else None
     t_end = time.perf_counter()
     best = run.best()
-    if pc.track and best.robust is not None and best.verdict != Verdict.FAILED:
-        best = run.refine(best, corners)
     if best.robust is None:
-        raise run.fail(no_overlap)
-    # The reported verdict: from the evidence, on the kept attempt (the attempts' own are triage).
+        raise run.fail(no_overlap or chance_only(run.attempts, pair, cfg))
     t_verdict = time.perf_counter()
-    quality = assess(best.robust, best.src, pair.size_a, n_matches=len(best.matches), config=cfg.quality,
-                     points_b=best.dst, size_b=pair.size_b, images=(pair.grey_a, pair.grey_b),
-                     rng=seed if seed is not None else 0)
-    if best.floor is not None:
-        quality = best.floor.cap(quality)
-    if no_overlap is not None and quality.verdict == Verdict.FAILED:
-        # One plain reason instead of every check the chance model failed.
-        quality = dataclasses.replace(quality, reasons=(no_overlap_message(no_overlap),),
-                                      metrics={**quality.metrics, "overlap": no_overlap})
+    kept, quality, selection = best, report(best, pair, cfg, bound_rng), None
+    t_track = 0.0
+    if pc.track and best.verdict != Verdict.FAILED:
+        tracked = run.add(track_attempt(best, pair, cfg, rng, corners or (None, None)))
+        t_track = tracked.timings["track"]
+        kept, quality, selection = choose(best, quality, tracked, pair, cfg, bound_rng)
+        selection["base_attempt"] = run.attempts.index(best)
+    if quality.verdict == Verdict.FAILED:
+        # One plain reason instead of every check the chance model failed, when nothing tried
+        # found support that chance would not give.
+        ev = no_overlap or chance_only(run.attempts, pair, cfg)
+        if ev is not None:
+            quality = dataclasses.replace(quality, reasons=(no_overlap_message(ev),),
+                                          metrics={**quality.metrics, "overlap": ev})
+    if selection is not None:
+        quality = dataclasses.replace(quality, metrics={**quality.metrics, "selection": selection})
     timings = {k: float(first.timings.get(k, 0.0)) for k in ("features", "matching", "estimation", "guided")}
-    timings["escalation"] = (t_end - t_probe) * 1e3 if escalated else 0.0  # the probe apart
-    timings["probe"] = (t_probe - t_first) * 1e3
-    timings["track"] = float(run.attempts[-1].timings.get("track", 0.0))
-    timings["verdict"] = (time.perf_counter() - t_verdict) * 1e3
+    timings["escalation"] = (t_end - t_first) * 1e3 if escalated else 0.0
+    timings["track"] = float(t_track)
+    timings["verdict"] = (time.perf_counter() - t_verdict) * 1e3 - t_track
     timings["total"] = (time.perf_counter() - t0) * 1e3
     return PairResult(
-        robust=best.robust, quality=quality, points_a=best.src, points_b=best.dst, scores=best.scores,
-        size_a=pair.size_a, size_b=pair.size_b, n_features_a=len(best.keypoints[0]),
-        n_features_b=len(best.keypoints[1]), n_matches=len(best.matches), detector=best.detector,
+        robust=kept.robust, quality=quality, points_a=kept.src, points_b=kept.dst, scores=kept.scores,
+        size_a=pair.size_a, size_b=pair.size_b, n_features_a=len(kept.keypoints[0]),
+        n_features_b=len(kept.keypoints[1]), n_matches=len(kept.matches), detector=kept.detector,
         escalated=escalated, attempts=tuple(a.summary() for a in run.attempts), timings=timings, config=cfg,
-        seed=seed, keypoints=best.keypoints, work_scale=(first.keypoints[0].scale, first.keypoints[1].scale),
-        effective=best.effective)
+        seed=seed, keypoints=kept.keypoints, work_scale=(first.keypoints[0].scale, first.keypoints[1].scale),
+        effective=kept.effective)

@@ -88,7 +88,7 @@ class Floor:
         return q.capped(self.quality, self.label, self.why)
 
 
-@dataclass
+@dataclass(eq=False)  # an attempt is itself: compared by identity, never field by field
 class Attempt:
     """One attempt: its correspondences (``src``, ``dst``, ``scores``, from ``matches`` of
     ``keypoints``), and after :func:`fit` its ``robust`` result and triage ``quality``, or the

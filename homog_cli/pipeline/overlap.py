@@ -1,29 +1,23 @@
-"""Is there anything to align? The evidence of an overlap between two images, from the first
-attempt's support and, when that is what chance gives, a quick ASIFT probe on small copies
-(docs/decisions/006-overlap-evidence.md)."""
+"""Is there anything to align? Evidence of an overlap is support that chance would not give: a
+model whose log10 number of false alarms (:func:`homog_cli.bounds.chance_support`) is below
+:data:`EVIDENCE_LOG_NFA`. It is read off the attempts the pipeline makes anyway (the first one,
+then the escalation's first, cheapest step), never off a separate probe, so that a pair is refused
+only on the evidence of the escalation itself (docs/decisions/006-overlap-evidence.md)."""
 
 from __future__ import annotations
 
-import dataclasses
-import logging
 import math
-import time
 
 from ..bounds import chance_support
 from ..config import Config
-from ..errors import EstimationError
-from ..robust import find_homography
-from .attempt import Attempt, match_pair, working_config
+from .attempt import Attempt, working_config
 
-__all__ = ["overlap_evidence", "log_nfa", "EVIDENCE_LOG_NFA"]
+__all__ = ["overlap_evidence", "chance_only", "log_nfa", "EVIDENCE_LOG_NFA"]
 
-log = logging.getLogger("homog.pipeline")
-
-#: A model's support is evidence of an overlap when its log10 number of false alarms
-#: (:func:`homog_cli.bounds.chance_support`) is below this.
-EVIDENCE_LOG_NFA = -20.0
-#: The probe: ASIFT on copies with a 192 px long side, tilts up to 2.8 (17 views), 2000 features.
-PROBE_SIZE, PROBE_MAX_TILT, PROBE_FEATURES = 192, 3, 2000
+#: A model's support is evidence of an overlap when its log10 number of false alarms is below this
+#: (support at chance level is near 0; the middle of the thresholds that separate related from
+#: unrelated pairs, by leave-one-sequence-out: docs/decisions/006-overlap-evidence.md).
+EVIDENCE_LOG_NFA = -10.0
 
 
 def log_nfa(att: Attempt, size_b, cfg: Config) -> float:
@@ -38,35 +32,40 @@ def _finite(x: float):
     return None if not math.isfinite(x) else round(float(x), 3)
 
 
-def overlap_evidence(first: Attempt, pair, cfg: Config, rng, label: str | None = None) -> dict | None:
-    """None when the images show evidence of an overlap (escalation may find it), else what was
-    found: the first attempt's support and that of a quick ASIFT probe, both explainable by chance
-    (``matches``, ``inliers``, ``log_nfa``, ``probe``), as ``quality.metrics["overlap"]`` records it.
+def _summary(att: Attempt, nfa: float) -> dict:
+    d = {"detector": att.detector, "matches": len(att.matches),
+         "inliers": 0 if att.robust is None else int(att.robust.n_inliers), "log_nfa": _finite(nfa)}
+    views = att.effective.get("features", {}).get("asift_views")
+    if views:
+        d["views"] = list(views)
+    return d
 
-    The first attempt is evidence when its support is meaningful (:data:`EVIDENCE_LOG_NFA`);
-    otherwise ASIFT runs on small copies (:data:`PROBE_SIZE`, :data:`PROBE_MAX_TILT`).
-    """
-    first_nfa = log_nfa(first, pair.size_b, cfg)
-    if first_nfa < EVIDENCE_LOG_NFA:
+
+def chance_only(attempts: list[Attempt], pair, cfg: Config) -> dict | None:
+    """None when an attempt found support that chance would not give (or an image has too few
+    features, fewer than ``quality.min_inliers``, to tell), else the evidence against an overlap: the first attempt's (``matches``, ``inliers``, ``log_nfa``) and, when it ran, the
+    escalation's best (``escalation``), as ``quality.metrics["overlap"]`` records it."""
+    first_kp = attempts[0].keypoints
+    if min(len(first_kp[0]), len(first_kp[1])) < cfg.quality.min_inliers:
+        # Too few features to tell (a flat or blank image): that is the reason, not "no overlap".
         return None
-    probe_cfg = dataclasses.replace(cfg, features=dataclasses.replace(
-        cfg.features, asift_max_size=PROBE_SIZE, asift_max_tilt=PROBE_MAX_TILT,
-        max_features=min(cfg.features.max_features, PROBE_FEATURES)))
-    t0 = time.perf_counter()
-    ka, kb, m, _ = match_pair(pair.grey_a, pair.grey_b, probe_cfg, "asift", pair.masks)
-    wcfg = working_config(probe_cfg, ka, kb)
-    try:
-        k = find_homography(ka.points[m.idx_a], kb.points[m.idx_b], scores=m.score, rng=rng, config=wcfg.robust,
-                            image_size=pair.size_a).n_inliers
-    except EstimationError:
-        k = 0
-    probe_nfa = chance_support(len(m), k, wcfg.robust.threshold, pair.size_b[0] * pair.size_b[1])
-    ms = (time.perf_counter() - t0) * 1e3
-    log.info("%soverlap probe (asift at %d px): %d matches, %d inliers, log10 NFA %.1f, %.0f ms",
-             f"{label}: " if label else "", PROBE_SIZE, len(m), k, probe_nfa, ms)
-    if probe_nfa < EVIDENCE_LOG_NFA:
+    nfas = [log_nfa(a, pair.size_b, cfg) for a in attempts]
+    if any(x < EVIDENCE_LOG_NFA for x in nfas):
         return None
-    fr = first.robust
-    return {"found": False, "matches": len(first.matches), "inliers": 0 if fr is None else int(fr.n_inliers),
-            "log_nfa": _finite(first_nfa), "probe": {"matches": len(m), "inliers": int(k),
-                                                   "log_nfa": _finite(probe_nfa), "ms": round(ms, 3)}}
+    first = _summary(attempts[0], nfas[0])
+    ev = {"found": False, "matches": first["matches"], "inliers": first["inliers"], "log_nfa": first["log_nfa"],
+          "escalated": len(attempts) > 1}
+    later = [(n, a) for n, a in zip(nfas[1:], attempts[1:]) if not a.detector.endswith("+guided")]
+    if later:
+        n, a = min(later, key=lambda na: na[0])
+        ev["escalation"] = _summary(a, n)
+    return ev
+
+
+def overlap_evidence(attempts: list[Attempt], pair, cfg: Config, ms: float) -> dict | None:
+    """After the escalation's first step: the evidence against an overlap (:func:`chance_only`,
+    with the step's time in ``escalation.ms``), or None when there is an overlap to pursue."""
+    ev = chance_only(attempts, pair, cfg)
+    if ev is not None and "escalation" in ev:
+        ev["escalation"]["ms"] = round(ms, 3)
+    return ev

@@ -94,6 +94,20 @@ class PairResult:
             return no_overlap_message(ev, name_a, name_b)
         return "estimation failed: " + "; ".join(self.quality.reasons)
 
+    def error(self, name_a: str = "image a", name_b: str = "image b"):
+        """The :class:`~homog_cli.errors.EstimationError` a failed result is raised as: its one line
+        (:meth:`failure`), with the counts in ``counts`` (and in the message, unless it is the
+        no-overlap line, which says its counts itself)."""
+        from ..errors import EstimationError
+
+        counts = dict(n_features_a=self.n_features_a, n_features_b=self.n_features_b, n_matches=self.n_matches,
+                      n_inliers=self.robust.n_inliers)
+        if self.quality.metrics.get("overlap"):
+            exc = EstimationError(self.failure(name_a, name_b))
+            exc.counts = counts
+            return exc
+        return EstimationError(self.failure(name_a, name_b), **counts)
+
     def to_dict(self) -> dict:
         """The JSON ``homog estimate --json`` prints."""
         r = self.robust
@@ -130,9 +144,16 @@ class PairResult:
 
 
 def no_overlap_message(ev: dict, name_a: str | None = None, name_b: str | None = None) -> str:
-    """``no overlap found [between A and B] (best: N matches, M inliers; an ASIFT probe: ...)``
-    from the evidence that :func:`align_pair` records under ``quality.metrics["overlap"]`` (or
-    ``EstimationError.overlap``): the reason itself, and with names the CLI's one line."""
+    """``no overlap found [between A and B] (best: N matches, M inliers, as many as chance gives;
+    ASIFT at 320 px: ...)`` from the evidence that :func:`align_pair` records under
+    ``quality.metrics["overlap"]`` (or ``EstimationError.overlap``): the reason itself, and with
+    names the CLI's one line. Without escalation it says that escalating would try harder."""
     where = f" between {name_a} and {name_b}" if name_a and name_b else ""
-    return (f"no overlap found{where} (best: {ev['matches']} matches, {ev['inliers']} inliers, as many as "
-            f"chance gives; an ASIFT probe: {ev['probe']['matches']} matches, {ev['probe']['inliers']} inliers)")
+    text = f"no overlap found{where} (best: {ev['matches']} matches, {ev['inliers']} inliers, as many as chance gives"
+    esc = ev.get("escalation")
+    if esc:
+        how = f"ASIFT at {esc['views'][0]} px" if esc.get("views") else esc["detector"]
+        text += f"; {how}: {esc['matches']} matches, {esc['inliers']} inliers"
+    elif not ev.get("escalated"):
+        text += "; escalation is off: --escalate tries harder"
+    return text + ")"

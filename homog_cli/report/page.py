@@ -22,10 +22,14 @@ from .thumbnails import draw_pictures
 #: Rows drawn per page of the table.
 PAGE_ROWS = 100
 
+#: In the pictures folder: the names of the pictures the last report wrote there.
+PICTURES_LEDGER = ".homog-pictures.json"
+
 
 def _charts(data: ReportData) -> str:
-    """The success-rate curve and the error histogram (or, without truth, the error bounds'
-    histogram) as inline SVG; a line saying why when matplotlib is missing."""
+    """The success-rate curve and the error histogram (without truth: the error bounds'
+    distribution and histogram, titled as such) as inline SVG on one log axis; a line saying why
+    when matplotlib is missing."""
     try:
         import matplotlib
 
@@ -37,32 +41,44 @@ def _charts(data: ReportData) -> str:
 
     import numpy as np
 
+    from matplotlib.ticker import MaxNLocator
+
     figs = []
     if data.truth:
         errs = np.array([r["error"] if r["error"] is not None else np.inf for r in data.rows], float)
-        label = "mean corner error against the truth (px)"
+        label, what = "mean corner error against the truth (px)", "failed pair{s}"
+        curve = ("success rate", "fraction of pairs within")
     else:
+        # Without truth there is no success to count: the curve is the bounds' distribution, titled so.
         errs = np.array([r["bound"] if r["bound"] is not None else np.inf for r in data.rows], float)
-        label = "95% error bound (px)"
+        label, what = "95% error bound (px)", "pair{s} without a bound"
+        curve = ("error bounds", "fraction of pairs with a bound below")
     plt.rcParams["svg.hashsalt"] = "homog"  # the same page for the same results
+    fin = errs[np.isfinite(errs) & (errs > 0)]
     if errs.size:
-        t = np.linspace(0, 10, 201)
+        # One log axis for both charts: errors span 0.01 px to hundreds.
+        lo = min(max(fin.min(), 1e-3), 0.1) if fin.size else 0.1
+        hi = max(fin.max(), 10.0) if fin.size else 10.0
+        t = np.logspace(np.log10(lo), np.log10(hi), 201)
         fig, ax = plt.subplots(figsize=(4.2, 2.8), dpi=100)
         ax.plot(t, [(errs <= x).mean() for x in t], color="#1f5fa8")
-        ax.set_xlabel(label.replace(" (px)", "") + ", px")
-        ax.set_ylabel("fraction of pairs within")
+        ax.set_xscale("log")
+        ax.set_xlabel(label)
+        ax.set_ylabel(curve[1])
         ax.set_ylim(0, 1.02)
         ax.grid(alpha=0.3)
-        figs.append(("success rate", fig))
-        fin = errs[np.isfinite(errs) & (errs > 0)]
+        figs.append((curve[0], fig))
         fig, ax = plt.subplots(figsize=(4.2, 2.8), dpi=100)
         if fin.size:
-            bins = np.logspace(np.log10(max(fin.min(), 1e-3)), np.log10(max(fin.max(), 1e-2)) + 1e-9, 25)
-            ax.hist(fin, bins=bins, color="#1f5fa8")
-            ax.set_xscale("log")
+            ax.hist(fin, bins=np.logspace(np.log10(lo), np.log10(hi) + 1e-9, 25), color="#1f5fa8")
+        ax.set_xscale("log")
+        ax.set_xlim(lo, hi)
+        ax.yaxis.set_major_locator(MaxNLocator(integer=True))  # pairs are counted in whole numbers
         ax.set_xlabel(label)
         ax.set_ylabel("pairs")
-        ax.set_title(f"{int((~np.isfinite(errs)).sum())} without a value (failed)", fontsize=9)
+        n_none = int((~np.isfinite(errs)).sum())
+        if n_none:
+            ax.set_title(f"{n_none} {what.format(s='s' if n_none != 1 else '')} not shown", fontsize=9)
         figs.append(("histogram", fig))
     out = []
     for name, fig in figs:
@@ -249,12 +265,23 @@ def write_report(data: ReportData, path, *, workers: int | None = None, max_pixe
         An output path that cannot be written.
     """
     from ..batch import sanitise_id
-    from ..io import atomic_write_bytes, atomic_write_text, check_output_file, make_dir, remove_file
+    from ..errors import InvalidInputError
+    from ..io import atomic_write_bytes, atomic_write_text, check_output_file, is_sink, own_dir, read_json, remove_file
 
     path = Path(path)
+    if str(path) == "-" or is_sink(path):
+        raise InvalidInputError(f"{path}: the report is a page and a folder of pictures beside it; give a file name "
+                                "(-o report.html)")
     check_output_file(path)
     folder_name = f"{path.stem}_files"
-    folder = make_dir(path.parent / folder_name)
+    folder = own_dir(path.parent / folder_name, "report's pictures")
+    # The pictures an earlier report wrote here, by its own record: the only files ever deleted
+    # (a browser's "save page, complete" makes such a folder too, full of other files).
+    ledger = folder / PICTURES_LEDGER
+    try:
+        before = set(read_json(ledger).get("pictures", [])) if ledger.is_file() else set()
+    except InvalidInputError:
+        before = set()
     rows = sorted(data.rows, key=sort_key)
 
     def one(r):
@@ -278,16 +305,18 @@ def write_report(data: ReportData, path, *, workers: int | None = None, max_pixe
         pictures = list(pool.map(one, rows))
     keep = {Path(p["thumb"]).name for p in pictures if p["thumb"]} | {Path(p["large"]).name for p in pictures
                                                                       if p["large"]}
-    for old in folder.glob("*.jpg"):
-        if old.name not in keep:
-            remove_file(old)
+    atomic_write_text(ledger, json.dumps({"pictures": sorted(keep)}, indent=0))
+    for name in sorted(before - keep):
+        if "/" not in name and name.endswith(".jpg") and not (folder / name).is_symlink():
+            remove_file(folder / name)
     shown = []
     for rank, (r, p) in enumerate(zip(rows, pictures)):
         d = {k: v for k, v in r.items() if k not in ("H", "images", "overlay")}
         d.update(_rank=rank, thumb=p["thumb"], large=p["large"], kind=p["kind"], note=p["note"])
         shown.append({k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()})
-    # "</" inside the JSON would end the script element: escaped, still valid JSON.
-    rows_json = json.dumps(shown, sort_keys=True, separators=(",", ":")).replace("</", "<\\/")
+    # Every "<" as \u003c: "</script>" would end the element and "<!--" would change how the
+    # browser parses the rest of it; still the same JSON.
+    rows_json = json.dumps(shown, sort_keys=True, separators=(",", ":")).replace("<", "\\u003c")
     text = _page(data, rows_json)
     atomic_write_text(path, text)
     return {"pairs": len(rows), "pictures": sum(p["thumb"] is not None for p in pictures),

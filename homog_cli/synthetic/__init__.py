@@ -6,10 +6,10 @@ and grids with the truth of every view) and ``suites`` (writing them as files th
 from __future__ import annotations
 
 from .render import TEXTURES, load_texture, plane_texture, procedural_texture, render_view
-from .scenes import (PRESETS, Nuisances, ScenePreset, SyntheticScene, iter_suite, parse_presets, render_scene,
-                     scene_seed)
+from .scenes import (CLASSIC, EXTREME_VIEWS, PRESETS, Nuisances, ScenePreset, SyntheticScene, iter_suite,
+                     parse_presets, render_scene, scene_seed)
 from .views import MAX_GRID_VIEWS, SyntheticViews, iter_views, render_grid, render_strip
 
-__all__ = ["TEXTURES", "load_texture", "plane_texture", "procedural_texture", "render_view", "PRESETS", "Nuisances",
+__all__ = ["TEXTURES", "load_texture", "plane_texture", "procedural_texture", "render_view", "CLASSIC", "EXTREME_VIEWS", "PRESETS", "Nuisances",
            "ScenePreset", "SyntheticScene", "iter_suite", "parse_presets", "render_scene", "scene_seed",
            "MAX_GRID_VIEWS", "SyntheticViews", "iter_views", "render_grid", "render_strip"]

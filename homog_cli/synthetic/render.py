@@ -155,8 +155,9 @@ def render_view(texture: np.ndarray, H_tv: np.ndarray, width: int, height: int, 
     return cv2.resize(fine, (width, height), interpolation=cv2.INTER_AREA)
 
 
-def _degrade(img: np.ndarray, rng: np.random.Generator, nz: Nuisances, *, photometric: bool) -> np.ndarray:
-    """Apply blur, gain/gamma, noise and JPEG to a float32 view; returns uint8."""
+def _degrade(img: np.ndarray, rng: np.random.Generator, nz, *, photometric: bool) -> np.ndarray:
+    """Apply blur, gain/gamma, noise and JPEG (``nz``, a :class:`~homog_cli.synthetic.scenes.Nuisances`)
+    to a float32 view; returns uint8."""
     import cv2
 
     out = img

@@ -173,13 +173,14 @@ PRESETS: dict[str, ScenePreset] = {
                     noise_sigma=(0.5, 2.0), blur_sigma=(0.0, 0.6), jpeg_quality=(80, 95), occluders=(0, 1),
                     violations=PHOTO_VIOLATIONS),
         # Extreme views, the kind MODS and ASIFT were made for: a grazing view (tilt 60-80 degrees,
-        # seen through a telephoto), a 4-6x zoom, and both at once (tilt 45-65, 2.5-4x).
+        # seen through a telephoto), a 4-6x zoom (b the wide view, so that a's corners lie inside
+        # it), and both at once (tilt 45-65, 2.5-4x).
         ScenePreset("oblique", min_tilt=60, max_tilt=80, max_roll=30, scale=(0.8, 1.25), focal_b=(2.0, 3.2),
                     min_overlap=0.12, gain=(0.8, 1.2), noise_sigma=(0.0, 2.0), blur_sigma=(0.0, 0.5)),
-        ScenePreset("zoom", max_tilt=20, max_roll=180, scale=(1 / 6, 1 / 4), distance_a=(3.5, 4.5), texture_tiles=5,
+        ScenePreset("zoom", max_tilt=20, max_roll=180, scale=(4.0, 6.0), texture_tiles=7, min_overlap=0.02,
                     gain=(0.8, 1.2), noise_sigma=(0.0, 2.0), blur_sigma=(0.0, 0.5)),
-        ScenePreset("wide", min_tilt=45, max_tilt=65, max_roll=90, scale=(1 / 4, 1 / 2.5), focal_b=(1.4, 2.2),
-                    distance_a=(2.5, 3.5), texture_tiles=5, min_overlap=0.2, gain=(0.8, 1.2), noise_sigma=(0.0, 2.0),
+        ScenePreset("wide", min_tilt=45, max_tilt=65, max_roll=90, scale=(2.5, 4.0), focal_b=(1.4, 2.2),
+                    texture_tiles=7, min_overlap=0.04, gain=(0.8, 1.2), noise_sigma=(0.0, 2.0),
                     blur_sigma=(0.0, 0.5)),
     )
 }
