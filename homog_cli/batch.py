@@ -150,7 +150,12 @@ def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, s
         # The machine's state, not the pair's: a retry (fewer workers, another machine) can pass.
         rec.update(status="failed", error="out of memory", retryable=True)
     except Exception as exc:  # a bug must not stop the batch either; it is recorded
-        rec.update(status="failed", error=f"internal error: {type(exc).__name__}: {exc}", retryable=True)
+        from .errors import out_of_memory
+
+        if out_of_memory(exc):  # OpenCV's or GDAL's allocation: the machine's state, as above
+            rec.update(status="failed", error="out of memory", retryable=True)
+        else:
+            rec.update(status="failed", error=f"internal error: {type(exc).__name__}: {exc}", retryable=True)
     rec["seconds"] = round(time.perf_counter() - t0, 4)
     return rec
 

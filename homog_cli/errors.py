@@ -7,7 +7,7 @@ No module here imports click: library callers catch these as ordinary Python exc
 
 from __future__ import annotations
 
-__all__ = ["HomogError", "InvalidInputError", "EstimationError", "StitchError", "CanvasError", "Terminated",
+__all__ = ["HomogError", "InvalidInputError", "EstimationError", "StitchError", "CanvasError", "Terminated", "out_of_memory",
            "signal_of"]
 
 
@@ -83,3 +83,15 @@ def signal_of(exc: KeyboardInterrupt) -> int:
     import signal
 
     return exc.signum if isinstance(exc, Terminated) else int(signal.SIGINT)
+
+
+def out_of_memory(exc: BaseException) -> bool:
+    """Whether ``exc`` is an allocation that failed: Python's MemoryError, OpenCV's ``cv2.error``
+    (``Insufficient memory``, ``Failed to allocate``) or GDAL's out-of-memory error. The
+    machine's state, not a bug: exit 1, and a batch may retry the pair."""
+    if isinstance(exc, MemoryError):
+        return True
+    text = str(exc)
+    if type(exc).__module__.startswith("cv2") and ("Insufficient memory" in text or "Failed to allocate" in text):
+        return True
+    return type(exc).__name__ == "CPLE_OutOfMemoryError"

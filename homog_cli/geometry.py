@@ -138,7 +138,10 @@ def check_homography(H, name: str = "H") -> np.ndarray:
         raise InvalidInputError(f"{name}: expected shape (3, 3), got {arr.shape}")
     if not np.isfinite(arr).all():
         raise InvalidInputError(f"{name}: holds NaN or inf")
-    sv = np.linalg.svd(arr, compute_uv=False)
+    # On the matrix scaled to a largest entry of 1: entries near 1e308 are a homography too (it
+    # is projective), whose singular values would overflow.
+    big = np.abs(arr).max()
+    sv = np.linalg.svd(arr / big if big > 0 else arr, compute_uv=False)
     if sv[0] == 0 or sv[-1] <= 1e-13 * sv[0]:
         raise InvalidInputError(f"{name}: is singular (a homography must be invertible)")
     return arr

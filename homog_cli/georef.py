@@ -88,10 +88,10 @@ def read_reference(path, config: Config | None = None) -> Reference:
         if not looks_geo(path):
             raise
         plain = raster_info(path)
-        log.warning("%s: has no CRS (a plain TIFF): read through GDAL and aligned as pixels", path)
+        log.warning("%s: %s: read through GDAL and aligned as pixels", path, plain.no_crs)
         return Reference(str(path), None, render(path, max_pixels=cfg.pipeline.max_pixels), plain.to_dict())
     if looks_geo(path):
-        log.info("%s: has no CRS (a plain TIFF): aligned as pixels", path)
+        log.info("%s: %s: aligned as pixels", path, raster_info(path).no_crs)
     return Reference(str(path), None, loaded.pixels, loaded.to_dict())
 
 
@@ -122,7 +122,9 @@ def read_pair(path_a, path_b, config: Config | None = None) -> tuple[np.ndarray,
     from .io import looks_geo
 
     if looks_geo(path_b):
-        log.info("%s: has no CRS (a plain TIFF): aligned as pixels", path_b)
+        from .io import raster_info
+
+        log.info("%s: %s: aligned as pixels", path_b, raster_info(path_b).no_crs)
     return la.pixels, la.to_dict(), Reference(str(path_b), None, lb.pixels, lb.to_dict())
 
 
@@ -208,6 +210,9 @@ class GeoAlignment:
         img = render(ref_path, window=self.window, scale=self.scale, bands=bands, max_pixels=max_pixels)
         sx, sy = img.shape[1] / self.window[2], img.shape[0] / self.window[3]
         Hv = pixel_scale(sx, sy) @ translation(-self.window[0], -self.window[1]) @ self.H
+        if mirrored(self.ref):  # shown as it was registered: rows reversed, the photo upright
+            img = np.ascontiguousarray(img[::-1])
+            Hv = _flip_rows(img.shape[0]) @ Hv
         return img, Hv / Hv[2, 2]
 
     def gcps(self, n: int = GCP_GRID) -> list[tuple[float, float, float, float]]:
@@ -252,11 +257,26 @@ def geo_result(d: dict, g: GeoAlignment) -> dict:
     return d
 
 
-def _register(photo, ref_path, window, scale, cfg, rng, bands, label):
+def _flip_rows(h: int) -> np.ndarray:
+    """The map between a rendering of ``h`` rows and its rows reversed (its own inverse)."""
+    return np.array([[1.0, 0.0, 0.0], [0.0, -1.0, h - 1.0], [0.0, 0.0, 1.0]])
+
+
+def mirrored(info) -> bool:
+    """Whether a raster's grid is a mirror image of the ground seen from above (south-up: rows run
+    north, as a photo's never do): its rendering is registered with its rows reversed, or SIFT,
+    which is not mirror-invariant, would find nothing."""
+    a, b, _, d, e, _ = info.transform
+    return a * e - b * d > 0
+
+
+def _register(photo, ref_path, window, scale, cfg, rng, bands, label, flip: bool = False):
     from .io import render
     from .pipeline import align_pair
 
     img = render(ref_path, window=window, scale=scale, bands=bands, max_pixels=cfg.pipeline.max_pixels)
+    if flip:
+        img = np.ascontiguousarray(img[::-1])
     pair = align_pair(photo, img, cfg, rng=rng, label=label)
     H = None
     if pair.H is not None:
@@ -264,7 +284,8 @@ def _register(photo, ref_path, window, scale, cfg, rng, bands, label):
         # was rounded to whole pixels: 0.956 asked, 0.95611 and 0.95629 got, is 0.08 px over 800),
         # then the window's offset
         sx, sy = img.shape[1] / window[2], img.shape[0] / window[3]
-        H = translation(window[0], window[1]) @ np.linalg.inv(pixel_scale(sx, sy)) @ pair.H
+        Hr = _flip_rows(img.shape[0]) @ pair.H if flip else pair.H
+        H = translation(window[0], window[1]) @ np.linalg.inv(pixel_scale(sx, sy)) @ Hr
         H = H / H[2, 2] if abs(H[2, 2]) > 1e-12 else H
     return pair, H
 
@@ -291,12 +312,13 @@ def align_to_reference(photo: np.ndarray, ref_path, config: Config | None = None
     cfg = config or Config()
     info = raster_info(ref_path)
     if not info.georeferenced:
-        raise InvalidInputError(f"{ref_path}: has no CRS (a plain TIFF): align it as pixels instead")
+        raise InvalidInputError(f"{ref_path}: {info.no_crs}: align it as pixels instead")
     full = (0, 0, info.width, info.height)
     size = (photo.shape[1], photo.shape[0])
     npx = info.width * info.height
+    flip = mirrored(info)
     if npx <= REF_WORK_PIXELS:
-        pair, H = _register(photo, ref_path, full, 1.0, cfg, rng, bands, label)
+        pair, H = _register(photo, ref_path, full, 1.0, cfg, rng, bands, label, flip)
         return GeoAlignment(pair, H, info, full, 1.0, photo_size=size)
     s0 = math.sqrt(COARSE_PIXELS / npx)
     # Locating needs a rough H only: no tracked refit (the fine registration does it), and a
@@ -305,10 +327,10 @@ def align_to_reference(photo: np.ndarray, ref_path, config: Config | None = None
     import dataclasses
 
     locate = dataclasses.replace(cfg, pipeline=dataclasses.replace(cfg.pipeline, track=False, escalate=False))
-    pair0, H0 = _register(photo, ref_path, full, s0, locate, rng, bands, label)
+    pair0, H0 = _register(photo, ref_path, full, s0, locate, rng, bands, label, flip)
     if H0 is None and cfg.pipeline.escalate:
         pair0, H0 = _register(photo, ref_path, full, s0, dataclasses.replace(
-            cfg, pipeline=dataclasses.replace(cfg.pipeline, track=False)), rng, bands, label)
+            cfg, pipeline=dataclasses.replace(cfg.pipeline, track=False)), rng, bands, label, flip)
     coarse = {"scale": round(s0, 6), "verdict": pair0.verdict}
     if H0 is None:
         return GeoAlignment(pair0, None, info, full, s0, coarse, "the photo could not be located on the decimated "
@@ -326,7 +348,7 @@ def align_to_reference(photo: np.ndarray, ref_path, config: Config | None = None
                             photo_size=size)
     window = (int(c0), int(r0), int(c1 - c0), int(r1 - r0))
     s1 = min(1.0, math.sqrt(REF_WORK_PIXELS / (window[2] * window[3])))
-    pair, H = _register(photo, ref_path, window, s1, cfg, rng, bands, label)
+    pair, H = _register(photo, ref_path, window, s1, cfg, rng, bands, label, flip)
     return GeoAlignment(pair, H, info, window, s1, coarse, photo_size=size)
 
 
@@ -354,6 +376,10 @@ def warp_to_reference(photo_bands: np.ndarray, H, ref, path, *, max_pixels: int 
     ------
     EstimationError
         The photo's footprint lies outside the reference's grid.
+    CanvasError
+        The footprint covers more than ``max_pixels`` of the grid.
+    InvalidInputError
+        Bands of a type OpenCV cannot warp (int8, complex, 64-bit integers).
     """
     from .compose import warp_image
     from .io import BLOCK, GeoTiffWriter
@@ -368,7 +394,15 @@ def warp_to_reference(photo_bands: np.ndarray, H, ref, path, *, max_pixels: int 
     c1, r1 = min(ref.width, int(hi[0]) + 1), min(ref.height, int(hi[1]) + 1)
     if c1 <= c0 or r1 <= r0:
         raise EstimationError("the photo's footprint lies outside the reference's grid: nothing to write")
+    if (c1 - c0) * (r1 - r0) > max_pixels:
+        from .errors import CanvasError
+
+        raise CanvasError(f"the photo's footprint covers {c1 - c0}x{r1 - r0} px of the reference, more than "
+                          f"--max-pixels ({max_pixels:.3g}): check H, or raise --max-pixels")
     dtype = photo_bands.dtype
+    if dtype not in (np.uint8, np.uint16, np.int16, np.float32, np.float64):  # what OpenCV warps
+        raise InvalidInputError(f"a photo of {dtype} pixels: expected uint8, uint16, int16, float32 or float64 "
+                                "bands (convert it first: gdal_translate -ot UInt16 or -ot Float32)")
     floating = np.issubdtype(dtype, np.floating)
     alpha_value = None if floating else np.iinfo(dtype).max
     hwc = np.moveaxis(photo_bands, 0, -1)

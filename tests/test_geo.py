@@ -350,3 +350,35 @@ def test_stitch_on_a_reference_places_every_photo_that_registers_onto_it(geo_sui
     assert max(errors) < 0.05, errors  # px of the reference; measured 0.005-0.011
     with rasterio.open(out) as ds:
         assert ds.count == 2 and ds.dtypes[0] == "uint8"  # grey photos: one band + alpha (34.4)
+
+
+# ----------------------------------------------------------------------------- issue 35: references as they come
+def test_south_up_nan_and_sizeless_references(geo_suite, tmp_path):
+    from rasterio.transform import Affine
+
+    from homog_cli.errors import InvalidInputError
+    from homog_cli.georef import align_to_reference
+    from homog_cli.io import georeferenced_info, read_image, render, write_geotiff
+
+    with rasterio.open(geo_suite / "reference.tif") as ds:
+        data, t, crs = ds.read(), ds.transform, ds.crs.to_wkt()
+    photo = read_image(geo_suite / "geo-0000.png")
+    north = align_to_reference(photo, geo_suite / "reference.tif", rng=0)
+    # South-up (rows run north): registered with its rows reversed, to the same ground.
+    south = tmp_path / "south.tif"
+    write_geotiff(south, np.ascontiguousarray(data[:, ::-1]), crs, (t.a, t.b, t.c, t.d, -t.e, t.f + t.e * data.shape[1]))
+    g = align_to_reference(photo, south, rng=0)
+    assert g.pair.verdict == "ok"
+    assert np.abs(np.array(g.to_dict()["corners_crs"]) - north.to_dict()["corners_crs"]).max() < 0.01  # m; measured 0
+    # NaN without a declared nodata: no data all the same (alpha 0).
+    f = data[:1].astype(np.float32)
+    f[:, :100, :100] = np.nan
+    nan = tmp_path / "nan.tif"
+    write_geotiff(nan, f, crs, (t.a, t.b, t.c, t.d, t.e, t.f))
+    img = render(nan)
+    assert (img[:100, :100, 3] == 0).all() and (img[200:, 200:, 3] == 255).all()
+    # A geotransform without a pixel size: refused, not "ok" with a 0 m bound.
+    flat = tmp_path / "flat.tif"
+    write_geotiff(flat, data[:1, :256, :256], crs, (0.0, 0.0, t.c, 0.0, 0.0, t.f))
+    with pytest.raises(InvalidInputError, match="no pixel size"):
+        georeferenced_info(flat)

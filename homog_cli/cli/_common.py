@@ -39,6 +39,10 @@ def _setup_logging(verbose: int, quiet: int) -> None:
     root.handlers[:] = [handler]
     root.setLevel(max(logging.DEBUG, min(level, logging.CRITICAL)))
     root.propagate = False
+    # GDAL's own messages (through rasterio's loggers) are homog's to say: only with -vv, prefixed.
+    gdal = logging.getLogger("rasterio")
+    gdal.handlers[:] = [handler] if verbose >= 2 else [logging.NullHandler()]
+    gdal.propagate = False
 
 
 def _fail(message: str, code: int) -> None:
@@ -68,6 +72,10 @@ def _os_error_line(exc: OSError) -> str:
     return f"{where}: {what} ({hint})"
 
 
+OUT_OF_MEMORY = ("out of memory: the input is too large for this machine (lower --max-pixels or "
+                 "--work-megapixels, or use fewer --workers)")
+
+
 def handle_errors(func):
     """Turn library errors into one line on stderr and the documented exit code.
 
@@ -78,7 +86,7 @@ def handle_errors(func):
 
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
-        from ..errors import HomogError, InvalidInputError, Terminated, signal_of
+        from ..errors import HomogError, InvalidInputError, Terminated, out_of_memory, signal_of
 
         try:
             return func(*args, **kwargs)
@@ -100,8 +108,7 @@ def handle_errors(func):
             # A resource, not a bug: the input is larger than this machine can hold.
             if _Ctx.debug:
                 raise
-            _fail("out of memory: the input is too large for this machine (lower --max-pixels or "
-                  "--work-megapixels, or use fewer --workers)", EXIT_FAILED)
+            _fail(OUT_OF_MEMORY, EXIT_FAILED)
         except BrokenPipeError:
             # The reader of stdout went away (``| head``): nothing more to say to it.
             sys.exit(EXIT_OK)
@@ -112,6 +119,8 @@ def handle_errors(func):
         except Exception as exc:  # a bug: its own exit code, never 1 ("no estimate")
             if _Ctx.debug:
                 raise
+            if out_of_memory(exc):  # OpenCV's or GDAL's allocation failed: the machine's, not a bug
+                _fail(OUT_OF_MEMORY, EXIT_FAILED)
             first = str(exc).splitlines()[0] if str(exc) else ""
             _fail(f"internal error, please report: {type(exc).__name__}: {first} "
                   f"(run again with --debug for the traceback)", EXIT_INTERNAL)

@@ -55,6 +55,8 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
     1 when estimation failed, 2 for unreadable input or bad usage. A suspect result writes one
     line on stderr saying why.
     """
+    from pathlib import Path
+
     from ..errors import EstimationError, InvalidInputError
     from ..georef import read_pair
     from ..io import check_result_path, geo_available
@@ -62,6 +64,9 @@ def estimate(image_a, image_b, cfg, seed, as_json, output, draw_matches, max_dra
 
     _check_outputs(output, draw_matches, overlay_path, warped, gcps_path, inputs=(image_a, image_b))
     check_result_path(output)
+    if gcps_path and gcps_path != "-" and Path(gcps_path).suffix.lower() not in (".points", ".txt"):
+        raise InvalidInputError(f"--gcps {gcps_path}: expected a .points file (QGIS's georeferencer) or a .txt "
+                                "(gdal_translate -gcp options)")
     flag = "--gcps" if gcps_path else ("--bands" if bands else None)
     if flag and not geo_available():
         raise InvalidInputError(f"{flag} needs homog[geo]: pip install 'homog[geo]'")

@@ -107,6 +107,9 @@ STITCH = [
 
 _CONFIG = click.option("--config", "config_file", type=str, default=None, metavar="NAME|FILE",
                        help=f"Preset: one of {', '.join(PRESETS)}, or a TOML file; flags given here win over it.")
+#: More worker processes than this is a typo, not a machine (each holds a copy of the images).
+MAX_WORKERS = 512
+
 #: Seeds are integers >= 0 (a negative one is refused by click, with the option named).
 SEED = click.IntRange(min=0)
 _SEED = click.option("--seed", type=SEED, default=0, show_default=True, help="Seed: same inputs, same output.")
@@ -164,7 +167,7 @@ fail_on_option = click.option("--fail-on", type=click.Choice(["suspect", "failed
 
 
 json_option = click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")
-workers_option = click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1),
+workers_option = click.option("--workers", default=1, show_default=True, type=click.IntRange(1, MAX_WORKERS),
                               help="Worker processes. The same results for any number.")
 scheduler_option = click.option("--scheduler", default=None,
                                 help="Run on a dask.distributed cluster: scheduler address (tcp://host:port) or "

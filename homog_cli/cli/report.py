@@ -36,7 +36,10 @@ def report(out_dir, output, manifest, workers):
     if not results.is_file():
         raise InvalidInputError(f"{out}: no {RESULTS_NAME} here (expected the -o folder of a homog batch)")
     output = output or str(out / "report.html")
-    _check_outputs(output, inputs=(str(results),))
+    from ..io import FolderLock
+
+    # The batch's own files are inputs here: the page must not replace its metadata or its lock.
+    _check_outputs(output, inputs=(str(results), str(out / META_NAME), str(out / FolderLock.NAME)))
     records, unreadable = load_results(results, count_unreadable=True)
     notes = []
     if unreadable:

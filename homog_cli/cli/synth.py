@@ -44,6 +44,10 @@ def parse_violations(distortion: str | None, relief: str | None):
                            wavelength=(wavelength, wavelength))
 
 
+#: Pairs (or scenes) one synth call renders at most: a suite, not a disk filled by a typo.
+MAX_COUNT = 100_000
+
+
 @main.command()
 @click.option("-o", "--output", "out_dir", required=True, type=click.Path(),
               help="Folder to write the pairs and manifest.csv into.")
@@ -93,8 +97,8 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
     from ..synthetic import PRESETS, iter_suite, parse_presets
     from ..synthetic.suites import write_synthetic_pair, write_synthetic_views
 
-    if count < 1:
-        raise InvalidInputError(f"--count: expected a positive integer, got {count}")
+    if not 1 <= count <= MAX_COUNT:
+        raise InvalidInputError(f"--count: expected an integer from 1 to {MAX_COUNT}, got {count}")
     if first < 0:
         raise InvalidInputError(f"--first: expected an integer >= 0, got {first}")
     presets = parse_presets(preset)

@@ -93,6 +93,8 @@ class RobustConfig:
         _num(self, "confidence", 0.0, 1.0, lo_open=True, hi_open=True)
         _int(self, "max_iters", 1, MAX_ITERS)
         _int(self, "min_iters", 0, MAX_ITERS)
+        if self.min_iters > self.max_iters:
+            raise InvalidInputError(f"robust.min_iters: {self.min_iters} is more than max_iters ({self.max_iters})")
         _int(self, "local_optimisation", 0, 100)
         _choice(self, "score", SCORES)
         _num(self, "score_radius", 1.0, 10.0)

@@ -5,6 +5,7 @@ bound's reliability diagram; matplotlib, the ``plot`` extra)."""
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 
@@ -112,7 +113,10 @@ def junit_xml(scores: list[PairScore], regressions: list[dict] | None, name: str
     error is not under ``success_px``). Each testcase carries its error (``error_px``), the limit
     it was judged by (``threshold_px``: ``success_px``, or with ``baseline`` its error times
     ``1 + rel_tol`` plus ``abs_tol``, as :func:`compare`) and the baseline's error, as properties."""
-    from xml.sax.saxutils import quoteattr
+    from xml.sax.saxutils import quoteattr as _quote
+
+    def quoteattr(text: str) -> str:  # XML 1.0 has no control characters, even escaped
+        return _quote(re.sub(r"[\x00-\x08\x0b\x0c\x0e-\x1f\ufffe\uffff]", "\ufffd", str(text)))
 
     judge_by_baseline = regressions is not None
     regressed = {r["id"]: r for r in (regressions or [])}

@@ -221,7 +221,8 @@ def read_text(path, what: str = "file", *, errors: str = "strict", limit: int | 
     """
     data = read_bytes(path, what, limit, regular=regular, text=True)
     try:
-        return data.decode("utf-8", errors=errors)
+        # A byte-order mark (Windows editors, spreadsheets) is not part of the text.
+        return data.decode("utf-8-sig", errors=errors)
     except UnicodeDecodeError as exc:
         raise InvalidInputError(f"{path}: the {what} is not UTF-8 text ({exc})") from exc
 

@@ -36,6 +36,85 @@ STRETCH = (2.0, 98.0)
 READ_BUDGET_PIXELS = 2_000_000_000
 
 
+@contextlib.contextmanager
+def _quiet_stderr():
+    """File descriptor 2 to /dev/null for the length of a GDAL write: libtiff prints its own line
+    there ("_tiffWriteProc: File too large.") before GDAL fails, and homog says it once, its way."""
+    import sys
+
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no stderr to silence
+        yield
+        return
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(null)
+
+
+def _why_write_failed(path) -> int | None:
+    """The errno a failed GDAL write most likely met, from the machine's state (GDAL's message
+    does not carry it): a full disk, or a file size limit (``ulimit -f``); None when neither."""
+    import errno
+    import resource
+    import shutil
+
+    folder = Path(path).parent if str(Path(path).parent) else Path(".")
+    try:
+        if shutil.disk_usage(folder).free < 16 << 20:
+            return errno.ENOSPC
+    except OSError:
+        pass
+    soft, _ = resource.getrlimit(resource.RLIMIT_FSIZE)
+    if soft != resource.RLIM_INFINITY:
+        return errno.EFBIG
+    return None
+
+
+@contextlib.contextmanager
+def gdal_errors(path, *, writing: bool = False):
+    """GDAL's failures in homog's terms, naming ``path``: a raster that cannot be read (truncated,
+    damaged, a VRT whose source is not a raster) is bad input (InvalidInputError, exit 2); a write
+    the disk refuses is the machine's (OSError with the errno: full, a quota, ``ulimit -f``;
+    exit 1). Other errors pass unchanged."""
+    import errno
+
+    from rasterio.errors import RasterioError
+
+    try:
+        from rasterio._err import CPLE_BaseError
+    except ImportError:  # pragma: no cover - rasterio's private module moved
+        CPLE_BaseError = RasterioError
+    try:
+        with _quiet_stderr() if writing else contextlib.nullcontext():
+            yield
+    except (RasterioError, CPLE_BaseError) as exc:
+        chain, e = [], exc
+        while e is not None and len(chain) < 8:
+            chain.append(str(e))
+            e = e.__cause__ or e.__context__
+        text = "; ".join(c for c in chain if c and "See previous exception" not in c) or str(exc)
+        low = text.lower()
+        if writing:
+            for needle, code in (("no space left", errno.ENOSPC), ("file too large", errno.EFBIG),
+                                 ("quota", errno.EDQUOT), ("read-only", errno.EROFS),
+                                 ("permission denied", errno.EACCES)):
+                if needle in low:
+                    raise OSError(code, os.strerror(code), str(path)) from exc
+            code = _why_write_failed(path)
+            if code is not None:
+                raise OSError(code, os.strerror(code), str(path)) from exc
+            raise OSError(errno.EIO, f"GDAL could not write it ({text.splitlines()[0]})", str(path)) from exc
+        raise InvalidInputError(f"{path}: cannot be read as a raster ({text.splitlines()[0]}): truncated, "
+                                "damaged, or a VRT whose source is not a raster?") from exc
+
+
 def in_thread(fn, *args, **kwargs):
     """``fn(*args, **kwargs)`` on a worker thread while this (the main) thread waits in short
     steps, so that SIGINT, SIGTERM and SIGHUP are acted on during a long GDAL call (which holds no
@@ -118,6 +197,9 @@ class RasterInfo:
         ``y = d col + e row + f`` at pixel corners.
     nodata : float or None
     epsg : int or None
+    n_gcps : int
+        Ground control points of a raster georeferenced by them instead of a geotransform (which
+        homog does not read: it is aligned as pixels, and said so).
     """
 
     path: str
@@ -129,6 +211,15 @@ class RasterInfo:
     transform: tuple
     nodata: float | None
     epsg: int | None = None
+    n_gcps: int = 0
+
+    @property
+    def no_crs(self) -> str:
+        """How a raster without a CRS is named in homog's lines."""
+        if self.n_gcps:
+            return (f"is georeferenced by {self.n_gcps} ground control points, not a geotransform (gdalwarp it to "
+                    "register on its CRS)")
+        return "has no CRS (a plain TIFF)"
 
     @property
     def georeferenced(self) -> bool:
@@ -169,13 +260,14 @@ def raster_info(path) -> RasterInfo:
         with _open(path) as ds:
             crs = ds.crs
             t = ds.transform
+            n_gcps = len(ds.gcps[0]) if crs is None else 0
             epsg = None
             if crs is not None:
                 with contextlib.suppress(Exception):
                     epsg = crs.to_epsg()
             return RasterInfo(str(path), ds.width, ds.height, ds.count, str(ds.dtypes[0]),
                               crs.to_wkt() if crs is not None else None, (t.a, t.b, t.c, t.d, t.e, t.f),
-                              ds.nodata, epsg)
+                              ds.nodata, epsg, n_gcps)
     except RasterioIOError as exc:
         raise InvalidInputError(f"{path}: not a raster GDAL can read ({str(exc).splitlines()[0]})") from exc
 
@@ -186,7 +278,13 @@ def georeferenced_info(path) -> RasterInfo | None:
     if not looks_geo(path):
         return None
     info = raster_info(path)
-    return info if info.georeferenced else None
+    if not info.georeferenced:
+        return None
+    a, b, c, d, e, f = info.transform
+    if not all(np.isfinite(info.transform)) or abs(a * e - b * d) < 1e-300:
+        raise InvalidInputError(f"{path}: its geotransform {info.transform} has no pixel size (a zero or "
+                                "non-finite scale): fix it (gdal_edit.py -a_ullr or -tr) before registering on it")
+    return info
 
 
 def crs_matrix(info: RasterInfo) -> np.ndarray:
@@ -217,8 +315,12 @@ def render(path, *, window: tuple[int, int, int, int] | None = None, scale: floa
         pixel (nodata only).
     """
     _rasterio(f"{path}: reading a georeferenced raster")
-    data, (col, row, w, h) = in_thread(_read_rendering, path, window, scale, bands, max_pixels)
+    with gdal_errors(path):
+        data, (col, row, w, h) = in_thread(_read_rendering, path, window, scale, bands, max_pixels)
+    # NaN and infinities are no data even where the raster declares none.
     valid = ~np.ma.getmaskarray(data).any(axis=0)
+    if np.issubdtype(data.dtype, np.floating):
+        valid &= np.isfinite(np.ma.getdata(data)).all(axis=0)
     if not valid.any():
         raise InvalidInputError(f"{path}: the window {col},{row} {w}x{h} holds nodata only")
     # The percentiles from about a million valid pixels (a regular subsample): the same stretch
@@ -234,6 +336,7 @@ def render(path, *, window: tuple[int, int, int, int] | None = None, scale: floa
         x -= np.float32(lo)
         x *= np.float32(255.0 / (hi - lo))
         np.clip(x, 0, 255, out=x)
+        x[~valid] = 0  # NaN, infinities and nodata: drawn black, under alpha 0
         out.append(x.astype(np.uint8))
     alpha = np.where(valid, np.uint8(255), np.uint8(0))
     if len(out) == 3:
@@ -269,8 +372,8 @@ def _read_rendering(path, window, scale, bands, max_pixels):
 
 def read_bands(path) -> np.ndarray:
     """Every band of a (photo-sized) raster at full resolution, ``(bands, h, w)`` in its dtype."""
-    rasterio = _rasterio(f"{path}: reading a georeferenced raster")
-    with rasterio.open(path) as ds:
+    _rasterio(f"{path}: reading a georeferenced raster")
+    with gdal_errors(path), _open(path) as ds:
         return ds.read()
 
 
@@ -330,33 +433,39 @@ class GeoTiffWriter:
         from rasterio.windows import Window
 
         col, row, w, h = window
-        self._ds.write(data, window=Window(col, row, w, h))
+        with gdal_errors(self.path, writing=True):
+            self._ds.write(data, window=Window(col, row, w, h))
 
     def __exit__(self, exc_type, exc, tb):
         cog = None
         try:
             if exc_type is None and not self.cog:
                 # A plain tiled BigTIFF (a mosaic of its own canvas): renamed as it is.
-                self._ds.close()
+                with gdal_errors(self.path, writing=True):
+                    self._ds.close()
                 self._ds = None
                 default_mode(self._tmp)
                 os.replace(self._tmp, self.path)
                 self._tmp = None
             elif exc_type is None:
-                self._ds.close()
+                with gdal_errors(self.path, writing=True):
+                    self._ds.close()
                 self._ds = None
                 folder = self.path.parent if str(self.path.parent) else Path(".")
                 fd, cog = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".cog.tif", dir=folder)
                 os.close(fd)
                 # Overviews and the COG copy are long GDAL calls: on a worker thread, so that a
                 # signal is acted on (and these files removed) at once.
-                in_thread(_finish_cog, self._tmp, cog, max(self.ref.width, self.ref.height))
+                with gdal_errors(self.path, writing=True):
+                    _build_overviews(self._tmp, self.ref.width, self.ref.height)
+                    in_thread(_copy_cog, self._tmp, cog)
                 default_mode(cog)
                 os.replace(cog, self.path)
                 cog = None
         finally:
             if self._ds is not None:
-                self._ds.close()
+                with contextlib.suppress(Exception):  # closing after a failed write: nothing to flush
+                    self._ds.close()
             for p in (self._tmp, cog):
                 if p:
                     with contextlib.suppress(OSError):
@@ -365,18 +474,72 @@ class GeoTiffWriter:
         return False
 
 
-def _finish_cog(tmp: str, cog: str, side: int) -> None:
-    """Overviews on the tiled file ``tmp``, then its copy to ``cog`` as a Cloud-Optimized GeoTIFF
-    (block by block: no full read); opens and closes its own datasets (:func:`in_thread`)."""
+#: Grids above this many pixels get their overviews built in a child process: GDAL's overview
+#: builder holds Python's lock for its whole run (107 s on a sparse 60 000 px grid), which a
+#: signal could not interrupt; a child is killed at once.
+CHILD_OVERVIEW_PIXELS = 100_000_000
+
+_OVERVIEW_SCRIPT = """
+import json, sys
+import rasterio
+from rasterio.enums import Resampling
+path, factors, cache = sys.argv[1], json.loads(sys.argv[2]), int(sys.argv[3])
+with rasterio.Env(GDAL_CACHEMAX=cache), rasterio.open(path, "r+") as ds:
+    ds.build_overviews(factors, Resampling.average)
+"""
+
+
+def _build_overviews(tmp: str, width: int, height: int) -> None:
+    """Average overviews on the tiled file ``tmp``, in this process for a small grid, in a child
+    (killed on a signal, :data:`CHILD_OVERVIEW_PIXELS`) for a large one.
+
+    Raises
+    ------
+    OSError
+        The child failed (its last line of stderr in the message).
+    """
+    import json
+    import subprocess
+    import sys
+
     from rasterio.enums import Resampling
+
+    factors = [2 ** k for k in range(1, 12) if max(width, height) / 2 ** k >= BLOCK / 2]
+    if not factors:
+        return
+    if width * height <= CHILD_OVERVIEW_PIXELS:
+        with _open(tmp, "r+") as ds:
+            ds.build_overviews(factors, Resampling.average)
+        return
+    proc = subprocess.Popen([sys.executable, "-c", _OVERVIEW_SCRIPT, tmp, json.dumps(factors), str(GDAL_CACHE_MB)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        while True:
+            try:
+                proc.wait(timeout=0.1)  # short waits: a signal's exception is raised here at once
+                break
+            except subprocess.TimeoutExpired:
+                continue
+    except BaseException:
+        proc.kill()
+        proc.wait()
+        raise
+    err = proc.stderr.read().decode("utf-8", "replace").strip().splitlines()
+    proc.stderr.close()
+    if proc.returncode != 0:
+        import errno
+
+        raise OSError(errno.EIO, f"building overviews failed ({err[-1] if err else proc.returncode})", tmp)
+
+
+def _copy_cog(tmp: str, cog: str) -> None:
+    """The tiled file ``tmp`` (with its overviews) copied to ``cog`` as a Cloud-Optimized GeoTIFF,
+    block by block (no full read); run on :func:`in_thread`'s worker, GDAL releasing Python's
+    lock, so a signal is acted on."""
     from rasterio.shutil import copy
 
     rasterio = _rasterio()
-    factors = [2 ** k for k in range(1, 12) if side / 2 ** k >= BLOCK / 2]
     with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB):  # GDAL's options are per thread here
-        if factors:
-            with _open(tmp, "r+") as ds:
-                ds.build_overviews(factors, Resampling.average)
         copy(tmp, cog, driver="COG", COMPRESS="DEFLATE", BLOCKSIZE=BLOCK, BIGTIFF="IF_SAFER",
              OVERVIEWS="FORCE_USE_EXISTING")
 

@@ -245,6 +245,42 @@ def read_views(path) -> dict:
     return dict(d, reference=ref, views=views)
 
 
+_VERDICTS = ("ok", "suspect", "failed")
+
+
+def _sane_record(rec) -> dict | None:
+    """A record as homog writes them, or None for a line that is not one (crafted, or another
+    program's): an id that is text (a number is read as its text), a known status and verdict, an
+    H that is null or 3x3 numbers, reasons as a list of text, images as an object. Readers
+    (report, eval, resume) can then trust the shape."""
+    if not isinstance(rec, dict):
+        return None
+    pid = rec.get("id")
+    if isinstance(pid, bool) or not isinstance(pid, (str, int)) or pid == "":
+        return None
+    rec["id"] = str(pid)
+    if rec.get("status", "failed") not in ("ok", "failed") or rec.get("verdict", "failed") not in (*_VERDICTS, None):
+        return None
+    H = rec.get("H")
+    if H is not None:
+        ok = (isinstance(H, list) and len(H) == 3 and all(isinstance(r, list) and len(r) == 3 for r in H)
+              and all(isinstance(v, (int, float)) and not isinstance(v, bool) for r in H for v in r))
+        if not ok:
+            return None
+    for key in ("a", "b", "error"):
+        if rec.get(key) is not None and not isinstance(rec[key], str):
+            return None
+    reasons = rec.get("reasons")
+    if reasons is not None:
+        if not isinstance(reasons, list):
+            return None
+        rec["reasons"] = [str(r) for r in reasons]
+    for key in ("images", "inputs", "timings", "geo"):
+        if rec.get(key) is not None and not isinstance(rec[key], dict):
+            return None
+    return rec
+
+
 def _resolved(rec: dict, folder: Path) -> dict:
     """A record's image paths as this process reaches them: records of schema 2 and later hold
     them relative to the results file's folder (OUTDIR); earlier ones as the batch was given them."""
@@ -282,7 +318,8 @@ def load_results(path, *, count_unreadable: bool = False):
         except (json.JSONDecodeError, RecursionError):
             bad += 1
             continue
-        if isinstance(rec, dict) and "id" in rec:
+        rec = _sane_record(rec)
+        if rec is not None:
             out.append(_resolved(rec, path.parent))
         else:
             bad += 1

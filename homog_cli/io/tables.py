@@ -78,16 +78,39 @@ def read_manifest(path) -> list[dict]:
     if "\x00" in text:
         line = text[:text.index("\x00")].count("\n") + 1
         raise InvalidInputError(f"{path}:{line}: a NUL byte; expected a CSV text file (id,a,b[,truth])")
-    reader = csv.DictReader(io.StringIO(text))
-    missing = [c for c in ("id", "a", "b") if c not in (reader.fieldnames or [])]
+    # Lines end at LF or CRLF; a lone CR (old Mac files) ends a line too.
+    text = text.replace("\r\n", "\n").replace("\r", "\n")
+    # csv's own field limit (131 072) raises csv.Error; ours is far below it and checked per field.
+    reader = csv.DictReader(io.StringIO(text, newline=""))
+    try:
+        fieldnames = reader.fieldnames or []
+    except csv.Error as exc:
+        raise InvalidInputError(f"{path}:1: not a CSV header ({exc})") from exc
+    missing = [c for c in ("id", "a", "b") if c not in fieldnames]
     if missing:
         raise InvalidInputError(f"{path}: the manifest lacks the column(s) {', '.join(missing)} (header id,a,b[,truth])")
+    twice = sorted({c for c in fieldnames if fieldnames.count(c) > 1})
+    if twice:
+        raise InvalidInputError(f"{path}:1: the header names {', '.join(map(repr, twice))} twice")
     base = folder
     rows, seen = [], set()
-    for lineno, row in enumerate(reader, start=2):
+    lineno = 1
+    it = iter(reader)
+    while True:
+        try:
+            row = next(it)
+        except StopIteration:
+            break
+        except csv.Error as exc:
+            raise InvalidInputError(f"{path}:{max(reader.line_num, lineno + 1)}: not a CSV row ({exc}; fields are at most "
+                                    f"{MAX_FIELD_CHARS} characters)") from exc
+        lineno = reader.line_num
         pid = (row.get("id") or "").strip()
         if not pid:
             raise InvalidInputError(f"{path}:{lineno}: empty id")
+        if any(ord(ch) < 32 or ord(ch) == 127 for ch in pid):
+            # An id goes into stderr lines, file names and XML: a newline in it would forge a line.
+            raise InvalidInputError(f"{path}:{lineno}: the id {pid!r} holds a control character (a newline, a tab)")
         for key in ("a", "b"):
             if not (row.get(key) or "").strip():
                 raise InvalidInputError(f"{path}:{lineno}: pair {pid!r} has no {key!r} (expected id,a,b[,truth])")

@@ -15,6 +15,7 @@ import os
 import re
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from urllib.parse import quote
 
 from .model import ReportData, sort_key
 from .thumbnails import draw_pictures
@@ -291,8 +292,10 @@ def write_report(data: ReportData, path, *, workers: int | None = None, max_pixe
         if thumb is not None:
             atomic_write_bytes(folder / f"{name}.jpg", thumb)
             atomic_write_bytes(folder / f"{name}.large.jpg", large)
-            out.update(thumb=f"{folder_name}/{name}.jpg", large=f"{folder_name}/{name}.large.jpg",
-                       bytes=len(thumb) + len(large))
+            # Links are URLs: a name with %, # or ? (or a space) is quoted, or it opens another file.
+            link = f"{quote(folder_name)}/{quote(name)}"
+            out.update(thumb=f"{link}.jpg", large=f"{link}.large.jpg", file=f"{name}.jpg",
+                       large_file=f"{name}.large.jpg", bytes=len(thumb) + len(large))
         if progress:
             progress(r)
         return out
@@ -303,8 +306,7 @@ def write_report(data: ReportData, path, *, workers: int | None = None, max_pixe
     # (its count is restored after).
     with opencv_threads(1), ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1) as pool:
         pictures = list(pool.map(one, rows))
-    keep = {Path(p["thumb"]).name for p in pictures if p["thumb"]} | {Path(p["large"]).name for p in pictures
-                                                                      if p["large"]}
+    keep = {p["file"] for p in pictures if p["thumb"]} | {p["large_file"] for p in pictures if p["large"]}
     atomic_write_text(ledger, json.dumps({"pictures": sorted(keep)}, indent=0))
     for name in sorted(before - keep):
         if "/" not in name and name.endswith(".jpg") and not (folder / name).is_symlink():
