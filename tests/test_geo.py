@@ -354,8 +354,6 @@ def test_stitch_on_a_reference_places_every_photo_that_registers_onto_it(geo_sui
 
 # ----------------------------------------------------------------------------- issue 35: references as they come
 def test_south_up_nan_and_sizeless_references(geo_suite, tmp_path):
-    from rasterio.transform import Affine
-
     from homog_cli.errors import InvalidInputError
     from homog_cli.georef import align_to_reference
     from homog_cli.io import georeferenced_info, read_image, render, write_geotiff
