@@ -165,7 +165,7 @@ def verbosity_options(func):
 
 
 #: The module of each command, imported when the command is asked for.
-COMMANDS = {"batch": "batch", "demo": "demo", "estimate": "estimate", "eval": "evaluate", "fit": "fit",
+COMMANDS = {"align": "align", "batch": "batch", "demo": "demo", "estimate": "estimate", "eval": "evaluate", "fit": "fit",
             "match": "fit", "report": "report", "stitch": "stitch", "synth": "synth", "warp": "warp"}
 
 

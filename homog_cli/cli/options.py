@@ -19,7 +19,7 @@ from ._common import handle_errors
 
 __all__ = ["CONFIG_FLAGS", "configured", "resolve_flags", "json_option", "workers_option", "scheduler_option",
            "interpolation_option", "overlay_mode_option", "fail_on_option", "bands_option", "reference_option", "ROBUST", "FEATURES",
-           "READING", "PIPELINE", "STITCH", "VERDICT"]
+           "READING", "PIPELINE", "STITCH", "VERDICT", "ALIGN"]
 
 
 def _default(section: str, key: str) -> str:
@@ -103,6 +103,24 @@ STITCH = [
     _flag("gain", "stitch", "gain", "--gain/--no-gain", help="Equalise exposure first."),
     _flag("crop", "stitch", "crop", "--crop/--no-crop", help="Crop to the largest rectangle fully covered."),
     _flag("seams", "stitch", "seams", "--seams/--no-seams", help="Cut overlaps along dynamic-programming seams."),
+]
+
+ALIGN = [
+    _flag("align_reference", "align", "reference", "--ref", type=str,
+          help="The frame the others are warped into: first, middle, an index, or auto (the most connected; the "
+               "middle when chained)."),
+    _flag("align_chain", "align", "chain", "--chain", type=click.Choice(("auto", "on", "off")),
+          help="Register each frame to its neighbours and chain them through the global adjustment (auto: above "
+               "16 frames)."),
+    _flag("align_crop", "align", "crop", "--crop/--no-crop", help="Cut every output to the area all frames cover."),
+    _flag("align_merge", "align", "merge", "--merge", type=click.Choice(("none", "mean", "median", "exposure", "focus")),
+          help="Also merge the aligned frames: mean or median (noise), exposure (Mertens fusion), focus (sharpest "
+               "per pixel)."),
+    _flag("align_normalise", "align", "normalise", "--normalise/--no-normalise",
+          help="Register on histogram-equalised copies with clipped pixels masked (default off: the frames "
+               "themselves registered better on the benchmark's brackets)."),
+    _flag("align_smooth", "align", "smooth", "--smooth", type=click.IntRange(min=0),
+          help="Video: average the camera path over this many frames each side (0: lock to the first frame)."),
 ]
 
 _CONFIG = click.option("--config", "config_file", type=str, default=None, metavar="NAME|FILE",

@@ -75,13 +75,21 @@ MAX_COUNT = 100_000
 @click.option("--first", default=0, show_default=True, type=int,
               help="Number (and seed) of the first pair: to add pairs to a suite.")
 @click.option("--append", is_flag=True, help="Add the pairs to OUT/manifest.csv instead of writing it anew.")
+@click.option("--stack", default=None, type=click.Choice(("bracket", "focus", "timelapse")),
+              help="COUNT stacks of one plane with the truth of every frame: exposure brackets, focus stacks or "
+                   "timelapses (OUT/ID/frameNN.png, views.json; the manifest lists each frame with the reference, "
+                   "a timelapse's with the frame before), for homog align and homog eval.")
+@click.option("--frames", default=None, type=click.IntRange(2, 10_000),
+              help="Frames per stack [default: 3 for a bracket, 5 for a focus stack, 200 for a timelapse].")
+@click.option("--ev", default=2.0, show_default=True, type=click.FloatRange(0.1, 6.0),
+              help="A bracket's exposures run from -EV to +EV.")
 @click.option("--geo", is_flag=True,
               help="A georeferenced reference (OUT/reference.tif: 16-bit, 3 bands, UTM 33N, 0.5 m) and COUNT "
                    "oblique photos of it with their truth (needs the geo extra).")
 @handle_errors
 def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: int, grey: bool,
           views: int, grid: str | None, overlap: float, distortion: str | None, relief: str | None,
-          first: int, append: bool, geo: bool) -> None:
+          first: int, append: bool, stack: str | None, frames: int | None, ev: float, geo: bool) -> None:
     """Render synthetic pairs of a textured plane with their ground-truth H.
 
     Writes OUT/ID/a.png, OUT/ID/b.png, OUT/ID/truth.json per pair and OUT/manifest.csv
@@ -90,7 +98,8 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
     reference view: view 0 of a strip, the centre of a grid), OUT/ID/pairI-J.json for each pair of
     neighbours and a manifest of those pairs. With --geo the files are flat: OUT/reference.tif,
     OUT/geo-NNNN.png and OUT/geo-NNNN.json (the truth of each photo onto the reference) and
-    OUT/manifest.csv.
+    OUT/manifest.csv. With --stack: OUT/ID/frameNN.png, OUT/ID/views.json (each frame's H into the
+    reference frame), OUT/ID/pairI-J.json and a manifest of those pairs.
     """
     from ..errors import InvalidInputError
     from ..io import append_manifest, check_output_dir, write_manifest
@@ -111,6 +120,10 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
         if not 32 <= v <= 8192:
             raise InvalidInputError(f"{name}: expected an integer from 32 to 8192, got {v}")
     layout = parse_grid(grid) if grid is not None else (1, views)
+    if stack:
+        if layout_views or ranges is not None or geo or first:
+            raise InvalidInputError("--stack: --views, --grid, --distortion, --relief, --geo and --first do not apply")
+        return _synth_stack(out_dir, stack, count, frames, ev, seed, width, height, grey, append)
     if geo:
         if layout_views or ranges is not None or append or first:
             raise InvalidInputError("--geo: photos of one reference; --views, --grid, --distortion, --relief, "
@@ -157,6 +170,21 @@ def synth(out_dir: str, count: int, preset: str, seed: int, width: int, height: 
             bar.update(1)
     save(out / "manifest.csv", rows)
     wrote(out, f"{len(rows)} pair(s), manifest {out / 'manifest.csv'}")
+
+
+def _synth_stack(out_dir, kind, count, frames, ev, seed, width, height, grey, append) -> None:
+    """``synth --stack``: stacks with the truth of every frame."""
+    from ..io import append_manifest, check_output_dir, write_manifest
+    from ..synthetic.stacks import render_stack
+    from ..synthetic.suites import write_synthetic_stack
+
+    out = check_output_dir(out_dir)
+    rows = []
+    for k in range(count):
+        stack = render_stack(kind, frames, rng=seed + k, width=width, height=height, ev=ev)
+        rows.extend(write_synthetic_stack(out, f"{kind}-{seed + k:04d}", stack, grey))
+    (append_manifest if append else write_manifest)(out / "manifest.csv", rows)
+    wrote(out, f"{count} {kind} stack(s) of {len(stack)} frames, manifest {out / 'manifest.csv'}")
 
 
 def _synth_geo(out_dir, count, seed, width, height) -> None:

@@ -12,11 +12,13 @@ from ..geometry import pixel_scale
 __all__ = ["covered_rectangle", "largest_rectangle"]
 
 
-def covered_rectangle(sizes: list, transforms: list, size: tuple[int, int], work_side: int = 400):
+def covered_rectangle(sizes: list, transforms: list, size: tuple[int, int], work_side: int = 400, *,
+                      every: bool = False):
     """``(x, y, w, h)``: the largest axis-aligned rectangle of a ``size = (W, H)`` canvas that the
-    images (``sizes`` of ``(width, height)``, ``transforms`` into the canvas) cover, found on a
-    coverage map of ``work_side`` px at most (nothing of canvas size is allocated) and shrunk to
-    whole cells of it, so that all of it is covered; ``(0, 0, 0, 0)`` when nothing is."""
+    images (``sizes`` of ``(width, height)``, ``transforms`` into the canvas) cover (``every``:
+    that every one of them covers, a stack's common area), found on a coverage map of
+    ``work_side`` px at most (nothing of canvas size is allocated) and shrunk to whole cells of it,
+    so that all of it is covered; ``(0, 0, 0, 0)`` when nothing is."""
     import cv2
 
     W, Hc = size
@@ -25,10 +27,11 @@ def covered_rectangle(sizes: list, transforms: list, size: tuple[int, int], work
     # The work cell (c, r) spans canvas edges [c / s, (c + 1) / s); its centre is tested, and the
     # erosion by one cell keeps only cells whose neighbours are covered too, so all of it is.
     S = pixel_scale(s)
-    small = np.zeros((h, w), np.uint8)
+    small = np.full((h, w), 255 if every else 0, np.uint8)
     for (iw, ih), T in zip(sizes, transforms):
-        small |= cv2.warpPerspective(np.full((ih, iw), 255, np.uint8), S @ T, (w, h), flags=cv2.INTER_NEAREST,
-                                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        one = cv2.warpPerspective(np.full((ih, iw), 255, np.uint8), S @ T, (w, h), flags=cv2.INTER_NEAREST,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        small = small & one if every else small | one
     small = cv2.erode(small, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
     x, y, bw, bh = largest_rectangle(small > 0)
     if bw == 0:

@@ -1,7 +1,7 @@
 """Every default of homog, declared once, in frozen dataclasses; TOML presets load over them.
 
 A preset file has one table per section (``[robust]``, ``[features]``, ``[matching]``,
-``[quality]``, ``[pipeline]``, ``[stitch]``); a flag given on the command line wins over the
+``[quality]``, ``[pipeline]``, ``[stitch]``, ``[align]``); a flag given on the command line wins over the
 file, which wins over these defaults. Unknown sections or keys are an error naming the valid
 ones, and every value is type- and range-checked (a boolean must be ``true`` or ``false``, not a
 string). The presets that ship with homog (``default``, ``fast``, ``accurate``) are package data,
@@ -16,9 +16,10 @@ from dataclasses import dataclass, field, fields
 from ..errors import InvalidInputError
 from .choices import (BLENDERS, DETECTORS, INTERPOLATIONS, MATCHERS, MAX_ITERS, METHODS, OVERLAY_MODES, PRESETS,
                       SCORES)
+from .align import AlignConfig
 from .sections import FeatureConfig, MatchConfig, PipelineConfig, QualityConfig, RobustConfig, StitchConfig
 
-__all__ = ["RobustConfig", "FeatureConfig", "MatchConfig", "QualityConfig", "PipelineConfig", "StitchConfig",
+__all__ = ["RobustConfig", "FeatureConfig", "MatchConfig", "QualityConfig", "PipelineConfig", "StitchConfig", "AlignConfig",
            "Config", "load_config", "config_from_dict", "METHODS", "SCORES", "DETECTORS", "MATCHERS", "BLENDERS",
            "INTERPOLATIONS", "OVERLAY_MODES", "PRESETS", "MAX_ITERS"]
 
@@ -33,13 +34,14 @@ class Config:
     quality: QualityConfig = field(default_factory=QualityConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     stitch: StitchConfig = field(default_factory=StitchConfig)
+    align: AlignConfig = field(default_factory=AlignConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
 
 _SECTIONS = {"robust": RobustConfig, "features": FeatureConfig, "matching": MatchConfig, "quality": QualityConfig,
-             "pipeline": PipelineConfig, "stitch": StitchConfig}
+             "pipeline": PipelineConfig, "stitch": StitchConfig, "align": AlignConfig}
 
 #: Keys that moved between sections: ``(section, old key) -> (section, new key)``, so that an old
 #: preset is refused with a message naming the new place.

@@ -30,6 +30,10 @@ def _views(value) -> tuple:
     return views
 
 
+#: ``RobustConfig.min_iters``' default, which a smaller ``max_iters`` caps.
+DEFAULT_MIN_ITERS = 20
+
+
 @dataclass(frozen=True)
 class RobustConfig:
     """Options of the robust estimator (see :func:`homog_cli.robust.find_homography`).
@@ -46,7 +50,9 @@ class RobustConfig:
         Screened-out samples are drawn on top, up to 100 x max_iters in all, as OpenCV's USAC
         counts.
     min_iters : int
-        Lower bound (guards against a lucky early sample with an optimistic inlier ratio).
+        Lower bound (guards against a lucky early sample with an optimistic inlier ratio). A
+        ``max_iters`` below the default 20 caps it; a ``min_iters`` set above ``max_iters`` is
+        refused.
     score : {"msac", "magsac"}
         Hypothesis score: the truncated quadratic (MSAC) or MAGSAC++'s marginalised loss; MSAC, as
         accurate and faster, is the default (docs/decisions/001-msac-default.md).
@@ -76,7 +82,7 @@ class RobustConfig:
     threshold: float = 3.0
     confidence: float = 0.999
     max_iters: int = 10000
-    min_iters: int = 20
+    min_iters: int = DEFAULT_MIN_ITERS
     score: str = "msac"
     score_radius: float = 2.5
     local_optimisation: int = 5
@@ -94,7 +100,9 @@ class RobustConfig:
         _int(self, "max_iters", 1, MAX_ITERS)
         _int(self, "min_iters", 0, MAX_ITERS)
         if self.min_iters > self.max_iters:
-            raise InvalidInputError(f"robust.min_iters: {self.min_iters} is more than max_iters ({self.max_iters})")
+            if self.min_iters != DEFAULT_MIN_ITERS:  # asked for both: a contradiction
+                raise InvalidInputError(f"robust.min_iters: {self.min_iters} is more than max_iters ({self.max_iters})")
+            object.__setattr__(self, "min_iters", self.max_iters)  # only max_iters asked for: it caps the default
         _int(self, "local_optimisation", 0, 100)
         _choice(self, "score", SCORES)
         _num(self, "score_radius", 1.0, 10.0)

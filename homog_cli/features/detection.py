@@ -63,7 +63,8 @@ class Keypoints:
 def to_grey(image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     """8-bit grey copy of any common image, and a validity mask from its alpha channel.
 
-    Accepts ``(H, W)``, ``(H, W, 1)``, ``(H, W, 3)`` (BGR) or ``(H, W, 4)`` (BGRA) arrays of uint8,
+    Accepts ``(H, W)``, ``(H, W, 1)``, ``(H, W, 2)`` (grey + alpha, as homog's warps of grey images
+    come), ``(H, W, 3)`` (BGR) or ``(H, W, 4)`` (BGRA) arrays of uint8,
     uint16 or float (float in [0, 1] if its maximum is at most 1). 16-bit and float images are
     stretched so that their 99.9th percentile maps to 255: the detectors want 8 bits.
 
@@ -75,14 +76,14 @@ def to_grey(image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     import cv2
 
     img = np.asarray(image)
-    if img.ndim not in (2, 3) or img.size == 0 or (img.ndim == 3 and img.shape[2] not in (1, 3, 4)):
+    if img.ndim not in (2, 3) or img.size == 0 or (img.ndim == 3 and img.shape[2] not in (1, 2, 3, 4)):
         raise InvalidInputError(f"image: expected (H, W), (H, W, 3) or (H, W, 4), got shape {img.shape}")
     mask = None
-    if img.ndim == 3 and img.shape[2] == 4:
-        mask = (img[..., 3] > 0).astype(np.uint8) * 255
+    if img.ndim == 3 and img.shape[2] in (2, 4):
+        mask = (img[..., -1] > 0).astype(np.uint8) * 255
         if not mask.any():
             raise InvalidInputError("image: the alpha channel is zero everywhere")
-        img = img[..., :3]
+        img = img[..., :-1]
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[..., 0]
     if img.dtype == np.uint8:

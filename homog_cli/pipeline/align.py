@@ -205,7 +205,10 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
     run = _Run(pair, cfg, rng, label)
     first = run.add(features_attempt(pair, cfg, cfg.features.detector, rng, keypoints))
     t_first = time.perf_counter()
-    escalated = pc.escalate and first.verdict < Verdict.OK
+    # Nothing to escalate on an image without four features (a blank one): ASIFT's views of it
+    # find none either.
+    escalated = (pc.escalate and first.verdict < Verdict.OK
+                 and min(len(first.keypoints[0]), len(first.keypoints[1])) >= 4)
     no_overlap = run.escalate() if escalated else None
     t_end = time.perf_counter()
     best = run.best()

@@ -76,3 +76,34 @@ def write_synthetic_views(out_dir, scene_id: str, views) -> list[dict]:
         rows.append({"id": f"{scene_id}-{i}-{j}", "a": f"{scene_id}/{names[i]}", "b": f"{scene_id}/{names[j]}",
                      "truth": f"{scene_id}/pair{i}-{j}.json"})
     return rows
+
+
+def write_synthetic_stack(out_dir, stack_id: str, stack, grey: bool = False) -> list[dict]:
+    """Write a stack (:class:`~homog_cli.synthetic.stacks.SyntheticStack`) as
+    ``out_dir/stack_id/frame{k}.png`` (rendered one at a time), ``views.json`` (each frame's H into
+    the reference frame) and one truth JSON per pair that ``homog eval`` scores: every frame with
+    the reference for a bracket or a focus stack, each frame with the one before for a timelapse;
+    returns the manifest rows of those pairs.
+
+    Raises
+    ------
+    InvalidInputError
+        A folder that cannot be created or a file that cannot be written.
+    """
+    import cv2
+
+    folder = make_dir(Path(out_dir) / stack_id)
+    names = stack.names
+    for k, name in enumerate(names):
+        img = stack.frame(k)
+        write_image(folder / name, cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if grey else img, SUITE_PNG_COMPRESSION)
+    write_json(folder / "views.json", stack.to_dict())
+    r = stack.reference
+    pairs = ([(k - 1, k) for k in range(1, len(stack))] if stack.kind == "timelapse"
+             else [(k, r) for k in range(len(stack)) if k != r])
+    rows = []
+    for i, j in pairs:
+        write_json(folder / f"pair{i}-{j}.json", stack.pair_truth(i, j))
+        rows.append({"id": f"{stack_id}-{i}-{j}", "a": f"{stack_id}/{names[i]}", "b": f"{stack_id}/{names[j]}",
+                     "truth": f"{stack_id}/pair{i}-{j}.json"})
+    return rows
