@@ -26,6 +26,7 @@ nav:
       - decisions/006-overlap-evidence.md
       - decisions/007-sprt-model-cost.md
       - decisions/008-adjustment-loss.md
+      - decisions/009-stacks.md
   - Changelog: CHANGELOG.md
 validation:
   links:

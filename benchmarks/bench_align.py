@@ -38,14 +38,16 @@ HOMOG = [sys.executable, "-m", "homog_cli.cli"]
 
 
 def run(cmd: list, cwd=None) -> dict:
-    """One process: wall s, peak RSS MB, exit code, stderr's tail."""
+    """One process: wall s, peak RSS MB, exit code, stderr's tail. The peak is GNU time's (``%M``):
+    a child forked from this process would count this process's memory from before its exec."""
+    timer = ["/usr/bin/time", "-f", "homog-bench-rss %M"] if os.path.exists("/usr/bin/time") else []
     t0 = time.perf_counter()
-    p = subprocess.Popen([str(c) for c in cmd], cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    err = p.stderr.read().decode("utf-8", "replace")
-    _, status, ru = os.wait4(p.pid, 0)
-    p.returncode = os.waitstatus_to_exitcode(status)
-    return {"s": time.perf_counter() - t0, "rss_mb": ru.ru_maxrss / 1024, "code": p.returncode,
-            "err": err.strip().splitlines()[-3:]}
+    p = subprocess.run([*timer, *(str(c) for c in cmd)], cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    s = time.perf_counter() - t0
+    lines = p.stderr.decode("utf-8", "replace").strip().splitlines()
+    rss = [float(x.split()[1]) / 1024 for x in lines if x.startswith("homog-bench-rss ")]
+    return {"s": s, "rss_mb": rss[-1] if rss else float("nan"), "code": p.returncode,
+            "err": [x for x in lines if not x.startswith("homog-bench-rss ")][-3:]}
 
 
 def _equalised(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -258,9 +260,22 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="one scene, a 60-frame timelapse and a 3 s clip (CI's smoke)")
     ap.add_argument("--write-docs", action="store_true")
     ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "bench_align.json")
+    ap.add_argument("--from-json", type=Path, nargs="+", default=None,
+                    help="report the records of earlier runs (their --json; later files' sets replace earlier ones)")
     args = ap.parse_args(argv)
     only = set(args.only.split(","))
     rows = {}
+    if args.from_json:
+        for path in args.from_json:
+            rows.update(json.loads(path.read_text()))
+        text = report(rows)
+        print(text)
+        if args.write_docs:
+            sys.path.insert(0, str(ROOT / "benchmarks"))
+            from bench_pipeline import write_docs
+
+            write_docs(text, "bench_align")
+        return
     with tempfile.TemporaryDirectory(prefix="homog-bench-align-") as tmp:
         work = Path(tmp)
         for kind in ("bracket", "focus"):

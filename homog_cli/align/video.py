@@ -2,8 +2,9 @@
 over ``2 smooth + 1`` frames), frames streamed in and out.
 
 Between consecutive frames, corners (Shi and Tomasi) are tracked by pyramidal Lucas-Kanade on
-copies ``track_width`` px wide, kept where the track back agrees to 0.5 px, and fitted by homog's
-robust estimator; the frame-to-frame homographies are chained to the first frame. Video frames
+copies ``track_width`` px wide and fitted by homog's robust estimator; the inliers go on to the
+next frame (new corners are found only when fewer than :data:`REDETECT_BELOW` remain), and the
+frame-to-frame homographies are chained to the first frame. Video frames
 follow each other closely, so the pair pipeline's features and escalation would spend their time
 on what tracking gets in milliseconds; the chain drifts slowly, which stabilisation allows (a
 sequence that must not drift is a stack for :func:`~homog_cli.align.register.register_stack`).
@@ -23,13 +24,18 @@ from ..geometry import apply_homography, outer_corners, pixel_scale
 
 __all__ = ["StabiliseResult", "stabilise"]
 
-#: Corners tracked per frame (Shi-Tomasi), their spacing (px of the tracking copy), and the
-#: forward-backward agreement a track must keep (px).
-TRACK_CORNERS = 400
+#: Corners tracked per frame (Shi-Tomasi) and their spacing (px of the tracking copy).
+TRACK_CORNERS = 300
 CORNER_SPACING = 10
-BACK_TRACK_PX = 0.5
+#: Lucas-Kanade's window and pyramid: consecutive frames move a few px at the tracking scale, which
+#: two levels of 15 px windows follow (at half the cost of 21 px and three levels).
+LK_WINDOW = (15, 15)
+LK_LEVELS = 2
 #: Tracks a frame-to-frame fit needs; fewer and the frame keeps the previous frame's place.
 MIN_TRACKS = 20
+#: Corners are found anew when fewer tracks than this go on from the frame before: finding them
+#: cost as much as tracking them.
+REDETECT_BELOW = 150
 
 
 @dataclass
@@ -57,29 +63,34 @@ class StabiliseResult:
                 "timings": self.timings}
 
 
-def _step(prev, cur, cfg: Config, rng) -> tuple[np.ndarray | None, int]:
-    """H mapping ``cur`` into ``prev`` (both tracking copies), and its inlier count."""
+def _corners(grey) -> np.ndarray | None:
+    import cv2
+
+    return cv2.goodFeaturesToTrack(grey, TRACK_CORNERS, 0.01, CORNER_SPACING, blockSize=7)
+
+
+def _step(prev, cur, pts, cfg: Config, rng) -> tuple[np.ndarray | None, int, np.ndarray | None]:
+    """H mapping ``cur`` into ``prev`` (both tracking copies) from the tracks of ``pts`` (corners
+    of ``prev``), its inlier count, and the inliers' places in ``cur`` (to track on)."""
     import cv2
 
     from ..robust import find_homography
 
-    pts = cv2.goodFeaturesToTrack(prev, TRACK_CORNERS, 0.01, CORNER_SPACING, blockSize=7)
     if pts is None or len(pts) < MIN_TRACKS:
-        return None, 0
+        return None, 0, None
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
-    nxt, st, _ = cv2.calcOpticalFlowPyrLK(prev, cur, pts, None, winSize=(21, 21), maxLevel=3, criteria=crit)
-    back, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, nxt, None, winSize=(21, 21), maxLevel=3, criteria=crit)
-    ok = (st[:, 0] == 1) & (st2[:, 0] == 1) & (np.linalg.norm((back - pts)[:, 0], axis=1) < BACK_TRACK_PX)
+    nxt, st, _ = cv2.calcOpticalFlowPyrLK(prev, cur, pts, None, winSize=LK_WINDOW, maxLevel=LK_LEVELS, criteria=crit)
+    ok = st[:, 0] == 1
     if ok.sum() < MIN_TRACKS:
-        return None, int(ok.sum())
+        return None, int(ok.sum()), None
     a, b = nxt[ok, 0].astype(np.float64), pts[ok, 0].astype(np.float64)
     try:
         r = find_homography(a, b, threshold=1.0, rng=rng, config=cfg.robust, image_size=(cur.shape[1], cur.shape[0]))
     except EstimationError:
-        return None, 0
+        return None, 0, None
     if r.n_inliers < MIN_TRACKS:
-        return None, int(r.n_inliers)
-    return r.H, int(r.n_inliers)
+        return None, int(r.n_inliers), None
+    return r.H, int(r.n_inliers), nxt[ok][r.inliers]
 
 
 def _smoothed(path: list, size) -> np.ndarray:
@@ -123,7 +134,7 @@ def stabilise(frames, size: tuple[int, int], write, config: Config | None = None
     Si = np.linalg.inv(S)
     res = StabiliseResult()
     t0 = time.perf_counter()
-    prev_small, P = None, np.eye(3)
+    prev_small, P, pts = None, np.eye(3), None
     pending: deque = deque()  # (frame, P) awaiting the look-ahead
     path: deque = deque(maxlen=2 * ac.smooth + 1)
 
@@ -135,14 +146,15 @@ def stabilise(frames, size: tuple[int, int], write, config: Config | None = None
         small = cv2.cvtColor(cv2.resize(frame, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA),
                              cv2.COLOR_BGR2GRAY) if s < 1 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
         if prev_small is not None:
-            Hs, n = _step(prev_small, small, cfg, rng)
+            if pts is None or len(pts) < REDETECT_BELOW:
+                pts = _corners(prev_small)
+            Hs, n, pts = _step(prev_small, small, pts, cfg, rng)
             if Hs is None:
                 res.held.append(k)
-                res.tracks.append(n)
             else:
                 P = P @ (Si @ Hs @ S)  # frame k -> frame k-1 -> ... -> the first frame
                 P = P / P[2, 2]
-                res.tracks.append(n)
+            res.tracks.append(n)
         prev_small = small
         res.frames += 1
         if not ac.smooth:

@@ -14,7 +14,8 @@ RECORD_NAME = "align.json"
 
 def _inputs(images: tuple) -> list[str]:
     """The frames named: paths, a quoted glob (``'shots/*.jpg'``, in name order), a list file
-    (``.txt``: one path per line, relative to it) or ``-`` (a list on standard input)."""
+    (``.txt``: one path per line; ``.csv``: an ``image`` column; relative to it) or ``-`` (a list
+    on standard input)."""
     import glob
     from pathlib import Path
 
@@ -34,6 +35,14 @@ def _inputs(images: tuple) -> list[str]:
             base = Path(spec).parent
             out += [str(base / line.strip()) for line in read_text(spec, "list of images").splitlines()
                     if line.strip() and not line.startswith("#")]
+        elif spec.lower().endswith(".csv"):
+            import csv
+            import io
+
+            rows = list(csv.DictReader(io.StringIO(read_text(spec, "manifest of images"))))
+            if not rows or "image" not in rows[0]:
+                raise InvalidInputError(f"{spec}: expected a CSV with an 'image' column (a path per row)")
+            out += [str(Path(spec).parent / r["image"].strip()) for r in rows if (r["image"] or "").strip()]
         else:
             out.append(spec)
     return out

@@ -38,7 +38,7 @@ def stitch(images, output, reference, partial, georef_path, as_json, report, wor
     from ..errors import CanvasError, EstimationError, InvalidInputError, StitchError
     from ..io import load_images
     from ..mosaic import StitchReport, describe_best, stitch_images
-    from ..mosaic.stitch import best_pair
+    from ..mosaic.registration import best_pair
 
     if len(images) < 2:
         raise InvalidInputError(f"stitch: expected at least two images, got {len(images)}")

@@ -1,5 +1,6 @@
-"""Everything that touches files, by job: ``files`` (atomic writes, output checks, capped reads,
-appended logs), ``images`` (headers, orientation, decoding, encoding), ``video`` (frames in and out), ``tables``
+"""Everything that touches files, by job: ``files`` (atomic writes, output checks, capped reads),
+``journal`` (appended logs, locks), ``images`` (headers, orientation, decoding; ``encoders``),
+``video`` (frames in and out), ``geo``/``gdal``/``geotiff`` (georeferenced rasters), ``tables``
 (correspondences, points, manifests) and ``results`` (JSON, homography files, presets, views,
 batch records). No other part of homog opens, writes or deletes a file. This face hands on the
 names callers use, importing each submodule when one of its names is first asked for (a command
@@ -8,10 +9,13 @@ that reads images does not import the CSV parser)."""
 from __future__ import annotations
 
 _NAMES = {
-    "files": ("MAX_FILE_BYTES", "AppendLog", "FolderLock", "atomic_write_bytes", "atomic_write_text", "check_not_an_input", "check_output_dir",
+    "journal": ("AppendLog", "FolderLock"),
+    "files": ("MAX_FILE_BYTES", "atomic_write_bytes", "atomic_write_text", "check_not_an_input", "check_output_dir",
               "check_output_file", "file_digest", "is_sink", "make_dir", "own_dir", "read_bytes", "read_stdin_text", "read_text", "remove_file", "tree_digest"),
-    "geo": ("_rasterio_or_refuse", "BLOCK", "GEO_SUFFIXES", "GeoTiffWriter", "RasterInfo", "crs_matrix", "gcp_text", "geo_available", "georeferenced_info",
-            "looks_geo", "raster_info", "read_bands", "render", "write_geotiff"),
+    "geo": ("BLOCK", "GEO_SUFFIXES", "RasterInfo", "crs_matrix", "georeferenced_info", "looks_geo", "raster_info",
+            "read_bands", "render"),
+    "gdal": ("_rasterio_or_refuse", "geo_available", "gdal_errors", "in_thread"),
+    "geotiff": ("GeoTiffWriter", "gcp_text", "write_geotiff"),
     "images": ("CHECKED_FORMATS", "PNG_COMPRESSION", "SUITE_PNG_COMPRESSION", "LoadedImage", "apply_orientation",
                "encode_image", "image_header", "load_image", "load_images", "ImageSequence", "quiet_opencv", "read_image",
                "write_image"),

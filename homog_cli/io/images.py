@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InvalidInputError
+from .encoders import _png_grey_alpha, _tiff_with_alpha
 from .files import MAX_FILE_BYTES, atomic_write_bytes
 
 _log = logging.getLogger("homog")
@@ -45,71 +46,11 @@ PNG_FAST_LEVEL = 3
 _NO_ALPHA = (".jpg", ".jpeg", ".bmp", ".ppm", ".pgm")
 
 
-def _png_grey_alpha(image: np.ndarray, level: int) -> bytes:
-    """A grey + alpha PNG (colour type 4, 8 or 16 bits), which OpenCV's encoder does not write:
-    each row filtered by "up", zlib at ``level`` (PNG specification, ISO/IEC 15948)."""
-    import struct
-    import zlib
-
-    h, w, _ = image.shape
-    depth = 16 if image.dtype == np.uint16 else 8
-    data = np.ascontiguousarray(image, dtype=">u2" if depth == 16 else np.uint8).view(np.uint8).reshape(h, -1)
-    up = data.copy()
-    up[1:] = data[1:] - data[:-1]  # the "up" filter, modulo 256
-    raw = np.concatenate([np.full((h, 1), 2, np.uint8), up], axis=1).tobytes()
-
-    def chunk(kind: bytes, body: bytes) -> bytes:
-        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
-
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, depth, 4, 0, 0, 0))
-            + chunk(b"IDAT", zlib.compress(raw, max(1, level))) + chunk(b"IEND", b""))
-
-
-def _tiff_grey_alpha(image: np.ndarray) -> bytes:
-    """A grey + alpha TIFF (two samples, the second unassociated alpha, 8 or 16 bits, Deflate in
-    strips of 64 rows), which OpenCV's encoder does not write (TIFF 6.0, with the Adobe Deflate
-    compression of the TIFF Technical Note 2). Little-endian; the IFD after the strips."""
-    import struct
-    import zlib
-
-    h, w, _ = image.shape
-    depth = 16 if image.dtype == np.uint16 else 8
-    data = np.ascontiguousarray(image, dtype="<u2" if depth == 16 else np.uint8).view(np.uint8).reshape(h, -1)
-    rows = 64
-    strips = [zlib.compress(data[r:r + rows].tobytes(), 6) for r in range(0, h, rows)]
-    body = bytearray(b"II*\x00\x00\x00\x00\x00")
-    offsets = []
-    for s in strips:
-        offsets.append(len(body))
-        body += s
-        if len(body) % 2:
-            body += b"\x00"
-    n = len(strips)
-    arrays = bytearray()
-    base = len(body)
-
-    def array(values) -> int:  # LONG values out of line, returns their offset
-        nonlocal arrays
-        at = base + len(arrays)
-        arrays += struct.pack(f"<{len(values)}I", *values)
-        return at
-
-    off_at = array(offsets) if n > 1 else offsets[0]
-    cnt_at = array([len(s) for s in strips]) if n > 1 else len(strips[0])
-    ifd_at = base + len(arrays)
-    entries = [(256, 4, 1, w), (257, 4, 1, h), (258, 3, 2, depth | depth << 16), (259, 3, 1, 8), (262, 3, 1, 1),
-               (273, 4, n, off_at), (277, 3, 1, 2), (278, 4, 1, rows), (279, 4, n, cnt_at), (284, 3, 1, 1),
-               (338, 3, 1, 2), (339, 3, 2, 1 | 1 << 16)]
-    ifd = struct.pack("<H", len(entries)) + b"".join(struct.pack("<HHII", t, ty, c, v) for t, ty, c, v in entries)
-    ifd += struct.pack("<I", 0)
-    struct.pack_into("<I", body, 4, ifd_at)
-    return bytes(body + arrays + ifd)
-
-
 def encode_image(path, image: np.ndarray, png_compression: int = PNG_COMPRESSION) -> bytes:
     """Encode ``image`` (uint8 or uint16, grey, grey + alpha, BGR or BGRA) by the extension of
     ``path``; the alpha channel is dropped for formats that have none (JPEG, BMP, PNM). Grey +
-    alpha stays two channels in a PNG and a TIFF; other formats get it as BGRA."""
+    alpha stays two channels in a PNG and a TIFF; other formats get it as BGRA. A TIFF with alpha
+    tags it as alpha (:func:`_tiff_with_alpha`)."""
     import cv2
 
     ext = Path(path).suffix.lower() or ".png"
@@ -117,8 +58,11 @@ def encode_image(path, image: np.ndarray, png_compression: int = PNG_COMPRESSION
         if ext == ".png" and image.dtype in (np.uint8, np.uint16):
             return _png_grey_alpha(image, png_compression)
         if ext in (".tif", ".tiff") and image.dtype in (np.uint8, np.uint16):
-            return _tiff_grey_alpha(image)
+            return _tiff_with_alpha(image)
         image = cv2.merge([image[..., 0]] * 3 + [image[..., 1]])
+    if (ext in (".tif", ".tiff") and image.ndim == 3 and image.shape[2] == 4
+            and image.dtype in (np.uint8, np.uint16)):
+        return _tiff_with_alpha(image)
     if ext in _NO_ALPHA and image.ndim == 3 and image.shape[2] == 4:
         image = image[..., :3]
     params = []

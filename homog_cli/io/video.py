@@ -90,6 +90,8 @@ class VideoWriter:
             raise InvalidInputError(f"{path}: expected a video name ({', '.join(VIDEO_SUFFIXES)})")
         self._tmp = None
         self._out = None
+        self._queue = self._thread = None
+        self._error: BaseException | None = None
 
     def __enter__(self):
         import cv2
@@ -102,13 +104,41 @@ class VideoWriter:
         if not self._out.isOpened():
             self._cleanup()
             raise InvalidInputError(f"{self.path}: OpenCV cannot write {code} video here")
+        # Encoding on a thread of its own (OpenCV releases the GIL): it overlaps the caller's
+        # work on the next frame, a third of a stabilised frame's time.
+        import queue
+        import threading
+
+        self._queue = queue.Queue(maxsize=8)
+        self._thread = threading.Thread(target=self._encode, name="homog-video-writer", daemon=True)
+        self._thread.start()
         return self
 
+    def _encode(self) -> None:
+        while True:
+            frame = self._queue.get()
+            if frame is None:
+                return
+            if self._error is None:
+                try:
+                    self._out.write(frame)
+                except BaseException as exc:  # handed to the caller at its next write or the end
+                    self._error = exc
+
     def write(self, frame: np.ndarray) -> None:
-        """One BGR uint8 frame of ``size``."""
-        self._out.write(np.ascontiguousarray(frame))
+        """One BGR uint8 frame of ``size`` (encoded in order on the writer's thread)."""
+        if self._error is not None:
+            raise self._error
+        self._queue.put(np.ascontiguousarray(frame))
+
+    def _finish_thread(self) -> None:
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
 
     def _cleanup(self) -> None:
+        self._finish_thread()
         if self._out is not None:
             with contextlib.suppress(Exception):
                 self._out.release()
@@ -122,6 +152,10 @@ class VideoWriter:
         if exc_type is not None:
             self._cleanup()
             return False
+        self._finish_thread()
+        if self._error is not None:
+            self._cleanup()
+            raise self._error
         self._out.release()
         self._out = None
         if os.path.getsize(self._tmp) == 0:

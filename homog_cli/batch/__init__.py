@@ -8,240 +8,24 @@ complete lines; ``resume`` skips the pairs already recorded with the same inputs
 
 from __future__ import annotations
 
-import hashlib
 import itertools
 import json
 import os
-import re
 import time
 from concurrent.futures import FIRST_COMPLETED, wait
-from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import SCHEMA_VERSION
-from .io import code_version
-from ._workers import WORKER_OPENCV_THREADS, dask_client, init_worker, new_pool, opencv_threads
-from .config import Config
-from .errors import HomogError, InvalidInputError, signal_of
-from .io import AppendLog, FolderLock, file_digest, load_results, remove_file
+from .. import SCHEMA_VERSION
+from .._workers import WORKER_OPENCV_THREADS, dask_client, init_worker, new_pool, opencv_threads
+from ..config import Config
+from ..errors import HomogError, InvalidInputError, signal_of
+from ..io import AppendLog, FolderLock, code_version, load_results, remove_file
+from .records import (META_NAME, RESULTS_NAME, _stored, _why_stale, config_digest, missing_images, pair_key,
+                      provenance, run_pair, sanitise_id)
+from .summary import BatchSummary, _Ledger, failure_label, failure_reason
 
-__all__ = ["sanitise_id", "pair_key", "provenance", "config_digest", "failure_reason", "check_inputs", "run_pair", "run_batch", "load_results", "BatchSummary", "RESULTS_NAME", "META_NAME"]
-
-RESULTS_NAME = "results.ndjson"
-#: The batch's own record in OUTDIR: config, seed, version and start time of the last run.
-META_NAME = "batch.json"
-_SAFE = re.compile(r"[^A-Za-z0-9._-]+")
-
-
-def sanitise_id(pair_id: str) -> str:
-    """A file-name-safe form of a pair id that can never leave its folder.
-
-    Characters outside ``[A-Za-z0-9._-]`` become ``_``, leading dots are dropped (no ``..``, no
-    hidden files), the length is capped, and when anything changed a short hash of the original id
-    is appended so that two ids never share a name.
-    """
-    safe = _SAFE.sub("_", pair_id).lstrip(".")[:80] or "pair"
-    if safe != pair_id:
-        safe = f"{safe}-{hashlib.sha256(pair_id.encode()).hexdigest()[:8]}"
-    return safe
-
-
-def config_digest(config: Config) -> str:
-    """A short digest of the resolved config (every key, defaults included)."""
-    return hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-def provenance(row: dict, config: Config, seed: int) -> dict:
-    """What made a record: the code (:func:`homog_cli.code_version`), the config's digest, the seed
-    and both input files' size and SHA-256. Batch records carry it; ``resume`` compares it."""
-    def file_id(path):
-        try:
-            size = os.stat(path).st_size
-        except OSError:
-            size = None
-        return {"size": size, "sha256": file_digest(path)}
-
-    return {"version": code_version(), "config_digest": config_digest(config), "seed": seed,
-            "inputs": {"a": file_id(row["a"]), "b": file_id(row["b"])}}
-
-
-def pair_key(row: dict, config: Config, seed: int, prov: dict | None = None) -> str:
-    """What makes a result reusable: the id and its :func:`provenance` (the code, the config, the
-    seed and the bytes of both images)."""
-    prov = prov or provenance(row, config, seed)
-    payload = {"id": row["id"], **prov}
-    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:32]
-
-
-def _why_stale(rec: dict, prov: dict) -> str:
-    """Why a record of the same id is not reused: what differs from the current provenance."""
-    if rec.get("version") != prov["version"]:
-        return "other code"
-    if rec.get("config_digest") != prov["config_digest"]:
-        return "another config"
-    if rec.get("seed") != prov["seed"]:
-        return "another seed"
-    if rec.get("inputs") != prov["inputs"]:
-        return "other input files"
-    return "another key"
-
-
-def run_pair(row: dict, config: Config, seed: int, out_dir: str | None = None, save_overlays: bool = False,
-             key: str | None = None, prov: dict | None = None) -> dict:
-    """Align one manifest row; never raises for a bad pair: the record says ``status: failed``."""
-    from .io import georeferenced_info, load_image, own_dir, write_image
-    from .pipeline import align_pair
-
-    t0 = time.perf_counter()
-    if os.environ.get("HOMOG_FAULT_CRASH_ID") == row["id"]:
-        # Fault injection for the reliability tests: this worker dies the way an out-of-memory
-        # kill or a crash in native code would, without cleanup.
-        os._exit(70)
-    rec = {"id": row["id"], "a": str(row["a"]), "b": str(row["b"]), "key": key, "seed": seed,
-           "schema_version": SCHEMA_VERSION, "H": None, **(prov or {})}
-    gone = missing_images(row)
-    if gone:  # batch --skip-missing: recorded, not run; restoring the file changes the key
-        rec.update(status="failed", error=f"{gone[0]}: no such file (restore it; --resume reruns the pair)",
-                   missing=True, seconds=0.0)
-        return rec
-    try:
-        pc = config.pipeline
-        la = load_image(row["a"], pc.max_pixels, ignore_orientation=pc.ignore_orientation)
-        a = la.pixels
-        geo = georeferenced_info(row["b"])
-        if geo is not None:
-            # A georeferenced reference: located, then registered by window (homog_cli.georef).
-            from .georef import align_to_reference, geo_result
-
-            g = align_to_reference(a, row["b"], config, rng=seed, label=f"pair {row['id']}")
-            pair, b = g.pair, None
-            rec["images"] = {"a": la.to_dict(), "b": geo.to_dict()}
-            rec["geo"] = g.to_dict()
-            d = geo_result(pair.to_dict(), g)
-        else:
-            lb = load_image(row["b"], pc.max_pixels, ignore_orientation=pc.ignore_orientation)
-            b = lb.pixels
-            rec["images"] = {"a": la.to_dict(), "b": lb.to_dict()}
-            pair = align_pair(a, b, config, rng=seed, label=f"pair {row['id']}")
-            d = pair.to_dict()
-        rec.update(status="ok" if d["verdict"] != "failed" else "failed", H=d["H"], verdict=d["verdict"],
-                   attempts=d["attempts"],
-                   reasons=d["reasons"], n_features_a=d["n_features_a"], n_features_b=d["n_features_b"],
-                   n_matches=d["n_matches"], n_inliers=d["n_inliers"], corner_uncertainty=d["corner_uncertainty"],
-                   detector=d["detector"], work_scale=d["work_scale"], timings=d["timings"], size_a=d["size_a"],
-                   size_b=d["size_b"], error_bound_px=d["error_bound_px"],
-                   overlap_error_bound_px=d["overlap_error_bound_px"], photometric=d["photometric"])
-        if d["verdict"] == "failed":
-            rec["error"] = d.get("error") or pair.failure("a", "b")
-        if save_overlays and out_dir is not None and d["verdict"] != "failed" and b is not None:
-            from .compose import overlay
-
-            folder = own_dir(Path(out_dir) / "overlays", "overlays")
-            write_image(folder / f"{sanitise_id(row['id'])}.png", overlay(a, b, pair.H))
-    except HomogError as exc:
-        ev = getattr(exc, "overlap", None)
-        if ev:
-            from .pipeline import no_overlap_message
-
-            rec.update(status="failed", error=no_overlap_message(ev, "a", "b"))
-        else:
-            rec.update(status="failed", error=str(exc).splitlines()[0])
-    except MemoryError:
-        # The machine's state, not the pair's: a retry (fewer workers, another machine) can pass.
-        rec.update(status="failed", error="out of memory", retryable=True)
-    except Exception as exc:  # a bug must not stop the batch either; it is recorded
-        from .errors import out_of_memory
-
-        if out_of_memory(exc):  # OpenCV's or GDAL's allocation: the machine's state, as above
-            rec.update(status="failed", error="out of memory", retryable=True)
-        else:
-            rec.update(status="failed", error=f"internal error: {type(exc).__name__}: {exc}", retryable=True)
-    rec["seconds"] = round(time.perf_counter() - t0, 4)
-    return rec
-
-
-@dataclass
-class BatchSummary:
-    """What :func:`run_batch` did, and the state of the results file it leaves.
-
-    Attributes
-    ----------
-    total : int
-        Pairs in the manifest.
-    done, skipped, failed : int
-        Pairs run by this call, reused from the results file, and failed among those run.
-    seconds : float
-    signal : int or None
-        The signal that interrupted the run (SIGINT for Ctrl-C, SIGTERM, SIGHUP), None when it
-        ran to its end.
-    failed_ids : list of str
-        Every pair of the manifest whose record in the results file is failed, whichever run wrote
-        it: the state of the results, which the exit code reports.
-    missing_ids : list of str
-        Pairs of the manifest with no record (only after an interruption).
-    suspect_ids : list of str
-        Pairs whose record is solved with the verdict ``suspect`` (``--fail-on suspect`` fails on them).
-    failure_groups : dict
-        The failed pairs grouped by reason (:func:`failure_reason`): ``{reason: [ids]}``, the most
-        frequent first.
-    retryable_ids : list of str
-        Failed pairs that a rerun with the same inputs and config can change (the worker died,
-        out of memory, an internal error); a retry cannot change the others.
-    """
-
-    total: int
-    done: int
-    skipped: int
-    failed: int
-    seconds: float
-    signal: int | None = None  # the signal that interrupted the run, None when none did
-    failed_ids: list = field(default_factory=list)
-    missing_ids: list = field(default_factory=list)
-    suspect_ids: list = field(default_factory=list)
-    failure_groups: dict = field(default_factory=dict)
-    retryable_ids: list = field(default_factory=list)
-
-
-def _headline(error: str | None) -> str:
-    """A failure's message without the file it names and its details (after `` (`` or ``; ``)."""
-    text = (error or "no error recorded").strip()
-    if text.startswith("estimation failed: "):
-        text = text[len("estimation failed: "):]
-    text = re.sub(r"^\S*[/\\.]\S*: ", "", text)  # a leading path: 'x/a.png: corrupt JPEG data'
-    return re.split(r" \(|; ", text, maxsplit=1)[0][:100]
-
-
-_NUMBER = re.compile(r"\d+(?:\.\d+)?")
-
-
-def failure_reason(error: str | None) -> str:
-    """The kind of a failure, for grouping: its headline with its numbers as N (``"no overlap
-    found between a and b"``, ``"only N inliers"``)."""
-    return _NUMBER.sub("N", _headline(error))
-
-
-def failure_label(errors: list) -> str:
-    """What a group of failures of one kind is called: their headline when they share it, else
-    the headline with each number as the range the group holds (``only 5-9 inliers``)."""
-    heads = [_headline(e) for e in errors]
-    if len(set(heads)) == 1:
-        return heads[0]
-    numbers = [[float(x) for x in _NUMBER.findall(h)] for h in heads]
-    if len({len(n) for n in numbers}) != 1 or len({_NUMBER.sub("N", h) for h in heads}) != 1:
-        return failure_reason(errors[0])
-    it = iter(zip(*numbers))
-
-    def span(_):
-        lo_hi = next(it)
-        lo, hi = min(lo_hi), max(lo_hi)
-        return f"{lo:g}" if lo == hi else f"{lo:g}-{hi:g}"
-
-    return _NUMBER.sub(span, heads[0])
-
-
-def missing_images(row: dict) -> list[str]:
-    """The image paths of a manifest row that are not files."""
-    return [str(row[k]) for k in ("a", "b") if not os.path.isfile(row[k])]
+__all__ = ["sanitise_id", "pair_key", "provenance", "config_digest", "failure_reason", "failure_label", "check_inputs",
+           "run_pair", "run_batch", "load_results", "BatchSummary", "RESULTS_NAME", "META_NAME"]
 
 
 def check_inputs(rows: list[dict], skip_missing: bool = False) -> None:
@@ -311,7 +95,7 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
         :func:`check_inputs`), an unwritable ``out_dir``, dask missing for ``scheduler``, or
         results already in ``out_dir`` without ``resume``, ``retry_failed`` or ``overwrite``.
     """
-    from .io import check_output_dir
+    from ..io import check_output_dir
 
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise InvalidInputError(f"workers: expected a positive integer, got {workers!r}")
@@ -329,21 +113,6 @@ def run_batch(rows: list[dict], config: Config, out_dir, *, seed: int = 0, worke
     finally:
         if client is not None:
             client.close()
-
-
-def _stored(rec: dict, out: Path) -> dict:
-    """A record as the results file holds it: its image paths relative to OUTDIR, so that they
-    resolve from there (:func:`homog_cli.io.load_results` resolves them back), wherever a reader
-    runs from; absolute where no relative path leads there (another drive)."""
-    d = dict(rec)
-    base = os.path.abspath(out)
-    for k in ("a", "b"):
-        if isinstance(d.get(k), str):
-            try:
-                d[k] = Path(os.path.relpath(os.path.abspath(d[k]), base)).as_posix()
-            except ValueError:
-                d[k] = os.path.abspath(d[k])
-    return d
 
 
 def _kept_records(rows, results, keys, provs, *, resume, retry_failed, overwrite) -> list:
@@ -381,39 +150,12 @@ def _kept_records(rows, results, keys, provs, *, resume, retry_failed, overwrite
         if stale:
             import logging
 
-            from . import NOTICE
+            from .. import NOTICE
 
             logging.getLogger("homog").log(
                 NOTICE, "resume: rerunning %d pair(s) recorded by %s", sum(map(len, stale.values())),
                 ", ".join(f"{why} ({len(ids)})" for why, ids in sorted(stale.items())))
     return keep
-
-
-class _Ledger:
-    """The state of each pair as the results file holds it (what the exit code reports, not this
-    run alone): status, verdict and error of the lines kept, then of every line appended."""
-
-    def __init__(self):
-        self.status, self.verdicts, self.errors = {}, {}, {}
-
-    def add(self, rec) -> None:
-        self.status[rec["id"]] = rec.get("status")
-        self.verdicts[rec["id"]] = rec.get("verdict")
-        self.errors[rec["id"]] = (rec.get("error"), bool(rec.get("retryable")))
-
-    def summarise(self, summary: "BatchSummary", rows) -> "BatchSummary":
-        status, verdicts, errors = self.status, self.verdicts, self.errors
-        summary.failed_ids = [r["id"] for r in rows if r["id"] in status and status[r["id"]] != "ok"]
-        summary.missing_ids = [r["id"] for r in rows if r["id"] not in status]
-        summary.suspect_ids = [r["id"] for r in rows if status.get(r["id"]) == "ok"
-                               and verdicts.get(r["id"]) == "suspect"]
-        groups = {}
-        for i in summary.failed_ids:
-            groups.setdefault(failure_reason(errors.get(i, (None, False))[0]), []).append(i)
-        labelled = {failure_label([errors.get(i, (None, False))[0] for i in ids]): ids for ids in groups.values()}
-        summary.failure_groups = dict(sorted(labelled.items(), key=lambda kv: (-len(kv[1]), kv[0])))
-        summary.retryable_ids = [i for i in summary.failed_ids if errors.get(i, (None, False))[1]]
-        return summary
 
 
 def _start(out, results, keep, ledger: _Ledger, *, resume, config, seed, workers, n_pairs) -> None:
@@ -422,7 +164,7 @@ def _start(out, results, keep, ledger: _Ledger, *, resume, config, seed, workers
     carry digests, it the whole)."""
     import datetime
 
-    from .io import atomic_write_text, write_json
+    from ..io import atomic_write_text, write_json
 
     if resume:
         lines = []
@@ -447,7 +189,7 @@ def _run_with(rows, config, out, *, seed, workers, resume, retry_failed, overwri
     keys = {r["id"]: pair_key(r, config, seed, provs[r["id"]]) for r in rows}
     resume = resume or retry_failed
     if save_overlays:
-        from .io import own_dir
+        from ..io import own_dir
 
         own_dir(out / "overlays", "overlays")  # refused before anything runs when a link is in the way
     keep = _kept_records(rows, results, keys, provs, resume=resume, retry_failed=retry_failed, overwrite=overwrite)
