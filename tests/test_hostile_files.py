@@ -126,12 +126,17 @@ def test_an_id_with_a_script_comment_leaves_the_page_data_whole(tmp_path):
 
 
 # ----------------------------------------------------------------------------- 35.2, 35.5: batch's own files
-def test_a_lock_planted_as_a_link_is_refused_and_its_target_untouched(tmp_path):
+def _one_pair(tmp_path: Path) -> tuple[Path, Path]:
+    """A manifest of one pair and an empty OUTDIR for it."""
     for name in ("a.png", "b.png"):
         shutil.copy(PAIR / name, tmp_path / name)
-    m = _manifest(tmp_path, [("p1", "a.png", "b.png")])
     out = tmp_path / "out"
     out.mkdir()
+    return _manifest(tmp_path, [("p1", "a.png", "b.png")]), out
+
+
+def test_a_lock_planted_as_a_link_is_refused_and_its_target_untouched(tmp_path):
+    m, out = _one_pair(tmp_path)
     precious = tmp_path / "thesis.txt"
     precious.write_text("three years of work")
     (out / ".homog.lock").symlink_to(precious)
@@ -141,11 +146,7 @@ def test_a_lock_planted_as_a_link_is_refused_and_its_target_untouched(tmp_path):
 
 
 def test_overlays_are_never_written_through_a_link_out_of_outdir(tmp_path):
-    for name in ("a.png", "b.png"):
-        shutil.copy(PAIR / name, tmp_path / name)
-    m = _manifest(tmp_path, [("p1", "a.png", "b.png")])
-    out = tmp_path / "out"
-    out.mkdir()
+    m, out = _one_pair(tmp_path)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     (out / "overlays").symlink_to(elsewhere, target_is_directory=True)

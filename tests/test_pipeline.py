@@ -111,7 +111,9 @@ def test_input_kinds(medium_scene):
         pair = align_pair(x, y, Config(pipeline=PipelineConfig(escalate=False)))
         assert corner_error(pair.H, medium_scene.H, *medium_scene.size) < 0.16, name  # measured 0.053 for each
     with pytest.raises(InvalidInputError, match="shape"):
-        to_grey(np.zeros((4, 4, 2), np.uint8))
+        to_grey(np.zeros((4, 4, 5), np.uint8))
+    with pytest.raises(InvalidInputError, match="alpha"):
+        to_grey(np.zeros((4, 4, 2), np.uint8))  # grey + alpha, as homog writes grey warps
     with pytest.raises(InvalidInputError, match="alpha"):
         to_grey(np.zeros((4, 4, 4), np.uint8))
 

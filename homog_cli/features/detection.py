@@ -77,7 +77,7 @@ def to_grey(image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
 
     img = np.asarray(image)
     if img.ndim not in (2, 3) or img.size == 0 or (img.ndim == 3 and img.shape[2] not in (1, 2, 3, 4)):
-        raise InvalidInputError(f"image: expected (H, W), (H, W, 3) or (H, W, 4), got shape {img.shape}")
+        raise InvalidInputError(f"image: expected shape (H, W) or (H, W, C) with C in 1-4, got shape {img.shape}")
     mask = None
     if img.ndim == 3 and img.shape[2] in (2, 4):
         mask = (img[..., -1] > 0).astype(np.uint8) * 255
