@@ -70,11 +70,16 @@ def write_synthetic_views(out_dir, scene_id: str, views) -> list[dict]:
     for name, img in zip(names, views.images):
         write_image(folder / name, img, SUITE_PNG_COMPRESSION)
     write_json(folder / "views.json", views.to_dict())
+    return _write_pair_truths(folder, scene_id, names, views.neighbours(), views.pair_truth)
+
+
+def _write_pair_truths(folder, set_id: str, names, pairs, pair_truth) -> list[dict]:
+    """One ``pair{i}-{j}.json`` per pair of frames (``pair_truth(i, j)``) and its manifest row."""
     rows = []
-    for i, j in views.neighbours():
-        write_json(folder / f"pair{i}-{j}.json", views.pair_truth(i, j))
-        rows.append({"id": f"{scene_id}-{i}-{j}", "a": f"{scene_id}/{names[i]}", "b": f"{scene_id}/{names[j]}",
-                     "truth": f"{scene_id}/pair{i}-{j}.json"})
+    for i, j in pairs:
+        write_json(folder / f"pair{i}-{j}.json", pair_truth(i, j))
+        rows.append({"id": f"{set_id}-{i}-{j}", "a": f"{set_id}/{names[i]}", "b": f"{set_id}/{names[j]}",
+                     "truth": f"{set_id}/pair{i}-{j}.json"})
     return rows
 
 
@@ -101,9 +106,4 @@ def write_synthetic_stack(out_dir, stack_id: str, stack, grey: bool = False) -> 
     r = stack.reference
     pairs = ([(k - 1, k) for k in range(1, len(stack))] if stack.kind == "timelapse"
              else [(k, r) for k in range(len(stack)) if k != r])
-    rows = []
-    for i, j in pairs:
-        write_json(folder / f"pair{i}-{j}.json", stack.pair_truth(i, j))
-        rows.append({"id": f"{stack_id}-{i}-{j}", "a": f"{stack_id}/{names[i]}", "b": f"{stack_id}/{names[j]}",
-                     "truth": f"{stack_id}/pair{i}-{j}.json"})
-    return rows
+    return _write_pair_truths(folder, stack_id, names, pairs, stack.pair_truth)
