@@ -32,6 +32,8 @@ MIN_LOSS_SCALE = 1e-3
 # The 8 parameters of an image are its A's entries (a, b) in row-major order, A[2, 2] = 1 excluded.
 _A_ROW = np.array([0, 0, 0, 1, 1, 1, 2, 2])
 _A_COL = np.array([0, 1, 2, 0, 1, 2, 0, 1])
+# Rows of the Jacobian formed at once when assembling the normal equations (about 1 kB a row).
+_JACOBIAN_CHUNK_ROWS = 32768
 
 
 @dataclass(frozen=True)
@@ -186,13 +188,30 @@ class _Problem:
         and ``dy/dA_dst[a, b] = -A_dst^-1[:, a] y_b``; then the projection's derivative.
         """
         A_inv, y = self._carry(x)
-        G = A_inv[self.dst][:, :, _A_ROW]  # (rows, 3, 8)
         inv_w = 1.0 / y[:, 2]
         pu, pv = y[:, 0] * inv_w, y[:, 1] * inv_w
         r = np.stack([(pu - self.z_dst[:, 0]) * self.scale, (pv - self.z_dst[:, 1]) * self.scale], axis=1)
         s = self.scale * inv_w
+        normal = np.zeros((len(x), len(x)))
+        gradient = np.zeros(len(x))
+        # The Jacobian is formed a chunk of (pair, direction) groups at a time: its rows take about
+        # 1 kB each, which a long sequence's thousands of pairs would otherwise hold at once.
+        g0 = 0
+        while g0 < len(self.starts):
+            g1 = int(np.searchsorted(self.ends, self.starts[g0] + _JACOBIAN_CHUNK_ROWS, side="right"))
+            g1 = max(g1, g0 + 1)
+            rows = slice(int(self.starts[g0]), int(self.ends[g1 - 1]))
+            self._accumulate(normal, gradient, rows, self.starts[g0:g1], self.ends[g0:g1],
+                             A_inv, y[rows], pu[rows], pv[rows], s[rows], r[rows], w[rows])
+            g0 = g1
+        return normal, gradient
+
+    def _accumulate(self, normal, gradient, rows: slice, starts, ends, A_inv, y, pu, pv, s, r, w) -> None:
+        """Add the groups ``starts[k]:ends[k]`` (rows of the whole problem, all inside ``rows``) to
+        the normal matrix and gradient; ``y`` .. ``w`` are those rows' values."""
+        G = A_inv[self.dst[rows]][:, :, _A_ROW]  # (rows, 3, 8)
         jac = []
-        for factor in (self.z_src, -y):  # d/dA_src, then d/dA_dst
+        for factor in (self.z_src[rows], -y):  # d/dA_src, then d/dA_dst
             dy = G * factor[:, None, _A_COL]
             J = np.empty((len(y), 2, 8))
             J[:, 0] = s[:, None] * (dy[:, 0] - pu[:, None] * dy[:, 2])
@@ -201,10 +220,9 @@ class _Problem:
         J_src, J_dst = jac
         J_src_w, J_dst_w = J_src * w[:, None, None], J_dst * w[:, None, None]
         first = self.params.first
-        normal = np.zeros((len(x), len(x)))
-        gradient = np.zeros(len(x))
-        for s0, s1 in zip(self.starts, self.ends):  # one (pair, direction) at a time: ~2 per verified pair
-            cs, cd = first[self.src[s0]], first[self.dst[s0]]
+        for g_start, g_end in zip(starts, ends):  # one (pair, direction) at a time: ~2 per verified pair
+            s0, s1 = g_start - rows.start, g_end - rows.start
+            cs, cd = first[self.src[g_start]], first[self.dst[g_start]]
             Ws, Wd = J_src_w[s0:s1].reshape(-1, 8), J_dst_w[s0:s1].reshape(-1, 8)
             Js, Jd = J_src[s0:s1].reshape(-1, 8), J_dst[s0:s1].reshape(-1, 8)
             rr = r[s0:s1].reshape(-1)
@@ -218,7 +236,6 @@ class _Problem:
                 C = Ws.T @ Jd
                 normal[cs:cs + 8, cd:cd + 8] += C
                 normal[cd:cd + 8, cs:cs + 8] += C.T
-        return normal, gradient
 
     def pair_medians(self, r: np.ndarray) -> np.ndarray:
         """Median distance (px) of each pair's rows, from a :meth:`residual` vector."""
@@ -396,16 +413,21 @@ def _robust_gauss_newton(problem: _Problem, x: np.ndarray, loss_scale: float, ma
     r = problem.residual(x)
     c = cost(r)
     evaluations, lam = 1, 1e-4
+    damped = np.empty((len(x), len(x)))  # one matrix for every try (8 x 8 an image, squared)
+    diagonal = np.diag_indices_from(damped)
     while evaluations < max_evaluations:
         m = len(r) // 2
         w = 1.0 / np.sqrt(1 + (r[:m] ** 2 + r[m:] ** 2) / f2)
+        normal = None  # the last step's matrix goes before the next is formed
         normal, gradient = problem.normal_equations(x, w)
         d = np.diag(normal).copy()
         d[d <= 0] = 1.0
         improved = done = False
         while evaluations < max_evaluations and lam < 1e10:
+            np.copyto(damped, normal)
+            damped[diagonal] += lam * d
             try:
-                step = np.linalg.solve(normal + lam * np.diag(d), -gradient)
+                step = np.linalg.solve(damped, -gradient)
             except np.linalg.LinAlgError:
                 lam *= 10
                 continue
