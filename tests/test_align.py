@@ -63,6 +63,15 @@ def test_an_exposure_bracket_aligns_to_its_middle_frame(frames, ev, tol):
     assert max(errs) < tol, errs  # measured 0.009 and 0.09 (+-2 EV); up to 0.27 px at +3 EV
 
 
+def test_threads_give_the_same_registration():
+    stack = render_stack("bracket", 3, rng=2, ev=2.0)
+    frames = [stack.frame(k) for k in range(3)]
+    one, two = (register_stack(frames, _cfg(), workers=w) for w in (1, 2))
+    assert [f.name for f in one.frames] == [f.name for f in two.frames]
+    for a, b in zip(one.frames, two.frames):
+        assert np.array_equal(a.H, b.H) and a.verdict == b.verdict and a.error_bound_px == b.error_bound_px
+
+
 def test_the_frames_themselves_register_a_wide_bracket_better_than_normalised_copies():
     # The choice of the default (docs/decisions/009): on this +-3 EV bracket the +3 EV frame, most
     # of it clipped, is placed to 0.04 px from the frames themselves, 0.28 px from equalised copies.

@@ -6,7 +6,7 @@ from __future__ import annotations
 import click
 
 from ._common import _Progress, log, main, say, wrote, write_or_print_json
-from .options import ALIGN, FEATURES, PIPELINE, READING, ROBUST, VERDICT, configured, json_option, workers_option
+from .options import ALIGN, FEATURES, PIPELINE, READING, ROBUST, VERDICT, configured, json_option, MAX_WORKERS
 
 #: The align.json of a stack, beside the frames.
 RECORD_NAME = "align.json"
@@ -64,7 +64,9 @@ def _names(paths: list[str]) -> list[str]:
 @click.option("--partial", is_flag=True, help="Write the frames that align and name the others (default: exit 1).")
 @click.option("--overwrite", is_flag=True, help="Replace the aligned frames already in the folder.")
 @json_option
-@workers_option
+@click.option("--workers", default=2, show_default=True, type=click.IntRange(1, MAX_WORKERS),
+              help="Threads registering frames to the reference (OpenCV and the kernels release the GIL). "
+                   "The same results for any number.")
 @configured(ALIGN, FEATURES, PIPELINE, READING, ROBUST, VERDICT)
 def align(images, output, partial, overwrite, as_json, workers, cfg, seed):
     """Align IMAGES (a stack or a sequence of one plane, or a video) onto one frame.
