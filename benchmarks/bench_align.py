@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from _env import user_env
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -34,6 +36,8 @@ from homog_cli.geometry import corner_error  # noqa: E402
 from homog_cli.synthetic.stacks import render_stack  # noqa: E402
 
 PATCH = 64
+# Runs of each tool on each stack (the median is reported); one with --quick.
+STACK_RUNS = 3
 HOMOG = [sys.executable, "-m", "homog_cli.cli"]
 
 
@@ -42,12 +46,22 @@ def run(cmd: list, cwd=None) -> dict:
     a child forked from this process would count this process's memory from before its exec."""
     timer = ["/usr/bin/time", "-f", "homog-bench-rss %M"] if os.path.exists("/usr/bin/time") else []
     t0 = time.perf_counter()
-    p = subprocess.run([*timer, *(str(c) for c in cmd)], cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    p = subprocess.run([*timer, *(str(c) for c in cmd)], cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                       env=user_env())
     s = time.perf_counter() - t0
     lines = p.stderr.decode("utf-8", "replace").strip().splitlines()
     rss = [float(x.split()[1]) / 1024 for x in lines if x.startswith("homog-bench-rss ")]
     return {"s": s, "rss_mb": rss[-1] if rss else float("nan"), "code": p.returncode,
             "err": [x for x in lines if not x.startswith("homog-bench-rss ")][-3:]}
+
+
+def run_median(cmd: list, runs: int) -> dict:
+    """:func:`run` ``runs`` times: the median wall time and peak RSS, the last run's code and tail
+    (a stack takes 1-3 s, where one run's noise on a shared machine is a tenth of it)."""
+    results = [run(cmd) for _ in range(runs)]
+    last = results[-1]
+    return {**last, "s": float(np.median([r["s"] for r in results])),
+            "rss_mb": float(np.median([r["rss_mb"] for r in results])), "runs": runs}
 
 
 def _equalised(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -111,18 +125,18 @@ def _truth_errors(record: dict, truth: dict) -> list:
     return out
 
 
-def homog_stack(paths: list, out: Path, extra=()) -> dict:
-    res = run([*HOMOG, "align", *paths, "-o", out, "-q", "--overwrite", *extra])
+def homog_stack(paths: list, out: Path, extra=(), runs: int = 1) -> dict:
+    res = run_median([*HOMOG, "align", *paths, "-o", out, "-q", "--overwrite", *extra], runs)
     rec = json.loads((out / "align.json").read_text()) if res["code"] == 0 else None
     return {**res, "record": rec}
 
 
-def ais_stack(paths: list, ref: int, out: Path, extra=()) -> dict:
+def ais_stack(paths: list, ref: int, out: Path, extra=(), runs: int = 1) -> dict:
     if not shutil.which("align_image_stack"):
         return {"code": None}
     out.mkdir(parents=True, exist_ok=True)
     order = [paths[ref]] + [p for k, p in enumerate(paths) if k != ref]  # the first given is the reference
-    res = run(["align_image_stack", "--align-to-first", "-f", "50", "-a", out / "ais_", *extra, *order])
+    res = run_median(["align_image_stack", "--align-to-first", "-f", "50", "-a", out / "ais_", *extra, *order], runs)
     res["order"] = [ref] + [k for k in range(len(paths)) if k != ref]
     return res
 
@@ -164,10 +178,11 @@ def bench_stacks(work: Path, kind: str, quick: bool) -> list:
         for seed in seeds:
             name = f"{kind}-{n}-{seed}"
             paths, truth = _write_stack(work / name / "in", kind, n, seed, ev)
-            h = homog_stack(paths, work / name / "homog")
-            a = ais_stack(paths, truth["reference"], work / name / "ais", ["-m"] if kind == "focus" else [])
+            runs = 1 if quick else STACK_RUNS
+            h = homog_stack(paths, work / name / "homog", runs=runs)
+            a = ais_stack(paths, truth["reference"], work / name / "ais", ["-m"] if kind == "focus" else [], runs=runs)
             rec = h["record"]
-            row = {"case": name, "frames": n, "ev": ev, "homog_s": h["s"], "homog_mb": h["rss_mb"],
+            row = {"case": name, "frames": n, "ev": ev, "runs": runs, "homog_s": h["s"], "homog_mb": h["rss_mb"],
                    "homog_code": h["code"], "ais_s": a.get("s"), "ais_mb": a.get("rss_mb"), "ais_code": a.get("code")}
             if rec:
                 row["homog_res"] = _med(stack_residuals_homog(rec, work / name / "homog"))
@@ -229,7 +244,9 @@ def bench_video(work: Path, quick: bool) -> list:
 
 
 def report(rows: dict) -> str:
-    out = ["Each tool as its own process on the same frames (`python benchmarks/bench_align.py`); residual: the "
+    runs = max([r.get("runs", 1) for r in rows.get("bracket", []) + rows.get("focus", [])] or [1])
+    timing = f"; times and memory the median of {runs} runs" if runs > 1 else ""
+    out = [f"Each tool as its own process on the same frames (`python benchmarks/bench_align.py`{timing}); residual: the "
            "median phase-correlation shift of 64 px patches against the aligned reference, then the median over "
            "frames; truth: homog's mean corner error against the rendered truth.", ""]
     stacks = rows.get("bracket", []) + rows.get("focus", [])
@@ -276,6 +293,8 @@ def main(argv=None):
 
             write_docs(text, "bench_align")
         return
+    # The bytecode a pip install writes (an editable install leaves it to the first run).
+    subprocess.run([sys.executable, "-m", "compileall", "-q", str(ROOT / "homog_cli")], env=user_env(), check=False)
     with tempfile.TemporaryDirectory(prefix="homog-bench-align-") as tmp:
         work = Path(tmp)
         for kind in ("bracket", "focus"):

@@ -39,6 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
+from _env import user_env
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -100,7 +102,7 @@ def start_launcher() -> None:
     global _launcher
     if _launcher is None:
         _launcher = subprocess.Popen([sys.executable, "-c", LAUNCHER], stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, text=True)
+                                     stdout=subprocess.PIPE, text=True, env=user_env())
 
 
 def run_process(cmd: list[str]) -> dict:
