@@ -213,6 +213,27 @@ def test_auto_loss_scale_outweighs_a_heavy_tail(seed):
             adjust_transforms(T_chain, ref, corr, [SIZE] * len(truth), loss_scale=bad)
 
 
+def test_the_sparse_solve_gives_the_dense_one(monkeypatch):
+    # Long sequences are solved sparse (SuperLU) above SPARSE_ABOVE_PARAMETERS; this 7x7 grid
+    # (384 parameters) is solved both ways. Measured: 6e-13 px apart, the same 11 evaluations.
+    from homog_cli.mosaic import adjustment
+
+    rng = np.random.default_rng(5)
+    rows = cols = 7
+    T_true = _grid_of_transforms(rows, cols, rng)
+    corr = _tailed_pairs(T_true, rows, cols, rng, 0.03, 0.3, 0.2)
+    H_pair = {p: dlt(a, b) for p, (a, b) in corr.items()}
+    T_chain = chain(spanning_tree(rows * cols, {p: 1 for p in corr}, 24), 24, H_pair)
+    dense = adjust_transforms(T_chain, 24, corr, [SIZE] * 49)
+    monkeypatch.setattr(adjustment, "SPARSE_ABOVE_PARAMETERS", 0)
+    sparse = adjust_transforms(T_chain, 24, corr, [SIZE] * 49)
+    apart = max(view_errors([sparse.transforms[k] for k in range(49)], [dense.transforms[k] for k in range(49)],
+                            [SIZE] * 49, 24))
+    assert apart < 1e-6 and sparse.evaluations == dense.evaluations
+    assert max(view_errors([dense.transforms[k] for k in range(49)], [T_chain[k] for k in range(49)],
+                           [SIZE] * 49, 24)) > 1.0  # it moved the chain (11 px): the comparison means something
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [2, 4])
 def test_every_view_of_a_10x10_grid_within_a_pixel(seed):

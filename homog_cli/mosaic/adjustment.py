@@ -34,6 +34,11 @@ _A_ROW = np.array([0, 0, 0, 1, 1, 1, 2, 2])
 _A_COL = np.array([0, 1, 2, 0, 1, 2, 0, 1])
 # Rows of the Jacobian formed at once when assembling the normal equations (about 1 kB a row).
 _JACOBIAN_CHUNK_ROWS = 32768
+# Above this many parameters (8 an image) the normal matrix is solved sparse: a dense one of a
+# 400-frame sequence holds 82 MB, three times over while damped and factored, where its nonzero
+# blocks (one per image and per verified pair) hold a few MB. Below it, numpy's dense solve is
+# quicker than importing scipy (0.35 s).
+SPARSE_ABOVE_PARAMETERS = 1024
 
 
 @dataclass(frozen=True)
@@ -132,6 +137,36 @@ class _Parameters:
         return out
 
 
+class _Blocks:
+    """A symmetric normal matrix collected as 8x8 blocks, summed into a sparse matrix at the end."""
+
+    _ROWS = np.repeat(np.arange(8), 8)
+    _COLS = np.tile(np.arange(8), 8)
+
+    def __init__(self, n: int):
+        self.n, self.rows, self.cols, self.values = n, [], [], []
+
+    def add(self, r0: int, c0: int, block: np.ndarray) -> None:
+        self.rows.append(self._ROWS + r0)
+        self.cols.append(self._COLS + c0)
+        self.values.append(block.ravel())
+
+    def matrix(self):
+        from scipy.sparse import coo_matrix
+
+        if not self.values:
+            return coo_matrix((self.n, self.n)).tocsc()
+        return coo_matrix((np.concatenate(self.values), (np.concatenate(self.rows), np.concatenate(self.cols))),
+                          shape=(self.n, self.n)).tocsc()  # duplicates (a block's terms) are summed
+
+
+def _add(normal, r0: int, c0: int, block: np.ndarray) -> None:
+    if isinstance(normal, _Blocks):
+        normal.add(r0, c0, block)
+    else:
+        normal[r0:r0 + 8, c0:c0 + 8] += block
+
+
 class _Problem:
     """The residuals of one set of pairs: both directions of every correspondence, image i's point
     carried into j by ``A_j^-1 A_i`` and compared with its partner there (and back), in pixels of
@@ -179,8 +214,9 @@ class _Problem:
         r = (y[:, :2] / y[:, 2:] - self.z_dst) * self.scale[:, None]
         return np.concatenate([r[:, 0], r[:, 1]])
 
-    def normal_equations(self, x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(J^T W J, J^T W r)`` at ``x``, with ``w`` weighing each row (both components).
+    def normal_equations(self, x: np.ndarray, w: np.ndarray, sparse: bool = False) -> tuple:
+        """``(J^T W J, J^T W r)`` at ``x``, with ``w`` weighing each row (both components); the
+        normal matrix as a dense array, or with ``sparse`` as a ``scipy.sparse`` CSC matrix.
 
         Every residual involves two images' 8 parameters, so the normal matrix is assembled from
         one 8x8 product per pair and direction instead of a sparse Jacobian (3.6 s an adjustment
@@ -192,7 +228,7 @@ class _Problem:
         pu, pv = y[:, 0] * inv_w, y[:, 1] * inv_w
         r = np.stack([(pu - self.z_dst[:, 0]) * self.scale, (pv - self.z_dst[:, 1]) * self.scale], axis=1)
         s = self.scale * inv_w
-        normal = np.zeros((len(x), len(x)))
+        normal = _Blocks(len(x)) if sparse else np.zeros((len(x), len(x)))
         gradient = np.zeros(len(x))
         # The Jacobian is formed a chunk of (pair, direction) groups at a time: its rows take about
         # 1 kB each, which a long sequence's thousands of pairs would otherwise hold at once.
@@ -204,7 +240,7 @@ class _Problem:
             self._accumulate(normal, gradient, rows, self.starts[g0:g1], self.ends[g0:g1],
                              A_inv, y[rows], pu[rows], pv[rows], s[rows], r[rows], w[rows])
             g0 = g1
-        return normal, gradient
+        return (normal.matrix() if sparse else normal), gradient
 
     def _accumulate(self, normal, gradient, rows: slice, starts, ends, A_inv, y, pu, pv, s, r, w) -> None:
         """Add the groups ``starts[k]:ends[k]`` (rows of the whole problem, all inside ``rows``) to
@@ -227,15 +263,15 @@ class _Problem:
             Js, Jd = J_src[s0:s1].reshape(-1, 8), J_dst[s0:s1].reshape(-1, 8)
             rr = r[s0:s1].reshape(-1)
             if cs >= 0:
-                normal[cs:cs + 8, cs:cs + 8] += Ws.T @ Js
+                _add(normal, cs, cs, Ws.T @ Js)
                 gradient[cs:cs + 8] += Ws.T @ rr
             if cd >= 0:
-                normal[cd:cd + 8, cd:cd + 8] += Wd.T @ Jd
+                _add(normal, cd, cd, Wd.T @ Jd)
                 gradient[cd:cd + 8] += Wd.T @ rr
             if cs >= 0 and cd >= 0:
                 C = Ws.T @ Jd
-                normal[cs:cs + 8, cd:cd + 8] += C
-                normal[cd:cd + 8, cs:cs + 8] += C.T
+                _add(normal, cs, cd, C)
+                _add(normal, cd, cs, C.T)
 
     def pair_medians(self, r: np.ndarray) -> np.ndarray:
         """Median distance (px) of each pair's rows, from a :meth:`residual` vector."""
@@ -393,6 +429,25 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
                       n_points=int(len(problem.pair)), noise=noise, loss_scale=loss_scale)
 
 
+def _damped_step(normal, d: np.ndarray, lam: float, gradient: np.ndarray, damped) -> np.ndarray | None:
+    """``(normal + lam diag(d))^-1 (-gradient)``, or None when that matrix is singular; ``damped``
+    is the dense matrix to form it in (None for a sparse ``normal``: SuperLU, column-reordered)."""
+    if damped is None:
+        from scipy.sparse import diags
+        from scipy.sparse.linalg import splu
+
+        try:
+            return splu((normal + diags(lam * d)).tocsc()).solve(-gradient)
+        except RuntimeError:  # "Factor is exactly singular"
+            return None
+    np.copyto(damped, normal)
+    damped[np.diag_indices_from(damped)] += lam * d
+    try:
+        return np.linalg.solve(damped, -gradient)
+    except np.linalg.LinAlgError:
+        return None
+
+
 def _robust_gauss_newton(problem: _Problem, x: np.ndarray, loss_scale: float, max_evaluations: int):
     """Levenberg-Marquardt on iteratively reweighted least squares for the soft-L1 cost of
     :func:`adjust_transforms` (one weight per row's (x, y) pair): ``(x, residuals, evaluations)``.
@@ -402,7 +457,10 @@ def _robust_gauss_newton(problem: _Problem, x: np.ndarray, loss_scale: float, ma
     Triggs et al. 2000, Sec. 3.3), accepts it when the robust cost drops and adapts lambda
     (Marquardt 1963). SciPy's ``least_squares`` with a sparse Jacobian spent hundreds of LSMR
     iterations a step (0.6 s on a 5x5 grid, where this takes 0.1 s): the normal matrix is small (8
-    rows an image), so it is formed and solved directly.
+    rows an image), so it is formed and solved directly: dense up to
+    :data:`SPARSE_ABOVE_PARAMETERS`, above as a sparse matrix factored by SuperLU (X. S. Li,
+    "An overview of SuperLU", ACM TOMS 31(3), 2005), whose nonzero blocks grow with the images and
+    pairs, not with their square.
     """
     f2 = loss_scale**2
 
@@ -413,22 +471,19 @@ def _robust_gauss_newton(problem: _Problem, x: np.ndarray, loss_scale: float, ma
     r = problem.residual(x)
     c = cost(r)
     evaluations, lam = 1, 1e-4
-    damped = np.empty((len(x), len(x)))  # one matrix for every try (8 x 8 an image, squared)
-    diagonal = np.diag_indices_from(damped)
+    sparse = len(x) > SPARSE_ABOVE_PARAMETERS
+    damped = None if sparse else np.empty((len(x), len(x)))  # one matrix for every try
     while evaluations < max_evaluations:
         m = len(r) // 2
         w = 1.0 / np.sqrt(1 + (r[:m] ** 2 + r[m:] ** 2) / f2)
         normal = None  # the last step's matrix goes before the next is formed
-        normal, gradient = problem.normal_equations(x, w)
-        d = np.diag(normal).copy()
+        normal, gradient = problem.normal_equations(x, w, sparse=sparse)
+        d = normal.diagonal().copy()
         d[d <= 0] = 1.0
         improved = done = False
         while evaluations < max_evaluations and lam < 1e10:
-            np.copyto(damped, normal)
-            damped[diagonal] += lam * d
-            try:
-                step = np.linalg.solve(damped, -gradient)
-            except np.linalg.LinAlgError:
+            step = _damped_step(normal, d, lam, gradient, damped)
+            if step is None:
                 lam *= 10
                 continue
             r_new = problem.residual(x + step)
