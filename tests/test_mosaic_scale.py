@@ -216,7 +216,7 @@ def test_auto_loss_scale_outweighs_a_heavy_tail(seed):
 def test_the_sparse_solve_gives_the_dense_one(monkeypatch):
     # Long sequences are solved sparse (SuperLU) above SPARSE_ABOVE_PARAMETERS; this 7x7 grid
     # (384 parameters) is solved both ways. Measured: 6e-13 px apart, the same 11 evaluations.
-    from homog_cli.mosaic import adjustment
+    from homog_cli.mosaic import solver
 
     rng = np.random.default_rng(5)
     rows = cols = 7
@@ -225,7 +225,7 @@ def test_the_sparse_solve_gives_the_dense_one(monkeypatch):
     H_pair = {p: dlt(a, b) for p, (a, b) in corr.items()}
     T_chain = chain(spanning_tree(rows * cols, {p: 1 for p in corr}, 24), 24, H_pair)
     dense = adjust_transforms(T_chain, 24, corr, [SIZE] * 49)
-    monkeypatch.setattr(adjustment, "SPARSE_ABOVE_PARAMETERS", 0)
+    monkeypatch.setattr(solver, "SPARSE_ABOVE_PARAMETERS", 0)
     sparse = adjust_transforms(T_chain, 24, corr, [SIZE] * 49)
     apart = max(view_errors([sparse.transforms[k] for k in range(49)], [dense.transforms[k] for k in range(49)],
                             [SIZE] * 49, 24))

@@ -19,6 +19,7 @@ import numpy as np
 
 from ..errors import HomogError, InvalidInputError
 from .graph import still_connected
+from .solver import Blocks, add_block, robust_gauss_newton
 
 __all__ = ["Adjustment", "adjust_transforms", "correspondence_noise", "AUTO_LOSS_FACTOR", "MIN_LOSS_SCALE"]
 
@@ -34,11 +35,6 @@ _A_ROW = np.array([0, 0, 0, 1, 1, 1, 2, 2])
 _A_COL = np.array([0, 1, 2, 0, 1, 2, 0, 1])
 # Rows of the Jacobian formed at once when assembling the normal equations (about 1 kB a row).
 _JACOBIAN_CHUNK_ROWS = 32768
-# Above this many parameters (8 an image) the normal matrix is solved sparse: a dense one of a
-# 400-frame sequence holds 82 MB, three times over while damped and factored, where its nonzero
-# blocks (one per image and per verified pair) hold a few MB. Below it, numpy's dense solve is
-# quicker than importing scipy (0.35 s).
-SPARSE_ABOVE_PARAMETERS = 1024
 
 
 @dataclass(frozen=True)
@@ -137,36 +133,6 @@ class _Parameters:
         return out
 
 
-class _Blocks:
-    """A symmetric normal matrix collected as 8x8 blocks, summed into a sparse matrix at the end."""
-
-    _ROWS = np.repeat(np.arange(8), 8)
-    _COLS = np.tile(np.arange(8), 8)
-
-    def __init__(self, n: int):
-        self.n, self.rows, self.cols, self.values = n, [], [], []
-
-    def add(self, r0: int, c0: int, block: np.ndarray) -> None:
-        self.rows.append(self._ROWS + r0)
-        self.cols.append(self._COLS + c0)
-        self.values.append(block.ravel())
-
-    def matrix(self):
-        from scipy.sparse import coo_matrix
-
-        if not self.values:
-            return coo_matrix((self.n, self.n)).tocsc()
-        return coo_matrix((np.concatenate(self.values), (np.concatenate(self.rows), np.concatenate(self.cols))),
-                          shape=(self.n, self.n)).tocsc()  # duplicates (a block's terms) are summed
-
-
-def _add(normal, r0: int, c0: int, block: np.ndarray) -> None:
-    if isinstance(normal, _Blocks):
-        normal.add(r0, c0, block)
-    else:
-        normal[r0:r0 + 8, c0:c0 + 8] += block
-
-
 class _Problem:
     """The residuals of one set of pairs: both directions of every correspondence, image i's point
     carried into j by ``A_j^-1 A_i`` and compared with its partner there (and back), in pixels of
@@ -228,7 +194,7 @@ class _Problem:
         pu, pv = y[:, 0] * inv_w, y[:, 1] * inv_w
         r = np.stack([(pu - self.z_dst[:, 0]) * self.scale, (pv - self.z_dst[:, 1]) * self.scale], axis=1)
         s = self.scale * inv_w
-        normal = _Blocks(len(x)) if sparse else np.zeros((len(x), len(x)))
+        normal = Blocks(len(x)) if sparse else np.zeros((len(x), len(x)))
         gradient = np.zeros(len(x))
         # The Jacobian is formed a chunk of (pair, direction) groups at a time: its rows take about
         # 1 kB each, which a long sequence's thousands of pairs would otherwise hold at once.
@@ -263,15 +229,15 @@ class _Problem:
             Js, Jd = J_src[s0:s1].reshape(-1, 8), J_dst[s0:s1].reshape(-1, 8)
             rr = r[s0:s1].reshape(-1)
             if cs >= 0:
-                _add(normal, cs, cs, Ws.T @ Js)
+                add_block(normal, cs, cs, Ws.T @ Js)
                 gradient[cs:cs + 8] += Ws.T @ rr
             if cd >= 0:
-                _add(normal, cd, cd, Wd.T @ Jd)
+                add_block(normal, cd, cd, Wd.T @ Jd)
                 gradient[cd:cd + 8] += Wd.T @ rr
             if cs >= 0 and cd >= 0:
                 C = Ws.T @ Jd
-                _add(normal, cs, cd, C)
-                _add(normal, cd, cs, C.T)
+                add_block(normal, cs, cd, C)
+                add_block(normal, cd, cs, C.T)
 
     def pair_medians(self, r: np.ndarray) -> np.ndarray:
         """Median distance (px) of each pair's rows, from a :meth:`residual` vector."""
@@ -333,7 +299,7 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
     swapped): the symmetric transfer error, in pixels of the image it lands in, of the pair's
     homography implied by the two transforms, with ``rho`` the soft-L1 loss
     ``2 f^2 (sqrt(1 + |r|^2 / f^2) - 1)``, ``f = loss_scale`` px. Solved by Levenberg-Marquardt on
-    iteratively reweighted normal equations (:func:`_robust_gauss_newton`) assembled from the
+    iteratively reweighted normal equations (:func:`~homog_cli.mosaic.solver.robust_gauss_newton`) assembled from the
     analytic Jacobian pair by pair (each residual involves two images, 16 parameters), so a
     hundred images cost about a second; the gauge is fixed by the reference. This is the bundle
     adjustment of Brown and Lowe with homographies in place of rotations. A residual measured in
@@ -401,7 +367,7 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
     def solve(problem, x_start):
         if len(x_start) == 0:
             return x_start, problem.residual(x_start), 0
-        return _robust_gauss_newton(problem, x_start, loss_scale, max_evaluations)
+        return robust_gauss_newton(problem, x_start, loss_scale, max_evaluations)
 
     problem = _Problem(params, correspondences, pairs)
     x, r1, evaluations = solve(problem, x0)
@@ -427,75 +393,3 @@ def adjust_transforms(transforms: dict, reference: int, correspondences: dict, s
     return Adjustment(transforms=params.transforms(x), residuals={q: float(med[p]) for p, q in enumerate(pairs)},
                       dropped=tuple(dropped), rms_before=rms(r0), rms_after=rms(r1), evaluations=evaluations,
                       n_points=int(len(problem.pair)), noise=noise, loss_scale=loss_scale)
-
-
-def _damped_step(normal, d: np.ndarray, lam: float, gradient: np.ndarray, damped) -> np.ndarray | None:
-    """``(normal + lam diag(d))^-1 (-gradient)``, or None when that matrix is singular; ``damped``
-    is the dense matrix to form it in (None for a sparse ``normal``: SuperLU, column-reordered)."""
-    if damped is None:
-        from scipy.sparse import diags
-        from scipy.sparse.linalg import splu
-
-        try:
-            return splu((normal + diags(lam * d)).tocsc()).solve(-gradient)
-        except RuntimeError:  # "Factor is exactly singular"
-            return None
-    np.copyto(damped, normal)
-    damped[np.diag_indices_from(damped)] += lam * d
-    try:
-        return np.linalg.solve(damped, -gradient)
-    except np.linalg.LinAlgError:
-        return None
-
-
-def _robust_gauss_newton(problem: _Problem, x: np.ndarray, loss_scale: float, max_evaluations: int):
-    """Levenberg-Marquardt on iteratively reweighted least squares for the soft-L1 cost of
-    :func:`adjust_transforms` (one weight per row's (x, y) pair): ``(x, residuals, evaluations)``.
-
-    Each step solves ``(J^T W J + lambda diag(J^T W J)) dx = -J^T W r`` with the weights
-    ``w = 1 / sqrt(1 + |r|^2 / f^2)`` of each correspondence (the soft-L1 loss's IRLS weights;
-    Triggs et al. 2000, Sec. 3.3), accepts it when the robust cost drops and adapts lambda
-    (Marquardt 1963). SciPy's ``least_squares`` with a sparse Jacobian spent hundreds of LSMR
-    iterations a step (0.6 s on a 5x5 grid, where this takes 0.1 s): the normal matrix is small (8
-    rows an image), so it is formed and solved directly: dense up to
-    :data:`SPARSE_ABOVE_PARAMETERS`, above as a sparse matrix factored by SuperLU (X. S. Li,
-    "An overview of SuperLU", ACM TOMS 31(3), 2005), whose nonzero blocks grow with the images and
-    pairs, not with their square.
-    """
-    f2 = loss_scale**2
-
-    def cost(r):
-        m = len(r) // 2
-        return float(np.sum(2 * f2 * (np.sqrt(1 + (r[:m] ** 2 + r[m:] ** 2) / f2) - 1)))
-
-    r = problem.residual(x)
-    c = cost(r)
-    evaluations, lam = 1, 1e-4
-    sparse = len(x) > SPARSE_ABOVE_PARAMETERS
-    damped = None if sparse else np.empty((len(x), len(x)))  # one matrix for every try
-    while evaluations < max_evaluations:
-        m = len(r) // 2
-        w = 1.0 / np.sqrt(1 + (r[:m] ** 2 + r[m:] ** 2) / f2)
-        normal = None  # the last step's matrix goes before the next is formed
-        normal, gradient = problem.normal_equations(x, w, sparse=sparse)
-        d = normal.diagonal().copy()
-        d[d <= 0] = 1.0
-        improved = done = False
-        while evaluations < max_evaluations and lam < 1e10:
-            step = _damped_step(normal, d, lam, gradient, damped)
-            if step is None:
-                lam *= 10
-                continue
-            r_new = problem.residual(x + step)
-            evaluations += 1
-            c_new = cost(r_new)
-            if np.isfinite(c_new) and c_new < c:
-                improved = True
-                done = c - c_new <= 1e-10 * c or np.linalg.norm(step) <= 1e-10 * (1 + np.linalg.norm(x))
-                x, r, c = x + step, r_new, c_new
-                lam = max(lam / 10, 1e-12)
-                break
-            lam *= 10
-        if not improved or done:
-            break
-    return x, r, evaluations
