@@ -50,6 +50,13 @@ SETS = ("real", "oxford", "synthetic", "extreme", "unrelated")
 
 
 # ----------------------------------------------------------------------------- the pairs
+def is_reliable(pair_id: str, truth: float | None) -> bool:
+    """Whether a shared pair's published truth is good to 1 px: its check against the images'
+    matches (``truth_vs_matches_px``) where the set has one; boat 1-6 aside, whose pixels prefer
+    homog's H to the published one (docs/benchmarks.md, calibration)."""
+    return truth <= 1.0 if truth is not None else pair_id != "boat 1-6"
+
+
 def shared_pairs(name: str) -> list[dict]:
     d = DATA / name
     if not (d / "manifest.json").exists():
@@ -57,11 +64,10 @@ def shared_pairs(name: str) -> list[dict]:
     out = []
     for p in json.loads((d / "manifest.json").read_text())["pairs"]:
         truth = p.get("truth_vs_matches_px")
-        # boat 1-6: the pixels prefer homog's H to the published one (docs/benchmarks.md, calibration)
-        reliable = (truth is None and not p["b"].endswith("img6.pgm")) or (truth is not None and truth <= 1.0)
-        out.append({"id": f"{p['a'].split('/')[0]} 1-{Path(p['b']).stem[-1]}", "set": name, "seq": p["a"].split("/")[0],
+        pid = f"{p['a'].split('/')[0]} 1-{Path(p['b']).stem[-1]}"
+        out.append({"id": pid, "set": name, "seq": p["a"].split("/")[0],
                     "a": d / p["a"], "b": d / p["b"], "H": read_homography(d / p["H_a_to_b"]), "truth": truth,
-                    "reliable": reliable, "within3": truth is None or truth <= 3.0})
+                    "reliable": is_reliable(pid, truth), "within3": truth is None or truth <= 3.0})
     return out
 
 
@@ -333,7 +339,11 @@ def main(argv=None):
                     help="report the records of an earlier run (its --json) instead of running")
     args = ap.parse_args(argv)
     if args.from_json is not None:
-        text = report(json.loads(args.from_json.read_text()))
+        recs = json.loads(args.from_json.read_text())
+        for r in recs:  # the rule as it is now, not as it was when the records were made
+            if r.get("set") in ("real", "oxford"):
+                r["reliable"] = is_reliable(r["id"], r.get("truth"))
+        text = report(recs)
         print(text)
         if args.write_docs:
             write_docs(text)
