@@ -72,6 +72,7 @@ def test_threads_give_the_same_registration():
         assert np.array_equal(a.H, b.H) and a.verdict == b.verdict and a.error_bound_px == b.error_bound_px
 
 
+@pytest.mark.slow
 def test_the_frames_themselves_register_a_wide_bracket_better_than_normalised_copies():
     # The choice of the default (docs/decisions/009): on this +-3 EV bracket the +3 EV frame, most
     # of it clipped, is placed to 0.04 px from the frames themselves, 0.28 px from equalised copies.
@@ -91,6 +92,7 @@ def test_a_focus_stack_aligns_through_magnification_and_blur():
     assert max(errs) < 0.9, errs  # measured 0.12-0.30 px
 
 
+@pytest.mark.slow
 def test_a_chained_sequence_does_not_drift():
     # 40 frames panning 80 px: each frame to its two neighbours, chained and adjusted.
     stack = render_stack("timelapse", 40, rng=5)
@@ -202,6 +204,7 @@ def test_a_frame_that_does_not_align_is_named_and_partial_writes_the_rest(tmp_pa
     assert rec["frames"][3]["H"] is None and rec["frames"][3]["verdict"] == "failed" and rec["frames"][3]["reasons"]
 
 
+@pytest.mark.slow
 def test_align_takes_a_list_on_stdin_a_glob_and_crops_to_the_common_area(tmp_path):
     stack = render_stack("bracket", 3, rng=1)
     paths = _write(tmp_path / "in", stack)
@@ -219,6 +222,7 @@ def test_align_takes_a_list_on_stdin_a_glob_and_crops_to_the_common_area(tmp_pat
     assert len(list((tmp_path / "b").glob("frame*.tif"))) == 3
 
 
+@pytest.mark.slow
 def test_synth_writes_stacks_that_eval_scores(tmp_path):
     code, _, err = run("synth", "--stack", "bracket", "--count", "1", "-o", tmp_path / "s")
     assert code == 0, err

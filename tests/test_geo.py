@@ -333,6 +333,7 @@ def test_estimate_draws_its_overlay_on_a_georeferenced_reference(geo_suite, tmp_
     assert 0.05 < covered.mean() < 0.5  # the photo's footprint, nothing else
 
 
+@pytest.mark.slow
 def test_stitch_on_a_reference_places_every_photo_that_registers_onto_it(geo_suite, tmp_path):
     # 34.3: the suite's photos overlap each other little or not at all; each registers onto the
     # reference, so each belongs in the mosaic, at its truth.
@@ -353,6 +354,7 @@ def test_stitch_on_a_reference_places_every_photo_that_registers_onto_it(geo_sui
 
 
 # ----------------------------------------------------------------------------- issue 35: references as they come
+@pytest.mark.slow
 def test_south_up_nan_and_sizeless_references(geo_suite, tmp_path):
     from homog_cli.errors import InvalidInputError
     from homog_cli.georef import align_to_reference

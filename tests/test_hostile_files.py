@@ -94,6 +94,7 @@ def test_the_report_never_writes_through_a_symlinked_pictures_folder(batch_dir, 
     assert _same(photos, files) and not page.exists()
 
 
+@pytest.mark.slow
 def test_the_report_deletes_only_the_pictures_it_wrote(batch_dir, tmp_path):
     # A browser's "save page, complete" makes "<name>_files/" too.
     saved = tmp_path / "Saved page_files"
@@ -110,6 +111,7 @@ def test_the_report_deletes_only_the_pictures_it_wrote(batch_dir, tmp_path):
     assert "Saved%20page_files/" in page.read_text()
 
 
+@pytest.mark.slow
 def test_an_id_with_a_script_comment_leaves_the_page_data_whole(tmp_path):
     for name in ("a.png", "b.png"):
         shutil.copy(PAIR / name, tmp_path / name)

@@ -116,6 +116,7 @@ def test_warp_into_its_own_canvas_says_the_offset_and_writes_a_world_file(work, 
 
 
 # ----------------------------------------------------------------------------- 7, 10, 11, 15: batch
+@pytest.mark.slow
 def test_batch_summary_progress_and_skip_missing(work, tmp_path):
     noise = tmp_path / "noise.png"
     cv2.imwrite(str(noise), np.random.default_rng(5).integers(0, 255, (480, 640), dtype=np.uint8))
@@ -153,6 +154,7 @@ def test_failure_groups_name_the_numbers_of_the_records():
     assert failure_label(["only 5 inliers (x)", "only 9 inliers (y)"]) == "only 5-9 inliers"
 
 
+@pytest.mark.slow
 def test_eval_counts_pairs_per_estimator_and_clips_reasons_at_a_phrase(tmp_path):
     rows = [(f"easy-{k:04d}", SUITE / f"easy-{k:04d}" / "a.png", SUITE / f"easy-{k:04d}" / "b.png",
              SUITE / f"easy-{k:04d}" / "truth.json") for k in (0, 4)]
@@ -204,6 +206,7 @@ def test_messages_name_where_things_live(work, tmp_path):
 
 
 # ----------------------------------------------------------------------------- 13: report charts
+@pytest.mark.slow
 def test_report_without_truth_does_not_call_the_bounds_a_success_rate(work, tmp_path):
     m = _manifest(tmp_path, [("p1", work / "a.png", work / "b.png")])
     out = tmp_path / "out"
