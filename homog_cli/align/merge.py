@@ -17,6 +17,11 @@ from ..errors import InvalidInputError
 __all__ = ["merge_frames", "MERGERS"]
 
 
+def _full(dtype) -> float:
+    """The value of a fully covered alpha (and of white) in ``dtype``."""
+    return float(np.iinfo(dtype).max) if np.issubdtype(dtype, np.integer) else 1.0
+
+
 def _split(frames: list) -> tuple[np.ndarray, np.ndarray, np.dtype]:
     """``(colour (n, h, w, c) float32, weights (n, h, w) float32 in [0, 1], dtype)``."""
     if not frames:
@@ -25,7 +30,7 @@ def _split(frames: list) -> tuple[np.ndarray, np.ndarray, np.dtype]:
     shapes = {f.shape for f in frames}
     if len(shapes) != 1 or frames[0].ndim != 3 or frames[0].shape[2] not in (2, 4):
         raise InvalidInputError(f"merge: expected frames of one shape with an alpha channel, got {sorted(shapes)}")
-    full = float(np.iinfo(dtype).max) if np.issubdtype(dtype, np.integer) else 1.0
+    full = _full(dtype)
     colour = np.stack([f[..., :-1] for f in frames]).astype(np.float32)
     weight = np.stack([f[..., -1] for f in frames]).astype(np.float32) / full
     return colour, weight, dtype
@@ -56,7 +61,7 @@ def _median(colour, weight):
 def _exposure(colour, weight, dtype):
     import cv2
 
-    full = float(np.iinfo(dtype).max) if np.issubdtype(dtype, np.integer) else 1.0
+    full = _full(dtype)
     bgr = [np.clip(c / full * 255.0, 0, 255).astype(np.uint8) for c in colour]
     if bgr[0].ndim == 2 or bgr[0].shape[2] == 1:
         bgr = [cv2.cvtColor(b.reshape(b.shape[:2]), cv2.COLOR_GRAY2BGR) for b in bgr]

@@ -1,7 +1,7 @@
-"""The copies a stack is registered on: grey, stretched to one brightness range, clipped pixels
-masked. Exposure brackets differ by a gain and a clip; after the stretch the detectors see the
-same structure in every frame, and no feature sits on a clipped edge, which moves with the
-exposure."""
+"""The copies a stack is registered on: the frames themselves, or with ``[align] normalise``
+(``--normalise``) grey copies equalised to one brightness range with clipped pixels masked, so
+that no feature sits on a clipped edge, which moves with the exposure. Off by default: on the
+benchmark's brackets the frames themselves registered better (docs/decisions/009-stacks.md)."""
 
 from __future__ import annotations
 
@@ -46,7 +46,7 @@ def registration_copy(image: np.ndarray, cfg: AlignConfig) -> np.ndarray:
         usable[:] = 255
     # Equalised over the usable pixels: a monotone map of grey levels that takes any tone curve
     # (a gain, a gamma, a camera's response) of the same scene to nearly the same picture, which a
-    # linear stretch does not (frames 3 EV apart: 0.43 px against 0.05 px, see the benchmark).
+    # linear stretch does not (docs/decisions/009-stacks.md).
     hist = np.bincount(grey[valid].ravel(), minlength=256).astype(np.float64)
     cdf = np.cumsum(hist)
     lut = np.clip(np.rint(255.0 * (cdf - cdf[0]) / max(cdf[-1] - cdf[0], 1.0)), 0, 255).astype(np.uint8)

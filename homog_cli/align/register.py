@@ -48,7 +48,8 @@ class FrameResult:
     verdict : str
         ``ok``, ``suspect`` or ``failed`` (the reference: ``ok``).
     error_bound_px : float or None
-        The 95% corner bound of its registration (direct), or of its link into the tree (chained).
+        The 95% corner bound of its registration to the reference (direct); None when chained
+        (the frame is placed by the adjustment, which gives no bound of its own per frame).
     reasons : list of str
     via : str
         ``reference`` (the frame itself), ``direct``, or ``chain`` (through its neighbours).
@@ -138,11 +139,21 @@ def reference_index(spec: str, n: int, chained: bool, votes: np.ndarray | None =
     return k
 
 
+def _in_order(fn, items, workers: int):
+    """``fn`` of each item, yielded in the items' order, on ``workers`` threads (OpenCV and the
+    kernels release the GIL); each result depends on its item alone, so any number gives the same."""
+    if workers <= 1:
+        yield from map(fn, items)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        yield from pool.map(fn, items)
+
+
 def _features(frames, cfg: Config, workers: int):
     """Every frame's features and tracking corners, detected once on its registration copy (the
     pairs reuse them, as a mosaic's do): ``(keypoints, corners, sizes)``."""
-    from concurrent.futures import ThreadPoolExecutor
-
     from ..features import detect, to_grey
     from ..pipeline import tracking_corners
 
@@ -152,11 +163,7 @@ def _features(frames, cfg: Config, workers: int):
         kp = detect(grey, cfg.features, mask)
         return kp, (tracking_corners(grey, kp) if cfg.pipeline.track else None), (img.shape[1], img.shape[0])
 
-    if workers > 1:
-        with ThreadPoolExecutor(max_workers=workers) as pool:  # OpenCV's detectors release the GIL
-            found = list(pool.map(one, range(len(frames))))
-    else:
-        found = [one(k) for k in range(len(frames))]
+    found = list(_in_order(one, range(len(frames)), workers))
     return [f[0] for f in found], [f[1] for f in found], [f[2] for f in found]
 
 
@@ -205,19 +212,10 @@ def _direct(frames, names, spec: str, cfg: Config, rng, progress, workers: int) 
         return _frame(k, names[k], pair, err, "direct", sizes[k])
 
     todo = [k for k in range(len(frames)) if k != ref]
-    if workers > 1:
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(max_workers=workers) as pool:  # OpenCV and the kernels release the GIL
-            for k, res in zip(todo, pool.map(one, todo)):
-                out[k] = res
-                if progress:
-                    progress({"id": names[k], "verdict": res.verdict})
-    else:
-        for k in todo:
-            out[k] = one(k)
-            if progress:
-                progress({"id": names[k], "verdict": out[k].verdict})
+    for k, res in zip(todo, _in_order(one, todo, workers)):
+        out[k] = res
+        if progress:
+            progress({"id": names[k], "verdict": res.verdict})
     return ref, out
 
 

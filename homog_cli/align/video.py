@@ -48,7 +48,8 @@ class StabiliseResult:
     held : list of int
         Frames where tracking failed (too few tracks or no fit): placed as the frame before.
     tracks : list of int
-        Inlier tracks of each frame's fit to the one before (0 for the first and held frames).
+        One per frame after the first: the inliers of its fit to the frame before (for a held
+        frame, the tracks it kept, too few, or 0).
     timings : dict
         Milliseconds: ``total``, and per frame ``per_frame``.
     """

@@ -71,7 +71,7 @@ def _names(paths: list[str]) -> list[str]:
 def align(images, output, partial, overwrite, as_json, workers, cfg, seed):
     """Align IMAGES (a stack or a sequence of one plane, or a video) onto one frame.
 
-    Every frame is registered to the reference (--ref; exposure brackets on brightness-normalised
+    Every frame is registered to the reference (--ref; with --normalise on brightness-normalised
     copies with clipped pixels masked), or, above 16 frames or with --chain on, to its neighbours
     and chained through the global adjustment so that drift does not accumulate. Each aligned frame
     is written as OUTPUT/NAME.tif in its own bands and bit depth with an alpha channel (0 where it

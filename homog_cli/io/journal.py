@@ -4,11 +4,24 @@ results) and the folder's lock, neither opened through a symbolic link."""
 from __future__ import annotations
 
 import os
+import stat
 from pathlib import Path
 
 from ..errors import InvalidInputError
 
 __all__ = ["AppendLog", "FolderLock"]
+
+
+def _open_own(path: Path, flags: int, not_regular: str) -> int:
+    """A descriptor of ``path`` (created 0o644 when missing), never through a symbolic link (a
+    link planted in homog's place would have it write to a user's file) and only of a regular
+    file (a FIFO or a device under the name): ``InvalidInputError`` saying ``not_regular``
+    otherwise; ``OSError`` (ELOOP for a link) for the caller to word."""
+    fd = os.open(path, flags | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o644)
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise InvalidInputError(f"{path}: {not_regular}")
+    return fd
 
 
 class AppendLog:
@@ -26,16 +39,11 @@ class AppendLog:
         try:
             # Unbuffered bytes: a line goes to the file in one write, and a failed one can be cut
             # back (below) without a buffer that would try to write it again at close.
-            self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK,
-                               0o644)
+            self._fd = _open_own(self.path, os.O_WRONLY | os.O_APPEND,
+                                 "is not a regular file; homog keeps its results in one (remove it)")
         except OSError as exc:
             raise InvalidInputError(f"{self.path}: cannot open for writing ({exc.strerror or exc}; a symbolic link "
                                     "or a FIFO in homog's place?)") from exc
-        import stat
-
-        if not stat.S_ISREG(os.fstat(self._fd).st_mode):
-            os.close(self._fd)
-            raise InvalidInputError(f"{self.path}: is not a regular file; homog keeps its results in one (remove it)")
 
     def write(self, line: str) -> None:
         """Append ``line`` (without its newline), whole or not at all: when the disk refuses part
@@ -99,18 +107,13 @@ class FolderLock:
         import fcntl
 
         import errno
-        import stat
 
         try:
-            # Never through a link: a lock planted as a link to a user's file would be truncated.
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o644)
+            fd = _open_own(self.path, os.O_RDWR, "is not a regular file, not homog's lock file; remove it")
         except OSError as exc:
             if exc.errno == errno.ELOOP:
                 raise InvalidInputError(f"{self.path}: is a symbolic link, not homog's lock file; remove it") from exc
             raise InvalidInputError(f"{self.path}: cannot create the lock file ({exc.strerror or exc})") from exc
-        if not stat.S_ISREG(os.fstat(fd).st_mode):  # a FIFO or a device planted under the name
-            os.close(fd)
-            raise InvalidInputError(f"{self.path}: is not a regular file, not homog's lock file; remove it")
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:

@@ -65,11 +65,11 @@ def choose(base: Attempt, base_q: Quality, refit: Attempt, pair, cfg: Config, rn
         return base, base_q, sel
     refit_q = report(refit, pair, cfg, rng)
     gain = cfg.pipeline.refit_photometric_gain
-    admitted, dist = bound_admits(base.robust.H, base_q.metrics.get("error_bound_px"), refit.robust.H, pair.size_a,
-                                  cfg.pipeline.refit_admit_px)
+    base_bound = base_q.metrics.get("error_bound_px")
+    admitted, dist = bound_admits(base.robust.H, base_bound, refit.robust.H, pair.size_a, cfg.pipeline.refit_admit_px)
     p_base, p_refit = _score(base_q), _score(refit_q)
     delta = None if p_base is None or p_refit is None else p_refit - p_base
-    sel["evidence"] = {"corner_distance_px": round(dist, 4), "base_error_bound_px": base_q.metrics.get("error_bound_px"),
+    sel["evidence"] = {"corner_distance_px": round(dist, 4), "base_error_bound_px": base_bound,
                        "bound_admits": admitted,
                        "photometric": {"base": p_base, "refit": p_refit,
                                        "gain": None if delta is None else round(delta, 4)}}
@@ -77,8 +77,8 @@ def choose(base: Attempt, base_q: Quality, refit: Attempt, pair, cfg: Config, rn
     if refit_q.verdict < base_q.verdict:
         sel["why"] = f"its verdict ({refit_q.verdict}) is worse than the base fit's ({base_q.verdict})"
     elif admitted:  # within the base's bound, or refit_admit_px
-        bound = max(cfg.pipeline.refit_admit_px, base_q.metrics.get("error_bound_px") or 0.0)
-        sel.update(taken=True, why=f"the base fit's own evidence admits it ({dist:.2f} px within {bound:.2f} px)")
+        within = max(cfg.pipeline.refit_admit_px, base_bound or 0.0)
+        sel.update(taken=True, why=f"the base fit's own evidence admits it ({dist:.2f} px within {within:.2f} px)")
     elif delta is not None and delta >= gain:
         sel.update(taken=True, why=f"the overlap agrees better under it (photometric {p_refit:.3f} against "
                                    f"{p_base:.3f})")
@@ -94,8 +94,7 @@ def choose(base: Attempt, base_q: Quality, refit: Attempt, pair, cfg: Config, rn
             and base_q.verdict == Verdict.OK):
         # Two supported fits of one pair farther apart than the kept one's 95% bound: one of them
         # is off by more than that bound says, and which one the evidence cannot tell.
-        bound = base_q.metrics.get("error_bound_px")
         base_q = dataclasses.replace(base_q, verdict=Verdict.SUSPECT, reasons=tuple(base_q.reasons) + (
             f"the {what} lies {dist:.2f} px from it, outside its error bound"
-            + (f" ({bound:.2f} px)" if bound is not None else "") + ": the bound cannot be trusted",))
+            + (f" ({base_bound:.2f} px)" if base_bound is not None else "") + ": the bound cannot be trusted",))
     return base, base_q, sel
