@@ -40,6 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from homog_cli.bounds import chance_support  # noqa: E402
+from homog_cli.config import load_config  # noqa: E402
 from homog_cli.errors import HomogError  # noqa: E402
 from homog_cli.geometry import corner_error  # noqa: E402
 from homog_cli.io import read_homography, read_image, read_json, read_manifest  # noqa: E402
@@ -55,6 +56,15 @@ def is_reliable(pair_id: str, truth: float | None) -> bool:
     matches (``truth_vs_matches_px``) where the set has one; boat 1-6 aside, whose pixels prefer
     homog's H to the published one (docs/benchmarks.md, calibration)."""
     return truth <= 1.0 if truth is not None else pair_id != "boat 1-6"
+
+
+def checked_truths(path: Path = ROOT / "benchmarks" / "results" / "truth_check.json") -> dict:
+    """``{(set, pair id): px}``: how far each published truth is from what the images say, by
+    ``benchmarks/truth_check.py`` (its SIFT figure, the Oxford README's method); empty if it
+    has not been run."""
+    if not path.exists():
+        return {}
+    return {(r["set"], r["id"]): r["sift"]["px"] for r in json.loads(path.read_text())}
 
 
 def shared_pairs(name: str) -> list[dict]:
@@ -133,13 +143,13 @@ def _nfa(att: dict, size_b) -> float:
     return chance_support(att["n_matches"], att.get("n_inliers", 0), thr, size_b[0] * size_b[1])
 
 
-def run_pair(p: dict) -> dict:
+def run_pair(p: dict, config=None) -> dict:
     a, b = p["images"] if "images" in p else (read_image(p["a"]), read_image(p["b"]))
     size, size_b = (a.shape[1], a.shape[0]), (b.shape[1], b.shape[0])
     rec = {k: p[k] for k in ("id", "set", "seq", "truth", "reliable", "within3") if k in p}
     t = time.perf_counter()
     try:
-        r = align_pair(a, b, rng=0)
+        r = align_pair(a, b, config, rng=0)
     except HomogError as exc:
         r, rec["error"] = None, str(exc)
     rec["s"] = time.perf_counter() - t
@@ -199,12 +209,26 @@ def reliable_summary(recs: list[dict]) -> list[str]:
     rel = [r for r in recs if r["reliable"]]
     if not rel:
         return []
+    out = [_counts(f"On the {len(rel)} pairs whose truth is reliable to 1 px", rel)]
+    checked = checked_truths()
+    if checked:
+        # The real set has no check of its own: benchmarks/truth_check.py makes the Oxford one there.
+        def check(r):
+            return r["truth"] if r.get("truth") is not None else checked.get((r["set"], r["id"]), math.inf)
+        ok = [r for r in recs if check(r) <= 1.0 and r["id"] != "boat 1-6"]
+        out += ["", _counts(f"On the {len(ok)} pairs whose truth passes the check at 1 px (the real set's by "
+                            f"benchmarks/truth_check.py; it sets aside {', '.join(r['id'] for r in rel if r not in ok) or 'none'} "
+                            f"of the above)", ok)]
+    return out
+
+
+def _counts(title: str, rel: list[dict]) -> str:
     mh, mc = _med([r["err"] for r in rel]), _med([r["cv_err"] for r in rel])
     off = ", ".join(f"{r['id']} {_e(r['err']):.1f}" for r in rel if _e(r["err"]) > 3) or "none"
-    return [f"On the {len(rel)} pairs whose truth is reliable to 1 px: within 3 px homog {sum(_e(r['err']) <= 3 for r in rel)}, "
+    return (f"{title}: within 3 px homog {sum(_e(r['err']) <= 3 for r in rel)}, "
             f"the script {sum(_e(r['cv_err']) <= 3 for r in rel)}; within 1 px homog {sum(_e(r['err']) <= 1 for r in rel)}, "
             f"the script {sum(_e(r['cv_err']) <= 1 for r in rel)}; median error {mh:.3f} px against {mc:.3f} "
-            f"({mh / mc:.2f}x). Over 3 px: {off}."]
+            f"({mh / mc:.2f}x). Over 3 px: {off}.")
 
 
 # ----------------------------------------------------------------------------- leave one sequence out
@@ -334,6 +358,8 @@ def main(argv=None):
     ap.add_argument("--only", default=",".join(SETS), help=f"comma-separated sets of {', '.join(SETS)}")
     ap.add_argument("--extreme", type=int, default=24, help="extreme-view pairs (default 24)")
     ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "bench_pipeline.json")
+    ap.add_argument("--config", type=Path, default=None,
+                    help="run homog with this TOML config (to compare a setting; default: the defaults)")
     ap.add_argument("--write-docs", action="store_true", help="rewrite this benchmark's section of docs/benchmarks.md")
     ap.add_argument("--from-json", type=Path, default=None,
                     help="report the records of an earlier run (its --json) instead of running")
@@ -360,9 +386,10 @@ def main(argv=None):
         pairs += extreme_pairs(args.extreme)
     if "unrelated" in only:
         pairs += unrelated_pairs(shared_pairs("real") + shared_pairs("oxford"))
+    config = load_config(args.config.read_text(), str(args.config)) if args.config is not None else None
     recs = []
     for p in pairs:
-        rec = run_pair(p)
+        rec = run_pair(p, config)
         recs.append(rec)
         print(f"{p['set']:>9} {rec['id']:<22} homog {_e(rec['err']):8.2f} px {rec['s']:5.2f} s {rec['verdict']:<8} "
               f"script {_e(rec['cv_err']):8.2f} px {rec['cv_s']:5.2f} s", flush=True)

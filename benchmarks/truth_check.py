@@ -1,0 +1,131 @@
+"""How far each shared pair's published truth is from what its images say.
+
+Not a benchmark of homog: a check of the data the benchmarks score against, made the way
+``../shared/data/oxford/README.md`` describes its ``truth_vs_matches_px``: image b is warped onto
+image a with the published H, features are detected and matched again in the two (now nearly
+identical) views, the homography G that best fits those matches is found (MAGSAC++ at 1 px), and
+the images' own homography ``H @ G`` is compared with H by the benchmarks' metric (mean corner
+error, px of b). Each pair is checked with two detectors (SIFT and AKAZE), whose spread says how
+well the images themselves pin the metric down; iguazu, whose truth is the identity by
+construction, gives the check's floor.
+
+Run by hand: ``python benchmarks/truth_check.py [--only real,oxford] [--write-docs]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from homog_cli.geometry import corner_error  # noqa: E402
+from homog_cli.io import read_homography, read_image  # noqa: E402
+
+DATA = ROOT.parent / "shared" / "data"
+METHODS = ("sift", "akaze")
+
+
+def _grey(img: np.ndarray) -> np.ndarray:
+    import cv2
+
+    img = img if img.dtype == np.uint8 else cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
+
+
+def images_homography(a: np.ndarray, b: np.ndarray, H: np.ndarray, method: str) -> tuple[np.ndarray, int]:
+    """What the images say the homography is, found near ``H``: ``(H @ G, inliers of G)``."""
+    import cv2
+
+    h, w = a.shape
+    H_inv = np.linalg.inv(H)
+    warped = cv2.warpPerspective(b, H_inv, (w, h), flags=cv2.INTER_LINEAR)
+    valid = cv2.warpPerspective(np.full(b.shape, 255, np.uint8), H_inv, (w, h), flags=cv2.INTER_NEAREST)
+    valid = cv2.erode(valid, np.ones((25, 25), np.uint8))  # no keypoint on the warp's border
+    if method == "sift":
+        det, norm = cv2.SIFT_create(8000), cv2.NORM_L2
+    else:
+        factory = getattr(cv2, "AKAZE_create", None) or cv2.xfeatures2d.AKAZE_create
+        det, norm = factory(), cv2.NORM_HAMMING
+    ka, da = det.detectAndCompute(a, valid)
+    kb, db = det.detectAndCompute(warped, valid)
+    if da is None or db is None or len(ka) < 8 or len(kb) < 8:
+        return H, 0
+    good = [m for m, n in (x for x in cv2.BFMatcher(norm).knnMatch(da, db, k=2) if len(x) == 2)
+            if m.distance < 0.8 * n.distance]
+    pa = np.float64([ka[m.queryIdx].pt for m in good]).reshape(-1, 2)
+    pb = np.float64([kb[m.trainIdx].pt for m in good]).reshape(-1, 2)
+    near = np.linalg.norm(pa - pb, axis=1) < 3.0  # the views agree to a few px where H is right
+    if near.sum() < 8:
+        return H, 0
+    cv2.setRNGSeed(0)
+    G, inl = cv2.findHomography(pa[near], pb[near], cv2.USAC_MAGSAC, 1.0, maxIters=10000, confidence=0.9999)
+    if G is None:
+        return H, 0
+    return H @ G, int(inl.sum())
+
+
+def check_pair(a_path: Path, b_path: Path, H: np.ndarray) -> dict:
+    a, b = _grey(read_image(a_path)), _grey(read_image(b_path))
+    out = {}
+    for m in METHODS:
+        H_img, n = images_homography(a, b, H, m)
+        out[m] = {"px": float(corner_error(H_img, H, a.shape[1], a.shape[0])), "inliers": n}
+    return out
+
+
+def pairs(name: str) -> list[dict]:
+    d = DATA / name
+    if not (d / "manifest.json").exists():
+        return []
+    out = []
+    for p in json.loads((d / "manifest.json").read_text())["pairs"]:
+        seq = p["a"].split("/")[0]
+        out.append({"id": f"{seq} 1-{Path(p['b']).stem[-1]}", "set": name, "a": d / p["a"], "b": d / p["b"],
+                    "H": read_homography(d / p["H_a_to_b"]), "published": p.get("truth_vs_matches_px")})
+    return out
+
+
+def report(rows: list[dict]) -> str:
+    lines = ["| pair | SIFT, px | AKAZE, px | the set's own check, px |", "|---|---|---|---|"]
+    for r in rows:
+        pub = "" if r["published"] is None else f"{r['published']:.2f}"
+        lines.append(f"| {r['set']}/{r['id']} | {r['sift']['px']:.2f} ({r['sift']['inliers']}) | "
+                     f"{r['akaze']['px']:.2f} ({r['akaze']['inliers']}) | {pub} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    import cv2
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", default="real,oxford", help="comma-separated sets of real, oxford")
+    ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "truth_check.json")
+    ap.add_argument("--write-docs", action="store_true", help="rewrite this check's section of docs/benchmarks.md")
+    args = ap.parse_args(argv)
+    cv2.setNumThreads(1)
+    rows = []
+    for name in args.only.split(","):
+        for p in pairs(name):
+            r = {"id": p["id"], "set": p["set"], "published": p["published"], **check_pair(p["a"], p["b"], p["H"])}
+            rows.append(r)
+            print(f"{p['set']:>7} {p['id']:<14} sift {r['sift']['px']:6.2f} akaze {r['akaze']['px']:6.2f}"
+                  + ("" if p["published"] is None else f"  published check {p['published']:.2f}"), flush=True)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(rows, indent=1))
+    text = report(rows)
+    print("\n" + text)
+    if args.write_docs:
+        from bench_pipeline import write_docs
+
+        write_docs(text + "\n", "truth_check")
+
+
+if __name__ == "__main__":
+    main()
