@@ -189,6 +189,22 @@ def test_align_writes_each_frame_in_its_bands_and_depth_and_a_record(tmp_path):
     assert code == 2 and "--overwrite" in err, err
 
 
+def test_a_merge_of_grey_and_colour_frames_is_refused_before_anything_is_written(tmp_path):
+    stack = render_stack("bracket", 3, rng=1)
+    paths = _write(tmp_path / "in", stack)
+    grey = cv2.cvtColor(cv2.imread(str(paths[2])), cv2.COLOR_BGR2GRAY)
+    cv2.imwrite(str(paths[2]), grey)
+    code, _, err = run("align", *paths, "-o", tmp_path / "out", "--merge", "mean")
+    assert code == 2, err
+    assert err.strip().splitlines()[-1:] == ["homog: error: --merge mean: the frames differ (frame00 is 3 bands, uint8, "
+                                        "frame02 is grey, uint8); a merge takes one kind: convert them, or align "
+                                        "without --merge"], err
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+    # Without the merge, the same frames align, each in its own bands.
+    code, _, err = run("align", *paths, "-o", tmp_path / "out")
+    assert code == 0 and (tmp_path / "out" / "align.json").exists(), err
+
+
 def test_a_frame_that_does_not_align_is_named_and_partial_writes_the_rest(tmp_path):
     stack = render_stack("bracket", 3, rng=1)
     paths = _write(tmp_path / "in", stack)
@@ -282,3 +298,23 @@ def test_a_video_file_is_stabilised_into_a_video_file(tmp_path):
     cap.release()
     code, _, err = run("align", src, "-o", tmp_path / "frames")
     assert code == 2 and "video file" in err, err
+
+
+def test_a_video_cut_short_is_refused_and_nothing_is_written(tmp_path):
+    frames, _ = _shaky(40)
+    src = tmp_path / "shaky.avi"
+    vw = cv2.VideoWriter(str(src), cv2.VideoWriter_fourcc(*"MJPG"), 30, (320, 240))
+    for f in frames:
+        vw.write(f)
+    vw.release()
+    data = src.read_bytes()
+    src.write_bytes(data[: int(len(data) * 0.6)])  # its header still declares 40 frames
+    code, out, err = run("align", src, "-o", tmp_path / "stable.avi")
+    assert code == 2 and "decoding stopped after" in err and "of the 40 frames" in err, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shaky.avi"]  # no output, no temporary file
+    # A file cut inside its header: OpenCV's and FFmpeg's own warnings are not the user's to read.
+    cut = tmp_path / "cut.mp4"
+    cut.write_bytes(data[:3000])
+    code, _, err = run("align", cut, "-o", tmp_path / "stable.mp4")
+    assert code == 2 and err.strip().splitlines() == [f"homog: error: {cut}: not a video OpenCV's FFmpeg can decode"], err

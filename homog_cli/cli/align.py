@@ -126,22 +126,26 @@ def _stack(paths, output, partial, overwrite, as_json, workers, cfg, seed):
                               + ", ".join(f.name for f in failed[:10]) + (" ..." if len(failed) > 10 else "")
                               + " (--partial writes the others)")
     T, size = output_canvas(reg, cfg.align.crop)
-    keep = [] if cfg.align.merge != "none" else None  # a merge holds the aligned frames
-    for k, img in warped_frames(frames, reg, T, size, max_pixels=cfg.pipeline.max_pixels):
+    warped = warped_frames(frames, reg, T, size, max_pixels=cfg.pipeline.max_pixels)
+    merged = None
+    if cfg.align.merge != "none":
+        # A merge holds the aligned frames anyway: it is made before anything is written, so that
+        # frames it cannot merge leave no folder of frames without its align.json.
+        warped = list(warped)
+        _check_mergeable([(names[k], img) for k, img in warped], cfg.align.merge)
+        merged = merge_frames([img for _, img in warped], cfg.align.merge)
+    for k, img in warped:
         write_image(targets[k], img)
-        if keep is not None:
-            keep.append(img)
         log.info("wrote %s", targets[k])
     d = reg.to_dict()
     d.update(output={"folder": str(out), "size": list(size), "offset": [-float(T[0, 2]), -float(T[1, 2])],
                      "frames": {names[f.index]: str(targets[f.index]) for f in reg.frames if f.H is not None}},
              images=[frames.loaded.get(k, {"path": p}) for k, p in enumerate(paths)], config=cfg.to_dict(), seed=seed)
     wrote(out, f"{len(paths) - len(failed)} aligned frame(s), {size[0]}x{size[1]}")
-    if cfg.align.merge != "none":
-        merged = merge_frames(keep, cfg.align.merge)
+    if merged is not None:
         path = out / f"merged-{cfg.align.merge}.tif"
         write_image(path, merged)
-        wrote(path, f"{cfg.align.merge} of {len(keep)} frames")
+        wrote(path, f"{cfg.align.merge} of {len(warped)} frames")
         d["output"]["merged"] = str(path)
     write_json(out / RECORD_NAME, d)
     wrote(out / RECORD_NAME)
@@ -154,6 +158,22 @@ def _stack(paths, output, partial, overwrite, as_json, workers, cfg, seed):
     suspect = [f.name for f in reg.frames if f.verdict == "suspect"]
     if suspect:
         log.warning("suspect: %s (their reasons are in %s)", ", ".join(suspect[:10]), out / RECORD_NAME)
+
+
+def _check_mergeable(named: list, kind: str) -> None:
+    """Refuse, naming two frames that differ, a merge of frames of different bands or depths
+    (``named``: ``(name, aligned frame with alpha)``)."""
+    from ..errors import InvalidInputError
+
+    def what(img):
+        bands = img.shape[2] - 1 if img.ndim == 3 else 1
+        return f"{'grey' if bands == 1 else f'{bands} bands'}, {img.dtype}"
+
+    first = what(named[0][1])
+    other = next(((n, what(img)) for n, img in named if what(img) != first), None)
+    if other is not None:
+        raise InvalidInputError(f"--merge {kind}: the frames differ ({named[0][0]} is {first}, {other[0]} is "
+                                f"{other[1]}); a merge takes one kind: convert them, or align without --merge")
 
 
 def _video(path, output, as_json, cfg, seed):

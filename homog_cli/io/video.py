@@ -13,6 +13,7 @@ import numpy as np
 
 from ..errors import InvalidInputError
 from .files import default_mode
+from .images import quiet_opencv
 
 __all__ = ["VIDEO_SUFFIXES", "is_video", "VideoReader", "VideoWriter"]
 
@@ -34,7 +35,8 @@ class VideoReader:
     Raises
     ------
     InvalidInputError
-        A file that is missing or that no decoder opens, or frames above ``max_pixels``.
+        A file that is missing or that no decoder opens, or frames above ``max_pixels``; and,
+        when the iteration ends, a decoder that stopped well short of the declared count.
     """
 
     def __init__(self, path, max_pixels: int = 100_000_000):
@@ -43,7 +45,12 @@ class VideoReader:
         self.path = Path(path)
         if not self.path.is_file():
             raise InvalidInputError(f"{path}: no such video file")
-        self._cap = cv2.VideoCapture(str(self.path), cv2.CAP_FFMPEG)
+        # FFmpeg's own lines ("overread 8", "moov atom not found") would reach the user's stderr
+        # beside homog's one line; what they mean is said by the errors below. Read when the
+        # backend first opens a file; a user's own setting stands.
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+        with quiet_opencv():
+            self._cap = cv2.VideoCapture(str(self.path), cv2.CAP_FFMPEG)
         if not self._cap.isOpened():
             raise InvalidInputError(f"{path}: not a video OpenCV's FFmpeg can decode")
         w = int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH))
@@ -56,11 +63,19 @@ class VideoReader:
         self.count = max(0, int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT)))
 
     def __iter__(self):
+        n = 0
         while True:
             ok, frame = self._cap.read()
             if not ok:
-                return
+                break
+            n += 1
             yield frame
+        # A decoder that stops well short of the declared count met a damaged or cut file: the
+        # frames after it are lost, and a shorter clip must not pass for the whole one. (Some
+        # containers declare an estimate from the duration: a few frames' slack.)
+        if self.count and n < self.count - max(2, self.count // 50):
+            raise InvalidInputError(f"{self.path}: decoding stopped after {n} of the {self.count} frames the file "
+                                    "declares (the file is damaged or cut short)")
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
