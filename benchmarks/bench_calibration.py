@@ -48,6 +48,8 @@ from pathlib import Path
 
 import numpy as np
 
+from _env import user_env
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
@@ -315,7 +317,7 @@ def main():
         for pair in real[:4]:
             t = time.perf_counter()
             subprocess.run([sys.executable, "-m", "homog_cli.cli", "estimate", str(REAL / pair["a"]),
-                            str(REAL / pair["b"]), "--json"], capture_output=True, check=False)
+                            str(REAL / pair["b"]), "--json"], capture_output=True, check=False, env=user_env())
             procs.append(time.perf_counter() - t)
         vms = np.array([r["verdict_ms"] for r in small])
         print(f"verdict stage: median {np.median(vms):.1f} ms (max {vms.max():.1f}) over the real pairs; "

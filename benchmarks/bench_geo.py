@@ -45,6 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
+from _env import user_env
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -98,7 +100,7 @@ def _process(args, cwd=None) -> tuple[float, float, str]:
                "print(json.dumps([time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, "
                "r.stdout, r.returncode, r.stderr[-2000:]]))")
     res = subprocess.run([sys.executable, "-c", "import json; " + wrapper, *args], capture_output=True, text=True,
-                         check=True, cwd=cwd)
+                         check=True, cwd=cwd, env=user_env())
     wall, rss, out, code, err = json.loads(res.stdout)
     if code != 0 and code != 1:
         raise RuntimeError(f"{args[:3]} exited {code}: {err}")

@@ -31,6 +31,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from _env import user_env
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -65,7 +67,8 @@ def main(argv=None):
         wrapper = ("import resource, subprocess, sys, time; t = time.perf_counter(); "
                    "subprocess.run([sys.executable, '-m', 'homog_cli.cli', 'report', sys.argv[1], '-q'], check=True); "
                    "print(time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
-        res = subprocess.run([sys.executable, "-c", wrapper, str(out)], check=True, capture_output=True, text=True)
+        res = subprocess.run([sys.executable, "-c", wrapper, str(out)], check=True, capture_output=True, text=True,
+                             env=user_env())
         wall, peak_kb = (float(v) for v in res.stdout.split())
         page, files = out / "report.html", out / "report_files"
         print(f"{n} pairs: homog report {wall:.1f} s wall, peak RSS {peak_kb / 1024:.0f} MB")
