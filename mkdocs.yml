@@ -27,6 +27,7 @@ nav:
       - decisions/007-sprt-model-cost.md
       - decisions/008-adjustment-loss.md
       - decisions/009-stacks.md
+      - decisions/010-tracks-weighted-where-located.md
   - Changelog: CHANGELOG.md
 validation:
   links:

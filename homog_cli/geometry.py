@@ -48,6 +48,7 @@ __all__ = [
     "normalize_homography",
     "orient_homography",
     "apply_homography",
+    "local_scale",
     "hartley_normalization",
     "translation",
     "homography_from_plane",
@@ -212,6 +213,20 @@ def apply_homography(H, points) -> np.ndarray:
     H = np.asarray(H, dtype=np.float64)
     points = np.asarray(points, dtype=np.float64)
     return from_homogeneous(points @ H[:, :2].T + H[:, 2])
+
+
+def local_scale(H, points) -> np.ndarray:
+    """How much ``H`` magnifies lengths at each point of a, ``(N,)``: ``sqrt(|det J|)``.
+
+    ``det J = det(H) / w^3`` for ``w = h3 . (x, y, 1)``, whatever the scale of ``H``; ``inf``
+    at the horizon (``w = 0``). A displacement of 1 px at the point becomes about this many px
+    in b (exactly, for a similarity).
+    """
+    H = np.asarray(H, dtype=np.float64)
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    w = p @ H[2, :2] + H[2, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.sqrt(np.abs(np.linalg.det(H) / w**3))
 
 
 def hartley_normalization(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -23,7 +23,8 @@ __all__ = ["reweight"]
 REWEIGHT_ITERS = 30
 
 
-def reweight(result: RobustResult, src, dst, cutoff: float, *, steps: int = 3) -> RobustResult:
+def reweight(result: RobustResult, src, dst, cutoff: float, *, steps: int = 3,
+             noise_scale=None) -> RobustResult:
     """M-estimate of the homography from a robust homography fit (not an affine one): iteratively
     reweighted least squares with Tukey's biweight on the one-way transfer error, starting at
     ``result.H``.
@@ -47,6 +48,14 @@ def reweight(result: RobustResult, src, dst, cutoff: float, *, steps: int = 3) -
         point at error ``e`` is ``(1 - (e / cutoff)^2)^2``.
     steps : int
         Reweighting steps.
+    noise_scale : (N,) array, optional
+        Per point, how many px of b one px of its localisation noise is (positive): for a
+        point located in image a and mapped by ``H``, the local scale of ``H`` there
+        (:func:`~homog_cli.geometry.local_scale`); 1 for a point located in b. Each error is
+        divided by it before the biweight and each weight by its square, so that the fit is
+        the weighted least squares of noise that is the same in every point's own frame
+        (the maximum-likelihood weighting of heteroscedastic errors; Hartley and Zisserman,
+        *Multiple View Geometry*, 2nd ed., Sec. 4.2.6). None: 1 for all, the one-way error.
 
     Returns
     -------
@@ -60,7 +69,7 @@ def reweight(result: RobustResult, src, dst, cutoff: float, *, steps: int = 3) -
     Raises
     ------
     InvalidInputError
-        ``cutoff <= 0`` or ``steps < 1``.
+        ``cutoff <= 0``, ``steps < 1``, or a ``noise_scale`` that is not N positive numbers.
 
     References
     ----------
@@ -74,6 +83,12 @@ def reweight(result: RobustResult, src, dst, cutoff: float, *, steps: int = 3) -
         raise InvalidInputError(f"steps: expected an integer >= 1, got {steps!r}")
     t0 = time.perf_counter()
     src, dst = check_point_pairs(src, dst)
+    if noise_scale is None:
+        s = np.ones(len(src))
+    else:
+        s = np.asarray(noise_scale, dtype=np.float64).reshape(-1)
+        if s.shape != (len(src),) or not (np.isfinite(s).all() and (s > 0).all()):
+            raise InvalidInputError(f"noise_scale: expected {len(src)} positive finite numbers, got shape {s.shape}")
     # One normalisation for every step: each is then one compiled weighted Levenberg-Marquardt
     # fit (refine_homography's, without its per-call checks).
     Ta, xs, Tb, xd = K.normalise_pair(src, dst)
@@ -83,8 +98,8 @@ def reweight(result: RobustResult, src, dst, cutoff: float, *, steps: int = 3) -
     M /= np.linalg.norm(M)
     H = result.H
     for _ in range(steps):
-        e = K.transfer_errors(H, src, dst)
-        w = (1.0 - np.minimum(e / cutoff, 1.0) ** 2) ** 2  # 0 from the cutoff on
+        e = K.transfer_errors(H, src, dst) / s
+        w = (1.0 - np.minimum(e / cutoff, 1.0) ** 2) ** 2 / s**2  # 0 from the cutoff on
         if np.count_nonzero(w) < 5:
             return result
         M, _ = K.refine_transfer(xs, xd, w, M, REWEIGHT_ITERS)

@@ -130,3 +130,20 @@ def test_large_translations_are_homographies_and_rank_deficient_matrices_are_not
     check_homography([[0.93, 0.02, 14000.0], [-0.01, 0.95, 11000.0], [1e-6, 2e-6, 1.0]])
     with pytest.raises(InvalidInputError, match="singular"):
         check_homography([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.0, 0.0, 1.0]])
+
+
+def test_local_scale_is_the_root_of_the_jacobian_determinant(rng):
+    from homog_cli.geometry import local_scale
+
+    # A similarity magnifies by its scale everywhere, whatever the matrix's own scale.
+    S = 7.0 * np.array([[2.0 * np.cos(0.3), -2.0 * np.sin(0.3), 5.0], [2.0 * np.sin(0.3), 2.0 * np.cos(0.3), -3.0], [0, 0, 1]])
+    assert np.allclose(local_scale(S, rng.uniform(0, 500, (10, 2))), 2.0)
+    # A homography: against the numerical Jacobian.
+    H = np.array([[1.6, 0.05, 20.0], [0.3, 1.5, -40.0], [1.1e-3, 1e-5, 1.0]])
+    p = rng.uniform(0, [800, 500], (20, 2))
+    eps = 1e-4
+    jx = (apply_homography(H, p + [eps, 0]) - apply_homography(H, p - [eps, 0])) / (2 * eps)
+    jy = (apply_homography(H, p + [0, eps]) - apply_homography(H, p - [0, eps])) / (2 * eps)
+    det = jx[:, 0] * jy[:, 1] - jx[:, 1] * jy[:, 0]
+    assert np.allclose(local_scale(H, p), np.sqrt(np.abs(det)), rtol=1e-6)
+    assert local_scale(H, [[-1.0 / 1.1e-3, 0.0]])[0] == np.inf  # on the horizon

@@ -286,3 +286,44 @@ def test_reweight_returns_the_fit_when_too_few_points_carry_weight(rng):
             reweight(r, src, dst, cutoff=bad)
     with pytest.raises(InvalidInputError, match="steps"):
         reweight(r, src, dst, cutoff=3.0, steps=0)
+
+
+def _located_in_a(rng, n=800, sigma=0.3):
+    """Corners of a tracked into b under a strong perspective (H magnifies 0.57-2.96x across a):
+    each is located in a to ``sigma`` px, so that in b its error is ``sigma`` times H's local
+    scale there."""
+    H = np.array([[3.0, 0.05, 20.0], [0.6, 3.0, -40.0], [2.5e-3, 1e-5, 1.0]])
+    src = rng.uniform(0, [800, 500], (n, 2))
+    dst = apply_homography(H, src + rng.normal(0, sigma, src.shape))
+    return src, dst, H
+
+
+def test_reweight_weighs_each_point_in_the_frame_it_was_located_in():
+    from homog_cli.geometry import local_scale
+    from homog_cli.refine import reweight
+
+    plain, weighted = [], []
+    for seed in range(12):
+        src, dst, H = _located_in_a(np.random.default_rng(seed))
+        scale = local_scale(H, src)
+        assert 0.5 < scale.min() < 0.6 and 2.9 < scale.max() < 3.0  # the perspective the test is about
+        r = find_homography(src, dst, threshold=3.0, rng=0, image_size=(800, 500))
+        plain.append(corner_error(reweight(r, src, dst, cutoff=5.0).H, H, 800, 500))
+        weighted.append(corner_error(reweight(r, src, dst, cutoff=5.0, noise_scale=scale).H, H, 800, 500))
+    # Measured: a mean corner error of 0.110 px weighted against 0.121 px plain (the maximum-
+    # likelihood weighting), the better on 7 of the 12 seeds; the weights ignored, or squared
+    # the wrong way, and the weighted fit is no better.
+    assert np.mean(weighted) < np.mean(plain), (np.mean(weighted), np.mean(plain))
+    assert np.mean(weighted) < 0.33
+
+
+def test_reweight_noise_scale_of_ones_is_the_plain_fit_and_bad_ones_are_refused():
+    from homog_cli.refine import reweight
+
+    src, dst, _ = _located_in_a(np.random.default_rng(1), n=200)
+    r = find_homography(src, dst, threshold=3.0, rng=0)
+    assert np.array_equal(reweight(r, src, dst, cutoff=5.0).H,
+                          reweight(r, src, dst, cutoff=5.0, noise_scale=np.ones(200)).H)
+    for bad in (np.ones(199), np.zeros(200), np.full(200, np.inf), -np.ones(200)):
+        with pytest.raises(InvalidInputError, match="noise_scale"):
+            reweight(r, src, dst, cutoff=5.0, noise_scale=bad)

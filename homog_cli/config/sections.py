@@ -306,6 +306,10 @@ class PipelineConfig:
     track_reweight_steps : int
         Reweighting steps (each a weighted Levenberg-Marquardt fit); the corner error settles
         after the third.
+    track_scale_weights : bool
+        Reweight each track in the frame it was located in: a corner of a tracked into b is as
+        precise in a's pixels as one of b is in b's, so its error in b is divided by the local
+        scale of H there (docs/decisions/010-tracks-weighted-where-located.md).
     track_verify_tracks, track_verify_fraction : int, float
         Tracks may raise the verdict of the fit they started at only when at least this many of
         them, and this fraction, agree: under a wrong H, Lucas-Kanade loses most tracks and the
@@ -333,6 +337,7 @@ class PipelineConfig:
     track_threshold: float = 1.0
     track_reweight: bool = True
     track_reweight_steps: int = 3
+    track_scale_weights: bool = True
     track_verify_tracks: int = 100
     track_verify_fraction: float = 0.8
     refit_admit_px: float = 1.0
@@ -352,7 +357,8 @@ class PipelineConfig:
                                     "at most once")
         object.__setattr__(self, "asift_views", _views(self.asift_views))
         _int(self, "max_pixels", 1, 10**12)
-        _bool(self, "escalate", "overlap_probe", "ignore_orientation", "track", "track_reweight")
+        _bool(self, "escalate", "overlap_probe", "ignore_orientation", "track", "track_reweight",
+              "track_scale_weights")
         _int(self, "track_points", 8, 10**6)
         _num(self, "track_threshold", 0.0, 100.0, lo_open=True)
         _int(self, "track_reweight_steps", 1, 100)

@@ -21,6 +21,7 @@ import numpy as np
 
 from ..config import Config
 from ..errors import EstimationError
+from ..geometry import local_scale
 from ..features import (MIN_FEATURE_SIDE, Corners, Keypoints, Matches, corner_candidates, descriptor_distance, detect,
                         guided_match, match, to_grey, track)
 from ..quality import Quality, Verdict, triage
@@ -289,13 +290,22 @@ def track_attempt(base: Attempt, pair, config: Config, rng, corners=(None, None)
     m = Matches(np.arange(len(pa)), np.arange(len(pa)), np.ones(len(pa)))
     effective = {"robust": {"threshold": track_thr},
                  "track": {"max_shift_px": shift, "window_px": [_track_window(s_a), _track_window(s_b)],
-                           "reweight_cutoff_px": shift if pc.track_reweight else None},
+                           "reweight_cutoff_px": shift if pc.track_reweight else None,
+                           "scale_weights": pc.track_reweight and pc.track_scale_weights},
                  "quality": {"max_uncertainty": config.quality.max_uncertainty},
                  "pipeline": {"escalate": pc.escalate}}
     att = Attempt(f"{base.detector}+track", base.keypoints, m, pa, pb, None, {}, effective)
     # Out to the feature fit's threshold (the tracks' own bound, ``shift``): a scene planar to a
     # few tenths of a pixel holds several consensus sets (docs/decisions/005-reweighting.md).
-    refine = (lambda r: reweight(r, pa, pb, cutoff=shift, steps=pc.track_reweight_steps)) if pc.track_reweight else None
+    # Lucas-Kanade locates a's corners in a's pixels (b warped onto a) and b's in b's: an error
+    # of a's corners in b's pixels is H's local scale times larger than where it was made.
+    scale = np.concatenate([local_scale(H, pa[:len(pa) - len(qa)]), np.ones(len(qa))])
+    if not pc.track_scale_weights or not (np.isfinite(scale).all() and (scale > 0).all()):
+        scale = None
+    refine = None
+    if pc.track_reweight:
+        def refine(r):
+            return reweight(r, pa, pb, cutoff=shift, steps=pc.track_reweight_steps, noise_scale=scale)
 
     def held(tracked: Attempt) -> Floor | None:
         # Tracks start at the prediction of base's H. Many of them agreeing to a pixel is
