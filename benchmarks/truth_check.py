@@ -25,10 +25,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from bench_pipeline import shared_pairs, write_docs  # noqa: E402
 from homog_cli.geometry import corner_error  # noqa: E402
-from homog_cli.io import read_homography, read_image  # noqa: E402
+from homog_cli.io import read_image  # noqa: E402
 
-DATA = ROOT.parent / "shared" / "data"
 METHODS = ("sift", "akaze")
 
 
@@ -80,18 +80,6 @@ def check_pair(a_path: Path, b_path: Path, H: np.ndarray) -> dict:
     return out
 
 
-def pairs(name: str) -> list[dict]:
-    d = DATA / name
-    if not (d / "manifest.json").exists():
-        return []
-    out = []
-    for p in json.loads((d / "manifest.json").read_text())["pairs"]:
-        seq = p["a"].split("/")[0]
-        out.append({"id": f"{seq} 1-{Path(p['b']).stem[-1]}", "set": name, "a": d / p["a"], "b": d / p["b"],
-                    "H": read_homography(d / p["H_a_to_b"]), "published": p.get("truth_vs_matches_px")})
-    return out
-
-
 def report(rows: list[dict]) -> str:
     lines = ["| pair | SIFT, px | AKAZE, px | the set's own check, px |", "|---|---|---|---|"]
     for r in rows:
@@ -112,18 +100,16 @@ def main(argv=None) -> None:
     cv2.setNumThreads(1)
     rows = []
     for name in args.only.split(","):
-        for p in pairs(name):
-            r = {"id": p["id"], "set": p["set"], "published": p["published"], **check_pair(p["a"], p["b"], p["H"])}
+        for p in shared_pairs(name):
+            r = {"id": p["id"], "set": p["set"], "published": p["truth"], **check_pair(p["a"], p["b"], p["H"])}
             rows.append(r)
             print(f"{p['set']:>7} {p['id']:<14} sift {r['sift']['px']:6.2f} akaze {r['akaze']['px']:6.2f}"
-                  + ("" if p["published"] is None else f"  published check {p['published']:.2f}"), flush=True)
+                  + ("" if p["truth"] is None else f"  published check {p['truth']:.2f}"), flush=True)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(rows, indent=1))
     text = report(rows)
     print("\n" + text)
     if args.write_docs:
-        from bench_pipeline import write_docs
-
         write_docs(text + "\n", "truth_check")
 
 

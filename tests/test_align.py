@@ -282,13 +282,18 @@ def test_a_shaky_clip_is_locked_to_its_first_frame():
     assert after < 0.3 and after < before / 5, (before, after)  # measured 3.2 px -> 0.05 px
 
 
-def test_a_video_file_is_stabilised_into_a_video_file(tmp_path):
-    frames, _ = _shaky(30)
-    src = tmp_path / "shaky.mp4"
-    vw = cv2.VideoWriter(str(src), cv2.VideoWriter_fourcc(*"mp4v"), 30, (320, 240))
+def _video_file(path: Path, n: int, fourcc: str) -> Path:
+    """A shaky clip of ``n`` frames written by OpenCV."""
+    frames, _ = _shaky(n)
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), 30, (320, 240))
     for f in frames:
         vw.write(f)
     vw.release()
+    return path
+
+
+def test_a_video_file_is_stabilised_into_a_video_file(tmp_path):
+    src = _video_file(tmp_path / "shaky.mp4", 30, "mp4v")
     code, out, err = run("align", src, "-o", tmp_path / "stable.mp4", "--smooth", "5", "--json")
     assert code == 0, err
     d = json.loads(out)
@@ -301,12 +306,7 @@ def test_a_video_file_is_stabilised_into_a_video_file(tmp_path):
 
 
 def test_a_video_cut_short_is_refused_and_nothing_is_written(tmp_path):
-    frames, _ = _shaky(40)
-    src = tmp_path / "shaky.avi"
-    vw = cv2.VideoWriter(str(src), cv2.VideoWriter_fourcc(*"MJPG"), 30, (320, 240))
-    for f in frames:
-        vw.write(f)
-    vw.release()
+    src = _video_file(tmp_path / "shaky.avi", 40, "MJPG")
     data = src.read_bytes()
     src.write_bytes(data[: int(len(data) * 0.6)])  # its header still declares 40 frames
     code, out, err = run("align", src, "-o", tmp_path / "stable.avi")
