@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,11 @@ SHARED = ROOT.parent / "shared"
 REAL_DATA = SHARED / "data" / "real"
 OPENCV_FIXTURES = SHARED / "data" / "opencv_fixtures.npz"
 SUITE = ROOT / "data" / "synthetic"
+
+# The CLI tests start a few hundred processes. Where the shell sets PYTHONDONTWRITEBYTECODE (this
+# machine's does), each of them compiles homog's modules again (0.2 s); a user's shell writes the
+# bytecode once, and so do the tests' processes now.
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 
 
 def random_homography(rng: np.random.Generator, width: float = 640, height: float = 480,

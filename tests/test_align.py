@@ -189,6 +189,7 @@ def test_align_writes_each_frame_in_its_bands_and_depth_and_a_record(tmp_path):
     assert code == 2 and "--overwrite" in err, err
 
 
+@pytest.mark.slow  # 4.8 s: two runs of the CLI
 def test_a_merge_of_grey_and_colour_frames_is_refused_before_anything_is_written(tmp_path):
     stack = render_stack("bracket", 3, rng=1)
     paths = _write(tmp_path / "in", stack)
