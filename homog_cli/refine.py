@@ -44,8 +44,9 @@ def reweight(result: RobustResult, src, dst, cutoff: float, *, steps: int = 3,
     src, dst : (N, 2) arrays
         The correspondences of ``result``, px.
     cutoff : float
-        Transfer error (px of image b) beyond which a point carries no weight; the weight of a
-        point at error ``e`` is ``(1 - (e / cutoff)^2)^2``.
+        Transfer error (px of image b, or of each point's own frame with ``noise_scale``)
+        beyond which a point carries no weight; the weight of a point at error ``e`` is
+        ``(1 - (e / cutoff)^2)^2``.
     steps : int
         Reweighting steps.
     noise_scale : (N,) array, optional

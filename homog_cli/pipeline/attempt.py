@@ -21,9 +21,9 @@ import numpy as np
 
 from ..config import Config
 from ..errors import EstimationError
-from ..geometry import local_scale
 from ..features import (MIN_FEATURE_SIDE, Corners, Keypoints, Matches, corner_candidates, descriptor_distance, detect,
                         guided_match, match, to_grey, track)
+from ..geometry import local_scale
 from ..quality import Quality, Verdict, triage
 from ..refine import reweight
 from ..robust import RobustResult, find_homography
