@@ -48,6 +48,7 @@ __all__ = [
     "normalize_homography",
     "orient_homography",
     "apply_homography",
+    "jacobian_determinant",
     "local_scale",
     "hartley_normalization",
     "translation",
@@ -215,18 +216,25 @@ def apply_homography(H, points) -> np.ndarray:
     return from_homogeneous(points @ H[:, :2].T + H[:, 2])
 
 
-def local_scale(H, points) -> np.ndarray:
-    """How much ``H`` magnifies lengths at each point of a, ``(N,)``: ``sqrt(|det J|)``.
+def jacobian_determinant(H, points) -> tuple[np.ndarray, np.ndarray]:
+    """The signed area scale of ``H`` at each point of a and its ``w`` there, ``(N,)`` each.
 
-    ``det J = det(H) / w^3`` for ``w = h3 . (x, y, 1)``, whatever the scale of ``H``; ``inf``
-    at the horizon (``w = 0``). A displacement of 1 px at the point becomes about this many px
-    in b (exactly, for a similarity).
+    ``det J = det(H) / w^3`` for ``w = h3 . (x, y, 1)``: negative where ``H`` mirrors, ``w <= 0``
+    where it sends the point through the horizon (``det J`` infinite at ``w = 0``).
     """
     H = np.asarray(H, dtype=np.float64)
     p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     w = p @ H[2, :2] + H[2, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.sqrt(np.abs(np.linalg.det(H) / w**3))
+        return np.linalg.det(H) / w**3, w
+
+
+def local_scale(H, points) -> np.ndarray:
+    """How much ``H`` magnifies lengths at each point of a, ``(N,)``: ``sqrt(|det J|)``
+    (:func:`jacobian_determinant`), whatever the scale of ``H``; ``inf`` at the horizon. A
+    displacement of 1 px at the point becomes about this many px in b (exactly, for a
+    similarity)."""
+    return np.sqrt(np.abs(jacobian_determinant(H, points)[0]))
 
 
 def hartley_normalization(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

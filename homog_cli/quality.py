@@ -36,6 +36,7 @@ import numpy as np
 from .bounds import chance_support, error_bound
 from .config import QualityConfig
 from .errors import InvalidInputError
+from .geometry import jacobian_determinant
 
 __all__ = ["Verdict", "Reason", "STRUCTURAL", "Quality", "assess", "triage", "local_scales"]
 
@@ -161,17 +162,10 @@ class Quality:
 
 
 def local_scales(H: np.ndarray, width: int, height: int, n: int = 9):
-    """Signed local area scale ``det(J) `` of H over an ``n x n`` grid of image a, and ``w`` there.
-
-    ``det J = det(H) / w^3`` for ``w = h3 . x``: negative means mirrored, ``w <= 0`` means the point
-    is sent through the horizon.
-    """
+    """:func:`~homog_cli.geometry.jacobian_determinant` of H over an ``n x n`` grid of image a:
+    ``(det J, w)``, ``(n * n,)`` each."""
     gx, gy = np.meshgrid(np.linspace(0, width - 1, n), np.linspace(0, height - 1, n))
-    p = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)], axis=1)
-    w = p @ H[2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        det = np.linalg.det(H) / w**3
-    return det, w
+    return jacobian_determinant(H, np.stack([gx.ravel(), gy.ravel()], axis=1))
 
 
 def _geometry(result, points_a, size_a, cfg: QualityConfig, failed: list, suspect: list) -> dict:

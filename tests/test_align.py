@@ -164,6 +164,11 @@ def test_merges_refuse_what_they_cannot_merge():
         merge_frames([np.zeros((4, 4, 3), np.uint8)], "mean")
     with pytest.raises(InvalidInputError):
         merge_frames(_aligned([np.zeros((4, 4, 3), np.uint8)]), "sharpest")
+    # 8- and 16-bit frames of one shape: stacked, they would merge on one scale.
+    eight, sixteen = _aligned([np.zeros((4, 4, 3), np.uint8)])[0], _aligned([np.zeros((4, 4, 3), np.uint16)])[0]
+    with pytest.raises(InvalidInputError, match=r"the frames differ \(a is 4x4 px, 3 bands \+ alpha, uint8, b is 4x4 px, "
+                                                r"3 bands \+ alpha, uint16\)"):
+        merge_frames([eight, sixteen], "mean", names=["a", "b"])
 
 
 # ----------------------------------------------------------------------------- the command line
@@ -197,9 +202,9 @@ def test_a_merge_of_grey_and_colour_frames_is_refused_before_anything_is_written
     cv2.imwrite(str(paths[2]), grey)
     code, _, err = run("align", *paths, "-o", tmp_path / "out", "--merge", "mean")
     assert code == 2, err
-    assert err.strip().splitlines()[-1:] == ["homog: error: --merge mean: the frames differ (frame00 is 3 bands, uint8, "
-                                        "frame02 is grey, uint8); a merge takes one kind: convert them, or align "
-                                        "without --merge"], err
+    assert err.strip().splitlines()[-1:] == ["homog: error: merge: the frames differ (frame00 is 640x480 px, 3 bands + "
+                                             "alpha, uint8, frame02 is 640x480 px, grey + alpha, uint8); a merge takes "
+                                             "frames of one size, bands and depth"], err
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
     # Without the merge, the same frames align, each in its own bands.
     code, _, err = run("align", *paths, "-o", tmp_path / "out")

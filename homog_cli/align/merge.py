@@ -22,14 +22,26 @@ def _full(dtype) -> float:
     return float(np.iinfo(dtype).max) if np.issubdtype(dtype, np.integer) else 1.0
 
 
-def _split(frames: list) -> tuple[np.ndarray, np.ndarray, np.dtype]:
+def _what(frame: np.ndarray) -> str:
+    """``640x480 px, 3 bands + alpha, uint8``: what a merge needs its frames to share."""
+    bands = frame.shape[2] - 1 if frame.ndim == 3 else 0
+    return f"{frame.shape[1]}x{frame.shape[0]} px, {'grey' if bands == 1 else f'{bands} bands'} + alpha, {frame.dtype}"
+
+
+def _split(frames: list, names=None) -> tuple[np.ndarray, np.ndarray, np.dtype]:
     """``(colour (n, h, w, c) float32, weights (n, h, w) float32 in [0, 1], dtype)``."""
     if not frames:
         raise InvalidInputError("merge: no frame to merge")
-    dtype = frames[0].dtype
-    shapes = {f.shape for f in frames}
-    if len(shapes) != 1 or frames[0].ndim != 3 or frames[0].shape[2] not in (2, 4):
-        raise InvalidInputError(f"merge: expected frames of one shape with an alpha channel, got {sorted(shapes)}")
+    first = frames[0]
+    if first.ndim != 3 or first.shape[2] not in (2, 4):
+        raise InvalidInputError(f"merge: expected frames with an alpha channel last, got shape {first.shape}")
+    names = list(names) if names is not None else [f"frame {k}" for k in range(len(frames))]
+    for name, f in zip(names, frames):
+        # One shape and one dtype: stacking 8- and 16-bit frames would merge them on one scale.
+        if f.shape != first.shape or f.dtype != first.dtype:
+            raise InvalidInputError(f"merge: the frames differ ({names[0]} is {_what(first)}, {name} is {_what(f)}); "
+                                    "a merge takes frames of one size, bands and depth")
+    dtype = first.dtype
     full = _full(dtype)
     colour = np.stack([f[..., :-1] for f in frames]).astype(np.float32)
     weight = np.stack([f[..., -1] for f in frames]).astype(np.float32) / full
@@ -129,18 +141,20 @@ def _focus(colour, weight):
 MERGERS = ("mean", "median", "exposure", "focus")
 
 
-def merge_frames(frames: list, kind: str) -> np.ndarray:
+def merge_frames(frames: list, kind: str, names=None) -> np.ndarray:
     """The aligned ``frames`` (each ``(h, w, bands + 1)``, alpha last, one shape and dtype) merged
     by ``kind`` (:data:`MERGERS`): ``(h, w, bands + 1)`` of their dtype, alpha where any covers.
+    ``names`` (one per frame) are what an error calls them.
 
     Raises
     ------
     InvalidInputError
-        An unknown kind, no frames, or frames of different shapes or without alpha.
+        An unknown kind, no frames, frames without alpha, or frames of different shapes or
+        dtypes (naming the first and one that differs).
     """
     if kind not in MERGERS:
         raise InvalidInputError(f"merge: expected one of {', '.join(MERGERS)}, got {kind!r}")
-    colour, weight, dtype = _split(frames)
+    colour, weight, dtype = _split(frames, names)
     covered = (weight > 0.5).any(axis=0)
     if kind == "mean":
         out = _mean(colour, weight)

@@ -132,8 +132,7 @@ def _stack(paths, output, partial, overwrite, as_json, workers, cfg, seed):
         # A merge holds the aligned frames anyway: it is made before anything is written, so that
         # frames it cannot merge leave no folder of frames without its align.json.
         warped = list(warped)
-        _check_mergeable([(names[k], img) for k, img in warped], cfg.align.merge)
-        merged = merge_frames([img for _, img in warped], cfg.align.merge)
+        merged = merge_frames([img for _, img in warped], cfg.align.merge, names=[names[k] for k, _ in warped])
     for k, img in warped:
         write_image(targets[k], img)
         log.info("wrote %s", targets[k])
@@ -158,22 +157,6 @@ def _stack(paths, output, partial, overwrite, as_json, workers, cfg, seed):
     suspect = [f.name for f in reg.frames if f.verdict == "suspect"]
     if suspect:
         log.warning("suspect: %s (their reasons are in %s)", ", ".join(suspect[:10]), out / RECORD_NAME)
-
-
-def _check_mergeable(named: list, kind: str) -> None:
-    """Refuse, naming two frames that differ, a merge of frames of different bands or depths
-    (``named``: ``(name, aligned frame with alpha)``)."""
-    from ..errors import InvalidInputError
-
-    def what(img):
-        bands = img.shape[2] - 1 if img.ndim == 3 else 1
-        return f"{'grey' if bands == 1 else f'{bands} bands'}, {img.dtype}"
-
-    first = what(named[0][1])
-    other = next(((n, what(img)) for n, img in named if what(img) != first), None)
-    if other is not None:
-        raise InvalidInputError(f"--merge {kind}: the frames differ ({named[0][0]} is {first}, {other[0]} is "
-                                f"{other[1]}); a merge takes one kind: convert them, or align without --merge")
 
 
 def _video(path, output, as_json, cfg, seed):

@@ -46,11 +46,18 @@ class VideoReader:
         if not self.path.is_file():
             raise InvalidInputError(f"{path}: no such video file")
         # FFmpeg's own lines ("overread 8", "moov atom not found") would reach the user's stderr
-        # beside homog's one line; what they mean is said by the errors below. Read when the
-        # backend first opens a file; a user's own setting stands.
-        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
-        with quiet_opencv():
-            self._cap = cv2.VideoCapture(str(self.path), cv2.CAP_FFMPEG)
+        # beside homog's one line; what they mean is said by the errors below. OpenCV reads the
+        # level once, when its backend first opens a file: set for that open, a user's own setting
+        # standing, and the environment left as it was found.
+        quiet = "OPENCV_FFMPEG_LOGLEVEL" not in os.environ
+        if quiet:
+            os.environ["OPENCV_FFMPEG_LOGLEVEL"] = "-8"
+        try:
+            with quiet_opencv():
+                self._cap = cv2.VideoCapture(str(self.path), cv2.CAP_FFMPEG)
+        finally:
+            if quiet:
+                os.environ.pop("OPENCV_FFMPEG_LOGLEVEL", None)
         if not self._cap.isOpened():
             raise InvalidInputError(f"{path}: not a video OpenCV's FFmpeg can decode")
         w = int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH))

@@ -288,20 +288,22 @@ def track_attempt(base: Attempt, pair, config: Config, rng, corners=(None, None)
     # size keep track_threshold.
     track_thr = pc.track_threshold / math.sqrt(min(1.0, s_a, s_b))
     m = Matches(np.arange(len(pa)), np.arange(len(pa)), np.ones(len(pa)))
+    # Lucas-Kanade locates a's corners in a's pixels (b warped onto a) and b's in b's: an error
+    # of a's corners in b's pixels is H's local scale times larger than where it was made.
+    scale = None
+    if pc.track_reweight and pc.track_scale_weights:
+        scale = np.concatenate([local_scale(H, pa[:len(pa) - len(qa)]), np.ones(len(qa))])
+        if not (np.isfinite(scale).all() and (scale > 0).all()):  # a track on H's horizon
+            scale = None
     effective = {"robust": {"threshold": track_thr},
                  "track": {"max_shift_px": shift, "window_px": [_track_window(s_a), _track_window(s_b)],
                            "reweight_cutoff_px": shift if pc.track_reweight else None,
-                           "scale_weights": pc.track_reweight and pc.track_scale_weights},
+                           "scale_weights": scale is not None},
                  "quality": {"max_uncertainty": config.quality.max_uncertainty},
                  "pipeline": {"escalate": pc.escalate}}
     att = Attempt(f"{base.detector}+track", base.keypoints, m, pa, pb, None, {}, effective)
     # Out to the feature fit's threshold (the tracks' own bound, ``shift``): a scene planar to a
     # few tenths of a pixel holds several consensus sets (docs/decisions/005-reweighting.md).
-    # Lucas-Kanade locates a's corners in a's pixels (b warped onto a) and b's in b's: an error
-    # of a's corners in b's pixels is H's local scale times larger than where it was made.
-    scale = np.concatenate([local_scale(H, pa[:len(pa) - len(qa)]), np.ones(len(qa))])
-    if not pc.track_scale_weights or not (np.isfinite(scale).all() and (scale > 0).all()):
-        scale = None
     refine = None
     if pc.track_reweight:
         def refine(r):
