@@ -209,7 +209,7 @@ def apply_homography(H, points) -> np.ndarray:
     """Map ``(N, 2)`` points by ``H`` (3x3): ``x' ~ H [x, y, 1]``.
 
     Points sent to infinity (``w == 0``) come out as ``inf``/``nan``; callers that care test
-    ``w`` themselves (see :mod:`homog_cli.stitching`).
+    ``w`` themselves (:func:`jacobian_determinant` gives it).
     """
     H = np.asarray(H, dtype=np.float64)
     points = np.asarray(points, dtype=np.float64)

@@ -227,6 +227,43 @@ def test_tracking_recovers_subpixel_correspondences(tone):
     assert np.median(err) < 0.05 and np.percentile(err, 90) < 0.15, np.percentile(err, [50, 90])
 
 
+def test_tracking_across_a_zoom_compares_patches_at_one_resolution(monkeypatch):
+    # b shows a's plane 4-6x smaller (the extreme "zoom" views): b resampled onto a's grid
+    # aliases, and a's sharp patches are compared with blurred ones unless a is first blurred to
+    # b's resolution (resolution_blur). Measured over 3 scenes, both directions, px of a: 0.29
+    # with the blur, 0.75 without it (0.38x).
+    from homog_cli.features import tracking
+    from homog_cli.geometry import apply_homography, local_scale
+
+    scenes = [render_scene("zoom", rng=scene_seed(3, k)) for k in range(3)]
+
+    def mean_error():
+        errs = []
+        for scene in scenes:
+            ga, gb = to_grey(scene.image_a)[0], to_grey(scene.image_b)[0]
+            s = float(local_scale(scene.H, np.array([[320.0, 240.0]]))[0])
+            pa, pb = tracking.track(ga, gb, scene.H, max_points=400)
+            qb, qa = tracking.track(gb, ga, np.linalg.inv(scene.H), max_points=400)
+            assert len(pa) > 50 and len(qb) > 50
+            errs += [np.hypot(*(pb - apply_homography(scene.H, pa)).T).mean() / s,
+                     np.hypot(*(qa - apply_homography(np.linalg.inv(scene.H), qb)).T).mean()]
+        return float(np.mean(errs))
+
+    with_blur = mean_error()
+    monkeypatch.setattr(tracking, "CAMERA_BLUR", 0.0)
+    without = mean_error()
+    assert with_blur < 0.8 and with_blur < 0.6 * without, (with_blur, without)
+
+
+def test_resolution_blur_adds_in_quadrature():
+    from homog_cli.features.tracking import CAMERA_BLUR, resolution_blur
+
+    assert resolution_blur(1.0) == 0.0 and resolution_blur(0.5) == 0.0
+    # The finer image's blur and the added one make the coarser image's, in the finer one's px.
+    for s in (1.5, 3.0, 8.0):
+        assert np.hypot(CAMERA_BLUR, resolution_blur(s)) == pytest.approx(CAMERA_BLUR * s)
+
+
 def test_tracking_refines_a_coarse_estimate():
     # Features found on a quarter-size copy give a coarse H; the tracked refit is several
     # times closer to the truth, and is what align_pair keeps.

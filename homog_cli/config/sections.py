@@ -310,6 +310,11 @@ class PipelineConfig:
         Reweight each track in the frame it was located in: a corner of a tracked into b is as
         precise in a's pixels as one of b is in b's, so its error in b is divided by the local
         scale of H there (docs/decisions/010-tracks-weighted-where-located.md).
+    track_match_resolution : bool
+        Before tracking, blur whichever image samples the overlap more finely to the other's
+        resolution (:func:`homog_cli.features.resolution_blur`, from H's local scale): across a
+        zoom, the patches Lucas-Kanade compares otherwise differ in detail, and the tracks are
+        biased (docs/decisions/011-tracks-at-one-resolution.md).
     track_verify_tracks, track_verify_fraction : int, float
         Tracks may raise the verdict of the fit they started at only when at least this many of
         them, and this fraction, agree: under a wrong H, Lucas-Kanade loses most tracks and the
@@ -338,6 +343,7 @@ class PipelineConfig:
     track_reweight: bool = True
     track_reweight_steps: int = 3
     track_scale_weights: bool = True
+    track_match_resolution: bool = True
     track_verify_tracks: int = 100
     track_verify_fraction: float = 0.8
     refit_admit_px: float = 1.0
@@ -358,7 +364,7 @@ class PipelineConfig:
         object.__setattr__(self, "asift_views", _views(self.asift_views))
         _int(self, "max_pixels", 1, 10**12)
         _bool(self, "escalate", "overlap_probe", "ignore_orientation", "track", "track_reweight",
-              "track_scale_weights")
+              "track_scale_weights", "track_match_resolution")
         _int(self, "track_points", 8, 10**6)
         _num(self, "track_threshold", 0.0, 100.0, lo_open=True)
         _int(self, "track_reweight_steps", 1, 100)

@@ -17,10 +17,39 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import apply_homography, translation
+from ..geometry import apply_homography, local_scale, translation
 
-__all__ = ["Corners", "corner_candidates", "pick_corners", "refine_matches", "track", "CORNER_QUALITY",
-           "CORNER_BLOCK"]
+__all__ = ["Corners", "corner_candidates", "pick_corners", "refine_matches", "track", "resolution_blur",
+           "CAMERA_BLUR", "CORNER_QUALITY", "CORNER_BLOCK"]
+
+#: The blur (Gaussian sigma, px) that an image carries from its optics and pixels in its own
+#: pixels: the figure SIFT assumes of a camera (Lowe 2004, Sec. 3.3), not one fitted here.
+CAMERA_BLUR = 0.5
+
+
+def resolution_blur(scale: float) -> float:
+    """The Gaussian sigma (px of the finer image) that brings an image sampled ``scale`` (>= 1)
+    times finer than another to the other's resolution, 0 at ``scale <= 1``.
+
+    Both images carry :data:`CAMERA_BLUR` in their own pixels; the coarser one's is
+    ``CAMERA_BLUR * scale`` in the finer one's, so the finer one needs the difference,
+    ``CAMERA_BLUR * sqrt(scale**2 - 1)`` (Gaussian blurs add in quadrature). Resampled onto the
+    coarser grid without it, the finer image aliases, and a patch compared with the coarser
+    image's differs by more than noise: Lucas-Kanade's tracks are then biased.
+
+    References
+    ----------
+    D. G. Lowe, "Distinctive image features from scale-invariant keypoints", IJCV 60(2), 2004,
+    Sec. 3.3 (the assumed camera blur, 0.5 px).
+    """
+    return CAMERA_BLUR * float(np.sqrt(scale * scale - 1.0)) if scale > 1.0 else 0.0
+
+
+def _blurred(grey: np.ndarray, sigma: float) -> np.ndarray:
+    """``grey`` blurred by a Gaussian of ``sigma`` px (itself when sigma is 0)."""
+    import cv2
+
+    return cv2.GaussianBlur(grey, (0, 0), sigma) if sigma > 0 else grey
 
 
 def _tone_curve(grey_a: np.ndarray, grey_b: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -46,7 +75,8 @@ def _histogram(grey: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def refine_matches(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, points_a: np.ndarray,
-                   window: int = 21, max_shift: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+                   window: int = 21, max_shift: float = 3.0,
+                   match_resolution: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel correspondences at full resolution: where each ``points_a`` lies in image b.
 
     Image b is warped into image a's frame by ``H`` (a -> b), which removes the rotation, scale
@@ -54,7 +84,11 @@ def refine_matches(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, points
     that warped copy by pyramidal Lucas-Kanade (Bouguet's implementation in OpenCV), starting at
     the point itself, and the tracked position is mapped back through ``H``. Keypoints found on
     a downscaled copy, or by a detector with coarse localisation, thus get the precision of the
-    full-resolution pixels.
+    full-resolution pixels. Where one image samples the overlap more finely than the other (a
+    zoom: the median of ``H``'s local scale at the points, :func:`homog_cli.geometry.local_scale`,
+    is not 1), the finer one is first blurred to the coarser one's resolution
+    (:func:`resolution_blur`, unless ``match_resolution`` is false), so that the two patches
+    compared show the same detail.
 
     Parameters
     ----------
@@ -67,6 +101,8 @@ def refine_matches(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, points
         Side of the tracked patch, px.
     max_shift : float
         Tracks that move further than this from the prediction of ``H`` (px of a) are dropped.
+    match_resolution : bool
+        Blur the finer image to the coarser one's resolution first.
 
     Returns
     -------
@@ -88,15 +124,23 @@ def refine_matches(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, points
     out = np.full((n, 2), np.nan)
     if n == 0:
         return out, np.zeros(0, bool)
+    shape_b = grey_b.shape[:2]
+    # b pixels per a pixel: the finer of the two is blurred to the other's resolution (a on its
+    # own grid; b before it is resampled onto a's, which would otherwise alias).
+    scale = local_scale(H, pts)
+    scale = float(np.median(scale)) if np.isfinite(scale).all() and (scale > 0).all() else 1.0
+    sigma_a, sigma_b = (resolution_blur(1.0 / scale), resolution_blur(scale)) if match_resolution else (0.0, 0.0)
     # Only the region around the points is warped: a small overlap in a large image stays cheap.
     h_a, w_a = grey_a.shape[:2]
-    pad = window + 4
+    pad = window + 4 + int(np.ceil(3 * sigma_a))
     x0 = int(max(0, np.floor(pts[:, 0].min()) - pad))
     y0 = int(max(0, np.floor(pts[:, 1].min()) - pad))
     x1 = int(min(w_a, np.ceil(pts[:, 0].max()) + pad + 1))
     y1 = int(min(h_a, np.ceil(pts[:, 1].max()) + pad + 1))
-    roi_a = np.ascontiguousarray(grey_a[y0:y1, x0:x1])
+    roi_a = _blurred(np.ascontiguousarray(grey_a[y0:y1, x0:x1]), sigma_a)
     M = np.asarray(H, dtype=np.float64) @ translation(x0, y0)
+    if sigma_b > 0:
+        grey_b, M = _blurred_footprint(grey_b, M, (x1 - x0, y1 - y0), sigma_b)
     # dst(x) = b(M x): b resampled on a's pixel grid (WARP_INVERSE_MAP: M maps dst to src).
     warped = cv2.warpPerspective(grey_b, M, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
@@ -116,10 +160,29 @@ def refine_matches(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, points
     ok = status.reshape(-1).astype(bool) & np.isfinite(p1).all(axis=1)
     ok &= np.hypot(*(p1 - p0.reshape(-1, 2)).T) <= max_shift
     q = apply_homography(H, p1 + [x0, y0])
-    h_b, w_b = grey_b.shape[:2]
+    h_b, w_b = shape_b
     ok &= np.isfinite(q).all(axis=1) & (q[:, 0] >= 0) & (q[:, 0] <= w_b - 1) & (q[:, 1] >= 0) & (q[:, 1] <= h_b - 1)
     out[ok] = q[ok]
     return out, ok
+
+
+def _blurred_footprint(grey_b: np.ndarray, M: np.ndarray, size, sigma: float):
+    """``(blurred part of b, M into it)``: the part of b that ``M`` (a ``size`` grid -> b) reads,
+    with a margin, blurred by ``sigma``; all of b where that part is not bounded (a horizon)."""
+    w, h = size
+    corners = np.array([[0.0, 0.0], [w - 1.0, 0.0], [w - 1.0, h - 1.0], [0.0, h - 1.0]])
+    side = corners @ M[2, :2] + M[2, 2]
+    if not ((side > 0).all() or (side < 0).all()):  # the horizon crosses the region
+        return _blurred(grey_b, sigma), M
+    c = apply_homography(M, corners)
+    m = int(np.ceil(3 * sigma)) + 2
+    h_b, w_b = grey_b.shape[:2]
+    bx0, by0 = (max(0, int(np.floor(v)) - m) for v in c.min(axis=0))
+    bx1, by1 = min(w_b, int(np.ceil(c[:, 0].max())) + m + 1), min(h_b, int(np.ceil(c[:, 1].max())) + m + 1)
+    if bx1 <= bx0 or by1 <= by0:  # nothing of b is read
+        return grey_b, M
+    crop = _blurred(np.ascontiguousarray(grey_b[by0:by1, bx0:bx1]), sigma)
+    return crop, translation(-bx0, -by0) @ M
 
 
 @dataclass(frozen=True)
@@ -210,7 +273,8 @@ def pick_corners(corners: Corners, region: np.ndarray, max_points: int, min_dist
 
 def track(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, max_points: int = 2000,
           masks=(None, None), window: int = 21, max_shift: float = 3.0,
-          corner_scale: float = 1.0, corners: Corners | None = None) -> tuple[np.ndarray, np.ndarray]:
+          corner_scale: float = 1.0, corners: Corners | None = None,
+          match_resolution: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Correspondences by tracking corners of a into b under a known ``H`` (a -> b).
 
     Shi-Tomasi corners (well conditioned for Lucas-Kanade, unlike blob centres, which slide along
@@ -225,7 +289,7 @@ def track(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, max_points: int
         Most corners.
     masks : (mask_a, mask_b), optional
         uint8 masks of valid pixels (alpha), or None.
-    window, max_shift
+    window, max_shift, match_resolution
         As :func:`refine_matches`.
     corner_scale : float
         In (0, 1]: pick the corners on a copy of a scaled by this (a large image's registration
@@ -270,5 +334,6 @@ def track(grey_a: np.ndarray, grey_b: np.ndarray, H: np.ndarray, max_points: int
     pts = pick_corners(corners, overlap, max_points, spacing)
     if len(pts) == 0:
         return empty, empty
-    q, ok = refine_matches(grey_a, grey_b, H, pts, window=window, max_shift=max_shift)
+    q, ok = refine_matches(grey_a, grey_b, H, pts, window=window, max_shift=max_shift,
+                           match_resolution=match_resolution)
     return pts[ok], q[ok]

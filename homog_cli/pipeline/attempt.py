@@ -278,10 +278,10 @@ def track_attempt(base: Attempt, pair, config: Config, rng, corners=(None, None)
     s_a, s_b = base.keypoints[0].scale, base.keypoints[1].scale
     use = [c if c is not None and c.scale in (1.0, s) else None for c, s in zip(corners, (s_a, s_b))]
     pa, pb = track(pair.grey_a, pair.grey_b, H, max_points=n_a, masks=pair.masks, max_shift=shift, corner_scale=s_a,
-                   window=_track_window(s_a), corners=use[0])
+                   window=_track_window(s_a), corners=use[0], match_resolution=pc.track_match_resolution)
     qb, qa = track(pair.grey_b, pair.grey_a, np.linalg.inv(H), max_points=pc.track_points - n_a,
                    masks=pair.masks[::-1], max_shift=shift, corner_scale=s_b, window=_track_window(s_b),
-                   corners=use[1])
+                   corners=use[1], match_resolution=pc.track_match_resolution)
     pa, pb = np.vstack([pa, qa]), np.vstack([pb, qb])
     # The refit's threshold grows with the image past the registration size, by 1/sqrt(s)
     # (docs/decisions/002-tracking-at-full-resolution.md); images at or below the registration
@@ -298,7 +298,7 @@ def track_attempt(base: Attempt, pair, config: Config, rng, corners=(None, None)
     effective = {"robust": {"threshold": track_thr},
                  "track": {"max_shift_px": shift, "window_px": [_track_window(s_a), _track_window(s_b)],
                            "reweight_cutoff_px": shift if pc.track_reweight else None,
-                           "scale_weights": scale is not None},
+                           "scale_weights": scale is not None, "match_resolution": pc.track_match_resolution},
                  "quality": {"max_uncertainty": config.quality.max_uncertainty},
                  "pipeline": {"escalate": pc.escalate}}
     att = Attempt(f"{base.detector}+track", base.keypoints, m, pa, pb, None, {}, effective)
