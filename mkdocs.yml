@@ -28,6 +28,8 @@ nav:
       - decisions/008-adjustment-loss.md
       - decisions/009-stacks.md
       - decisions/010-tracks-weighted-where-located.md
+      - decisions/011-tracks-at-one-resolution.md
+      - decisions/012-tracks-before-escalating.md
   - Changelog: CHANGELOG.md
 validation:
   links:

@@ -314,14 +314,26 @@ def test_tracks_under_a_wrong_homography_do_not_verify_it():
 @pytest.mark.parametrize("preset", ["oblique", "zoom", "wide"])
 def test_extreme_views_are_solved(preset):
     # Grazing tilts (60-80 degrees), 4-6x zooms, and both (45-65 degrees at 2.5-4x): the synthetic
-    # suite of extreme views. Measured over seed 7's first 24 pairs: 24 within 3 px, worst 1.8 px
-    # (bench_pipeline's extreme set).
+    # suite of extreme views. Measured over seed 7's first 24 pairs: 23 within 3 px, the worst
+    # 1.0 px, and zoom-0019 failed with its reasons (bench_pipeline's extreme set).
     errs = []
     for k in range(2):
         scene = render_scene(preset, rng=scene_seed(7, 3 * k + ("oblique", "zoom", "wide").index(preset)))
         pair = align_pair(scene.image_a, scene.image_b, rng=0)
         errs.append(corner_error(pair.H, scene.H, *scene.size) if pair.H is not None else np.inf)
     assert max(errs) < 3.0, errs
+
+
+def test_a_suspect_fit_that_the_tracks_verify_is_not_escalated():
+    # A 5x zoom: the overlap is a fifth of b, SIFT finds 16 inliers (suspect: fewer than 30),
+    # and ASIFT's small views find less (4-10 s for three steps that fail). 783 of 784 tracks
+    # under SIFT's H agree: the refit is ok without escalating, 0.05 px from the truth.
+    scene = render_scene("zoom", rng=scene_seed(7, 10))
+    pair = align_pair(scene.image_a, scene.image_b, rng=0)
+    assert [a["detector"] for a in pair.attempts] == ["sift", "sift+track"]
+    assert pair.attempts[0]["verdict"] == "suspect" and str(pair.verdict) == "ok" and not pair.escalated
+    assert corner_error(pair.H, scene.H, *scene.size) < 0.2
+    assert pair.timings["escalation"] == 0.0 and pair.timings["track"] > 0
 
 
 def test_the_escalation_plan_is_checked():

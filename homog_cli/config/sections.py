@@ -315,6 +315,10 @@ class PipelineConfig:
         resolution (:func:`homog_cli.features.resolution_blur`, from H's local scale): across a
         zoom, the patches Lucas-Kanade compares otherwise differ in detail, and the tracks are
         biased (docs/decisions/011-tracks-at-one-resolution.md).
+    track_before_escalating : bool
+        When the first fit is ``suspect``, track under it before escalating: when its tracked
+        refit is ``ok`` (the tracks' evidence, ``track_verify_*``), there is no escalation
+        (docs/decisions/012-tracks-before-escalating.md).
     track_verify_tracks, track_verify_fraction : int, float
         Tracks may raise the verdict of the fit they started at only when at least this many of
         them, and this fraction, agree: under a wrong H, Lucas-Kanade loses most tracks and the
@@ -344,6 +348,7 @@ class PipelineConfig:
     track_reweight_steps: int = 3
     track_scale_weights: bool = True
     track_match_resolution: bool = True
+    track_before_escalating: bool = True
     track_verify_tracks: int = 100
     track_verify_fraction: float = 0.8
     refit_admit_px: float = 1.0
@@ -364,7 +369,7 @@ class PipelineConfig:
         object.__setattr__(self, "asift_views", _views(self.asift_views))
         _int(self, "max_pixels", 1, 10**12)
         _bool(self, "escalate", "overlap_probe", "ignore_orientation", "track", "track_reweight",
-              "track_scale_weights", "track_match_resolution")
+              "track_scale_weights", "track_match_resolution", "track_before_escalating")
         _int(self, "track_points", 8, 10**6)
         _num(self, "track_threshold", 0.0, 100.0, lo_open=True)
         _int(self, "track_reweight_steps", 1, 100)

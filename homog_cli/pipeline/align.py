@@ -1,6 +1,7 @@
 """The pair pipeline, :func:`align_pair`: a loop over a plan of attempts
 (:mod:`homog_cli.pipeline.attempt`). The cheap attempt first (SIFT, ratio test, our RANSAC,
-guided matching); while nothing is ``ok``, the escalation's steps, cheap views first (ASIFT's
+guided matching), and its tracked refit when it is ``suspect`` (the tracks may verify it, for a
+fraction of the escalation's cost); while nothing is ``ok``, the escalation's steps, cheap views first (ASIFT's
 affine view synthesis on small copies with few tilts, then larger copies and more tilts, as MODS
 does), each followed by guided matching of the first features under its H, stopping at the first
 ``ok``; a pair whose first steps find nothing that chance would not give is refused as "no
@@ -92,7 +93,10 @@ class _Run:
         return att
 
     def best(self, attempts=None) -> Attempt:
-        return max(self.attempts if attempts is None else attempts, key=lambda a: a.rank())
+        """The best-ranked fit of features (a tracked refit is a refinement of one, chosen
+        between by :func:`~.select.choose`)."""
+        fits = [a for a in (self.attempts if attempts is None else attempts) if not a.detector.endswith("+track")]
+        return max(fits, key=lambda a: a.rank())
 
     def escalate(self) -> dict | None:
         """Run the escalation's plan until an attempt is ``ok``. Returns the evidence against an
@@ -121,7 +125,8 @@ class _Run:
                 break
             previous = top.verdict
         s = time.perf_counter() - t
-        top = self.best(self.attempts[1:]) if len(self.attempts) > 1 else first
+        steps = [a for a in self.attempts[1:] if not a.detector.endswith("+track")]
+        top = self.best(steps) if steps else first
         log.log(NOTICE if s >= NOTICE_ESCALATION_S else logging.INFO,
                 "%sescalated (%s verdict %s) to %s: %.1f s, best %s verdict %s%s", f"{self.label}: " if self.label else "",
                 first.detector, first.verdict, ", ".join(cfg.pipeline.escalation), s, top.detector, top.verdict,
@@ -204,24 +209,40 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
     bound_rng = seed if seed is not None else 0
     run = _Run(pair, cfg, rng, label)
     first = run.add(features_attempt(pair, cfg, cfg.features.detector, rng, keypoints))
-    t_first = time.perf_counter()
     # Nothing to escalate on an image without four features (a blank one): ASIFT's views of it
     # find none either.
     escalated = (pc.escalate and first.verdict < Verdict.OK
                  and min(len(first.keypoints[0]), len(first.keypoints[1])) >= 4)
+    early, t_track, t_early = None, 0.0, 0.0
+    t_first = time.perf_counter()
+    if escalated and pc.track and pc.track_before_escalating and first.verdict == Verdict.SUSPECT:
+        # The tracked refit's evidence, which may raise a fit's verdict, costs a fraction of the
+        # escalation's first step: a suspect first fit (a zoom's few inliers) that the tracks
+        # verify needs no escalation (docs/decisions/012-tracks-before-escalating.md).
+        base_q = report(first, pair, cfg, bound_rng)
+        tracked = run.add(track_attempt(first, pair, cfg, rng, corners or (None, None)))
+        t_track = tracked.timings["track"]
+        early = (tracked, *choose(first, base_q, tracked, pair, cfg, bound_rng))
+        escalated = early[2].verdict != Verdict.OK
+        t_early = (time.perf_counter() - t_first) * 1e3 - t_track  # its verdicts
+        t_first = time.perf_counter()
     no_overlap = run.escalate() if escalated else None
     t_end = time.perf_counter()
     best = run.best()
     if best.robust is None:
         raise run.fail(no_overlap or chance_only(run.attempts, pair, cfg))
     t_verdict = time.perf_counter()
-    kept, quality, selection = best, report(best, pair, cfg, bound_rng), None
-    t_track = 0.0
-    if pc.track and best.verdict != Verdict.FAILED:
+    kept, quality, selection, t_late = best, None, None, 0.0
+    if early is not None and best is first:  # its refit ran before the escalation
+        tracked, kept, quality, selection = early
+        selection["base_attempt"] = 0
+    elif pc.track and best.verdict != Verdict.FAILED:
         tracked = run.add(track_attempt(best, pair, cfg, rng, corners or (None, None)))
-        t_track = tracked.timings["track"]
-        kept, quality, selection = choose(best, quality, tracked, pair, cfg, bound_rng)
+        t_late = tracked.timings["track"]
+        kept, quality, selection = choose(best, report(best, pair, cfg, bound_rng), tracked, pair, cfg, bound_rng)
         selection["base_attempt"] = run.attempts.index(best)
+    else:
+        quality = report(best, pair, cfg, bound_rng)
     if quality.verdict == Verdict.FAILED:
         # One plain reason instead of every check the chance model failed, when nothing tried
         # found support that chance would not give.
@@ -233,8 +254,8 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
         quality = dataclasses.replace(quality, metrics={**quality.metrics, "selection": selection})
     timings = {k: float(first.timings.get(k, 0.0)) for k in ("features", "matching", "estimation", "guided")}
     timings["escalation"] = (t_end - t_first) * 1e3 if escalated else 0.0
-    timings["track"] = float(t_track)
-    timings["verdict"] = (time.perf_counter() - t_verdict) * 1e3 - t_track
+    timings["track"] = float(t_track + t_late)
+    timings["verdict"] = (time.perf_counter() - t_verdict) * 1e3 - t_late + t_early
     timings["total"] = (time.perf_counter() - t0) * 1e3
     return PairResult(
         robust=kept.robust, quality=quality, points_a=kept.src, points_b=kept.dst, scores=kept.scores,

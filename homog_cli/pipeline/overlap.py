@@ -54,8 +54,8 @@ def chance_only(attempts: list[Attempt], pair, cfg: Config) -> dict | None:
         return None
     first = _summary(attempts[0], nfas[0])
     ev = {"found": False, "matches": first["matches"], "inliers": first["inliers"], "log_nfa": first["log_nfa"],
-          "escalated": len(attempts) > 1}
-    later = [(n, a) for n, a in zip(nfas[1:], attempts[1:]) if not a.detector.endswith("+guided")]
+          "escalated": any(not a.detector.endswith("+track") for a in attempts[1:])}
+    later = [(n, a) for n, a in zip(nfas[1:], attempts[1:]) if not a.detector.endswith(("+guided", "+track"))]
     if later:
         n, a = min(later, key=lambda na: na[0])
         ev["escalation"] = _summary(a, n)
