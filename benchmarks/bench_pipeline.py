@@ -160,13 +160,16 @@ def run_pair(p: dict, config=None) -> dict:
                    refused="no overlap" in " ".join(r.quality.reasons))
         if sel:
             base = r.attempts[sel["base_attempt"]]
+            # The refit is the last tracked attempt (a suspect first fit's may precede the
+            # escalation's steps, decision 012).
+            refit = next(x for x in reversed(r.attempts) if x["detector"] == sel["refinement"])
             rec["sel"] = {"taken": sel["taken"], "admits": sel["evidence"].get("bound_admits"),
                           "dist": sel["evidence"].get("corner_distance_px"),
                           "bound": sel["evidence"].get("base_error_bound_px"),
                           "worse_verdict": "verdict" in sel.get("why", ""),
                           "gain": (sel["evidence"].get("photometric") or {}).get("gain"),
                           "base_err": _err(base.get("H"), p["H"], size),
-                          "refit_err": _err(r.attempts[-1].get("H"), p["H"], size)}
+                          "refit_err": _err(refit.get("H"), p["H"], size)}
         # Support of the attempts up to the escalation's first step (what a refusal reads).
         first_steps = [x for x in r.attempts if not x["detector"].endswith(("+track", "+guided"))][:2]
         rec["min_log_nfa"] = min(_nfa(x, size_b) for x in first_steps)

@@ -81,11 +81,16 @@ def test_escalation_to_asift_with_a_guided_refit():
     H = np.asarray(read_json(row["truth"])["H"])
     plain = align_pair(a, b, Config(pipeline=PipelineConfig(escalate=False, track=False)), rng=0)
     assert plain.verdict == "suspect" and not plain.escalated  # SIFT alone is not verified here
-    pair = align_pair(a, b, rng=0)
+    # The escalation, when the suspect fit is not tracked first (decision 012).
+    pair = align_pair(a, b, Config(pipeline=PipelineConfig(track_before_escalating=False)), rng=0)
     dets = [att["detector"] for att in pair.attempts]
     assert pair.escalated and dets[:3] == ["sift", "asift", "asift+guided"], dets
     assert pair.verdict == "ok" and pair.detector.startswith("asift")
     assert corner_error(pair.H, H, 640, 480) < 0.15  # measured 0.049
+    # By default the tracks verify SIFT's fit first, and nothing escalates.
+    pair = align_pair(a, b, rng=0)
+    assert [att["detector"] for att in pair.attempts] == ["sift", "sift+track"] and not pair.escalated
+    assert pair.verdict == "ok" and corner_error(pair.H, H, 640, 480) < 0.4  # measured 0.138
 
 
 def _strip_files(tmp_path, views=3):
