@@ -334,6 +334,7 @@ def test_a_suspect_fit_that_the_tracks_verify_is_not_escalated():
     assert pair.attempts[0]["verdict"] == "suspect" and str(pair.verdict) == "ok" and not pair.escalated
     assert corner_error(pair.H, scene.H, *scene.size) < 0.2
     assert pair.timings["escalation"] == 0.0 and pair.timings["track"] > 0
+    assert pair.quality.metrics["selection"]["before_escalation"] is True
 
 
 def test_the_escalation_plan_is_checked():

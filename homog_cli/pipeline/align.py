@@ -223,6 +223,7 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
         tracked = run.add(track_attempt(first, pair, cfg, rng, corners or (None, None)))
         t_track = tracked.timings["track"]
         early = (tracked, *choose(first, base_q, tracked, pair, cfg, bound_rng))
+        early[3]["before_escalation"] = True
         escalated = early[2].verdict != Verdict.OK
         t_early = (time.perf_counter() - t_first) * 1e3 - t_track  # its verdicts
         t_first = time.perf_counter()
@@ -240,7 +241,7 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
         tracked = run.add(track_attempt(best, pair, cfg, rng, corners or (None, None)))
         t_late = tracked.timings["track"]
         kept, quality, selection = choose(best, report(best, pair, cfg, bound_rng), tracked, pair, cfg, bound_rng)
-        selection["base_attempt"] = run.attempts.index(best)
+        selection.update(base_attempt=run.attempts.index(best), before_escalation=False)
     else:
         quality = report(best, pair, cfg, bound_rng)
     if quality.verdict == Verdict.FAILED:
