@@ -116,3 +116,9 @@ def test_a_real_overlap_that_needs_escalation_is_never_refused(name, solved):
         # views can change: the escalation runs its three steps, and says why it is not ok.
         assert views == [[320, 2], [480, 3], [640, 5]], views
         assert any("error bound" in r for r in pair.quality.reasons), pair.quality.reasons
+        # The suspect SIFT fit was tracked first (decision 012), its refit not ok; the refit kept
+        # is the tracking of the best-ranked fit of features, never of a refit.
+        dets = [x["detector"] for x in pair.attempts]
+        sel = pair.quality.metrics["selection"]
+        assert dets[:2] == ["sift", "sift+track"] and not sel["before_escalation"], dets
+        assert dets[-1] == dets[sel["base_attempt"]] + "+track" and not dets[sel["base_attempt"]].endswith("+track")
