@@ -219,12 +219,12 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
         # The tracked refit's evidence, which may raise a fit's verdict, costs a fraction of the
         # escalation's first step: a suspect first fit (a zoom's few inliers) that the tracks
         # verify needs no escalation (docs/decisions/012-tracks-before-escalating.md).
-        base_q = report(first, pair, cfg, bound_rng)
         tracked = run.add(track_attempt(first, pair, cfg, rng, corners or (None, None)))
         t_track = tracked.timings["track"]
-        early = (tracked, *choose(first, base_q, tracked, pair, cfg, bound_rng))
-        early[3]["before_escalation"] = True
-        escalated = early[2].verdict != Verdict.OK
+        kept, quality, selection = choose(first, report(first, pair, cfg, bound_rng), tracked, pair, cfg, bound_rng)
+        selection.update(base_attempt=0, before_escalation=True)
+        early = (kept, quality, selection)
+        escalated = quality.verdict != Verdict.OK
         t_early = (time.perf_counter() - t_first) * 1e3 - t_track  # its verdicts
         t_first = time.perf_counter()
     no_overlap = run.escalate() if escalated else None
@@ -233,17 +233,16 @@ def align_pair(image_a, image_b, config: Config | None = None, *, rng=0, keypoin
     if best.robust is None:
         raise run.fail(no_overlap or chance_only(run.attempts, pair, cfg))
     t_verdict = time.perf_counter()
-    kept, quality, selection, t_late = best, None, None, 0.0
+    t_late = 0.0
     if early is not None and best is first:  # its refit ran before the escalation
-        tracked, kept, quality, selection = early
-        selection["base_attempt"] = 0
+        kept, quality, selection = early
     elif pc.track and best.verdict != Verdict.FAILED:
         tracked = run.add(track_attempt(best, pair, cfg, rng, corners or (None, None)))
         t_late = tracked.timings["track"]
         kept, quality, selection = choose(best, report(best, pair, cfg, bound_rng), tracked, pair, cfg, bound_rng)
         selection.update(base_attempt=run.attempts.index(best), before_escalation=False)
     else:
-        quality = report(best, pair, cfg, bound_rng)
+        kept, quality, selection = best, report(best, pair, cfg, bound_rng), None
     if quality.verdict == Verdict.FAILED:
         # One plain reason instead of every check the chance model failed, when nothing tried
         # found support that chance would not give.
